@@ -1,0 +1,236 @@
+"""The ``flipteam`` command: one entry point, a subcommand per job.
+
+Every user error (bad flag, bad model file, impossible request) ends in one line on stderr that
+names the problem and exit status 2; never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .flipteam.model import ModelError
+
+# Subcommands served by another package's own CLI: ``flipteam plant ARGS`` == ``python -m plant_sim ARGS``.
+DELEGATED = {"plant": "plant_sim.cli", "operator": "operator_sim.cli"}
+
+
+class UsageError(Exception):
+    """A bad command line, reported as one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not usage + error
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _vector(text: str) -> np.ndarray:
+    try:
+        v = np.array([float(t) for t in text.split(",")])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not np.all(np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"non-finite value in {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _load(args):
+    from .flipteam import scenario
+
+    return scenario.load(args.model)
+
+
+def _state_arg(model, x, flag):
+    if x is not None and x.shape != (model.n,):
+        raise UsageError(f"{flag}: expected {model.n} comma-separated values, got {x.shape[0]}")
+    return x
+
+
+def cmd_solve(args) -> int:
+    from .flipteam.recursion import theorem1
+
+    sc = _load(args)
+    sched = theorem1(sc.model)
+    if args.json:
+        print(json.dumps(sched.to_json()))
+        return 0
+    print(f"{sc.name}: n = {sc.model.n}, L = {sc.model.L}; Theorem 1 regimes by step k")
+    print(f"{'k':>3} {'p_k':>5} {'alpha=H':>8} {'alpha=A':>9} {'tr P^H_k':>10} {'tr P^A_k':>10}")
+    for i in range(sc.model.L):
+        print(f"{i + 1:>3} {sc.model.p[i]:5.2f} {sched.regime_H[i]:>8} {sched.regime_A[i]:>9} "
+              f"{np.trace(sched.P_H[i]):10.4f} {np.trace(sched.P_A[i]):10.4f}")
+    return 0
+
+
+def cmd_threshold(args) -> int:
+    from .flipteam import threshold
+
+    sc = _load(args)
+    lo, hi = threshold.thresholds(sc.model)
+    out = {"p_lower": lo.tolist(), "p_upper": hi.tolist()}
+    x = _state_arg(sc.model, args.x, "--x")
+    if x is not None:
+        out["p_star"] = threshold.p_star_profile(sc.model, x).tolist()
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{'k':>3} {'p_k':>5} {'p_lower':>8} {'p_upper':>8}" + (f" {'p*(x)':>8}" if x is not None else ""))
+    for i in range(sc.model.L):
+        extra = f" {out['p_star'][i]:8.4f}" if x is not None else ""
+        print(f"{i + 1:>3} {sc.model.p[i]:5.2f} {lo[i]:8.4f} {hi[i]:8.4f}{extra}")
+    return 0
+
+
+class _Progress:
+    """A one-line progress bar on stderr (only when stderr is a terminal)."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.done, self.enabled, self.t0 = total, 0, enabled, time.perf_counter()
+
+    def __call__(self, label: str) -> None:
+        self.done += 1
+        if self.enabled:
+            bar = "#" * (20 * self.done // self.total)
+            sys.stderr.write(f"\r[{bar:<20}] {self.done}/{self.total} {label:<24} "
+                             f"{time.perf_counter() - self.t0:5.1f} s")
+            if self.done == self.total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluation import exact, report, strategies
+    from .evaluation.montecarlo import draw
+
+    sc = _load(args)
+    model = sc.model
+    names = args.strategies or list(strategies.STRATEGIES)
+    for name in names:
+        if name not in strategies.STRATEGIES:
+            raise UsageError(f"--strategies: unknown strategy {name!r} (known: {', '.join(strategies.STRATEGIES)})")
+    solved = strategies.Solved(model)
+    if args.exact:
+        x1 = _state_arg(model, args.x1 if args.x1 is not None else sc.x1_mean, "--x1")
+        start = args.alpha1 == "H"
+        costs = {}
+        for name in names:
+            if name == "flipteam-adaptive":
+                continue  # it learns across episodes: no single-start expectation
+            start_H = strategies.START_H.get(name, False) if args.alpha1 is None else start
+            costs[name] = exact.exhaustive_cost(model, strategies.policy_for(name, solved), x1, start_H)
+        alpha = args.alpha1 or "A"
+        opt = exact.exhaustive_optimum(model, x1, alpha == "H")
+        out = {"x1": x1.tolist(), "alpha1": alpha, "strategies": costs, "optimum": opt}
+        if args.json:
+            print(json.dumps(out))
+        else:
+            print(f"exact expected cost from x1 = {x1.tolist()}, alpha1 = {alpha} (Flip-Team) "
+                  f"over every override outcome")
+            for name, c in costs.items():
+                print(f"  {name:<22} {c:10.4f}")
+            print(f"  {'team optimum':<22} {opt:10.4f}")
+        return 0
+    if args.x1 is not None or args.alpha1 is not None:
+        raise UsageError("--x1 and --alpha1 go with --exact")
+    draws = draw(args.trajectories, model.L, sc.x1_mean, sc.x1_cov, args.seed)
+    progress = _Progress(len(names), sys.stderr.isatty() and not args.json)
+    t0 = time.perf_counter()
+    results = strategies.run_all(model, draws, names, solved=solved, progress=progress)
+    elapsed = time.perf_counter() - t0
+    exact_costs = {}
+    for name in names:
+        if name in ("always-autonomous", "always-human"):
+            M = exact.fixed_authority_matrix(model, human=name == "always-human")
+            exact_costs[name] = exact.gaussian_quadratic(M, sc.x1_mean, sc.x1_cov)
+        elif name == "flipteam-theorem":
+            exact_costs[name] = exact.gaussian_quadratic(solved.schedule.P_A[0], sc.x1_mean, sc.x1_cov)
+    if args.plots:
+        from .evaluation import plots
+
+        out = Path(args.plots)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(f"--plots: cannot create {out}: {exc.strerror}") from None
+        plots.policy_timeline(solved.schedule, results.get("flipteam-optimal"), out / "policy_timeline.png")
+        plots.cost_to_go(results, out / "cost_to_go.png")
+    if args.json:
+        print(json.dumps(report.metrics_json(results, exact_costs)))
+    else:
+        cond = (f"{sc.name}: {args.trajectories} trajectories, x1 ~ N({sc.x1_mean.tolist()}, cov), "
+                f"seed {args.seed}, L = {model.L}; Monte Carlo {elapsed:.2f} s")
+        print(report.table(results, exact_costs, cond))
+        if args.plots:
+            print(f"figures: {Path(args.plots) / 'policy_timeline.png'}, {Path(args.plots) / 'cost_to_go.png'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="flipteam", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def model_arg(p, flag="--model"):
+        p.add_argument(flag, "--scenario", dest="model", default="quadrotor-altitude",
+                       help="packaged scenario name or model TOML file (default: quadrotor-altitude)")
+
+    p = sub.add_parser("solve", help="Theorem 1: P^H_k, P^A_k and the regimes")
+    model_arg(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("threshold", help="Theorem 2: p_lower, p_upper per k and p*(x)")
+    model_arg(p)
+    p.add_argument("--x", type=_vector, help="state for p*(x), comma-separated")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_threshold)
+
+    p = sub.add_parser("evaluate", help="the paper's evaluation: Monte Carlo table and figures, or --exact")
+    model_arg(p)
+    p.add_argument("--trajectories", type=_positive_int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--strategies", type=lambda s: s.split(","), help="comma-separated subset")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plots", metavar="DIR", help="write the paper's two figures as PNG into DIR")
+    p.add_argument("--exact", action="store_true", help="exact expected cost from --x1 over every override outcome")
+    p.add_argument("--x1", type=_vector, help="initial state for --exact (default: the scenario mean)")
+    p.add_argument("--alpha1", choices=("H", "A"), help="initial authority for --exact (default: each strategy's own)")
+    p.set_defaults(func=cmd_evaluate)
+
+    for name, module in DELEGATED.items():
+        p = sub.add_parser(name, help=f"run {module.split('.')[0]} (see 'flipteam {name} --help')", add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in DELEGATED:
+        import importlib
+
+        return importlib.import_module(DELEGATED[argv[0]]).main(argv[1:])
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except (UsageError, ModelError) as exc:
+        print(f"flipteam: error: {exc}" if isinstance(exc, ModelError) else f"{exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""Exact expected costs, without sampling.
+
+* :func:`exhaustive_cost`: a policy's expected cost from one x_1, over the whole tree of override
+  outcomes. From any node the next state depends only on the next authority (Bt x under H, Ct x
+  under A), so the tree has at most 2^(k-1) nodes at depth k; evaluated level by level, batched.
+* :func:`exhaustive_optimum`: the true team optimum from x_1 by dynamic programming over the
+  complete tree of authority sequences (2^L leaves): the oracle of :mod:`..flipteam.optimum`.
+* :func:`gaussian_quadratic`: E[x'Mx] = m'Mm + tr(M S) for x ~ N(m, S): the exact expected cost of
+  a state-independent strategy whose cost-to-go is a quadratic (always-H, always-A, Theorem 1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..flipteam.authority import next_authority
+from ..flipteam.model import ModelError, TeamModel
+from ..flipteam.policy import OVERRIDE, PI_A, PI_H, Policy
+from ..flipteam.value import outer_flat
+
+MAX_EXHAUSTIVE_HORIZON = 22  # 2^22 leaves: a few hundred MB, seconds
+
+
+def _check_horizon(model: TeamModel) -> None:
+    if model.L > MAX_EXHAUSTIVE_HORIZON:
+        raise ModelError(f"--exact: the exhaustive evaluator handles horizons up to "
+                         f"{MAX_EXHAUSTIVE_HORIZON}, this model has L = {model.L}")
+
+
+def _q(M: np.ndarray, XX: np.ndarray) -> np.ndarray:
+    return XX @ M.reshape(-1)
+
+
+def exhaustive_cost(model: TeamModel, policy: Policy, x1, start_H: bool) -> float:
+    """Exact expected J (eq. 5) of ``policy`` from ``x1``, summing over all override outcomes."""
+    _check_horizon(model)
+    X = np.atleast_2d(np.asarray(x1, dtype=float))
+    is_H = np.array([start_H])
+    prob = np.ones(1)
+    total = 0.0
+    for i in range(model.L):
+        code = policy.decide_batch(i + 1, X, is_H)
+        pi_H, pi_A = PI_H[code], PI_A[code]
+        XX = outer_flat(X)
+        g = np.where(is_H, _q(model.G_H[i], XX), _q(model.G_A[i], XX))
+        total += float(prob @ (g + pi_H * _q(model.H[i], XX) + pi_A * _q(model.A[i], XX)))
+        # Children: the "exercised" branch for every node, the "not exercised" one only where an
+        # override was attempted under A (elsewhere the outcome does not matter).
+        branching = ~is_H & (code == OVERRIDE)
+        p = model.p[i]
+        H_yes = next_authority(is_H, pi_H, pi_A, True)
+        H_no = next_authority(is_H[branching], pi_H[branching], pi_A[branching], False)
+        is_H = np.concatenate([H_yes, H_no])
+        parents = np.concatenate([X, X[branching]])
+        prob = np.concatenate([np.where(branching, prob * p, prob), prob[branching] * (1 - p)])
+        X = np.where(is_H[:, None], parents @ model.Bt[i].T, parents @ model.Ct[i].T)
+    XX = outer_flat(X)
+    return total + float(prob @ np.where(is_H, _q(model.G_H_terminal, XX), _q(model.G_A_terminal, XX)))
+
+
+def exhaustive_optimum(model: TeamModel, x1, start_H: bool) -> float:
+    """The team-optimal expected J from ``x1`` (eqs. 11-14 with the true minimum), by dynamic
+    programming over every authority sequence."""
+    _check_horizon(model)
+    levels = [np.atleast_2d(np.asarray(x1, dtype=float))]
+    for i in range(model.L):  # states at depth k: children (H: Bt x, A: Ct x) of each node
+        X = levels[-1]
+        levels.append(np.concatenate([X @ model.Bt[i].T, X @ model.Ct[i].T]))
+    XX = outer_flat(levels[-1])
+    V_H, V_A = _q(model.G_H_terminal, XX), _q(model.G_A_terminal, XX)
+    for i in range(model.L - 1, -1, -1):
+        XX = outer_flat(levels[i])
+        half = len(levels[i])
+        nH, nA = V_H[:half], V_A[half:]  # V^H_{k+1}(Bt x), V^A_{k+1}(Ct x)
+        h, a, p = _q(model.H[i], XX), _q(model.A[i], XX), model.p[i]
+        V_H = _q(model.G_H[i], XX) + np.minimum(nH, nA + h + a)
+        V_A = _q(model.G_A[i], XX) + np.minimum.reduce([nA, p * nH + (1 - p) * nA + h, nH + h + a])
+    return float((V_H if start_H else V_A)[0])
+
+
+def gaussian_quadratic(M: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:
+    """E[x'Mx] for x ~ N(mean, cov): m'Mm + tr(M S)."""
+    return float(mean @ M @ mean + np.trace(M @ cov))
+
+
+def fixed_authority_matrix(model: TeamModel, human: bool) -> np.ndarray:
+    """Cost-to-go matrix of never switching (always-human or always-autonomous):
+    M_k = G_k + Cl_k' M_{k+1} Cl_k, M_{L+1} = G_{L+1}. Returns M_1."""
+    M = model.G_H_terminal if human else model.G_A_terminal
+    for i in range(model.L - 1, -1, -1):
+        Cl, G = (model.Bt[i], model.G_H[i]) if human else (model.Ct[i], model.G_A[i])
+        M = G + Cl.T @ M @ Cl
+    return M

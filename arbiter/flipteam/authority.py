@@ -1,0 +1,25 @@
+"""The authority transition, eqs. 3-4: (alpha_k, pi_H, pi_A, override exercised) -> alpha_{k+1}.
+
+Under H (eq. 3) authority passes to autonomy only by consensual handoff, (1, 1). Under A (eq. 4)
+(1, 1) hands authority to the human; (1, 0) is an override that passes it with probability p_k:
+``exercised`` says whether it did (a Bernoulli(p_k) draw offline; what the operator actually did in
+the live service). Authority is a boolean array ``is_H`` (True: alpha = H) so that one function
+serves a batch of Monte Carlo trajectories and the live service's single vehicle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def next_authority(is_H, pi_H, pi_A, exercised):
+    """alpha_{k+1} as ``is_H`` (eqs. 3-4); all arguments broadcast (bool/0-1 arrays or scalars)."""
+    is_H, pi_H, pi_A, exercised = (np.asarray(v, dtype=bool) for v in (is_H, pi_H, pi_A, exercised))
+    handoff = pi_H & pi_A
+    return np.where(is_H, ~handoff, handoff | (pi_H & ~pi_A & exercised))
+
+
+def switching_cost(h, a, pi_H, pi_A):
+    """``pi_H h(x) + pi_A a(x)``, the switching part of eq. 5's stage cost: paid whenever an agent
+    acts, whether or not authority changes."""
+    return np.asarray(pi_H) * h + np.asarray(pi_A) * a

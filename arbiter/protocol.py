@@ -1,0 +1,436 @@
+"""The Zenoh wire schema shared by the arbiter and operator_sim: key expressions, versioned
+payloads, and a sans-I/O validator (:class:`Inbox`).
+
+Key expressions (one subtree per vehicle, see :class:`VehicleKeys`)::
+
+    flipteam/<vehicle>/state               State        arbiter  -> operator
+    flipteam/<vehicle>/decision            Decision     arbiter  -> operator
+    flipteam/<vehicle>/alert               Alert        arbiter  -> operator
+    flipteam/<vehicle>/diagnostics         Diagnostics  anyone   -> anyone
+    flipteam/<vehicle>/episode             Episode      arbiter  -> anyone
+    flipteam/<vehicle>/operator/intent     Intent       operator -> arbiter
+    flipteam/<vehicle>/operator/setpoint   Setpoint(source="operator")
+    flipteam/<vehicle>/autonomy/setpoint   Setpoint(source="autonomy")
+    flipteam/<vehicle>/operator/alive      liveliness token of the operator
+    flipteam/<vehicle>/arbiter/alive       liveliness token of the arbiter
+
+Payloads are JSON objects. Every message carries the header ``kind`` (the message type, the tag),
+``schema`` (= :data:`SCHEMA_VERSION`), ``vehicle``, ``sender``, ``seq``, ``k``, ``episode`` and
+``stamp``; unknown fields are refused, types are strict (no ``"1"`` for ``1``, no ``true`` for
+``1``, no ``1.5`` for an int) and every float must be finite.
+
+Sender / sequence rule: ``sender`` is an id its process draws afresh at every start
+(:func:`new_sender_id`, e.g. ``operator-3f9c0a1b2d4e``) and never reuses; ``seq`` is one
+counter per sender, strictly increasing over all that sender's messages (on all keys). The
+receiver tracks seq per (sender, key channel): a restarted sender has a new id and so starts
+fresh; a message whose seq was already seen is a duplicate, one below the highest seen (and not
+seen) is out of order. Only accepted messages update the tracking.
+
+Everything here is pure: no clock (``now`` is passed in), no I/O, no globals.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import re
+import secrets
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal, Union
+
+import msgspec
+
+SCHEMA_VERSION = 1
+PREFIX = "flipteam"
+
+VEHICLE_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+SENDER_RE = r"^[A-Za-z0-9_.:-]{1,64}$"
+
+_FMAX = 1.7976931348623157e308
+Finite = Annotated[float, msgspec.Meta(ge=-_FMAX, le=_FMAX)]
+"""A finite float: NaN and +-Inf are refused (msgspec also refuses 1e999 as out of range)."""
+Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Vector = Annotated[list[Finite], msgspec.Meta(min_length=1, max_length=1024)]
+VehicleId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+SenderId = Annotated[str, msgspec.Meta(pattern=SENDER_RE)]
+Text = Annotated[str, msgspec.Meta(max_length=256)]
+Authority = Literal["H", "A"]
+Bit = Literal[0, 1]
+
+
+class ProtocolError(ValueError):
+    """A message that cannot be built, encoded or decoded; ``reason`` is a :class:`Refusal`."""
+
+    def __init__(self, reason: "Refusal", detail: str):
+        super().__init__(f"{reason.value}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+# ---------------------------------------------------------------------------------------------
+# Vehicle ids and key expressions
+
+
+def validate_vehicle(vehicle: str) -> str:
+    """Return ``vehicle`` if it is a valid vehicle id (``[A-Za-z0-9_-]{1,64}``), else raise
+    ValueError. Excludes the key-expression metacharacters ``/ * $ ? #`` and whitespace."""
+    if not isinstance(vehicle, str) or VEHICLE_RE.fullmatch(vehicle) is None:
+        raise ValueError(f"invalid vehicle id {vehicle!r}: expected 1-64 characters of A-Z a-z 0-9 _ -")
+    return vehicle
+
+
+CHANNELS = ("state", "decision", "alert", "diagnostics", "episode",
+            "operator/intent", "operator/setpoint", "autonomy/setpoint")
+LIVELINESS = ("operator/alive", "arbiter/alive")
+
+
+def key(vehicle: str, channel: str) -> str:
+    """``flipteam/<vehicle>/<channel>`` for a channel of :data:`CHANNELS` or :data:`LIVELINESS`."""
+    if channel not in CHANNELS and channel not in LIVELINESS:
+        raise ValueError(f"unknown channel {channel!r} (known: {', '.join(CHANNELS + LIVELINESS)})")
+    return f"{PREFIX}/{validate_vehicle(vehicle)}/{channel}"
+
+
+def parse_key(key_expr: str) -> tuple[str, str] | None:
+    """``(vehicle, channel)`` of a flipteam key expression, or None if it is not one."""
+    parts = str(key_expr).split("/", 2)
+    if len(parts) != 3 or parts[0] != PREFIX or VEHICLE_RE.fullmatch(parts[1]) is None:
+        return None
+    if parts[2] not in CHANNELS and parts[2] not in LIVELINESS:
+        return None
+    return parts[1], parts[2]
+
+
+@dataclass(frozen=True)
+class VehicleKeys:
+    """All key expressions of one vehicle."""
+
+    vehicle: str
+
+    def __post_init__(self) -> None:
+        validate_vehicle(self.vehicle)
+
+    @property
+    def root(self) -> str:
+        return f"{PREFIX}/{self.vehicle}"
+
+    @property
+    def all(self) -> str:
+        """``flipteam/<vehicle>/**``: every key of the vehicle."""
+        return f"{self.root}/**"
+
+    state = property(lambda self: key(self.vehicle, "state"))
+    decision = property(lambda self: key(self.vehicle, "decision"))
+    alert = property(lambda self: key(self.vehicle, "alert"))
+    diagnostics = property(lambda self: key(self.vehicle, "diagnostics"))
+    episode = property(lambda self: key(self.vehicle, "episode"))
+    operator_intent = property(lambda self: key(self.vehicle, "operator/intent"))
+    operator_setpoint = property(lambda self: key(self.vehicle, "operator/setpoint"))
+    autonomy_setpoint = property(lambda self: key(self.vehicle, "autonomy/setpoint"))
+    operator_alive = property(lambda self: key(self.vehicle, "operator/alive"))
+    arbiter_alive = property(lambda self: key(self.vehicle, "arbiter/alive"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages
+
+
+def regime_of(authority: str, pi_H: int, pi_A: int) -> str:
+    """The regime of a team decision: ``handoff`` for (1, 1); ``override`` for (1, 0) under A;
+    ``retain`` otherwise ((0, 0), (0, 1), and (1, 0) under H, which all keep authority, eqs. 3-4)."""
+    if pi_H and pi_A:
+        return "handoff"
+    if pi_H and authority == "A":
+        return "override"
+    return "retain"
+
+
+class _Message(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True,
+               tag_field="kind"):
+    """The header every message carries."""
+
+    schema: Literal[1] = SCHEMA_VERSION
+    vehicle: VehicleId
+    sender: SenderId
+    seq: Annotated[int, msgspec.Meta(ge=0, le=2**53)]
+    k: Annotated[int, msgspec.Meta(ge=0, le=2**31)]  # control step, 1-based; 0 = before step 1
+    episode: Annotated[int, msgspec.Meta(ge=0, le=2**31)]
+    stamp: Annotated[float, msgspec.Meta(ge=0.0, le=1e11)]  # sender's unix time [s]
+
+
+class State(_Message, kw_only=True, frozen=True, tag="state"):
+    """The arbiter's estimate at step k: authority alpha_k, state estimate x_hat, sim time t [s]."""
+
+    authority: Authority
+    x_hat: Vector
+    t: Finite
+
+
+class Decision(_Message, kw_only=True, frozen=True, tag="decision"):
+    """The team decision (pi_H, pi_A) for step k under authority alpha_k (``authority``).
+
+    ``regime`` must equal :func:`regime_of` (authority, pi_H, pi_A). ``p_hat`` is the arbiter's
+    current propensity estimate (optional); ``policy`` names the policy that decided."""
+
+    pi_H: Bit
+    pi_A: Bit
+    regime: Literal["retain", "override", "handoff"]
+    authority: Authority
+    x_hat: Vector
+    p_hat: Probability | None = None
+    policy: Text = ""
+
+    def __post_init__(self) -> None:
+        expected = regime_of(self.authority, self.pi_H, self.pi_A)
+        if self.regime != expected:
+            raise ValueError(f"regime {self.regime!r} contradicts (pi_H, pi_A) = ({self.pi_H}, "
+                             f"{self.pi_A}) under {self.authority} (expected {expected!r})")
+
+
+class Intent(_Message, kw_only=True, frozen=True, tag="intent"):
+    """What the human does at step k: ``override`` (pi_H = 1 under A: exercising the override or
+    accepting a handoff), ``request-handoff`` (pi_H = 1 under H) or ``idle`` (pi_H = 0).
+    ``spontaneous``: an override the decision did not call for (only with ``override``)."""
+
+    intent: Literal["override", "request-handoff", "idle"]
+    pi_H: Bit
+    spontaneous: bool = False
+
+    def __post_init__(self) -> None:
+        if self.pi_H != (0 if self.intent == "idle" else 1):
+            raise ValueError(f"intent {self.intent!r} needs pi_H = {0 if self.intent == 'idle' else 1}")
+        if self.spontaneous and self.intent != "override":
+            raise ValueError("spontaneous is only meaningful for an override")
+
+
+class Setpoint(_Message, kw_only=True, frozen=True, tag="setpoint"):
+    """A controller's input u_k (accelerations, m values) for step k."""
+
+    u: Vector
+    source: Literal["operator", "autonomy"]
+
+
+class Alert(_Message, kw_only=True, frozen=True, tag="alert"):
+    """An alert to the operator, e.g. p_hat below p_lower (Theorem 2 thresholds)."""
+
+    reason: Text
+    p_hat: Probability
+    p_lower: Probability
+    p_upper: Probability
+
+
+class Diagnostics(_Message, kw_only=True, frozen=True, tag="diagnostics"):
+    """Free-form diagnostics (counters, rates, selected input ...)."""
+
+    fields: dict[str, Any] = msgspec.field(default_factory=dict)
+
+
+class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
+    """The summary of a finished episode: cost J, number of switches, share of steps under H."""
+
+    J: Finite
+    switches: Annotated[int, msgspec.Meta(ge=0)]
+    human_fraction: Probability
+
+
+Message = Union[State, Decision, Intent, Setpoint, Alert, Diagnostics, Episode]
+KINDS: dict[str, type] = {"state": State, "decision": Decision, "intent": Intent, "setpoint": Setpoint,
+                          "alert": Alert, "diagnostics": Diagnostics, "episode": Episode}
+CHANNEL_KIND: dict[str, type] = {
+    "state": State, "decision": Decision, "alert": Alert, "diagnostics": Diagnostics,
+    "episode": Episode, "operator/intent": Intent, "operator/setpoint": Setpoint,
+    "autonomy/setpoint": Setpoint}
+"""The one message type each channel carries."""
+
+
+def channel_of(msg: Message) -> str:
+    """The channel a message is published on."""
+    if isinstance(msg, Setpoint):
+        return f"{msg.source}/setpoint"
+    if isinstance(msg, Intent):
+        return "operator/intent"
+    return msg.__struct_config__.tag
+
+
+_encoder = msgspec.json.Encoder()
+_decoder = msgspec.json.Decoder(Message)
+_generic = msgspec.json.Decoder()
+
+
+def decode(raw: bytes) -> Message:
+    """Decode and validate one payload; raise :class:`ProtocolError` (reason ``malformed`` or
+    ``wrong-schema-version``) on any problem. Never raises anything else for bytes input."""
+    try:
+        return _decoder.decode(raw)
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError,
+            RecursionError) as exc:
+        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    try:
+        doc = _generic.decode(raw)
+    except Exception:  # noqa: BLE001 - not JSON at all
+        raise ProtocolError(Refusal.MALFORMED, detail) from None
+    if isinstance(doc, dict) and "schema" in doc and doc["schema"] != SCHEMA_VERSION:
+        raise ProtocolError(Refusal.WRONG_SCHEMA_VERSION,
+                            f"schema {doc['schema']!r}, this build speaks {SCHEMA_VERSION}")
+    raise ProtocolError(Refusal.MALFORMED, detail)
+
+
+def encode(msg: Message) -> bytes:
+    """Encode a message to JSON bytes, refusing anything the decoder would refuse (a message
+    built in code skips msgspec's constraint checks, so the bytes are re-validated)."""
+    raw = _encoder.encode(msg)
+    decode(raw)
+    return raw
+
+
+def new_sender_id(role: str) -> str:
+    """A fresh sender id ``<role>-<12 hex>``; draw one per process start, never persist it."""
+    sid = f"{role}-{secrets.token_hex(6)}"
+    if re.fullmatch(SENDER_RE, sid) is None:
+        raise ValueError(f"invalid sender role {role!r}")
+    return sid
+
+
+class Outbox:
+    """Builds messages with the header filled in: one sender id, one seq counter (sans-I/O)."""
+
+    def __init__(self, vehicle: str, sender: str):
+        self.vehicle = validate_vehicle(vehicle)
+        if re.fullmatch(SENDER_RE, sender) is None:
+            raise ValueError(f"invalid sender id {sender!r}")
+        self.sender = sender
+        self.seq = 0
+
+    def make(self, kind: type, *, k: int, episode: int, stamp: float, **fields) -> Message:
+        """A new message of type ``kind`` with the next seq; ``stamp`` is the caller's unix time."""
+        self.seq += 1
+        return kind(vehicle=self.vehicle, sender=self.sender, seq=self.seq, k=k, episode=episode,
+                    stamp=float(stamp), **fields)
+
+    def encode(self, kind: type, **kwargs) -> tuple[str, bytes]:
+        """``(key expression, payload)`` for a new message (see :meth:`make`)."""
+        msg = self.make(kind, **kwargs)
+        return key(self.vehicle, channel_of(msg)), encode(msg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation on receipt
+
+
+class Refusal(str, enum.Enum):
+    """Why :class:`Inbox` refused a message."""
+
+    MALFORMED = "malformed"                        # not JSON / wrong types / non-finite / bad key
+    WRONG_SCHEMA_VERSION = "wrong-schema-version"  # a "schema" other than SCHEMA_VERSION
+    FOREIGN_VEHICLE = "foreign-vehicle"            # key or payload vehicle not ours, or they differ
+    WRONG_KIND = "wrong-kind"                      # kind (or setpoint source) not the key's channel
+    STALE = "stale"                                # stamp older than now - max_age
+    FROM_THE_FUTURE = "from-the-future"            # stamp later than now + future_tolerance
+    DUPLICATE = "duplicate"                        # (sender, channel, seq) already accepted
+    OUT_OF_ORDER = "out-of-order"                  # seq below the highest accepted of that sender
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class _SenderTrack:
+    __slots__ = ("highest", "seen")
+
+    def __init__(self) -> None:
+        self.highest = -1
+        self.seen: set[int] = set()
+
+
+class Inbox:
+    """Validates received payloads for one vehicle and counts refusals by reason.
+
+    ``receive(raw, key_expr, now)`` returns the decoded message, or a :class:`Refusal`. Checks,
+    in order: key is a flipteam key of our vehicle (else foreign-vehicle, or malformed for a
+    non-flipteam key), payload decodes (malformed / wrong-schema-version), payload vehicle equals
+    ours (foreign-vehicle), kind matches the channel (wrong-kind), ``kinds`` filter (wrong-kind),
+    stamp within [now - max_age, now + future_tolerance] (stale / from-the-future), then seq per
+    (sender, channel): duplicate / out-of-order. ``window`` seqs per sender are remembered to tell
+    a duplicate from an out-of-order message; at most ``max_senders`` senders are tracked (least
+    recently heard forgotten first).
+    """
+
+    def __init__(self, vehicle: str, *, max_age: float = 2.0, future_tolerance: float = 0.5,
+                 kinds: tuple[type, ...] | None = None, window: int = 256, max_senders: int = 256):
+        if not (math.isfinite(max_age) and max_age > 0):
+            raise ValueError("max_age must be a positive number of seconds")
+        if not (math.isfinite(future_tolerance) and future_tolerance >= 0):
+            raise ValueError("future_tolerance must be a non-negative number of seconds")
+        self.vehicle = validate_vehicle(vehicle)
+        self.max_age = float(max_age)
+        self.future_tolerance = float(future_tolerance)
+        self.kinds = tuple(kinds) if kinds is not None else None
+        self.window = int(window)
+        self.max_senders = int(max_senders)
+        self.refusals: dict[str, int] = {r.value: 0 for r in Refusal}
+        self.accepted = 0
+        self.last_detail = ""
+        self._senders: OrderedDict[tuple[str, str], _SenderTrack] = OrderedDict()
+
+    def _refuse(self, reason: Refusal, detail: str) -> Refusal:
+        self.refusals[reason.value] += 1
+        self.last_detail = detail
+        return reason
+
+    @property
+    def refused(self) -> int:
+        return sum(self.refusals.values())
+
+    def receive(self, raw: bytes, key_expr: str, now: float) -> Message | Refusal:
+        """Validate one sample; see the class docstring."""
+        parsed = parse_key(key_expr)
+        if parsed is None:
+            parts = str(key_expr).split("/")
+            if len(parts) >= 3 and parts[0] == PREFIX and parts[1] != self.vehicle:
+                return self._refuse(Refusal.FOREIGN_VEHICLE, f"key {key_expr!r}")
+            return self._refuse(Refusal.MALFORMED, f"not a flipteam data key: {key_expr!r}")
+        vehicle, channel = parsed
+        if vehicle != self.vehicle:
+            return self._refuse(Refusal.FOREIGN_VEHICLE, f"key vehicle {vehicle!r}, ours {self.vehicle!r}")
+        if channel not in CHANNEL_KIND:
+            return self._refuse(Refusal.WRONG_KIND, f"{channel!r} is a liveliness key, not data")
+        try:
+            msg = decode(bytes(raw))
+        except ProtocolError as exc:
+            return self._refuse(exc.reason, exc.detail)
+        if msg.vehicle != self.vehicle:
+            return self._refuse(Refusal.FOREIGN_VEHICLE,
+                                f"payload vehicle {msg.vehicle!r} on key of {vehicle!r}")
+        if channel_of(msg) != channel:
+            return self._refuse(Refusal.WRONG_KIND, f"{type(msg).__name__} on {channel!r}")
+        if self.kinds is not None and not isinstance(msg, self.kinds):
+            return self._refuse(Refusal.WRONG_KIND, f"{type(msg).__name__} not expected here")
+        if msg.stamp < now - self.max_age:
+            return self._refuse(Refusal.STALE, f"stamp {now - msg.stamp:.3f} s old (max {self.max_age})")
+        if msg.stamp > now + self.future_tolerance:
+            return self._refuse(Refusal.FROM_THE_FUTURE, f"stamp {msg.stamp - now:.3f} s ahead")
+        tk = (msg.sender, channel)
+        track = self._senders.get(tk)
+        if track is None:
+            track = self._senders[tk] = _SenderTrack()
+            while len(self._senders) > self.max_senders:
+                self._senders.popitem(last=False)
+        else:
+            self._senders.move_to_end(tk)
+        if msg.seq in track.seen:
+            return self._refuse(Refusal.DUPLICATE, f"seq {msg.seq} from {msg.sender}")
+        if msg.seq < track.highest:
+            return self._refuse(Refusal.OUT_OF_ORDER,
+                                f"seq {msg.seq} after {track.highest} from {msg.sender}")
+        track.highest = msg.seq
+        track.seen.add(msg.seq)
+        if len(track.seen) > self.window:
+            floor = track.highest - self.window
+            track.seen = {s for s in track.seen if s > floor}
+        self.accepted += 1
+        return msg
+
+    def forget(self, sender: str) -> None:
+        """Drop the seq tracking of one sender (e.g. when its liveliness token goes away)."""
+        for tk in [tk for tk in self._senders if tk[0] == sender]:
+            del self._senders[tk]
