@@ -49,6 +49,8 @@ def test_optimal_equals_the_oracle_and_beats_every_strategy(model, seed, start_H
     assert costs["optimal"] == pytest.approx(oracle, rel=1e-5, abs=1e-12)
     for name, c in costs.items():
         assert oracle <= c * (1 + 1e-12) + 1e-12, name
+    # Policy improvement: greedy on the theorem's own cost-to-go is never worse than the theorem.
+    assert costs["state"] <= costs["theorem"] * (1 + 1e-9) + 1e-12
     # The pruned value is an upper bound of the optimum (guaranteed), and a tight one.
     opt = pols["optimal"].optimum
     v = float(opt.value(1, x, "H" if start_H else "A")[0])
