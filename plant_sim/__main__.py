@@ -1,0 +1,8 @@
+"""``python -m plant_sim``: the simulated vehicle."""
+
+import sys
+
+from .cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

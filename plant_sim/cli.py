@@ -1,0 +1,225 @@
+"""Command line of the simulated vehicle: ``flipteam plant ...`` and ``python -m plant_sim``.
+
+Exit status: 0 after SIGINT/SIGTERM or ``--duration``; 2 for a bad configuration, reported as
+one line on stderr (never a traceback). On exit a one-line JSON summary of the counters is
+printed on stderr (unless ``--quiet``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+
+PROG = "flipteam plant"
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not usage + error
+        raise _UsageError(message)
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return v
+
+
+def _positive(text: str) -> float:
+    v = _finite(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+def _non_negative(text: str) -> float:
+    v = _finite(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return v
+
+
+def _noise_pair(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    if len(parts) > 2:
+        raise argparse.ArgumentTypeError(f"expected SIGMA_ALT[,SIGMA_VEL], got {text!r}")
+    values = [_non_negative(p.strip()) for p in parts]
+    return (values[0], values[1] if len(values) == 2 else 0.0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description=(
+        "Simulated MAVLink 2 vehicle: 1-D quadrotor altitude, the double integrator of the paper's "
+        "eq. (26), flown by acceleration setpoints (SET_POSITION_TARGET_LOCAL_NED, type_mask 3135)."))
+    a = p.add_argument
+    a("--mavlink", metavar="URL", default="udpout:127.0.0.1:14540",
+      help="pymavlink UDP URL: udpout:HOST:PORT (send to a listening arbiter; default %(default)s) "
+           "or udpin:HOST:PORT (listen)")
+    a("--scenario", metavar="NAME|FILE", default="quadrotor-altitude",
+      help="scenario giving dt and the target altitude (default %(default)s)")
+    a("--clock", choices=("realtime", "accelerated", "lockstep"), default="realtime",
+      help="realtime (wall clock), accelerated (--speed), lockstep (one dt per setpoint); default %(default)s")
+    a("--speed", type=_positive, metavar="FACTOR", default=None,
+      help="sim seconds per wall second with --clock accelerated (default 10)")
+    a("--rate", type=_positive, metavar="HZ", default=50.0,
+      help="telemetry rate and physics step in realtime/accelerated, Hz of sim time (default %(default)s)")
+    a("--accel-limit", type=_positive, metavar="M/S2", default=20.0,
+      help="largest |acceleration setpoint| accepted, m/s^2 (default %(default)s)")
+    a("--setpoint-timeout", type=_positive, metavar="S", default=1.0,
+      help="failsafe after this long without a valid setpoint, s (default %(default)s, like PX4 COM_OF_LOSS_T)")
+    a("--initial-altitude", type=_finite, metavar="M", default=None,
+      help="initial altitude above home, m up (default: the scenario's target altitude, else 10)")
+    a("--initial-velocity", type=_finite, metavar="M/S", default=0.0,
+      help="initial vertical velocity, m/s up (default %(default)s)")
+    a("--hold-altitude", type=_finite, metavar="M", default=None,
+      help="altitude the failsafe holds (default: the scenario's target altitude, else the altitude "
+           "where the hold begins)")
+    a("--process-noise", type=_non_negative, metavar="Q", default=0.0,
+      help="spectral density of white acceleration noise, m^2/s^3 (default 0: off)")
+    a("--measurement-noise", type=_noise_pair, metavar="SIGMA_ALT[,SIGMA_VEL]", default=(0.0, 0.0),
+      help="std of the reported altitude [m] and velocity [m/s] (default 0: off)")
+    a("--disturbance", type=_finite, metavar="M/S2", default=0.0,
+      help="constant disturbance acceleration, m/s^2 up (default %(default)s)")
+    a("--seed", type=_seed, default=None, help="noise seed (default: fresh entropy)")
+    a("--home-amsl", type=_finite, metavar="M", default=488.0,
+      help="home altitude above mean sea level, m (default %(default)s)")
+    a("--home-lat", type=_finite, metavar="DEG", default=47.397742, help="home latitude (default %(default)s)")
+    a("--home-lon", type=_finite, metavar="DEG", default=8.545594, help="home longitude (default %(default)s)")
+    a("--signing-key", metavar="FILE", default=None,
+      help="MAVLink 2 signing key file: 32 raw bytes or 64 hex characters; when given, unsigned or "
+           "badly signed setpoints and commands are dropped and everything sent is signed")
+    a("--tlog", metavar="FILE", default=None, help="record every frame sent and received (.tlog)")
+    a("--duration", type=_positive, metavar="S", default=None,
+      help="stop after this many wall-clock seconds (default: run until SIGINT/SIGTERM)")
+    a("--quiet", action="store_true", help="print nothing but errors")
+    return p
+
+
+def build_config(args):
+    """VehicleConfig from parsed options; ConfigError/ScenarioError/KeyFileError if unusable."""
+    from . import scenario, signing
+    from .vehicle import ConfigError, VehicleConfig
+
+    sc = scenario.load(args.scenario)
+    if args.speed is not None and args.clock != "accelerated":
+        raise ConfigError("--speed needs --clock accelerated")
+    target = sc.target_altitude
+    key = None
+    if args.signing_key is not None:
+        key = signing.load_key(args.signing_key)
+        if not args.quiet and not signing.key_file_is_private(args.signing_key):
+            print(f"{PROG}: warning: signing key file {args.signing_key!r} is readable by others",
+                  file=sys.stderr)
+    return VehicleConfig(
+        mavlink=args.mavlink, dt=sc.dt, clock=args.clock,
+        speed=args.speed if args.speed is not None else (10.0 if args.clock == "accelerated" else 1.0),
+        rate=args.rate, accel_limit=args.accel_limit, setpoint_timeout=args.setpoint_timeout,
+        initial_altitude=(args.initial_altitude if args.initial_altitude is not None
+                          else (target if target is not None else 10.0)),
+        initial_velocity=args.initial_velocity,
+        hold_altitude=args.hold_altitude if args.hold_altitude is not None else target,
+        process_noise=args.process_noise, measurement_noise=args.measurement_noise,
+        disturbance=args.disturbance, seed=args.seed, home_amsl=args.home_amsl,
+        home_lat=args.home_lat, home_lon=args.home_lon, signing_key=key, tlog=args.tlog,
+        duration=args.duration, quiet=args.quiet)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the vehicle; the exit status (0 clean stop, 2 bad configuration)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # SIGINT before the handlers were installed: still a clean stop
+        return 0
+
+
+class _Stop:
+    """Signal target: remembers a request and forwards it to the vehicle once there is one."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.vehicle = None
+
+    def __call__(self, signum, frame) -> None:
+        self.requested = True
+        if self.vehicle is not None:
+            self.vehicle.request_stop()
+
+
+def _main(argv):
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except _UsageError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
+
+    # Handlers first: a SIGTERM while pymavlink is still importing must also be a clean stop.
+    stop = _Stop()
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[sig] = signal.signal(sig, stop)
+        except ValueError:  # not the main thread (embedded use): the caller handles signals
+            pass
+    try:
+        return _serve(args, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _serve(args, stop: _Stop) -> int:
+    from .scenario import ScenarioError
+    from .signing import KeyFileError
+    from .vehicle import ConfigError, Vehicle
+
+    def log(line: str) -> None:
+        if not args.quiet:
+            print(f"{PROG}: {line}", file=sys.stderr, flush=True)
+
+    vehicle = None
+    try:
+        cfg = build_config(args)
+        vehicle = Vehicle(cfg, log=log)
+        vehicle.open()
+    except (ConfigError, ScenarioError, KeyFileError) as e:
+        if vehicle is not None:
+            vehicle.close()
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    stop.vehicle = vehicle
+    try:
+        log(f"system 1/1 on {cfg.mavlink}, clock {cfg.clock}"
+            + (f" x{cfg.speed:g}" if cfg.clock == "accelerated" else "")
+            + f", dt {cfg.dt:g} s, rate {cfg.rate:g} Hz, signing {'on' if cfg.signing_key else 'off'}")
+        if not stop.requested:
+            vehicle.run()
+    finally:
+        stop.vehicle = None
+        stats = vehicle.stats()
+        vehicle.close()
+    if not args.quiet:
+        print(f"{PROG}: stats {json.dumps(stats, sort_keys=True)}", file=sys.stderr, flush=True)
+    return 0

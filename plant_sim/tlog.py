@@ -1,0 +1,46 @@
+""".tlog recording: every MAVLink frame sent and received, as MAVProxy/QGroundControl write it.
+
+A record is an 8-byte big-endian unsigned integer, the wall-clock (unix) time in microseconds,
+followed by exactly one raw MAVLink frame (header, payload, CRC and, if signed, the signature).
+pymavlink's ``mavlogdump.py`` and ``mavutil.mavlink_connection("file.tlog")`` read it.
+
+pymavlink's own ``setup_logfile()`` writes nothing on UDP links, so the vehicle records frames
+itself: outgoing frames by wrapping the connection's ``write`` (one call per frame), incoming
+frames from ``msg.get_msgbuf()`` after decoding. Bytes that do not decode as a frame (bad CRC,
+garbage, truncated) are counted, not recorded: a reader could not resynchronise on them.
+Each record is flushed so that a crash or kill loses at most the record being written.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+
+_STAMP = struct.Struct(">Q")
+
+
+class TlogWriter:
+    """Append-only .tlog writer, one flushed record per frame."""
+
+    def __init__(self, path: str, clock=time.time) -> None:
+        self.path = path
+        self._clock = clock
+        self._f = open(path, "wb")
+        self.records = 0
+
+    def write(self, frame: bytes | bytearray, t_unix: float | None = None) -> None:
+        t = self._clock() if t_unix is None else t_unix
+        self._f.write(_STAMP.pack(int(t * 1e6)) + bytes(frame))
+        self._f.flush()
+        self.records += 1
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self) -> "TlogWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
