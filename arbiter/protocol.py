@@ -253,7 +253,20 @@ def channel_of(msg: Message) -> str:
     return msg.__struct_config__.tag
 
 
-_encoder = msgspec.json.Encoder()
+def _enc_hook(obj):
+    """numpy scalars and arrays encode as JSON numbers and lists."""
+    import numpy as np
+
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_encoder = msgspec.json.Encoder(enc_hook=_enc_hook)
 _decoder = msgspec.json.Decoder(Message)
 _generic = msgspec.json.Decoder()
 
@@ -279,7 +292,10 @@ def decode(raw: bytes) -> Message:
 def encode(msg: Message) -> bytes:
     """Encode a message to JSON bytes, refusing anything the decoder would refuse (a message
     built in code skips msgspec's constraint checks, so the bytes are re-validated)."""
-    raw = _encoder.encode(msg)
+    try:
+        raw = _encoder.encode(msg)
+    except (TypeError, NotImplementedError, OverflowError) as exc:
+        raise ProtocolError(Refusal.MALFORMED, str(exc)) from None
     decode(raw)
     return raw
 

@@ -1,0 +1,204 @@
+"""``flipteam operator``: run a simulated operator for one vehicle.
+
+Exit status: 0 after SIGINT/SIGTERM or ``--duration``; 2 for a bad configuration (unknown
+scenario, bad profile, bad endpoint, unreachable endpoint in client mode, busy listen port),
+reported as one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage dump
+        raise _ConfigError(message)
+
+
+class _ConfigError(Exception):
+    pass
+
+
+def _endpoints(values: list[str] | None) -> list[str]:
+    out: list[str] = []
+    for v in values or []:
+        out.extend(e.strip() for e in v.split(",") if e.strip())
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="flipteam operator",
+                 description="A simulated human operator: answers the arbiter's decisions over Zenoh.")
+    ap.add_argument("--vehicle", default="v1", help="vehicle id (default v1)")
+    ap.add_argument("--scenario", default="quadrotor-altitude",
+                    help="packaged scenario name or TOML file (default quadrotor-altitude)")
+    ap.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default peer)")
+    ap.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help=f"Zenoh endpoint to connect to, repeatable or comma-separated "
+                         f"(default {DEFAULT_CONNECT} when no --listen is given)")
+    ap.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help="Zenoh endpoint to listen on, repeatable or comma-separated (default none)")
+    ap.add_argument("--auth-file", metavar="FILE", help="file with one line user:password for Zenoh auth")
+    ap.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the human's draws (default 0)")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--profile", metavar="P1,P2,...",
+                   help="true override propensity per step, L values in (0, 1) (default: the scenario's p)")
+    g.add_argument("--propensity", type=float, metavar="P", help="constant true propensity in (0, 1)")
+    ap.add_argument("--spontaneous-rate", type=float, default=0.0, metavar="R",
+                    help="per-step probability of an uncalled-for override under A (default 0)")
+    ap.add_argument("--response-delay", type=float, default=0.0, metavar="S",
+                    help="seconds between a decision and the answer (default 0)")
+    ap.add_argument("--max-age", type=float, default=2.0, metavar="S",
+                    help="refuse decisions whose stamp is older than this (default 2 s)")
+    ap.add_argument("--duration", type=float, metavar="S", help="exit 0 after S seconds (default: run until signalled)")
+    ap.add_argument("--quiet", action="store_true", help="no startup line, no summary at exit")
+    return ap
+
+
+def _configure(argv):
+    """Parse and validate everything; return (node, duration, quiet) or raise _ConfigError."""
+    import numpy as np
+
+    from arbiter.protocol import validate_vehicle
+    from arbiter.zenoh_session import ZenohOptions, ZenohSetupError
+
+    from .human import HumanModel, validate_profile
+    from .operator import OperatorNode, stderr_log
+
+    args = build_parser().parse_args(argv)
+    try:
+        validate_vehicle(args.vehicle)
+    except ValueError as exc:
+        raise _ConfigError(str(exc)) from None
+    for name in ("spontaneous_rate", "response_delay", "max_age", "duration"):
+        v = getattr(args, name)
+        if v is not None and not math.isfinite(v):
+            raise _ConfigError(f"--{name.replace('_', '-')}: must be a finite number")
+    if args.response_delay < 0:
+        raise _ConfigError("--response-delay: must be >= 0")
+    if args.max_age <= 0:
+        raise _ConfigError("--max-age: must be > 0")
+    if args.duration is not None and args.duration < 0:
+        raise _ConfigError("--duration: must be >= 0")
+    if args.seed < 0:
+        raise _ConfigError("--seed: must be >= 0")
+
+    from arbiter.flipteam.scenario import load
+
+    try:
+        scenario = load(args.scenario)
+    except (ValueError, OSError) as exc:  # ModelError is a ValueError with a one-line message
+        raise _ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
+    model = scenario.model
+    try:
+        if args.profile is not None:
+            try:
+                values = [float(v) for v in args.profile.split(",")]
+            except ValueError:
+                raise ValueError(f"not a comma-separated list of numbers: {args.profile!r}") from None
+            p = validate_profile(values, model.L)
+        elif args.propensity is not None:
+            p = validate_profile(np.full(model.L, args.propensity), model.L)
+        else:
+            p = validate_profile(model.p, model.L)
+    except ValueError as exc:
+        opt = "--profile" if args.profile is not None else "--propensity" if args.propensity is not None else "--scenario p"
+        raise _ConfigError(f"{opt}: {exc}") from None
+    try:
+        human = HumanModel(p, model.K, seed=args.seed, spontaneous_rate=args.spontaneous_rate)
+    except ValueError as exc:
+        raise _ConfigError(str(exc)) from None
+
+    connect, listen = _endpoints(args.connect), _endpoints(args.listen)
+    if not connect and not listen:
+        connect = [DEFAULT_CONNECT]
+    try:
+        opts = ZenohOptions(mode=args.mode, connect=tuple(connect), listen=tuple(listen),
+                            lease_ms=args.lease_ms, auth_file=args.auth_file)
+        if args.auth_file is not None:  # read it now, so a bad file is a config error
+            from arbiter.zenoh_session import read_auth_file
+            read_auth_file(args.auth_file)
+    except ZenohSetupError as exc:
+        raise _ConfigError(str(exc)) from None
+    node = OperatorNode(human, args.vehicle, opts, response_delay=args.response_delay,
+                        max_age=args.max_age, log=None if args.quiet else stderr_log)
+    return node, args.duration, args.quiet
+
+
+class _StopOnSignals:
+    """SIGINT/SIGTERM set ``stop``, reliably. The signals are blocked in this thread before any
+    Zenoh (or BLAS) thread exists, so those threads inherit the block, and a dedicated thread
+    takes them with ``sigwait``; Python-level handlers that also set ``stop`` cover threads that
+    existed earlier. (With Python handlers alone, a SIGTERM was occasionally never acted on while
+    Zenoh's threads were running.) Everything is restored on exit."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, stop: threading.Event):
+        self.stop = stop
+        self.active = threading.current_thread() is threading.main_thread()
+
+    def __enter__(self):
+        if not self.active:
+            return self
+        self._handlers = {sig: signal.signal(sig, lambda *_: self.stop.set()) for sig in self.SIGNALS}
+        self._mask = signal.pthread_sigmask(signal.SIG_BLOCK, self.SIGNALS)
+        self._done = False
+        self._waiter = threading.Thread(target=self._wait, name="operator-signals", daemon=True)
+        self._waiter.start()
+        return self
+
+    def _wait(self):
+        signal.sigwait(self.SIGNALS)
+        if not self._done:
+            self.stop.set()
+
+    def __exit__(self, *exc):
+        if not self.active:
+            return False
+        self._done = True
+        if self._waiter.is_alive():
+            try:
+                signal.pthread_kill(self._waiter.ident, signal.SIGTERM)  # wakes its sigwait
+            except OSError:  # it has just exited
+                pass
+            self._waiter.join(1.0)
+        signal.pthread_sigmask(signal.SIG_SETMASK, self._mask)
+        for sig, handler in self._handlers.items():
+            signal.signal(sig, handler)
+        return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``flipteam operator [options]``; returns the exit status."""
+    prog = "flipteam operator"
+    if argv is None:
+        argv = sys.argv[1:]
+    if any(a in ("-h", "--help") for a in argv):
+        build_parser().print_help()
+        return 0
+    stop = threading.Event()
+    with _StopOnSignals(stop):
+        try:
+            node, duration, quiet = _configure(argv)
+        except _ConfigError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2
+
+        from arbiter.zenoh_session import ZenohSetupError
+
+        try:
+            node.run(stop, duration)
+        except ZenohSetupError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2
+    if not quiet:
+        print(node.summary(), file=sys.stderr, flush=True)
+    return 0

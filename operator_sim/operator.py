@@ -1,0 +1,162 @@
+"""The Zenoh shell around :class:`operator_sim.human.HumanModel`.
+
+Subscribes to ``flipteam/<vehicle>/decision`` and ``.../state``; validates every sample with an
+:class:`arbiter.protocol.Inbox` (refusals are counted, never acted on); answers EVERY accepted
+decision with an Intent for that step (``idle`` too, so a lockstep arbiter never waits for a
+timeout) and, when the human holds authority for the step, a Setpoint u = K_k x_hat on
+``.../operator/setpoint``. The setpoint is put before the intent, but Zenoh does not order samples
+across keys at the receiver: match them by (episode, k).
+Declares the liveliness token ``flipteam/<vehicle>/operator/alive`` after its subscribers, so a
+peer that sees the token can start sending decisions. Zenoh callbacks only enqueue; decoding,
+the human model and publishing run on the thread that called :meth:`OperatorNode.run`, which
+returns when ``stop`` is set or ``duration`` has passed and always closes the session.
+"""
+
+from __future__ import annotations
+
+import heapq
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from arbiter import protocol as P
+from arbiter.zenoh_session import ZenohOptions, close_session, open_session
+
+from .human import HumanModel
+
+
+@dataclass
+class Stats:
+    decisions: int = 0
+    states: int = 0
+    intents: dict = field(default_factory=lambda: {"override": 0, "request-handoff": 0, "idle": 0})
+    spontaneous: int = 0
+    setpoints: int = 0
+    errors: int = 0  # accepted decisions the model could not answer (k outside 1..L, wrong n)
+
+
+class OperatorNode:
+    """One simulated operator for one vehicle. ``response_delay``: seconds between receiving a
+    decision and answering it (the human's reaction time). ``clock``: unix time source."""
+
+    def __init__(self, human: HumanModel, vehicle: str, zenoh_options: ZenohOptions, *,
+                 response_delay: float = 0.0, max_age: float = 2.0, future_tolerance: float = 0.5,
+                 log=None, clock=time.time):
+        self.human = human
+        self.keys = P.VehicleKeys(vehicle)
+        self.options = zenoh_options
+        self.response_delay = float(response_delay)
+        self.inbox = P.Inbox(vehicle, max_age=max_age, future_tolerance=future_tolerance,
+                             kinds=(P.Decision, P.State))
+        self.outbox = P.Outbox(vehicle, P.new_sender_id("operator"))
+        self.stats = Stats()
+        self.log = log  # callable(str) or None
+        self.clock = clock
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.last_state: P.State | None = None
+
+    # Zenoh callback thread: only enqueue.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        self._queue.put((sample.payload.to_bytes(), str(sample.key_expr), self.clock()))
+
+    def _say(self, text: str) -> None:
+        if self.log is not None:
+            self.log(text)
+
+    def run(self, stop: threading.Event, duration: float | None = None,
+            ready: threading.Event | None = None) -> Stats:
+        """Open the session, serve until ``stop`` or ``duration`` s, close. Raises
+        :class:`arbiter.zenoh_session.ZenohSetupError` if the session cannot be opened."""
+        s = open_session(self.options)
+        try:
+            subs = [s.declare_subscriber(self.keys.decision, self._on_sample),
+                    s.declare_subscriber(self.keys.state, self._on_sample)]
+            pub_intent = s.declare_publisher(self.keys.operator_intent,
+                                             congestion_control=zenoh.CongestionControl.BLOCK,
+                                             express=True)
+            pub_setpoint = s.declare_publisher(self.keys.operator_setpoint,
+                                               congestion_control=zenoh.CongestionControl.BLOCK,
+                                               express=True)
+            token = s.liveliness().declare_token(self.keys.operator_alive)
+            self._say(f"operator {self.keys.vehicle}: alive as {self.outbox.sender} "
+                      f"({self.options.mode}; connect {list(self.options.connect)}, "
+                      f"listen {list(self.options.listen)}; seed {self.human.seed})")
+            if ready is not None:
+                ready.set()
+            self._serve(stop, duration, pub_intent, pub_setpoint)
+            token.undeclare()
+            for sub in subs:
+                sub.undeclare()
+        finally:
+            close_session(s)
+        return self.stats
+
+    def _serve(self, stop, duration, pub_intent, pub_setpoint) -> None:
+        t_end = None if duration is None else time.monotonic() + duration
+        pending: list = []  # heap of (due monotonic, order, decision)
+        order = 0
+        while not stop.is_set():
+            now_m = time.monotonic()
+            if t_end is not None and now_m >= t_end:
+                break
+            while pending and pending[0][0] <= now_m:
+                self._answer(heapq.heappop(pending)[2], pub_intent, pub_setpoint)
+            timeout = 0.05
+            if pending:
+                timeout = min(timeout, max(0.0, pending[0][0] - now_m))
+            if t_end is not None:
+                timeout = min(timeout, max(0.0, t_end - now_m))
+            try:
+                raw, key_expr, t_recv = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                continue
+            msg = self.inbox.receive(raw, key_expr, t_recv)
+            if isinstance(msg, P.Refusal):
+                self._say(f"refused ({msg}): {self.inbox.last_detail}")
+                continue
+            if isinstance(msg, P.State):
+                self.stats.states += 1
+                self.last_state = msg
+                continue
+            self.stats.decisions += 1
+            if self.response_delay > 0:
+                order += 1
+                heapq.heappush(pending, (time.monotonic() + self.response_delay, order, msg))
+            else:
+                self._answer(msg, pub_intent, pub_setpoint)
+
+    def _answer(self, d: P.Decision, pub_intent, pub_setpoint) -> None:
+        try:
+            r = self.human.respond_to(d)
+        except ValueError as exc:
+            # Cannot model this step (scenario mismatch): still answer, idle, so nobody waits.
+            self.stats.errors += 1
+            self._say(f"decision k={d.k}: {exc}; answering idle")
+            r = None
+        now = self.clock()
+        if r is not None and r.holds_authority:
+            pub_setpoint.put(P.encode(self.outbox.make(
+                P.Setpoint, k=d.k, episode=d.episode, stamp=now, u=list(r.u), source="operator")))
+            self.stats.setpoints += 1
+        intent, pi_H, spont = ("idle", 0, False) if r is None else (r.intent, r.pi_H, r.spontaneous)
+        pub_intent.put(P.encode(self.outbox.make(
+            P.Intent, k=d.k, episode=d.episode, stamp=now, intent=intent, pi_H=pi_H, spontaneous=spont)))
+        self.stats.intents[intent] += 1
+        self.stats.spontaneous += int(spont)
+
+    def summary(self) -> str:
+        st = self.stats
+        refused = {k: v for k, v in self.inbox.refusals.items() if v}
+        return (f"operator {self.keys.vehicle}: {st.decisions} decisions, intents {st.intents}"
+                f" ({st.spontaneous} spontaneous), {st.setpoints} setpoints, {st.states} states,"
+                f" {st.errors} unanswerable, refused {refused or 0}")
+
+
+def stderr_log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
