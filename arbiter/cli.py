@@ -181,7 +181,7 @@ def cmd_evaluate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="flipteam", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="flipteam", description="Flip-Team authority arbitration: the mathematics, the evaluation and the simulators.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def model_arg(p, flag="--model"):
