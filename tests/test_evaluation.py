@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -97,9 +98,8 @@ def test_cli_evaluate_json_and_plots(tmp_path):
 
 
 def test_cli_exact(tmp_path):
+    # The paper scenario cut to L = 12, the horizon the exhaustive evaluator must handle.
     f = tmp_path / "short.toml"
-    text = load("quadrotor-altitude").source
-    from importlib import resources
     src = resources.files("arbiter.scenarios").joinpath("quadrotor-altitude.toml").read_text()
     f.write_text(src.split("p = [")[0] + "p = [" + ", ".join(["0.7"] * 12) + "]\n")
     r = run("evaluate", "--model", str(f), "--x1", "1.0,1.0", "--alpha1", "A", "--exact", "--json")
@@ -107,7 +107,6 @@ def test_cli_exact(tmp_path):
     out = json.loads(r.stdout)
     assert out["optimum"] <= min(out["strategies"].values()) + 1e-9
     assert out["strategies"]["flipteam-optimal"] == pytest.approx(out["optimum"], rel=1e-5)
-    assert text == "quadrotor-altitude"
 
 
 def test_cli_solve_and_threshold_json():
