@@ -43,7 +43,7 @@ def main():
           f"{os.cpu_count()} cores, python {platform.python_version()}")
     print(f"{'model':<22} {'n':>3} {'L':>5} {'theorem1 s':>11} {'optimum s':>10} {'policy s':>9} {'pieces(H,A) k=1':>16}")
     cases = [("quadrotor-altitude", load("quadrotor-altitude").model)]
-    cases += [(f"synthetic", synthetic_model(n, L)) for n in ns for L in Ls]
+    cases += [("synthetic", synthetic_model(n, L)) for n in ns for L in Ls]
     for name, m in cases:
         t_thm, sched = median_time(lambda: theorem1(m), args.repeat)
         t_opt, opt = median_time(lambda: solve_optimum(m), args.repeat)

@@ -16,7 +16,7 @@ import numpy as np
 from ..flipteam.authority import next_authority
 from ..flipteam.model import ModelError, TeamModel
 from ..flipteam.policy import OVERRIDE, PI_A, PI_H, Policy
-from ..flipteam.value import outer_flat
+from ..flipteam.value import outer_flat, quad
 
 MAX_EXHAUSTIVE_HORIZON = 22  # 2^22 leaves: a few hundred MB, seconds
 
@@ -25,10 +25,6 @@ def _check_horizon(model: TeamModel) -> None:
     if model.L > MAX_EXHAUSTIVE_HORIZON:
         raise ModelError(f"--exact: the exhaustive evaluator handles horizons up to "
                          f"{MAX_EXHAUSTIVE_HORIZON}, this model has L = {model.L}")
-
-
-def _q(M: np.ndarray, XX: np.ndarray) -> np.ndarray:
-    return XX @ M.reshape(-1)
 
 
 def exhaustive_cost(model: TeamModel, policy: Policy, x1, start_H: bool) -> float:
@@ -42,8 +38,8 @@ def exhaustive_cost(model: TeamModel, policy: Policy, x1, start_H: bool) -> floa
         code = policy.decide_batch(i + 1, X, is_H)
         pi_H, pi_A = PI_H[code], PI_A[code]
         XX = outer_flat(X)
-        g = np.where(is_H, _q(model.G_H[i], XX), _q(model.G_A[i], XX))
-        total += float(prob @ (g + pi_H * _q(model.H[i], XX) + pi_A * _q(model.A[i], XX)))
+        g = np.where(is_H, quad(model.G_H[i], XX), quad(model.G_A[i], XX))
+        total += float(prob @ (g + pi_H * quad(model.H[i], XX) + pi_A * quad(model.A[i], XX)))
         # Children: the "exercised" branch for every node, the "not exercised" one only where an
         # override was attempted under A (elsewhere the outcome does not matter).
         branching = ~is_H & (code == OVERRIDE)
@@ -55,7 +51,7 @@ def exhaustive_cost(model: TeamModel, policy: Policy, x1, start_H: bool) -> floa
         prob = np.concatenate([np.where(branching, prob * p, prob), prob[branching] * (1 - p)])
         X = np.where(is_H[:, None], parents @ model.Bt[i].T, parents @ model.Ct[i].T)
     XX = outer_flat(X)
-    return total + float(prob @ np.where(is_H, _q(model.G_H_terminal, XX), _q(model.G_A_terminal, XX)))
+    return total + float(prob @ np.where(is_H, quad(model.G_H_terminal, XX), quad(model.G_A_terminal, XX)))
 
 
 def exhaustive_optimum(model: TeamModel, x1, start_H: bool) -> float:
@@ -67,14 +63,14 @@ def exhaustive_optimum(model: TeamModel, x1, start_H: bool) -> float:
         X = levels[-1]
         levels.append(np.concatenate([X @ model.Bt[i].T, X @ model.Ct[i].T]))
     XX = outer_flat(levels[-1])
-    V_H, V_A = _q(model.G_H_terminal, XX), _q(model.G_A_terminal, XX)
+    V_H, V_A = quad(model.G_H_terminal, XX), quad(model.G_A_terminal, XX)
     for i in range(model.L - 1, -1, -1):
         XX = outer_flat(levels[i])
         half = len(levels[i])
         nH, nA = V_H[:half], V_A[half:]  # V^H_{k+1}(Bt x), V^A_{k+1}(Ct x)
-        h, a, p = _q(model.H[i], XX), _q(model.A[i], XX), model.p[i]
-        V_H = _q(model.G_H[i], XX) + np.minimum(nH, nA + h + a)
-        V_A = _q(model.G_A[i], XX) + np.minimum.reduce([nA, p * nH + (1 - p) * nA + h, nH + h + a])
+        h, a, p = quad(model.H[i], XX), quad(model.A[i], XX), model.p[i]
+        V_H = quad(model.G_H[i], XX) + np.minimum(nH, nA + h + a)
+        V_A = quad(model.G_A[i], XX) + np.minimum.reduce([nA, p * nH + (1 - p) * nA + h, nH + h + a])
     return float((V_H if start_H else V_A)[0])
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from ..flipteam.authority import next_authority
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import OVERRIDE, PI_A, PI_H, Policy
-from ..flipteam.value import outer_flat
+from ..flipteam.value import outer_flat, quad
 
 
 @dataclass(frozen=True)
@@ -95,13 +95,13 @@ def simulate(model: TeamModel, policy: Policy, draws: Draws, start_H: bool,
         codes[:, i] = code
         pi_H, pi_A = PI_H[code], PI_A[code]
         XX = outer_flat(X)
-        g = np.where(is_H, XX @ model.G_H[i].reshape(-1), XX @ model.G_A[i].reshape(-1))
-        stage[:, i] = g + pi_H * (XX @ model.H[i].reshape(-1)) + pi_A * (XX @ model.A[i].reshape(-1))
+        g = np.where(is_H, quad(model.G_H[i], XX), quad(model.G_A[i], XX))
+        stage[:, i] = g + pi_H * quad(model.H[i], XX) + pi_A * quad(model.A[i], XX)
         is_H = next_authority(is_H, pi_H, pi_A, exercised[:, i])
         X = np.where(is_H[:, None], X @ model.Bt[i].T, X @ model.Ct[i].T)
     auth[:, L] = is_H
     XX = outer_flat(X)
-    stage[:, L] = np.where(is_H, XX @ model.G_H_terminal.reshape(-1), XX @ model.G_A_terminal.reshape(-1))
+    stage[:, L] = np.where(is_H, quad(model.G_H_terminal, XX), quad(model.G_A_terminal, XX))
     opportunities = ~auth[:, :L] & (codes == OVERRIDE)
     return Trajectories(stage, auth, codes, opportunities, exercised & opportunities)
 

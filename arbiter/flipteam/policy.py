@@ -22,7 +22,7 @@ import numpy as np
 from .model import TeamModel
 from .optimum import Optimum
 from .recursion import Schedule
-from .value import MinQuadratic, outer_flat
+from .value import MinQuadratic, outer_flat, quad
 
 RETAIN, OVERRIDE, HANDOFF = 0, 1, 2
 REGIME_NAMES = ("retain", "override", "handoff")
@@ -37,10 +37,6 @@ class Decision:
     regime: str
     pi_H: int
     pi_A: int
-
-
-def _quad(M: np.ndarray, X: np.ndarray) -> np.ndarray:
-    return outer_flat(X) @ M.reshape(-1)
 
 
 class Policy:
@@ -89,7 +85,8 @@ class TablePolicy(Policy):
         handoff) at the rows of X; the stage cost, common to all entries, is left out."""
         i = k - 1
         vH, vA = self._via_H[i](X), self._via_A[i](X)
-        h, a, p = _quad(self.model.H[i], X), _quad(self.model.A[i], X), self.model.p[i]
+        XX = outer_flat(X)
+        h, a, p = quad(self.model.H[i], XX), quad(self.model.A[i], XX), self.model.p[i]
         table_H = np.column_stack([vH, vA + h + a])
         table_A = np.column_stack([vA, p * vH + (1 - p) * vA + h, vH + h + a])
         return table_H, table_A

@@ -16,6 +16,11 @@ def outer_flat(X: np.ndarray) -> np.ndarray:
     return (X[:, :, None] * X[:, None, :]).reshape(N, n * n)
 
 
+def quad(M: np.ndarray, XX: np.ndarray) -> np.ndarray:
+    """``x'Mx`` for each row of ``XX = outer_flat(X)`` (compute XX once, reuse it for every M)."""
+    return XX @ M.reshape(-1)
+
+
 class MinQuadratic:
     """``V(x) = min_i x' P_i x`` over a stack of symmetric pieces ``P (m, n, n)``."""
 
