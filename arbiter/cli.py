@@ -17,7 +17,7 @@ import numpy as np
 from .flipteam.model import ModelError
 
 # Subcommands served by another package's own CLI: ``flipteam plant ARGS`` == ``python -m plant_sim ARGS``.
-DELEGATED = {"plant": "plant_sim.cli", "operator": "operator_sim.cli"}
+DELEGATED = {"plant": "plant_sim.cli", "operator": "operator_sim.cli", "router": "arbiter.router"}
 
 
 class UsageError(Exception):
@@ -212,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
 
     for name, module in DELEGATED.items():
-        p = sub.add_parser(name, help=f"run {module.split('.')[0]} (see 'flipteam {name} --help')", add_help=False)
+        p = sub.add_parser(name, help=f"run {module.removesuffix('.cli')} (see 'flipteam {name} --help')", add_help=False)
     return parser
 
 

@@ -226,12 +226,24 @@ class Diagnostics(_Message, kw_only=True, frozen=True, tag="diagnostics"):
     fields: dict[str, Any] = msgspec.field(default_factory=dict)
 
 
+Steps = Annotated[list[Annotated[int, msgspec.Meta(ge=1, le=2**31)]], msgspec.Meta(max_length=100000)]
+
+
 class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
-    """The summary of a finished episode: cost J, number of switches, share of steps under H."""
+    """The summary of a finished episode: cost J (eq. 5, on the estimate), number of switches,
+    share of steps under H; the steps k that were override opportunities and those where the
+    override was exercised (what eq. 24 counts), spontaneous overrides, failsafes, the policy
+    and the smoothed p_hat (eq. 25) at the end of the episode."""
 
     J: Finite
     switches: Annotated[int, msgspec.Meta(ge=0)]
     human_fraction: Probability
+    policy: Text = ""
+    p_hat: Probability | None = None
+    opportunity_steps: Steps = []
+    override_steps: Steps = []
+    spontaneous: Annotated[int, msgspec.Meta(ge=0)] = 0
+    failsafes: Annotated[int, msgspec.Meta(ge=0)] = 0
 
 
 Message = Union[State, Decision, Intent, Setpoint, Alert, Diagnostics, Episode]

@@ -20,7 +20,6 @@ import math
 import os
 import select
 import socket
-import struct
 import time
 from dataclasses import dataclass, field
 
@@ -33,7 +32,9 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someon
 mavlink = mavutil.mavlink
 
 from .dynamics import AltitudeDynamics, HoldController, check_acceleration, validate_accel_limit  # noqa: E402
-from .tlog import TlogWriter  # noqa: E402
+from arbiter.mavlink_common import (PARSE_ERRORS, ConfigError, guard_stream_timestamps, parse_datagram,  # noqa: E402
+                                    parse_udp_url, probe_bind)
+from arbiter.tlog import TlogWriter  # noqa: E402
 
 SYSTEM_ID = 1
 COMPONENT_ID = 1
@@ -57,11 +58,6 @@ MAX_ABS_ALTITUDE = 1.0e5  # m; a reset beyond this is refused as absurd
 MAX_ABS_VELOCITY = 1.0e3  # m/s
 STATUSTEXT_MIN_INTERVAL = 1.0  # s of wall clock between two rejection texts of one reason
 _DRAIN_LIMIT = 256  # datagrams per poll, so timers are never starved by a flood
-_PARSE_ERRORS = (mavlink.MAVError, struct.error, ValueError, IndexError, KeyError, TypeError)
-
-
-class ConfigError(ValueError):
-    """A configuration problem; the message is one line naming it."""
 
 
 @dataclass
@@ -135,64 +131,6 @@ class VehicleConfig:
             raise ConfigError("signing key must be 32 bytes")
 
 
-def parse_udp_url(url: str) -> tuple[bool, str, int]:
-    """(is_server, host, port) of a pymavlink UDP URL: udpin:HOST:PORT, udp:HOST:PORT, udpout:HOST:PORT."""
-    scheme, sep, rest = url.partition(":")
-    if not sep or scheme not in ("udpin", "udp", "udpout"):
-        raise ConfigError(f"--mavlink {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
-    host, sep, port_text = rest.rpartition(":")
-    if not sep or not host:
-        raise ConfigError(f"--mavlink {url!r}: expected {scheme}:HOST:PORT")
-    try:
-        port = int(port_text)
-    except ValueError:
-        port = -1
-    if not 0 < port < 65536 and not (scheme != "udpout" and port == 0):
-        raise ConfigError(f"--mavlink {url!r}: port must be 1..65535, got {port_text!r}")
-    try:
-        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
-    except socket.gaierror as e:
-        raise ConfigError(f"--mavlink {url!r}: cannot resolve host {host!r}: {e.strerror}") from None
-    return scheme != "udpout", host, port
-
-
-def _probe_bind(host: str, port: int, url: str) -> None:
-    # pymavlink binds udpin with SO_REUSEADDR, and on Linux two such sockets share a port
-    # silently (the newer one steals the traffic). Binding once without it detects a holder.
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        probe.bind((host, port))
-    except OSError as e:
-        what = "address already in use" if e.errno == errno.EADDRINUSE else (e.strerror or str(e))
-        raise ConfigError(f"--mavlink {url!r}: cannot listen on {host}:{port}: {what}") from None
-    finally:
-        probe.close()
-
-
-def _guard_stream_timestamps(mav) -> None:
-    """Keep a frame that fails its signature check from moving its stream's replay timestamp.
-
-    pymavlink 2.4.x stores the timestamp of an incoming signed frame *before* it compares the
-    signature, so one forged frame carrying a timestamp far in the future would make every later
-    genuine frame of that (link id, system, component) look like a replay. Restore on failure.
-    """
-    check = mav.check_signature
-    streams = mav.signing.stream_timestamps
-
-    def check_signature(msgbuf, src_system, src_component):
-        key = (msgbuf[-13], src_system, src_component)
-        before = streams.get(key)
-        ok = check(msgbuf, src_system, src_component)
-        if not ok:
-            if before is None:
-                streams.pop(key, None)
-            else:
-                streams[key] = before
-        return ok
-
-    mav.check_signature = check_signature
-
-
 def _clamp_int(value: float, lo: int, hi: int) -> int:
     if not math.isfinite(value):
         return hi if value > 0 else lo
@@ -249,7 +187,7 @@ class Vehicle:
         cfg = self.cfg
         server, host, port = parse_udp_url(cfg.mavlink)
         if server:
-            _probe_bind(host, port, cfg.mavlink)
+            probe_bind(host, port, cfg.mavlink)
         if cfg.tlog is not None:
             try:
                 self._tlog = TlogWriter(cfg.tlog)
@@ -276,7 +214,7 @@ class Vehicle:
             # forged setpoint from line noise, nor count by reason.
             conn.setup_signing(cfg.signing_key, sign_outgoing=True,
                                allow_unsigned_callback=lambda mav, msg_id: True)
-            _guard_stream_timestamps(conn.mav)
+            guard_stream_timestamps(conn.mav)
         self._conn = conn
 
     def close(self) -> None:
@@ -464,26 +402,13 @@ class Vehicle:
             self._handle_datagram(data)
 
     def _handle_datagram(self, data: bytes) -> None:
-        mav = self._conn.mav
-        messages = []
-        try:
-            m = mav.parse_char(data)
-            while m is not None:
-                messages.append(m)
-                m = mav.parse_char(b"")
-        except _PARSE_ERRORS:
-            self._counters["parse_errors"] += 1
-        if mav.buf_len() > 0:
-            self._counters["truncated_datagrams"] += 1
-        if mav.buf_len() > 0 or mav.buf_index:
-            # Discard the tail (a truncated frame): on UDP it cannot continue in the next datagram.
-            mav.buf = bytearray()
-            mav.buf_index = 0
-            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        messages, parse_errors, truncated = parse_datagram(self._conn.mav, data)
+        self._counters["parse_errors"] += parse_errors
+        self._counters["truncated_datagrams"] += truncated
         for m in messages:
             try:
                 self._handle_message(m)
-            except _PARSE_ERRORS + (AttributeError,):
+            except PARSE_ERRORS + (AttributeError,):
                 # A decoded frame with unexpected content must not stop the vehicle.
                 self._counters["parse_errors"] += 1
 

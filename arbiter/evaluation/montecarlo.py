@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..flipteam.authority import next_authority
+from ..flipteam.cost import stage_cost, terminal_cost
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import OVERRIDE, PI_A, PI_H, Policy
 from ..flipteam.value import outer_flat, quad
@@ -29,6 +30,13 @@ class Draws:
 
     x1: np.ndarray
     U: np.ndarray
+
+
+def episode_x1(mean: np.ndarray, cov: np.ndarray, seed: int, episode: int) -> np.ndarray:
+    """x_1 of one live episode (the arbiter resets the simulated vehicle to it): drawn from
+    ``default_rng([seed, episode])`` so that it does not depend on how many episodes run."""
+    rng = np.random.default_rng([int(seed), int(episode)])
+    return rng.multivariate_normal(np.asarray(mean, float), np.asarray(cov, float), method="cholesky")
 
 
 def draw(N: int, L: int, mean: np.ndarray, cov: np.ndarray, seed: int) -> Draws:
@@ -117,11 +125,9 @@ def simulate_loop(model: TeamModel, policy: Policy, draws: Draws, start_H: bool)
         J = 0.0
         for i in range(L):
             d = policy.decide(i + 1, x, authority)
-            G = model.G_H[i] if authority == "H" else model.G_A[i]
-            J += x @ G @ x + d.pi_H * (x @ model.H[i] @ x) + d.pi_A * (x @ model.A[i] @ x)
+            J += stage_cost(model, i + 1, x, authority == "H", d.pi_H, d.pi_A)
             nxt = next_authority(authority == "H", d.pi_H, d.pi_A, draws.U[j, i] < model.p[i])
             authority = "H" if nxt else "A"
             x = (model.Bt[i] if authority == "H" else model.Ct[i]) @ x
-        G = model.G_H_terminal if authority == "H" else model.G_A_terminal
-        costs[j] = J + x @ G @ x
+        costs[j] = J + terminal_cost(model, x, authority == "H")
     return costs

@@ -17,7 +17,8 @@ flipteam-adaptive      A      flipteam-optimal on a learnt profile p_hat (eq. 24
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -34,17 +35,19 @@ STRATEGIES = ("always-autonomous", "always-human", "performance-threshold", "fli
 START_H = {"always-human": True}
 
 
-@dataclass
 class Solved:
-    """Theorem 1's schedule and the exact optimum of one model, solved once."""
+    """Theorem 1's schedule and the exact optimum of one model, each solved once, when first used."""
 
-    model: TeamModel
-    schedule: Schedule = field(init=False)
-    optimum: Optimum = field(init=False)
+    def __init__(self, model: TeamModel):
+        self.model = model
 
-    def __post_init__(self):
-        self.schedule = theorem1(self.model)
-        self.optimum = solve_optimum(self.model)
+    @cached_property
+    def schedule(self) -> Schedule:
+        return theorem1(self.model)
+
+    @cached_property
+    def optimum(self) -> Optimum:
+        return solve_optimum(self.model)
 
 
 def policy_for(name: str, solved: Solved) -> Policy:

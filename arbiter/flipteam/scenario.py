@@ -50,21 +50,27 @@ def packaged() -> list[str]:
     return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
 
 
+def read_text(source: str) -> tuple[str, str]:
+    """``(label, TOML text)`` of a packaged scenario name or a file path."""
+    if source in packaged():
+        return source, resources.files("arbiter.scenarios").joinpath(source + ".toml").read_text()
+    path = Path(source)
+    if not path.is_file():
+        known = ", ".join(packaged())
+        raise ModelError(f"{source}: no such file, and not a packaged scenario (known: {known})")
+    try:
+        return str(path), path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{source}: cannot read: {exc}") from None
+
+
 def load(source: str) -> Scenario:
     """Load a packaged scenario by name, or a model/scenario TOML file by path."""
-    if source in packaged():
-        text = resources.files("arbiter.scenarios").joinpath(source + ".toml").read_text()
-        label = source
-    else:
-        path = Path(source)
-        if not path.is_file():
-            known = ", ".join(packaged())
-            raise ModelError(f"{source}: no such file, and not a packaged scenario (known: {known})")
-        try:
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ModelError(f"{source}: cannot read: {exc}") from None
-        label = str(path)
+    return loads(*read_text(source))
+
+
+def loads(label: str, text: str) -> Scenario:
+    """A scenario from its TOML text (``label`` names it in errors)."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -4,8 +4,8 @@ A record is an 8-byte big-endian unsigned integer, the wall-clock (unix) time in
 followed by exactly one raw MAVLink frame (header, payload, CRC and, if signed, the signature).
 pymavlink's ``mavlogdump.py`` and ``mavutil.mavlink_connection("file.tlog")`` read it.
 
-pymavlink's own ``setup_logfile()`` writes nothing on UDP links, so the vehicle records frames
-itself: outgoing frames by wrapping the connection's ``write`` (one call per frame), incoming
+pymavlink's own ``setup_logfile()`` writes nothing on UDP links, so the vehicle and the arbiter
+record frames themselves: outgoing frames by wrapping the connection's ``write`` (one call per frame), incoming
 frames from ``msg.get_msgbuf()`` after decoding. Bytes that do not decode as a frame (bad CRC,
 garbage, truncated) are counted, not recorded: a reader could not resynchronise on them.
 Each record is flushed so that a crash or kill loses at most the record being written.

@@ -1,0 +1,103 @@
+"""MAVLink plumbing shared by the vehicle (plant_sim) and the arbiter: UDP URLs, a port probe,
+robust datagram parsing and a fix for pymavlink's signing timestamps. pymavlink 2.4.x, MAVLink 2."""
+
+from __future__ import annotations
+
+import errno
+import os
+import socket
+import struct
+
+os.environ["MAVLINK20"] = "1"  # MAVLink 2 from the first frame (signing needs it)
+from pymavlink import mavutil  # noqa: E402
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someone else, as v1
+    mavutil.set_dialect(mavutil.current_dialect)
+mavlink = mavutil.mavlink
+
+PARSE_ERRORS = (mavlink.MAVError, struct.error, ValueError, IndexError, KeyError, TypeError)
+
+
+class ConfigError(ValueError):
+    """A configuration problem; the message is one line naming it."""
+
+
+def parse_udp_url(url: str) -> tuple[bool, str, int]:
+    """(is_server, host, port) of a pymavlink UDP URL: udpin:HOST:PORT, udp:HOST:PORT, udpout:HOST:PORT."""
+    scheme, sep, rest = url.partition(":")
+    if not sep or scheme not in ("udpin", "udp", "udpout"):
+        raise ConfigError(f"--mavlink {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    host, sep, port_text = rest.rpartition(":")
+    if not sep or not host:
+        raise ConfigError(f"--mavlink {url!r}: expected {scheme}:HOST:PORT")
+    try:
+        port = int(port_text)
+    except ValueError:
+        port = -1
+    if not 0 < port < 65536 and not (scheme != "udpout" and port == 0):
+        raise ConfigError(f"--mavlink {url!r}: port must be 1..65535, got {port_text!r}")
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except socket.gaierror as e:
+        raise ConfigError(f"--mavlink {url!r}: cannot resolve host {host!r}: {e.strerror}") from None
+    return scheme != "udpout", host, port
+
+
+def probe_bind(host: str, port: int, url: str) -> None:
+    # pymavlink binds udpin with SO_REUSEADDR, and on Linux two such sockets share a port
+    # silently (the newer one steals the traffic). Binding once without it detects a holder.
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, port))
+    except OSError as e:
+        what = "address already in use" if e.errno == errno.EADDRINUSE else (e.strerror or str(e))
+        raise ConfigError(f"--mavlink {url!r}: cannot listen on {host}:{port}: {what}") from None
+    finally:
+        probe.close()
+
+
+def guard_stream_timestamps(mav) -> None:
+    """Keep a frame that fails its signature check from moving its stream's replay timestamp.
+
+    pymavlink 2.4.x stores the timestamp of an incoming signed frame *before* it compares the
+    signature, so one forged frame carrying a timestamp far in the future would make every later
+    genuine frame of that (link id, system, component) look like a replay. Restore on failure.
+    """
+    check = mav.check_signature
+    streams = mav.signing.stream_timestamps
+
+    def check_signature(msgbuf, src_system, src_component):
+        key = (msgbuf[-13], src_system, src_component)
+        before = streams.get(key)
+        ok = check(msgbuf, src_system, src_component)
+        if not ok:
+            if before is None:
+                streams.pop(key, None)
+            else:
+                streams[key] = before
+        return ok
+
+    mav.check_signature = check_signature
+
+
+def parse_datagram(mav, data: bytes) -> tuple[list, int, int]:
+    """Every frame of one UDP datagram: ``(messages, parse errors, truncated)``.
+
+    Nothing received can raise out of here: undecodable bytes become BAD_DATA messages (pymavlink's
+    robust parser), parser exceptions are caught narrowly and counted, and the datagram's unparsed
+    tail is discarded (on UDP a datagram holds whole frames, so a tail is a truncated frame, never
+    the start of the next one)."""
+    messages, errors = [], 0
+    try:
+        m = mav.parse_char(data)
+        while m is not None:
+            messages.append(m)
+            m = mav.parse_char(b"")
+    except PARSE_ERRORS:
+        errors += 1
+    truncated = int(mav.buf_len() > 0)
+    if mav.buf_len() > 0 or mav.buf_index:
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    return messages, errors, truncated
