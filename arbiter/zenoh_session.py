@@ -71,6 +71,14 @@ def check_endpoint(endpoint: str, *, role: str = "connect") -> str:
     return endpoint
 
 
+def split_endpoints(values: list[str] | None) -> list[str]:
+    """Endpoints of repeatable, comma-separated command-line values."""
+    out: list[str] = []
+    for v in values or []:
+        out.extend(e.strip() for e in v.split(",") if e.strip())
+    return out
+
+
 def read_auth_file(path: str | Path) -> tuple[str, str]:
     """``(user, password)`` from a file whose first non-blank, non-``#`` line is ``user:password``
     (the format of zenoh's ``dictionary_file``). The password is never put in an error message."""

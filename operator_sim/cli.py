@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
+
+from arbiter.signals import StopOnSignals as _StopOnSignals
+from arbiter.zenoh_session import split_endpoints as _endpoints
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
@@ -23,13 +25,6 @@ class _Parser(argparse.ArgumentParser):
 
 class _ConfigError(Exception):
     pass
-
-
-def _endpoints(values: list[str] | None) -> list[str]:
-    out: list[str] = []
-    for v in values or []:
-        out.extend(e.strip() for e in v.split(",") if e.strip())
-    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -130,50 +125,6 @@ def _configure(argv):
     node = OperatorNode(human, args.vehicle, opts, response_delay=args.response_delay,
                         max_age=args.max_age, log=None if args.quiet else stderr_log)
     return node, args.duration, args.quiet
-
-
-class _StopOnSignals:
-    """SIGINT/SIGTERM set ``stop``, reliably. The signals are blocked in this thread before any
-    Zenoh (or BLAS) thread exists, so those threads inherit the block, and a dedicated thread
-    takes them with ``sigwait``; Python-level handlers that also set ``stop`` cover threads that
-    existed earlier. (With Python handlers alone, a SIGTERM was occasionally never acted on while
-    Zenoh's threads were running.) Everything is restored on exit."""
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self, stop: threading.Event):
-        self.stop = stop
-        self.active = threading.current_thread() is threading.main_thread()
-
-    def __enter__(self):
-        if not self.active:
-            return self
-        self._handlers = {sig: signal.signal(sig, lambda *_: self.stop.set()) for sig in self.SIGNALS}
-        self._mask = signal.pthread_sigmask(signal.SIG_BLOCK, self.SIGNALS)
-        self._done = False
-        self._waiter = threading.Thread(target=self._wait, name="operator-signals", daemon=True)
-        self._waiter.start()
-        return self
-
-    def _wait(self):
-        signal.sigwait(self.SIGNALS)
-        if not self._done:
-            self.stop.set()
-
-    def __exit__(self, *exc):
-        if not self.active:
-            return False
-        self._done = True
-        if self._waiter.is_alive():
-            try:
-                signal.pthread_kill(self._waiter.ident, signal.SIGTERM)  # wakes its sigwait
-            except OSError:  # it has just exited
-                pass
-            self._waiter.join(1.0)
-        signal.pthread_sigmask(signal.SIG_SETMASK, self._mask)
-        for sig, handler in self._handlers.items():
-            signal.signal(sig, handler)
-        return False
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,320 @@
+"""``flipteam arbiter``: the long-running service, a thin I/O shell around :mod:`.arbitration`.
+
+One thread runs the loop: ``select`` on the MAVLink socket and a wake pipe (Zenoh callbacks
+enqueue and write one byte), then every event, in arrival order, goes through ``core.handle``;
+the event and its actions are recorded (``--record``) and the actions carried out. A Tick is fed
+when the core's next deadline passes. HEARTBEAT to the vehicle at 1 Hz.
+
+Exit status: 0 after SIGINT/SIGTERM, ``--duration`` or ``--episodes``; 1 when the run cannot go on
+(the vehicle denied the reset); 2 for a bad configuration, as one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import select
+import sys
+import threading
+import time
+
+PROG = "flipteam arbiter"
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+class _ConfigError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        raise _ConfigError(message)
+
+
+def _number(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog=PROG, description=(
+        "Flip-Team arbitration between a human operator (Zenoh) and autonomy for a MAVLink vehicle: "
+        "at every control step, decide who holds authority and forward that controller's setpoint."))
+    a = ap.add_argument
+    a("--vehicle", default="v1", help="vehicle id, the Zenoh subtree flipteam/<vehicle>/ (default v1)")
+    a("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file (default quadrotor-altitude)")
+    a("--policy", choices=("theorem", "state", "optimal"), default="optimal",
+      help="switching policy: Theorem 1's regimes, its tables at x, or the exact optimum (default optimal)")
+    a("--adaptive", action="store_true", help="decide on the learnt propensity profile (eq. 24) instead of the scenario's p")
+    a("--adapt-every", type=int, default=10, metavar="N", help="episodes between re-solves with --adaptive (default 10)")
+    a("--autonomy", choices=("internal", "external"), default="internal",
+      help="internal: w = W x_hat in the arbiter; external: setpoints on flipteam/<vehicle>/autonomy/setpoint")
+    a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
+    a("--system-id", type=int, default=1, help="the vehicle's MAVLink system id (default 1)")
+    a("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters)")
+    a("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default peer)")
+    a("--listen", action="append", metavar="ENDPOINT",
+      help=f"Zenoh endpoint to listen on, repeatable (default {DEFAULT_LISTEN} when no --connect is given)")
+    a("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (a router), repeatable")
+    a("--auth-file", metavar="FILE", help="file with one line user:password for Zenoh authentication")
+    a("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
+    a("--operator-timeout", type=_number, default=0.25, metavar="S",
+      help="the operator's answer to a decision is due within S s, else it is absent for the step (default 0.25)")
+    a("--autonomy-timeout", type=_number, default=0.25, metavar="S", help="same for external autonomy (default 0.25)")
+    a("--telemetry-timeout", type=_number, default=1.5, metavar="S",
+      help="no telemetry for S s when due: telemetry lost, forwarding stops (default 1.5)")
+    a("--await-operator", type=_number, default=0.0, metavar="S",
+      help="wait up to S s for an operator before the first episode (default 0)")
+    a("--episodes", type=int, metavar="N", help="stop after N episodes (default: run until signalled)")
+    a("--reset-vehicle", action="store_true",
+      help="simulation harness: reset the simulated vehicle to a drawn x_1 at each episode")
+    a("--seed", type=int, default=0, help="seed of the x_1 draws with --reset-vehicle (default 0)")
+    a("--target-altitude", type=_number, metavar="M", help="altitude to regulate to (default: the scenario's)")
+    a("--record", metavar="DIR", help="record events.jsonl and mavlink.tlog into DIR (a new directory)")
+    a("--duration", type=_number, metavar="S", help="stop after S s of wall time")
+    a("--quiet", action="store_true", help="print only errors")
+    return ap
+
+
+def _configure(argv):
+    from . import protocol as P
+    from .arbitration import Arbiter, ArbiterConfig, ConfigurationError
+    from .flipteam.model import ModelError
+    from .flipteam.scenario import loads, read_text
+    from .zenoh_session import ZenohOptions, ZenohSetupError, check_endpoint, read_auth_file, split_endpoints
+
+    args = build_parser().parse_args(argv)
+    try:
+        P.validate_vehicle(args.vehicle)
+    except ValueError as exc:
+        raise _ConfigError(f"--vehicle: {exc}") from None
+    for flag, v, lo in (("--adapt-every", args.adapt_every, 1), ("--episodes", args.episodes, 1),
+                        ("--seed", args.seed, 0), ("--lease-ms", args.lease_ms, 1)):
+        if v is not None and v < lo:
+            raise _ConfigError(f"{flag}: must be >= {lo}, got {v}")
+    for flag, v in (("--await-operator", args.await_operator), ("--duration", args.duration)):
+        if v is not None and v < 0:
+            raise _ConfigError(f"{flag}: must be >= 0, got {v}")
+    try:
+        label, text = read_text(args.scenario)
+        scenario = loads(label, text)
+    except ModelError as exc:
+        raise _ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
+    cfg = ArbiterConfig(
+        vehicle=args.vehicle, policy=args.policy, adaptive=args.adaptive, adapt_every=args.adapt_every,
+        autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
+        telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
+        reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude)
+    sender = P.new_sender_id("arbiter")
+    try:
+        core = Arbiter(scenario, cfg, sender)
+    except ConfigurationError as exc:
+        raise _ConfigError(str(exc)) from None
+    connect, listen = split_endpoints(args.connect), split_endpoints(args.listen)
+    if not connect and not listen:
+        listen = [DEFAULT_LISTEN]
+    try:
+        for ep in connect:
+            check_endpoint(ep, role="connect")
+        for ep in listen:
+            check_endpoint(ep, role="listen")
+        zopts = ZenohOptions(mode=args.mode, connect=tuple(connect), listen=tuple(listen),
+                             lease_ms=args.lease_ms, auth_file=args.auth_file)
+        if args.auth_file is not None:
+            read_auth_file(args.auth_file)
+    except ZenohSetupError as exc:
+        raise _ConfigError(str(exc)) from None
+    key = None
+    if args.signing_key is not None:
+        from plant_sim.signing import KeyFileError, load_key
+
+        try:
+            key = load_key(args.signing_key)
+        except KeyFileError as exc:
+            raise _ConfigError(f"--signing-key: {exc}") from None
+    return args, core, zopts, key, (label, text)
+
+
+def _log(text: str) -> None:
+    print(f"{PROG}: {text}", file=sys.stderr, flush=True)
+
+
+class Service:
+    """The loop: see the module docstring."""
+
+    def __init__(self, core, mav, zen, recorder=None, log=_log, progress=True):
+        self.core, self.mav, self.zen, self.recorder = core, mav, zen, recorder
+        self.log, self.progress = log, progress
+        self.handle_times: list[float] = []
+        self.events = 0
+        self.worst_handle = 0.0
+
+    def _stats(self) -> dict:
+        t = sorted(self.handle_times)
+        self.handle_times = []
+        pct = (lambda q: round(t[min(len(t) - 1, int(q * len(t)))] * 1e6, 1)) if t else (lambda q: None)
+        return {"events": self.events, "handle_p50_us": pct(0.5), "handle_p99_us": pct(0.99),
+                "frames_in": self.mav.frames_in, "frames_out": self.mav.frames_out, "published": self.zen.published}
+
+    def _execute(self, actions) -> None:
+        from . import protocol as P
+        from .arbitration import Note, Publish
+
+        for a in actions:
+            if isinstance(a, Publish):
+                self.zen.publish(a.key, a.payload)
+                if self.progress and a.key == self.core.keys.episode:
+                    e = P.decode(a.payload)
+                    total = f"/{self.core.config.episodes}" if self.core.config.episodes else ""
+                    self.log(f"episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, "
+                             f"{100 * e.human_fraction:.0f} % human, p_hat = {e.p_hat:.3f}"
+                             + (f", {e.failsafes} failsafes" if e.failsafes else ""))
+            elif isinstance(a, Note):
+                if self.progress:
+                    self.log(a.text)
+            else:
+                self.mav.execute(a)
+
+    def feed(self, ev) -> None:
+        t0 = time.perf_counter()
+        actions = self.core.handle(ev)
+        dt = time.perf_counter() - t0
+        self.handle_times.append(dt)
+        self.worst_handle = max(self.worst_handle, dt)
+        self.events += 1
+        if self.recorder is not None:
+            self.recorder.write(ev, actions)
+        self._execute(actions)
+
+    def run(self, stop: threading.Event, duration: float | None = None) -> None:
+        from .arbitration import Tick
+
+        wake_r, wake_w = os.pipe()
+        os.set_blocking(wake_r, False)
+        os.set_blocking(wake_w, False)
+        self.zen.wake_fd = wake_w
+        try:
+            self.zen.open()
+            self._loop(stop, duration, wake_r, Tick)
+        finally:
+            self.zen.close()
+            self.mav.close()
+            if self.recorder is not None:
+                self.recorder.close()
+            os.close(wake_r)
+            os.close(wake_w)
+
+    def _loop(self, stop, duration, wake_r, Tick) -> None:
+        mav_fd = self.mav.fileno()
+        end = None if duration is None else time.monotonic() + duration
+        next_heartbeat = time.monotonic()
+        while not stop.is_set() and not self.core.done:
+            mono = time.monotonic()
+            if end is not None and mono >= end:
+                break
+            if mono >= next_heartbeat:
+                self.mav.heartbeat()
+                next_heartbeat = mono + 1.0
+            deadline = self.core.next_deadline()
+            timeout = min(0.2, next_heartbeat - mono)
+            if deadline is not None:
+                timeout = min(timeout, deadline - time.time())
+            ready, _, _ = select.select([mav_fd, wake_r], [], [], max(0.0, timeout))
+            if wake_r in ready:
+                try:
+                    os.read(wake_r, 4096)
+                except BlockingIOError:
+                    pass
+            events = self.mav.receive() + self.zen.receive()
+            events.sort(key=lambda e: e.now)  # stable: arrival order across the two links
+            for ev in events:
+                self.feed(ev)
+            now = time.time()
+            deadline = self.core.next_deadline()
+            if deadline is not None and now >= deadline:
+                self.feed(Tick(now=now, stats=self._stats()))
+
+
+def summary(core) -> str:
+    import numpy as np
+
+    res = core.results
+    refused = core.diagnostics(time.time())["refused"]
+    if not res:
+        return f"no episode finished; refused {refused or 0}"
+    J = np.array([e.J for e in res])
+    return (f"{len(res)} episodes, mean J = {J.mean():.3f}, switches {np.mean([e.switches for e in res]):.2f}, "
+            f"{100 * np.mean([e.human_fraction for e in res]):.1f} % human, {core.failsafes} failsafes, "
+            f"refused {refused or 0}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .signals import StopOnSignals
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("-h", "--help") for a in argv):
+        build_parser().print_help()
+        return 0
+    stop = threading.Event()
+    with StopOnSignals(stop):  # before any Zenoh thread exists, so they inherit the signal mask
+        try:
+            return _main(argv, stop)
+        except _ConfigError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
+
+
+def _main(argv, stop) -> int:
+    import json
+
+    from . import recording
+    from .mavlink_common import ConfigError
+    from .mavlink_link import MavlinkLink
+    from .zenoh_link import ZenohLink
+    from .zenoh_session import ZenohSetupError
+
+    args, core, zopts, key, (label, text) = _configure(argv)
+    recorder, tlog = None, None
+    if args.record:
+        try:
+            d = recording.prepare(args.record)
+        except recording.RecordingError as exc:
+            raise _ConfigError(f"--record: {exc}") from None
+        tlog = str(d / recording.TLOG)
+    log = _log
+    try:
+        mav = MavlinkLink(args.mavlink, args.system_id, key, tlog, log=None if args.quiet else log)
+    except ConfigError as exc:
+        raise _ConfigError(str(exc)) from None
+    if args.record:
+        recorder = recording.EventLog(d, recording.Header(
+            format=recording.FORMAT, version=recording.VERSION, config=core.config, scenario_label=label,
+            scenario_text=text, sender=core.outbox.sender, started=time.time(), argv=list(argv)))
+    zen = ZenohLink(zopts, args.vehicle)
+    service = Service(core, mav, zen, recorder, log, progress=not args.quiet)
+    if not args.quiet:
+        log(f"vehicle {args.vehicle}: {args.policy} policy{' (adaptive)' if args.adaptive else ''}, "
+            f"MAVLink {args.mavlink} (system {args.system_id}, component 191), Zenoh {zopts.mode} "
+            f"listen {list(zopts.listen)} connect {list(zopts.connect)}, as {core.outbox.sender}")
+    try:
+        service.run(stop, args.duration)
+    except ZenohSetupError as exc:
+        raise _ConfigError(str(exc)) from None
+    if not args.quiet:
+        log(summary(core))
+    d = core.diagnostics(time.time())
+    print(f"{PROG}: stats " + json.dumps({"episodes": len(core.results), "failsafes": core.failsafes,
+                                           "refused": d["refused"], "counters": d["counters"],
+                                           "worst_handle_us": round(service.worst_handle * 1e6, 1)}),
+          file=sys.stderr, flush=True)
+    if core.done and core.config.episodes is not None and len(core.results) < core.config.episodes:
+        print(f"{PROG}: error: stopped after {len(core.results)} of {core.config.episodes} episodes "
+              f"(see the log above)", file=sys.stderr)
+        return 1
+    return 0
