@@ -17,20 +17,13 @@ import queue
 import sys
 import time
 
+from .cliutil import ConfigError, OneLineParser
+
 PROG = "flipteam health"
 
 
-class _ConfigError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, no usage dump
-        raise _ConfigError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog=PROG, description="Exit 0 if a Zenoh router admits a session and the named "
+    ap = OneLineParser(prog=PROG, description="Exit 0 if a Zenoh router admits a session and the named "
                                         "liveliness tokens and samples are there.")
     ap.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
                     help="router endpoint(s) to open a client session to")
@@ -82,10 +75,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if not args.within > 0:
-            raise _ConfigError("--within: must be > 0")
+            raise ConfigError("--within: must be > 0")
         reason = probe(args.connect, alive=args.alive, sample=args.sample, within=args.within,
                        auth_file=args.auth_file)
-    except (_ConfigError, ZenohSetupError) as exc:
+    except (ConfigError, ZenohSetupError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     if reason is not None:

@@ -19,23 +19,16 @@ import sys
 import threading
 import time
 
-from operator_sim.cli import _endpoints, _StopOnSignals
+from .cliutil import ConfigError, OneLineParser
+from .signals import StopOnSignals
+from .zenoh_session import split_endpoints
 
 PROG = "flipteam router"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
-class _ConfigError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, no usage dump
-        raise _ConfigError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog=PROG, description="A Zenoh router: the meeting point of arbiters, operators and "
+    ap = OneLineParser(prog=PROG, description="A Zenoh router: the meeting point of arbiters, operators and "
                                         "other routers.")
     ap.add_argument("--listen", action="append", metavar="ENDPOINT",
                     help=f"endpoint to listen on, repeatable or comma-separated (default {DEFAULT_LISTEN}; "
@@ -61,28 +54,28 @@ def _read_acl(path: str) -> dict:
         with open(path, encoding="utf-8") as f:
             acl = json.load(f)
     except OSError as exc:
-        raise _ConfigError(f"--acl {path}: cannot read ({exc.strerror or exc.__class__.__name__})") from None
+        raise ConfigError(f"--acl {path}: cannot read ({exc.strerror or exc.__class__.__name__})") from None
     except (ValueError, UnicodeDecodeError) as exc:
-        raise _ConfigError(f"--acl {path}: not JSON ({str(exc).splitlines()[0]})") from None
+        raise ConfigError(f"--acl {path}: not JSON ({str(exc).splitlines()[0]})") from None
     if not isinstance(acl, dict):
-        raise _ConfigError(f"--acl {path}: expected a JSON object (zenoh's access_control)")
+        raise ConfigError(f"--acl {path}: expected a JSON object (zenoh's access_control)")
     return acl
 
 
 def _options(argv):
-    """Parse and validate; return ``(ZenohOptions, duration, quiet)`` or raise _ConfigError."""
+    """Parse and validate; return ``(ZenohOptions, duration, quiet)`` or raise ConfigError."""
     from .zenoh_session import ZenohOptions, ZenohSetupError
 
     args = build_parser().parse_args(argv)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration >= 0):
-        raise _ConfigError("--duration: must be a finite number >= 0")
+        raise ConfigError("--duration: must be a finite number >= 0")
     extra = {"access_control": _read_acl(args.acl)} if args.acl is not None else {}
     try:
-        opts = ZenohOptions(mode="router", listen=tuple(_endpoints(args.listen) or [DEFAULT_LISTEN]),
-                            connect=tuple(_endpoints(args.connect)), lease_ms=args.lease_ms,
+        opts = ZenohOptions(mode="router", listen=tuple(split_endpoints(args.listen) or [DEFAULT_LISTEN]),
+                            connect=tuple(split_endpoints(args.connect)), lease_ms=args.lease_ms,
                             auth_dictionary_file=args.users, extra=extra)
     except ZenohSetupError as exc:
-        raise _ConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     return opts, args.duration, args.quiet
 
 
@@ -105,13 +98,13 @@ def main(argv: list[str] | None = None) -> int:
         build_parser().print_help()
         return 0
     stop = threading.Event()
-    with _StopOnSignals(stop):  # before any Zenoh thread exists
+    with StopOnSignals(stop):  # before any Zenoh thread exists
         from .zenoh_session import ZenohSetupError, close_session, open_session
 
         try:
             opts, duration, quiet = _options(argv)
             s = open_session(opts)
-        except (_ConfigError, ZenohSetupError) as exc:
+        except (ConfigError, ZenohSetupError) as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
         t0 = time.monotonic()

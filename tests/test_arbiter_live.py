@@ -1,0 +1,258 @@
+"""The arbiter service over loopback: real processes (plant_sim, operator_sim, the arbiter), real
+UDP MAVLink and real Zenoh sessions. What each test reads back is the arbiter's own recording."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from arbiter import protocol as P
+from arbiter.arbitration import Forward, Liveliness, Publish
+from arbiter.demo import Child, free_port
+from arbiter.recording import EVENTS, read
+from arbiter.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
+
+PY = [sys.executable, "-m", "arbiter"]
+
+
+def flipteam(*argv, timeout=120):
+    return subprocess.run([*PY, *argv], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """One demo run (two policies, lockstep), its JSON table and its recordings."""
+    root = tmp_path_factory.mktemp("demo") / "rec"
+    r = flipteam("demo", "--episodes", "30", "--policy", "theorem,optimal", "--seed", "4", "--json",
+                 "--record", str(root), timeout=300)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout), root
+
+
+def test_live_loop_agrees_with_the_offline_evaluation(demo):
+    rows, _ = demo
+    assert [r["policy"] for r in rows] == ["theorem", "optimal"]
+    for r in rows:
+        assert r["episodes"] == 30 and r["failsafes"] == 0
+        # Same x_1 and operator draws: the same episodes, up to the float32 telemetry on the wire.
+        assert r["max_abs_dJ"] < 1e-3, r
+        assert r["live_switches"] == pytest.approx(r["offline_switches"])
+        assert r["live_human"] == pytest.approx(r["offline_human"])
+        # And the live mean lies within the confidence intervals of the fresh offline Monte Carlo.
+        assert abs(r["live_J"] - r["offline_fresh_J"]) <= r["live_J_ci95"] + r["offline_fresh_ci95"], r
+
+
+def test_replay_is_bit_exact_and_reports_the_first_difference(demo, tmp_path):
+    _, root = demo
+    r = flipteam("replay", str(root / "theorem"))
+    assert r.returncode == 0, r.stderr
+    assert "identical" in r.stdout
+    # Tamper with one forwarded setpoint: replay names the record.
+    lines = (root / "theorem" / EVENTS).read_text().splitlines()
+    i = next(n for n, line in enumerate(lines) if '"type":"forward"' in line and n > 100)
+    bad = tmp_path / "tampered"
+    bad.mkdir()
+    doc = json.loads(lines[i])
+    fwd = next(a for a in doc["actions"] if a["type"] == "forward")
+    fwd["u"][0] += 1e-12
+    (bad / EVENTS).write_text("\n".join(lines[:i] + [json.dumps(doc)] + lines[i + 1:]) + "\n")
+    r = flipteam("replay", str(bad))
+    assert r.returncode == 1
+    assert f"record {i - 1} (line {i + 1}" in r.stderr and r.stderr.count("\n") == 1
+    # A recording cut by a crash mid-line replays up to the cut.
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    (cut / EVENTS).write_text("\n".join(lines[:200]) + "\n" + lines[200][:37])
+    r = flipteam("replay", str(cut))
+    assert r.returncode == 0 and "incomplete" in r.stderr, r.stderr
+
+
+def test_tlog_holds_both_directions(demo):
+    from pymavlink import mavutil
+
+    _, root = demo
+    log = mavutil.mavlink_connection(str(root / "optimal" / "mavlink.tlog"))
+    seen = {}
+    while (m := log.recv_match()) is not None:
+        key = (m.get_type(), m.get_srcComponent())
+        seen[key] = seen.get(key, 0) + 1
+    assert seen[("SET_POSITION_TARGET_LOCAL_NED", 191)] >= 30 * 30
+    assert seen[("LOCAL_POSITION_NED", 1)] >= 30 * 31
+    assert seen[("HEARTBEAT", 191)] >= 1 and seen[("COMMAND_ACK", 1)] == 30
+
+
+class _Stack:
+    """plant + arbiter (+ operator) on fresh loopback ports."""
+
+    def __init__(self, tmp_path, *arbiter_args, clock="lockstep", operator=True):
+        self.udp, tcp = free_port(), free_port(__import__("socket").SOCK_STREAM)
+        self.endpoint = f"tcp/127.0.0.1:{tcp}"
+        self.record = tmp_path / "rec"
+        self.arbiter = Child("arbiter", ["arbiter", "--mavlink", f"udpin:127.0.0.1:{self.udp}", "--listen",
+                                         self.endpoint, "--reset-vehicle", "--await-operator", "10",
+                                         "--record", str(self.record), *arbiter_args])
+        self.operator = Child("operator", ["operator", "--connect", self.endpoint, "--lease-ms", "1000"]) \
+            if operator else None
+        self.plant = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{self.udp}", "--clock", clock])
+
+    def wait_arbiter(self, timeout=60.0) -> int:
+        self.arbiter.proc.wait(timeout)
+        return self.arbiter.stop()
+
+    def stop(self):
+        for c in (self.plant, self.operator, self.arbiter):
+            if c is not None:
+                c.stop()
+
+    def records(self):
+        return read(self.record)[1]
+
+    def stats(self) -> dict:
+        line = next(ln for ln in self.arbiter.lines if ln.startswith("flipteam arbiter: stats "))
+        return json.loads(line[len("flipteam arbiter: stats "):])
+
+
+@contextlib.contextmanager
+def _client(endpoint: str, timeout: float = 30.0):
+    """A client session to the arbiter's embedded Zenoh, once the arbiter listens."""
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            s = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
+            break
+        except ZenohSetupError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.1)
+    try:
+        yield s
+    finally:
+        close_session(s)
+
+
+def _published(records, channel):
+    return [(r.event.now, P.decode(a.payload)) for r in records for a in r.actions
+            if isinstance(a, Publish) and a.key.endswith("/" + channel)]
+
+
+def test_kill_9_of_the_operator_holding_authority_returns_it_to_autonomy(tmp_path):
+    st = _Stack(tmp_path, "--policy", "theorem", "--episodes", "2", clock="realtime")
+    try:
+        held = []
+        with _client(st.endpoint) as s:
+            sub = s.declare_subscriber("flipteam/v1/state", lambda smp: held.append(
+                P.decode(smp.payload.to_bytes()).authority == "H"))
+            end = time.monotonic() + 30
+            while not (held and held[-1]) and time.monotonic() < end:
+                time.sleep(0.01)
+            assert held and held[-1], "the operator never held authority"
+            st.operator.proc.send_signal(signal.SIGKILL)
+            sub.undeclare()
+        assert st.wait_arbiter() == 0, st.arbiter.tail()
+    finally:
+        st.stop()
+    records = st.records()
+    death = next(r for r in records if isinstance(r.event, Liveliness) and not r.event.alive)
+    after = [(r.event.now, a) for r in records[death.i:] for a in r.actions if isinstance(a, Forward)]
+    assert after and all(a.source == "autonomy" for _, a in after)
+    print(f"operator killed: authority back to autonomy {1e3 * (after[0][0] - death.event.now):.1f} ms after "
+          f"the liveliness DELETE")
+    notes = [a.text for r in records for a in r.actions if type(a).__name__ == "Note"]
+    assert any("FAILSAFE" in t and "operator lost" in t for t in notes), notes
+    diag = [d for _, d in _published(records[death.i:], "diagnostics")]
+    assert diag and diag[-1].fields["sources"]["operator"] == "lost" and diag[-1].fields["failsafes"] == 1
+    assert st.stats()["failsafes"] == 1
+    assert st.plant.proc.returncode == 0  # stopped by us, not crashed
+
+
+def test_bad_zenoh_messages_are_refused_counted_and_never_acted_on(tmp_path):
+    st = _Stack(tmp_path, "--policy", "state", "--episodes", "15", "--seed", "2")
+    try:
+        genuine = []
+        with _client(st.endpoint) as s:
+            sub = s.declare_subscriber("flipteam/v1/operator/intent", lambda smp: genuine.append(smp.payload.to_bytes()))
+            end = time.monotonic() + 20
+            while len(genuine) < 20 and time.monotonic() < end:
+                time.sleep(0.01)
+            intruder = P.Outbox("v1", "operator-intruder")
+            now = time.time()
+            junk = [b"\xff\x00 not json", b'{"kind":"intent"}', b"[]",
+                    P.encode(intruder.make(P.Intent, k=1, episode=1, stamp=now - 60, intent="override", pi_H=1)),
+                    P.encode(P.Outbox("v2", "operator-v2").make(P.Intent, k=1, episode=1, stamp=now,
+                                                                  intent="override", pi_H=1))]
+            for payload in junk:
+                s.put("flipteam/v1/operator/intent", payload)
+            for payload in genuine[:5]:  # replayed genuine intents
+                s.put("flipteam/v1/operator/intent", payload)
+            time.sleep(0.2)
+            sub.undeclare()
+        assert st.wait_arbiter() == 0, st.arbiter.tail()
+    finally:
+        st.stop()
+    refused = st.stats()["refused"]
+    assert refused["zenoh/malformed"] == 3 and refused["zenoh/stale"] == 1
+    assert refused["zenoh/foreign-vehicle"] == 1
+    assert refused.get("zenoh/duplicate", 0) + refused.get("zenoh/out-of-order", 0) == 5
+    # Nothing acted on: the episodes are those of the offline evaluation on the same draws.
+    from arbiter.demo import Run, compare
+    from arbiter.flipteam.scenario import load
+
+    eps = [e for _, e in _published(st.records(), "episode")]
+    row = compare(Run("state", eps, 1.0, 1, st.record), load("quadrotor-altitude"), 2)
+    assert row["episodes"] == 15 and row["max_abs_dJ"] < 1e-3
+
+
+def test_telemetry_loss_is_detected_and_reported(tmp_path):
+    st = _Stack(tmp_path, "--policy", "optimal", "--duration", "30", "--telemetry-timeout", "0.5")
+    try:
+        end = time.monotonic() + 20
+        while not any("episode 2" in ln for ln in st.arbiter.lines) and time.monotonic() < end:
+            time.sleep(0.02)
+        st.plant.proc.send_signal(signal.SIGKILL)
+        t_kill = time.time()
+        while not any("telemetry lost" in ln for ln in st.arbiter.lines) and time.monotonic() < end + 5:
+            time.sleep(0.02)
+        assert st.arbiter.proc.poll() is None  # still serving
+    finally:
+        st.stop()
+    assert st.arbiter.proc.returncode == 0
+    records = st.records()
+    alerts = [(t, a) for t, a in _published(records, "alert") if a.reason == "telemetry-lost"]
+    assert len(alerts) == 1
+    print(f"telemetry loss reported {alerts[0][0] - t_kill:.2f} s after kill -9 of the vehicle (timeout 0.5 s)")
+    last_fwd = max(r.event.now for r in records for a in r.actions if isinstance(a, Forward))
+    assert last_fwd < alerts[0][0]  # forwarding stopped
+    diag = [d for t, d in _published(records, "diagnostics") if t > alerts[0][0]]
+    assert all(d.fields["sources"]["telemetry"] == "lost" for d in diag)
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--policy", "nope"], "--policy: invalid choice"),
+    (["--scenario", "/nonexistent.toml"], "--scenario"),
+    (["--operator-timeout", "nan"], "finite"),
+    (["--vehicle", "a/b"], "--vehicle"),
+    (["--listen", "tcp/127.0.0.1"], "endpoint"),
+    (["--mavlink", "tcp:1.2.3.4:5"], "--mavlink"),
+    (["--signing-key", "/nonexistent"], "--signing-key"),
+    (["--episodes", "0"], "--episodes"),
+])
+def test_bad_configuration_is_one_line_and_exit_2(argv, fragment):
+    r = flipteam("arbiter", *argv, timeout=30)
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and fragment in r.stderr and "Traceback" not in r.stderr
+
+
+def test_existing_recording_is_never_overwritten(demo):
+    _, root = demo
+    before = (root / "theorem" / EVENTS).stat().st_size
+    r = flipteam("arbiter", "--record", str(root / "theorem"), "--mavlink", f"udpin:127.0.0.1:{free_port()}", timeout=30)
+    assert r.returncode == 2 and "already holds a recording" in r.stderr
+    assert (root / "theorem" / EVENTS).stat().st_size == before
