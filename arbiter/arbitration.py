@@ -66,6 +66,7 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     autonomy_timeout: float = 0.25  # s for an external autonomy setpoint
     telemetry_timeout: float = 1.5  # s without telemetry (when it is due) = telemetry lost
     reset_timeout: float = 1.0  # s before a reset command is sent again
+    resend_after: float = 0.2  # s without the next sample after a forward: send it again (lost?)
     await_operator: float = 0.0  # s to wait for an operator before the first episode
     episodes: int | None = None  # stop after this many episodes (None: run for ever)
     reset_vehicle: bool = False  # reset the simulated vehicle to a drawn x_1 at each episode
@@ -217,7 +218,7 @@ class Arbiter:
             raise ConfigurationError(f"scenario {scenario.name!r}: dt must be a whole number of ms")
         if config.reset_vehicle and scenario.x1_mean is None:
             raise ConfigurationError(f"scenario {scenario.name!r}: reset_vehicle needs [task] x1_mean")
-        for name in ("operator_timeout", "autonomy_timeout", "telemetry_timeout", "reset_timeout",
+        for name in ("operator_timeout", "autonomy_timeout", "telemetry_timeout", "reset_timeout", "resend_after",
                      "diagnostics_period", "u_limit"):
             v = getattr(config, name)
             if not (math.isfinite(v) and v > 0):
@@ -254,6 +255,7 @@ class Arbiter:
         self.t_first: float | None = None
         self.t_telemetry: float | None = None
         self.t_forward: float | None = None
+        self.t_resent: float | None = None
         self.t_operator: float | None = None
         self.t_autonomy: float | None = None
         self.t_reset: float | None = None
@@ -316,6 +318,8 @@ class Arbiter:
         due = self._telemetry_due_since()
         if due is not None:
             times.append(due + c.telemetry_timeout)
+        if self._resend_due() is not None:
+            times.append(self._resend_due())
         return min((t for t in times if t is not None), default=None)
 
     def diagnostics(self, now: float) -> dict[str, Any]:
@@ -387,12 +391,29 @@ class Arbiter:
             self._send_reset(now, again=True)
         if self.pending is not None and now >= self.pending.t_decided + self._wait_limit():
             self._resolve(now)
+        resend = self._resend_due()
+        if resend is not None and now >= resend:
+            self._resend(now)
         due = self._telemetry_due_since()
         if due is not None and now - due > c.telemetry_timeout:
             self._telemetry_lost(now)
         if self.next_diagnostics is not None and now >= self.next_diagnostics:
             self._publish(P.Diagnostics, now, fields=self.diagnostics(now))
             self.next_diagnostics = max(self.next_diagnostics + c.diagnostics_period, now)
+
+    def _resend_due(self) -> float | None:
+        """When the last setpoint is to be sent again: the vehicle has not moved on since."""
+        lf = self.last_forward
+        if self.phase != "idle" or lf is None or lf.time_boot_ms != self.last_ms or self.t_forward is None:
+            return None
+        return (self.t_resent or self.t_forward) + self.config.resend_after
+
+    def _resend(self, now: float) -> None:
+        # Lockstep: a lost setpoint stalls the vehicle until its 1 Hz repeat, as long as its own
+        # setpoint timeout; the vehicle takes the copy only if it still waits at that step.
+        self._emit(msgspec.structs.replace(self.last_forward, resend=True))
+        self.counters["resent"] += 1
+        self.t_resent = now  # not t_forward: a resend does not make telemetry less overdue
 
     def _telemetry_lost(self, now: float) -> None:
         self._note(f"telemetry lost: no sample for {self.config.telemetry_timeout:g} s; forwarding "
@@ -486,10 +507,7 @@ class Arbiter:
             self.counters["telemetry_repeats"] += 1
             lf = self.last_forward
             if self.phase == "idle" and lf is not None and lf.time_boot_ms == ms:
-                # The vehicle still waits at the step we answered: our setpoint was lost. Resend.
-                self._emit(msgspec.structs.replace(lf, resend=True))
-                self.counters["resent"] += 1
-                self.t_forward = now
+                self._resend(now)  # the vehicle still waits at the step we answered
             return
         if self.last_ms is not None and ms < self.last_ms:
             self._refuse("telemetry/time-went-back")
@@ -627,6 +645,7 @@ class Arbiter:
         self.counters["steps"] += 1
         self.last_forward = fwd
         self.t_forward = now
+        self.t_resent = None
         self.u_applied = u[0]
         self.selected = source
         self.is_H = next_H

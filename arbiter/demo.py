@@ -49,7 +49,7 @@ def _policies(text: str) -> tuple[str, ...]:
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog=PROG, description="Run vehicle, operator and arbiter as processes on loopback and "
                                         "compare the live results with the offline Monte Carlo.")
-    ap.add_argument("--episodes", type=int, help="episodes per policy (default 100 in lockstep, 5 with --realtime)")
+    ap.add_argument("--episodes", type=int, help="episodes per policy (default 200 in lockstep, 5 with --realtime)")
     ap.add_argument("--policy", type=_policies, default=POLICIES, metavar="P[,P...]",
                     help="policies to run, a subset of theorem,state,optimal (default all)")
     ap.add_argument("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file")
@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     except _ConfigError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    episodes = args.episodes or (5 if args.realtime else 100)
+    episodes = args.episodes or (5 if args.realtime else 200)
     previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
 
     def progress(policy, n, total):

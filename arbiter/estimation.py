@@ -44,6 +44,7 @@ class AltitudeEstimator:
         self.kf.H = np.eye(2)
         self.kf.R = np.diag(np.square(np.asarray(sigma, dtype=float)))
         self.initialised = False
+        self._cache: dict[float, tuple] = {}
 
     def restart(self, target_altitude: float | None = None) -> None:
         """Forget the estimate (a new episode after a reset, or a restarted vehicle)."""
@@ -61,11 +62,21 @@ class AltitudeEstimator:
             self.initialised = True
             return self.x_hat
         if tau > 0:
-            F, B = double_integrator(tau)
-            Q = Q_continuous_white_noise(2, tau, self.q) if self.q > 0 else np.zeros((2, 2))
+            F, B, Q = self._discretised(tau)
             kf.predict(u=np.array([[u]]), B=B, F=F, Q=Q)
         kf.update(z)
         return self.x_hat
+
+    def _discretised(self, tau: float):
+        """F, B, Q for a gap of tau s; cached, as the gaps repeat (dt, or the telemetry period)."""
+        cached = self._cache.get(tau)
+        if cached is None:
+            F, B = double_integrator(tau)
+            Q = Q_continuous_white_noise(2, tau, self.q) if self.q > 0 else np.zeros((2, 2))
+            cached = self._cache[tau] = (F, B, Q)
+            if len(self._cache) > 64:  # irregular gaps (realtime jitter): keep the cache small
+                self._cache.pop(next(iter(self._cache)))
+        return cached
 
     @property
     def x_hat(self) -> np.ndarray:

@@ -48,6 +48,7 @@ DIRECTIONS = ("to_ground", "to_vehicle")
 COUNTERS = ("received", "forwarded", "dropped", "duplicated", "reordered", "delayed",
             "unroutable", "send_errors")
 _MAX_DATAGRAM = 65535
+_RCVBUF = 1 << 20  # bytes asked for (the kernel caps it at net.core.rmem_max)
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,8 @@ class UdpProxy:
             raise
         for s in (self._vsock, self._gsock):
             s.setblocking(False)
+            # room for a burst while this thread waits for the CPU: loss is for the faults to make
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
         self.vehicle_port = self._vsock.getsockname()[1]
         self._out = {"to_ground": self._gsock, "to_vehicle": self._vsock}
         self._wake_r, self._wake_w = socket.socketpair()

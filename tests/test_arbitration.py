@@ -230,3 +230,16 @@ def test_adaptive_decides_on_the_learnt_profile():
 def test_configuration_errors_are_one_line():
     with pytest.raises(ConfigurationError, match="operator-timeout"):
         Arbiter(load("quadrotor-altitude"), ArbiterConfig(operator_timeout=0.0), "a")
+
+
+def test_unanswered_setpoint_is_resent_before_the_vehicle_failsafe():
+    core, op = _core()
+    _start(core)
+    out = core.handle(Sample(now=100.01, key=core.keys.operator_intent,
+                             payload=P.encode(op.make(P.Intent, k=1, episode=1, stamp=100.01, intent="idle", pi_H=0))))
+    fwd = next(a for a in out if isinstance(a, Forward))
+    assert core.next_deadline() == pytest.approx(100.01 + core.config.resend_after)
+    out = core.handle(Tick(now=100.01 + core.config.resend_after))
+    assert [a for a in out if isinstance(a, Forward)] == [Forward(**{**_fields(fwd), "resend": True})]
+    core.handle(Telemetry(now=100.3, time_boot_ms=100, altitude=11.1, velocity=1.0))
+    assert core.counters["resent"] == 1 and core.phase == "awaiting"
