@@ -256,3 +256,50 @@ def test_existing_recording_is_never_overwritten(demo):
     r = flipteam("arbiter", "--record", str(root / "theorem"), "--mavlink", f"udpin:127.0.0.1:{free_port()}", timeout=30)
     assert r.returncode == 2 and "already holds a recording" in r.stderr
     assert (root / "theorem" / EVENTS).stat().st_size == before
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(c) for c in f.read().split()]
+    except OSError:
+        return []
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\nState:\tZ" in f.read()
+    except OSError:
+        return True
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_demo_stops_everything_when_interrupted_or_killed(sig):
+    """Ctrl-C: the demo stops its three processes and exits 130; kill -9: they die with it."""
+    demo = subprocess.Popen([*PY, "demo", "--episodes", "500", "--policy", "theorem"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 60
+        kids: list[int] = []
+        while len(kids) < 3 and time.monotonic() < end:
+            kids = _children(demo.pid)
+            time.sleep(0.05)
+        assert len(kids) == 3, kids
+        time.sleep(1.0)
+        demo.send_signal(sig)
+        rc = demo.wait(30)
+        assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL)
+        end = time.monotonic() + 15
+        while not all(_gone(k) for k in kids) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert all(_gone(k) for k in kids), [k for k in kids if not _gone(k)]
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+
+
+def test_python_m_arbiter_runs_the_service():
+    r = subprocess.run([*PY, "--policy", "nope"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and r.stderr.startswith("flipteam arbiter: error: ")

@@ -105,6 +105,12 @@ def _start(core, now=100.0):
     return core.handle(Telemetry(now=now, time_boot_ms=0, altitude=11.0, velocity=1.0))
 
 
+def _idle(core, op, now=100.01, k=1):
+    """The operator's idle answer to the decision of step k of episode 1."""
+    payload = P.encode(op.make(P.Intent, k=k, episode=1, stamp=now, intent="idle", pi_H=0))
+    return core.handle(Sample(now=now, key=core.keys.operator_intent, payload=payload))
+
+
 def test_refusals_are_counted_and_never_acted_on():
     core, op = _core()
     out = _start(core)
@@ -137,8 +143,7 @@ def test_refusals_are_counted_and_never_acted_on():
 def test_lost_setpoint_is_resent_when_the_vehicle_repeats_its_step():
     core, op = _core()
     _start(core)
-    out = core.handle(Sample(now=100.01, key=core.keys.operator_intent,
-                             payload=P.encode(op.make(P.Intent, k=1, episode=1, stamp=100.01, intent="idle", pi_H=0))))
+    out = _idle(core, op)
     fwd = next(a for a in out if isinstance(a, Forward))
     again = core.handle(Telemetry(now=101.0, time_boot_ms=0, altitude=11.0, velocity=1.0))
     assert [a for a in again if isinstance(a, Forward)] == [Forward(**{**_fields(fwd), "resend": True})]
@@ -152,8 +157,7 @@ def test_external_autonomy_missing_gives_a_hold_setpoint():
     """No usable source: a stale (here: never heard) external autonomy is not waited for."""
     core, op = _core(autonomy="external")
     _start(core)
-    out = core.handle(Sample(now=100.01, key=core.keys.operator_intent,
-                             payload=P.encode(op.make(P.Intent, k=1, episode=1, stamp=100.01, intent="idle", pi_H=0))))
+    out = _idle(core, op)
     fwd = [a for a in out if isinstance(a, Forward)]
     assert [a.source for a in fwd] == ["hold"] and fwd[0].u == [-(1.0 * 1.0 + 2.0 * 1.0)]
     assert core.diagnostics(100.02)["sources"]["autonomy"] == "never"
@@ -173,8 +177,7 @@ def test_external_autonomy_setpoint_is_forwarded():
 def test_telemetry_loss_is_detected_and_reported():
     core, op = _core()
     _start(core)
-    core.handle(Sample(now=100.01, key=core.keys.operator_intent,
-                       payload=P.encode(op.make(P.Intent, k=1, episode=1, stamp=100.01, intent="idle", pi_H=0))))
+    _idle(core, op)
     assert core.next_deadline() <= 100.01 + core.config.telemetry_timeout
     out = core.handle(Tick(now=100.02 + core.config.telemetry_timeout))
     assert core.phase == "lost"
@@ -188,8 +191,7 @@ def test_telemetry_loss_is_detected_and_reported():
 def test_vehicle_restart_aborts_the_episode():
     core, op = _core()
     _start(core)
-    core.handle(Sample(now=100.01, key=core.keys.operator_intent,
-                       payload=P.encode(op.make(P.Intent, k=1, episode=1, stamp=100.01, intent="idle", pi_H=0))))
+    _idle(core, op)
     core.handle(Telemetry(now=100.1, time_boot_ms=100, altitude=11.0, velocity=1.0))
     core.handle(Telemetry(now=100.2, time_boot_ms=0, altitude=5.0, velocity=0.0))
     assert core.refused["telemetry/time-went-back"] == 1 and core.counters["episodes_aborted"] == 1
@@ -235,8 +237,7 @@ def test_configuration_errors_are_one_line():
 def test_unanswered_setpoint_is_resent_before_the_vehicle_failsafe():
     core, op = _core()
     _start(core)
-    out = core.handle(Sample(now=100.01, key=core.keys.operator_intent,
-                             payload=P.encode(op.make(P.Intent, k=1, episode=1, stamp=100.01, intent="idle", pi_H=0))))
+    out = _idle(core, op)
     fwd = next(a for a in out if isinstance(a, Forward))
     assert core.next_deadline() == pytest.approx(100.01 + core.config.resend_after)
     out = core.handle(Tick(now=100.01 + core.config.resend_after))
