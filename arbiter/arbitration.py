@@ -31,6 +31,7 @@ the next one starts at once, or after a reset of the simulated vehicle (``reset_
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any, Literal, Union
 
 import msgspec
@@ -48,6 +49,7 @@ from .flipteam.scenario import Scenario
 from .flipteam.threshold import thresholds
 
 POLICIES = ("theorem", "state", "optimal")
+RECENT_EPISODES = 1000  # episode summaries kept in memory (Arbiter.results)
 #: The hold setpoint when no controller is usable: u = -(e + 2 v), a critically damped
 #: second-order hold (natural frequency 1 rad/s) on the altitude error e.
 HOLD_GAINS = (1.0, 2.0)
@@ -242,7 +244,11 @@ class Arbiter:
 
         self.phase = "waiting"  # waiting | resetting | starting | idle | awaiting | lost | done
         self.episode = 0  # episodes started (1-based number of the current one)
-        self.results: list[P.Episode] = []
+        # The most recent episode summaries (a long-running service must not grow without
+        # bound: the recording keeps them all) and running totals over every episode.
+        self.results: deque[P.Episode] = deque(maxlen=RECENT_EPISODES)
+        self.episodes_done = 0
+        self.totals = {"J": 0.0, "switches": 0, "human_fraction": 0.0}
         self.k = 0
         self.is_H = False
         self.t0_ms = 0
@@ -345,7 +351,7 @@ class Arbiter:
             "rule": decision_rule(self.smoothed.p_hat, self.p_lower[k - 1], self.p_upper[k - 1]),
             "refused": {**{f"zenoh/{r}": n for r, n in self.inbox.refusals.items() if n}, **self.refused},
             "accepted": self.inbox.accepted, "counters": dict(self.counters), "failsafes": self.failsafes,
-            "episodes_done": len(self.results), "shell": self.shell_stats,
+            "episodes_done": self.episodes_done, "shell": self.shell_stats,
         }
 
     # -------------------------------------------------------------- helpers
@@ -432,7 +438,7 @@ class Arbiter:
     # -------------------------------------------------------------- episodes
 
     def _start_episode(self, now: float) -> None:
-        if self.config.episodes is not None and len(self.results) >= self.config.episodes:
+        if self.config.episodes is not None and self.episodes_done >= self.config.episodes:
             self.phase = "done"
             return
         if self.config.reset_vehicle:
@@ -484,11 +490,14 @@ class Arbiter:
             spontaneous=t.spontaneous, failsafes=t.failsafes)
         self._emit(Publish(key=self.keys.episode, payload=P.encode(summary)))
         self.results.append(summary)
+        self.episodes_done += 1
+        for name in self.totals:
+            self.totals[name] += getattr(summary, name)
         c = self.config
-        if c.adaptive and len(self.results) % c.adapt_every == 0:
+        if c.adaptive and self.episodes_done % c.adapt_every == 0:
             self.believed = self._learnt_model()
             self.policy = make_policy(c.policy, self.believed)
-            self._note(f"adaptive: re-solved on p_hat after {len(self.results)} episodes")
+            self._note(f"adaptive: re-solved on p_hat after {self.episodes_done} episodes")
 
     # -------------------------------------------------------------- telemetry and steps
 
@@ -543,9 +552,10 @@ class Arbiter:
         d = self.policy.decide(self.k, x, authority)
         self.counters["decisions"] += 1
         xs = [float(v) for v in x]
-        self._publish(P.State, now, authority=authority, x_hat=xs, t=(ms - self.t0_ms) / 1000.0)
+        # The decision first: the operator answers it, the state is for whoever watches.
         self._publish(P.Decision, now, pi_H=d.pi_H, pi_A=d.pi_A, regime=d.regime, authority=authority,
                       x_hat=xs, p_hat=self.smoothed.p_hat, policy=self.config.policy)
+        self._publish(P.State, now, authority=authority, x_hat=xs, t=(ms - self.t0_ms) / 1000.0)
         self.pending = _Pending(self.k, x, d, now, ms)
         self.phase = "awaiting"
         self._resolve(now)

@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +108,15 @@ class Child:
         self._reader.join(2.0)
         return self.proc.returncode
 
+    def cpu_seconds(self) -> float | None:
+        """CPU time (user + system) the process has used so far, None once it has gone."""
+        try:
+            with open(f"/proc/{self.proc.pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return None
+
     def tail(self, n: int = 3) -> str:
         return " | ".join(self.lines[-n:])
 
@@ -123,6 +132,7 @@ class Run:
     seconds: float
     steps: int
     record: Path
+    cpu: dict = field(default_factory=dict)  # process -> CPU s from the end of episode 1 to the last sample
 
 
 def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: bool, record: Path,
@@ -131,10 +141,16 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
     endpoint = f"tcp/127.0.0.1:{tcp}"
     done = [0]
 
+    cpu_first: dict = {}
+    cpu_last: dict = {}
+
     def on_arbiter_line(line: str) -> None:
-        if line.startswith("flipteam arbiter: episode ") and progress is not None:
+        if line.startswith("flipteam arbiter: episode "):
             done[0] += 1
-            progress(policy, done[0], episodes)
+            if done[0] == 1:
+                cpu_first.update({c.name: c.cpu_seconds() for c in children})
+            if progress is not None:
+                progress(policy, done[0], episodes)
 
     children: list[Child] = []
     t0 = time.monotonic()
@@ -142,14 +158,22 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
         arbiter = Child("arbiter", ["arbiter", "--scenario", scenario, "--policy", policy,
                                     "--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint,
                                     "--episodes", str(episodes), "--reset-vehicle", "--seed", str(seed),
-                                    "--await-operator", "10", "--record", str(record)], on_arbiter_line)
+                                    "--await-operator", "10", "--record", str(record),
+                                    # Lockstep is simulated time: waiting longer costs nothing, and a
+                                    # loaded machine must not turn a slow answer into a failsafe.
+                                    *(() if realtime else ("--operator-timeout", "2"))], on_arbiter_line)
         children.append(arbiter)
         children.append(Child("operator", ["operator", "--scenario", scenario, "--connect", endpoint,
                                            "--seed", str(seed), "--quiet"]))
         children.append(Child("plant", ["plant", "--scenario", scenario, "--mavlink", f"udpout:127.0.0.1:{udp}",
-                                        "--clock", "realtime" if realtime else "lockstep", "--quiet"]))
+                                        "--clock", "realtime" if realtime else "lockstep", "--quiet",
+                                        *(() if realtime else ("--setpoint-timeout", "5"))]))
         limit = 120.0 + episodes * (10.0 if realtime else 0.5)
         while arbiter.proc.poll() is None:
+            for c in children:
+                t = c.cpu_seconds()
+                if t is not None:
+                    cpu_last[c.name] = t
             for c in children[1:]:
                 if c.proc.poll() is not None:
                     raise RuntimeError(f"the {c.name} exited early ({c.proc.returncode}): {c.tail()}")
@@ -171,7 +195,9 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
     eps = [P.decode(a.payload) for r in records for a in r.actions
            if isinstance(a, Publish) and a.key.endswith("/episode")]
     steps = sum(1 for r in records for a in r.actions if type(a).__name__ == "Forward" and not a.resend)
-    return Run(policy, eps, seconds, steps, record)
+    cpu = {name: cpu_last[name] - cpu_first[name] for name in cpu_last
+           if cpu_first.get(name) is not None}
+    return Run(policy, eps, seconds, steps, record, cpu)
 
 
 def offline(policy: str, scenario, seed: int, episodes: int):

@@ -1,9 +1,11 @@
 """``flipteam arbiter``: the long-running service, a thin I/O shell around :mod:`.arbitration`.
 
-One thread runs the loop: ``select`` on the MAVLink socket and a wake pipe (Zenoh callbacks
-enqueue and write one byte), then every event, in arrival order, goes through ``core.handle``;
-the event and its actions are recorded (``--record``) and the actions carried out. A Tick is fed
-when the core's next deadline passes. HEARTBEAT to the vehicle at 1 Hz.
+Events reach ``core.handle`` under one lock, in the order they take it: MAVLink datagrams and
+Ticks from the loop's thread (``select`` on the MAVLink socket and a wake pipe; a Tick when the
+core's next deadline passes), Zenoh samples and liveliness changes on the Zenoh thread that
+delivers them (no hand-off: one thread switch less per control step; the loop is woken if its
+deadline moved earlier). Each event and its actions are recorded (``--record``) in that order and
+the actions carried out. HEARTBEAT to the vehicle at 1 Hz.
 
 Exit status: 0 after SIGINT/SIGTERM, ``--duration`` or ``--episodes``; 1 when the run cannot go on
 (the vehicle denied the reset); 2 for a bad configuration, as one line on stderr.
@@ -132,12 +134,14 @@ def _configure(argv):
         raise _ConfigError(str(exc)) from None
     key = None
     if args.signing_key is not None:
-        from plant_sim.signing import KeyFileError, load_key
+        from plant_sim.signing import KeyFileError, key_file_is_private, load_key
 
         try:
             key = load_key(args.signing_key)
         except KeyFileError as exc:
             raise _ConfigError(f"--signing-key: {exc}") from None
+        if not args.quiet and not key_file_is_private(args.signing_key):
+            print(f"{PROG}: warning: signing key file {args.signing_key!r} is readable by others", file=sys.stderr)
     return args, core, zopts, key, (label, text)
 
 
@@ -154,6 +158,11 @@ class Service:
         self.handle_times: list[float] = []
         self.events = 0
         self.worst_handle = 0.0
+        # The core is fed from this thread (MAVLink, ticks) and from Zenoh's (samples, handled
+        # where they arrive: no hand-off, one thread switch less per control step): one lock.
+        self._lock = threading.Lock()
+        self._sleep_until = 0.0  # unix time the loop's select sleeps until
+        self._wake_w: int | None = None
 
     def _stats(self) -> dict:
         t = sorted(self.handle_times)
@@ -182,15 +191,26 @@ class Service:
                 self.mav.execute(a)
 
     def feed(self, ev) -> None:
-        t0 = time.perf_counter()
-        actions = self.core.handle(ev)
-        dt = time.perf_counter() - t0
-        self.handle_times.append(dt)
-        self.worst_handle = max(self.worst_handle, dt)
-        self.events += 1
-        if self.recorder is not None:
-            self.recorder.write(ev, actions)
-        self._execute(actions)
+        with self._lock:
+            t0 = time.perf_counter()
+            actions = self.core.handle(ev)
+            dt = time.perf_counter() - t0
+            self.handle_times.append(dt)
+            self.worst_handle = max(self.worst_handle, dt)
+            self.events += 1
+            if self.recorder is not None:
+                self.recorder.write(ev, actions)
+            self._execute(actions)
+
+    def _feed_from_zenoh(self, ev) -> None:
+        self.feed(ev)
+        with self._lock:
+            deadline, done = self.core.next_deadline(), self.core.done
+        if done or (deadline is not None and deadline < self._sleep_until):
+            try:  # the loop must recompute its timeout
+                os.write(self._wake_w, b"w")
+            except (BlockingIOError, OSError, TypeError):
+                pass
 
     def run(self, stop: threading.Event, duration: float | None = None) -> None:
         from .arbitration import Tick
@@ -198,7 +218,8 @@ class Service:
         wake_r, wake_w = os.pipe()
         os.set_blocking(wake_r, False)
         os.set_blocking(wake_w, False)
-        self.zen.wake_fd = wake_w
+        self.zen.wake_fd = self._wake_w = wake_w
+        self.zen.on_event = self._feed_from_zenoh
         try:
             self.zen.open()
             self._loop(stop, duration, wake_r, Tick)
@@ -218,13 +239,15 @@ class Service:
             mono = time.monotonic()
             if end is not None and mono >= end:
                 break
-            if mono >= next_heartbeat:
-                self.mav.heartbeat()
-                next_heartbeat = mono + 1.0
-            deadline = self.core.next_deadline()
-            timeout = min(0.2, next_heartbeat - mono)
-            if deadline is not None:
-                timeout = min(timeout, deadline - time.time())
+            with self._lock:
+                if mono >= next_heartbeat:
+                    self.mav.heartbeat()
+                    next_heartbeat = mono + 1.0
+                deadline = self.core.next_deadline()
+                timeout = min(0.2, next_heartbeat - mono)
+                if deadline is not None:
+                    timeout = min(timeout, deadline - time.time())
+                self._sleep_until = time.time() + timeout
             ready, _, _ = select.select([mav_fd, wake_r], [], [], max(0.0, timeout))
             if wake_r in ready:
                 try:
@@ -236,22 +259,19 @@ class Service:
             for ev in events:
                 self.feed(ev)
             now = time.time()
-            deadline = self.core.next_deadline()
+            with self._lock:
+                deadline = self.core.next_deadline()
             if deadline is not None and now >= deadline:
                 self.feed(Tick(now=now, stats=self._stats()))
 
 
 def summary(core) -> str:
-    import numpy as np
-
-    res = core.results
+    n, t = core.episodes_done, core.totals
     refused = core.diagnostics(time.time())["refused"]
-    if not res:
+    if not n:
         return f"no episode finished; refused {refused or 0}"
-    J = np.array([e.J for e in res])
-    return (f"{len(res)} episodes, mean J = {J.mean():.3f}, switches {np.mean([e.switches for e in res]):.2f}, "
-            f"{100 * np.mean([e.human_fraction for e in res]):.1f} % human, {core.failsafes} failsafes, "
-            f"refused {refused or 0}")
+    return (f"{n} episodes, mean J = {t['J'] / n:.3f}, switches {t['switches'] / n:.2f}, "
+            f"{100 * t['human_fraction'] / n:.1f} % human, {core.failsafes} failsafes, refused {refused or 0}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -303,18 +323,21 @@ def _main(argv, stop) -> int:
             f"MAVLink {args.mavlink} (system {args.system_id}, component 191), Zenoh {zopts.mode} "
             f"listen {list(zopts.listen)} connect {list(zopts.connect)}, as {core.outbox.sender}")
     try:
+        from .signals import freeze_heap
+
+        freeze_heap()
         service.run(stop, args.duration)
     except ZenohSetupError as exc:
         raise _ConfigError(str(exc)) from None
     if not args.quiet:
         log(summary(core))
     d = core.diagnostics(time.time())
-    print(f"{PROG}: stats " + json.dumps({"episodes": len(core.results), "failsafes": core.failsafes,
+    print(f"{PROG}: stats " + json.dumps({"episodes": core.episodes_done, "failsafes": core.failsafes,
                                            "refused": d["refused"], "counters": d["counters"],
                                            "worst_handle_us": round(service.worst_handle * 1e6, 1)}),
           file=sys.stderr, flush=True)
-    if core.done and core.config.episodes is not None and len(core.results) < core.config.episodes:
-        print(f"{PROG}: error: stopped after {len(core.results)} of {core.config.episodes} episodes "
+    if core.done and core.config.episodes is not None and core.episodes_done < core.config.episodes:
+        print(f"{PROG}: error: stopped after {core.episodes_done} of {core.config.episodes} episodes "
               f"(see the log above)", file=sys.stderr)
         return 1
     return 0

@@ -1,7 +1,9 @@
-"""Stopping a process that runs Zenoh sessions on SIGINT/SIGTERM, reliably."""
+"""Process set-up shared by the long-running commands: stopping reliably on SIGINT/SIGTERM
+with Zenoh threads about, and a garbage collector that leaves the start-up heap alone."""
 
 from __future__ import annotations
 
+import gc
 import signal
 import threading
 
@@ -48,3 +50,11 @@ class StopOnSignals:
         for sig, handler in self._handlers.items():
             signal.signal(sig, handler)
         return False
+
+
+def freeze_heap() -> None:
+    """Move everything allocated so far (numpy, scipy, zenoh, the solved policy ...) out of the
+    garbage collector's reach: a control loop then pays for collecting its own short-lived
+    objects only, not for traversing the whole start-up heap at every full collection."""
+    gc.collect()
+    gc.freeze()

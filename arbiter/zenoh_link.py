@@ -1,5 +1,6 @@
 """The arbiter's Zenoh shell: samples and liveliness changes in -> core events; Publish actions
-out. Zenoh callbacks only enqueue (with the arrival time) and wake the service loop; decoding and
+out. A callback stamps each sample with its arrival time and hands it to ``on_event`` (the
+service feeds the core right there) or, without one, queues it and wakes the loop; decoding and
 validation are the core's, so refusals are counted and recorded.
 
 Embedded by default: the arbiter's own peer session listens on a loopback endpoint and the
@@ -33,6 +34,7 @@ class ZenohLink:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._decls: list = []
         self.published = 0
+        self.on_event = None  # callable(event): handle events on Zenoh's thread instead of queueing
 
     def open(self) -> None:
         s = self.session = open_session(self.options)
@@ -52,13 +54,18 @@ class ZenohLink:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        self.queue.put(Sample(now=self.clock(), key=str(sample.key_expr), payload=sample.payload.to_bytes()))
-        self._wake()
+        self._deliver(Sample(now=self.clock(), key=str(sample.key_expr), payload=sample.payload.to_bytes()))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self.queue.put(Liveliness(now=self.clock(), key=str(sample.key_expr),
-                                  alive=sample.kind == zenoh.SampleKind.PUT))
-        self._wake()
+        self._deliver(Liveliness(now=self.clock(), key=str(sample.key_expr),
+                                 alive=sample.kind == zenoh.SampleKind.PUT))
+
+    def _deliver(self, ev) -> None:
+        if self.on_event is not None:
+            self.on_event(ev)
+        else:
+            self.queue.put(ev)
+            self._wake()
 
     def receive(self) -> list:
         events = []

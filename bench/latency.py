@@ -12,6 +12,8 @@ rate), one in flight at a time, so queueing never enters the figure; --rate 0 se
 Systems under test, side by side in one run:
   direct    a pymavlink responder answering each LOCAL_POSITION_NED with a setpoint (the floor)
   mavproxy  the same responder behind MAVProxy as a plain relay (no modules, no state, headless)
+  arbiter   flipteam arbiter deciding (optimal policy) and forwarding autonomy, no operator
+  arbiter+operator   the same with the simulated operator answering every decision over Zenoh
 
 Another system plugs in as one function ``system(h: Harness) -> port`` in SYSTEMS: it starts
 what it needs with ``h.spawn`` (ended at exit, also on Ctrl-C or error) and returns the udpin
@@ -19,7 +21,7 @@ port the vehicle should send to. All systems run for the whole bench and are mea
 alternating blocks of samples, so a drift in the machine's background load affects each alike.
 
     .venv/bin/pip install -e '.[bench]'          # MAVProxy
-    .venv/bin/python bench/latency.py [--samples 2000] [--rate 200] [--systems direct,mavproxy]
+    .venv/bin/python bench/latency.py [--samples 2000] [--rate 200] [--systems direct,mavproxy,arbiter,arbiter+operator]
 """
 
 from __future__ import annotations
@@ -47,6 +49,9 @@ from plant_sim.harness import GroundLink, free_udp_port, mavlink  # MAVLink 2, a
 
 PROG = "latency"
 K = (-1.63558709, -2.43850759)  # the paper's human LQR gain: what the responder computes
+
+
+_REPO = Path(__file__).resolve().parent.parent
 
 
 class BenchError(Exception):
@@ -230,7 +235,36 @@ def mavproxy(h: Harness) -> int:
     return vehicle_side
 
 
-SYSTEMS = {"direct": direct, "mavproxy": mavproxy}
+def _arbiter(h: Harness, *extra: str) -> tuple[int, str]:
+    vehicle_side, zenoh = free_udp_port(), _free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{zenoh}"
+    h.spawn("arbiter", [sys.executable, "-m", "arbiter", "arbiter", "--mavlink", f"udpin:127.0.0.1:{vehicle_side}",
+                        "--listen", endpoint, "--quiet", *extra], cwd=_REPO)
+    return vehicle_side, endpoint
+
+
+def arbiter(h: Harness) -> int:
+    """(c) The arbiter itself, deciding with the optimal policy at every sample (step_ms = the
+    scenario's dt: every sample is a control step) and forwarding autonomy's setpoint; no
+    operator connected, so nothing is waited for: the cost of the arbitration alone."""
+    return _arbiter(h)[0]
+
+
+def arbiter_operator(h: Harness) -> int:
+    """(c') The arbiter with the simulated operator connected over Zenoh: every step also waits
+    for the operator's answer to the decision (a Zenoh round trip to another process)."""
+    port, endpoint = _arbiter(h, "--await-operator", "30")
+    h.spawn("operator", [sys.executable, "-m", "arbiter", "operator", "--connect", endpoint, "--quiet"], cwd=_REPO)
+    return port
+
+
+def _free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+SYSTEMS = {"direct": direct, "mavproxy": mavproxy, "arbiter": arbiter, "arbiter+operator": arbiter_operator}
 
 
 def _mavproxy_script() -> str:
@@ -283,11 +317,11 @@ def conditions(args) -> str:
 
 def table(results: dict[str, Result]) -> str:
     floor = results.get("direct")
-    lines = [f"{'system':<10} {'p50 us':>8} {'p99 us':>8} {'lost':>5} {'p50 x':>6} {'p99 x':>6} "
+    lines = [f"{'system':<16} {'p50 us':>8} {'p99 us':>8} {'lost':>5} {'p50 x':>6} {'p99 x':>6} "
              f"{'+p50 us':>8} {'+p99 us':>8}"]
     for name, r in results.items():
         p50, p99 = r.percentile(50), r.percentile(99)
-        row = f"{name:<10} {p50:8.1f} {p99:8.1f} {r.lost:5d}"
+        row = f"{name:<16} {p50:8.1f} {p99:8.1f} {r.lost:5d}"
         if floor is not None:
             f50, f99 = floor.percentile(50), floor.percentile(99)
             row += f" {p50 / f50:6.2f} {p99 / f99:6.2f} {p50 - f50:8.1f} {p99 - f99:8.1f}"

@@ -13,6 +13,7 @@ import sys
 import threading
 
 from arbiter.signals import StopOnSignals as _StopOnSignals
+from arbiter.signals import freeze_heap
 from arbiter.zenoh_session import split_endpoints as _endpoints
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -146,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         from arbiter.zenoh_session import ZenohSetupError
 
         try:
+            freeze_heap()
             node.run(stop, duration)
         except ZenohSetupError as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)

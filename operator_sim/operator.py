@@ -7,9 +7,11 @@ timeout) and, when the human holds authority for the step, a Setpoint u = K_k x_
 ``.../operator/setpoint``. The setpoint is put before the intent, but Zenoh does not order samples
 across keys at the receiver: match them by (episode, k).
 Declares the liveliness token ``flipteam/<vehicle>/operator/alive`` after its subscribers, so a
-peer that sees the token can start sending decisions. Zenoh callbacks only enqueue; decoding,
-the human model and publishing run on the thread that called :meth:`OperatorNode.run`, which
-returns when ``stop`` is set or ``duration`` has passed and always closes the session.
+peer that sees the token can start sending decisions. Without a response delay a decision is
+answered on the Zenoh thread that delivers it (one thread switch less per control step); with
+one, samples are queued to the thread that called :meth:`OperatorNode.run`, which answers when
+the delay is up. ``run`` returns when ``stop`` is set or ``duration`` has passed and always
+closes the session.
 """
 
 from __future__ import annotations
@@ -57,13 +59,23 @@ class OperatorNode:
         self.log = log  # callable(str) or None
         self.clock = clock
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()  # the Inbox, the stats and the heap: Zenoh's thread and ours
+        self._pending: list = []  # heap of (due monotonic, order, decision) with a response delay
+        self._order = 0
+        self._pubs = None
         self.last_state: P.State | None = None
 
-    # Zenoh callback thread: only enqueue.
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        self._queue.put((sample.payload.to_bytes(), str(sample.key_expr), self.clock()))
+        item = (sample.payload.to_bytes(), str(sample.key_expr), self.clock())
+        if self.response_delay > 0:
+            self._queue.put(item)  # answered later by the thread in run()
+            return
+        # No reaction time: answer on Zenoh's thread; a hand-off to ours would add a thread
+        # switch to every control step of a lockstep loop.
+        with self._lock:
+            self._receive(*item)
 
     def _say(self, text: str) -> None:
         if self.log is not None:
@@ -75,21 +87,19 @@ class OperatorNode:
         :class:`arbiter.zenoh_session.ZenohSetupError` if the session cannot be opened."""
         s = open_session(self.options)
         try:
+            self._pubs = (s.declare_publisher(self.keys.operator_intent,
+                                              congestion_control=zenoh.CongestionControl.BLOCK, express=True),
+                          s.declare_publisher(self.keys.operator_setpoint,
+                                              congestion_control=zenoh.CongestionControl.BLOCK, express=True))
             subs = [s.declare_subscriber(self.keys.decision, self._on_sample),
                     s.declare_subscriber(self.keys.state, self._on_sample)]
-            pub_intent = s.declare_publisher(self.keys.operator_intent,
-                                             congestion_control=zenoh.CongestionControl.BLOCK,
-                                             express=True)
-            pub_setpoint = s.declare_publisher(self.keys.operator_setpoint,
-                                               congestion_control=zenoh.CongestionControl.BLOCK,
-                                               express=True)
             token = s.liveliness().declare_token(self.keys.operator_alive)
             self._say(f"operator {self.keys.vehicle}: alive as {self.outbox.sender} "
                       f"({self.options.mode}; connect {list(self.options.connect)}, "
                       f"listen {list(self.options.listen)}; seed {self.human.seed})")
             if ready is not None:
                 ready.set()
-            self._serve(stop, duration, pub_intent, pub_setpoint)
+            self._serve(stop, duration)
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
@@ -97,41 +107,46 @@ class OperatorNode:
             close_session(s)
         return self.stats
 
-    def _serve(self, stop, duration, pub_intent, pub_setpoint) -> None:
+    def _serve(self, stop, duration) -> None:
         t_end = None if duration is None else time.monotonic() + duration
-        pending: list = []  # heap of (due monotonic, order, decision)
-        order = 0
         while not stop.is_set():
             now_m = time.monotonic()
             if t_end is not None and now_m >= t_end:
                 break
-            while pending and pending[0][0] <= now_m:
-                self._answer(heapq.heappop(pending)[2], pub_intent, pub_setpoint)
-            timeout = 0.05
-            if pending:
-                timeout = min(timeout, max(0.0, pending[0][0] - now_m))
+            with self._lock:
+                while self._pending and self._pending[0][0] <= now_m:
+                    self._answer(heapq.heappop(self._pending)[2])
+                timeout = 0.05
+                if self._pending:
+                    timeout = min(timeout, max(0.0, self._pending[0][0] - now_m))
             if t_end is not None:
                 timeout = min(timeout, max(0.0, t_end - now_m))
             try:
-                raw, key_expr, t_recv = self._queue.get(timeout=timeout)
+                item = self._queue.get(timeout=timeout)
             except queue.Empty:
                 continue
-            msg = self.inbox.receive(raw, key_expr, t_recv)
-            if isinstance(msg, P.Refusal):
-                self._say(f"refused ({msg}): {self.inbox.last_detail}")
-                continue
-            if isinstance(msg, P.State):
-                self.stats.states += 1
-                self.last_state = msg
-                continue
-            self.stats.decisions += 1
-            if self.response_delay > 0:
-                order += 1
-                heapq.heappush(pending, (time.monotonic() + self.response_delay, order, msg))
-            else:
-                self._answer(msg, pub_intent, pub_setpoint)
+            with self._lock:
+                self._receive(*item)
 
-    def _answer(self, d: P.Decision, pub_intent, pub_setpoint) -> None:
+    def _receive(self, raw: bytes, key_expr: str, t_recv: float) -> None:
+        """Validate one sample; answer a decision now, or after the response delay."""
+        msg = self.inbox.receive(raw, key_expr, t_recv)
+        if isinstance(msg, P.Refusal):
+            self._say(f"refused ({msg}): {self.inbox.last_detail}")
+            return
+        if isinstance(msg, P.State):
+            self.stats.states += 1
+            self.last_state = msg
+            return
+        self.stats.decisions += 1
+        if self.response_delay > 0:
+            self._order += 1
+            heapq.heappush(self._pending, (time.monotonic() + self.response_delay, self._order, msg))
+        else:
+            self._answer(msg)
+
+    def _answer(self, d: P.Decision) -> None:
+        pub_intent, pub_setpoint = self._pubs
         try:
             r = self.human.respond_to(d)
         except ValueError as exc:

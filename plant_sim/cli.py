@@ -215,6 +215,9 @@ def _serve(args, stop: _Stop) -> int:
             + (f" x{cfg.speed:g}" if cfg.clock == "accelerated" else "")
             + f", dt {cfg.dt:g} s, rate {cfg.rate:g} Hz, signing {'on' if cfg.signing_key else 'off'}")
         if not stop.requested:
+            from arbiter.signals import freeze_heap
+
+            freeze_heap()
             vehicle.run()
     finally:
         stop.vehicle = None

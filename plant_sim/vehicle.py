@@ -15,6 +15,7 @@ datagram holds whole frames, so a tail is a truncated frame, never the start of 
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import math
 import os
@@ -54,6 +55,7 @@ REJECT_REASONS = ("type_mask", "frame", "non_finite", "over_limit")
 # custom_mode in HEARTBEAT
 MODE_HOLD, MODE_OFFBOARD, MODE_FAILSAFE = 0, 1, 2
 MODE_NAMES = {MODE_HOLD: "hold", MODE_OFFBOARD: "offboard", MODE_FAILSAFE: "failsafe"}
+MAX_DATAGRAM = 1200  # bytes: batched frames are flushed before a datagram grows past this
 MAX_ABS_ALTITUDE = 1.0e5  # m; a reset beyond this is refused as absurd
 MAX_ABS_VELOCITY = 1.0e3  # m/s
 STATUSTEXT_MIN_INTERVAL = 1.0  # s of wall clock between two rejection texts of one reason
@@ -162,6 +164,7 @@ class Vehicle:
         except ValueError as e:
             raise ConfigError(str(e)) from None
         self._conn = None
+        self._batch: list[bytes] | None = None  # frames waiting to go out as one datagram
         self._tlog: TlogWriter | None = None
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
@@ -199,13 +202,17 @@ class Vehicle:
         except (OSError, ValueError) as e:
             self.close()
             raise ConfigError(f"--mavlink {cfg.mavlink!r}: {getattr(e, 'strerror', None) or e}") from None
-        inner_write = conn.write
+        self._inner_write = conn.write
 
         def write(buf):  # pymavlink writes exactly one frame per call: count and record it here
             self._counters["frames_sent"] += 1
             if self._tlog is not None:
                 self._tlog.write(buf)
-            return inner_write(buf)
+            if self._batch is None:
+                return self._inner_write(buf)
+            self._batch.append(bytes(buf))
+            if sum(map(len, self._batch)) >= MAX_DATAGRAM:
+                self._flush_batch()
 
         conn.write = write
         if cfg.signing_key is not None:
@@ -283,6 +290,30 @@ class Vehicle:
                     pass
             if sock in ready:
                 self._drain()
+
+    @contextlib.contextmanager
+    def _batched(self):
+        """Frames sent inside go out as one datagram (several if over MAX_DATAGRAM), as PX4 packs
+        its MAVLink stream: a telemetry sample (and, in lockstep, the echo before it) is one sendto
+        and one wake-up of the receiver, not four. Re-entrant: the outermost block sends."""
+        if self._batch is not None:
+            yield
+            return
+        self._batch = []
+        try:
+            yield
+        finally:
+            self._flush_batch()
+            self._batch = None
+
+    def _flush_batch(self) -> None:
+        if self._batch:
+            data = b"".join(self._batch)
+            self._batch.clear()
+            try:
+                self._inner_write(data)
+            except OSError:
+                self._counters["socket_errors"] += 1
 
     def _next_deadline(self) -> float:
         d = self._next_heartbeat
@@ -472,9 +503,10 @@ class Vehicle:
             if m.time_boot_ms != self._time_boot_ms():
                 self._counters["setpoints_stale"] += 1
                 return
-            self._setpoint_accepted(u_up, m)
-            self._advance(u_up, self._dt_us)
-            self._send_telemetry()
+            with self._batched():  # the echo and the next step's sample: one datagram
+                self._setpoint_accepted(u_up, m)
+                self._advance(u_up, self._dt_us)
+                self._send_telemetry()
         else:
             self._setpoint_accepted(u_up, m)
 
@@ -522,20 +554,21 @@ class Vehicle:
 
     def _send_telemetry(self, repeat: bool = False) -> None:
         """ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED of the current step, one measurement."""
-        if not repeat or not self._have_measurement:
-            self._y = self._dyn.measure()
-            self._have_measurement = True
-        h, v = float(self._y[0]), float(self._y[1])
-        cfg = self.cfg
-        ms = self._time_boot_ms()
-        mav = self._conn.mav
-        mav.altitude_send(self._sim_us, h, cfg.home_amsl + h, h, h, h, -1.0)
-        i32 = (-(2**31), 2**31 - 1)
-        mav.global_position_int_send(
-            ms, _clamp_int(cfg.home_lat * 1e7, *i32), _clamp_int(cfg.home_lon * 1e7, *i32),
-            _clamp_int((cfg.home_amsl + h) * 1000.0, *i32), _clamp_int(h * 1000.0, *i32),
-            0, 0, _clamp_int(-v * 100.0, -32768, 32767), 65535)
-        mav.local_position_ned_send(ms, 0.0, 0.0, -h, 0.0, 0.0, -v)
+        with self._batched():
+            if not repeat or not self._have_measurement:
+                self._y = self._dyn.measure()
+                self._have_measurement = True
+            h, v = float(self._y[0]), float(self._y[1])
+            cfg = self.cfg
+            ms = self._time_boot_ms()
+            mav = self._conn.mav
+            mav.altitude_send(self._sim_us, h, cfg.home_amsl + h, h, h, h, -1.0)
+            i32 = (-(2**31), 2**31 - 1)
+            mav.global_position_int_send(
+                ms, _clamp_int(cfg.home_lat * 1e7, *i32), _clamp_int(cfg.home_lon * 1e7, *i32),
+                _clamp_int((cfg.home_amsl + h) * 1000.0, *i32), _clamp_int(h * 1000.0, *i32),
+                0, 0, _clamp_int(-v * 100.0, -32768, 32767), 65535)
+            mav.local_position_ned_send(ms, 0.0, 0.0, -h, 0.0, 0.0, -v)
 
     def _send_echo(self, m, u_up: float) -> None:
         self._conn.mav.position_target_local_ned_send(

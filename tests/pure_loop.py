@@ -82,4 +82,4 @@ class PureLoop:
                 self.queue.append(Tick(now=self.now))
             self.feed(self.queue.popleft())
             n += 1
-        return self.core.results
+        return list(self.core.results)

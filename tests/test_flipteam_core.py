@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
-from models import small_models
+from models import random_model, small_models
 
 from arbiter.evaluation.exact import exhaustive_cost, exhaustive_optimum
 from arbiter.flipteam.model import TeamModel
@@ -93,3 +93,18 @@ def test_tie_prefers_no_switch():
     _, pols = _policies(model)
     for alpha in "HA":
         assert pols["optimal"].decide(1, [1.0], alpha).regime == "retain"
+
+
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_single_state_decide_equals_the_batch_path(data):
+    """TablePolicy.decide (the live service's call) gives decide_batch's regime everywhere."""
+    from arbiter.flipteam.policy import REGIME_NAMES
+
+    model = random_model(data.draw(st.integers(0, 10**6)), n=data.draw(st.integers(1, 3)), L=4)
+    for policy in (StatePolicy(model, theorem1(model)), OptimalPolicy(model, solve_optimum(model, n_directions=64))):
+        X = np.random.default_rng(0).normal(size=(50, model.n))
+        for k in range(1, model.L + 1):
+            for authority in ("H", "A"):
+                batch = policy.decide_batch(k, X, np.full(len(X), authority == "H"))
+                assert [policy.decide(k, x, authority).regime for x in X] == [REGIME_NAMES[c] for c in batch]

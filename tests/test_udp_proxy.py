@@ -86,6 +86,12 @@ def assert_conserved(stats):
                                                    + c["send_errors"] + c["pending"]), (name, c)
 
 
+def datagrams(link) -> int:
+    """Datagrams the ground received: the vehicle packs each telemetry sample (ALTITUDE,
+    GLOBAL_POSITION_INT, LOCAL_POSITION_NED) into one datagram and sends the rest one per frame."""
+    return sum(1 for m in link.received if m.get_type() not in ("ALTITUDE", "GLOBAL_POSITION_INT"))
+
+
 def stream(plant, link, seconds, tail):
     """Everything the ground link gets from the vehicle's first frame on for ``seconds``, and
     for ``tail`` seconds after the vehicle stopped (what the proxy still delays or holds)."""
@@ -157,12 +163,12 @@ def test_drop_count_is_binomial_and_the_rest_arrives():
     assert c["received"] > 200
     lo, hi = binom.interval(1 - 1e-6, c["received"], p)
     assert lo <= c["dropped"] <= hi, c
-    assert len(link.received) == c["forwarded"] == c["received"] - c["dropped"]
+    assert datagrams(link) == c["forwarded"] == c["received"] - c["dropped"]
     assert_conserved(st)
 
 
 def test_duplicates_and_reordering_are_visible_by_time_boot_ms():
-    # depth 3: a held LOCAL_POSITION_NED comes out after the next sample's three frames
+    # depth 3: a held sample comes out after the next three datagrams
     faults = Faults(duplicate=0.1, reorder=0.1, depth=3)
     with proxied("--clock", "accelerated", "--speed", "5", to_ground=faults, seed=2) as (
             plant, link, proxy):
@@ -170,7 +176,7 @@ def test_duplicates_and_reordering_are_visible_by_time_boot_ms():
         st = proxy.stats()
     c = st["to_ground"]
     assert c["duplicated"] > 0 and c["reordered"] > 0 and c["pending"] == 0
-    assert len(link.received) == c["forwarded"] == c["received"] + c["duplicated"]
+    assert datagrams(link) == c["forwarded"] == c["received"] + c["duplicated"]
     t = [m.time_boot_ms for m in link.received if m.get_type() == "LOCAL_POSITION_NED"]
     assert len(t) > len(set(t))  # the same sample twice
     assert any(b < a for a, b in zip(t, t[1:]))  # an older sample after a newer one
@@ -255,5 +261,5 @@ def test_as_a_process_it_relays_and_prints_its_counters_at_exit():
     assert line.startswith("udp_proxy: stats ")
     st = json.loads(line[len("udp_proxy: stats "):])
     assert st["to_vehicle"]["received"] == st["to_vehicle"]["forwarded"] == st["to_vehicle"]["delayed"] == 5
-    assert st["to_ground"]["received"] == st["to_ground"]["forwarded"] > 5 * 4
+    assert st["to_ground"]["received"] == st["to_ground"]["forwarded"] > 5  # a datagram per step at least
     assert_conserved(st)

@@ -14,6 +14,12 @@ import numpy as np
 
 def next_authority(is_H, pi_H, pi_A, exercised):
     """alpha_{k+1} as ``is_H`` (eqs. 3-4); all arguments broadcast (bool/0-1 arrays or scalars)."""
+    if not any(isinstance(v, np.ndarray) for v in (is_H, pi_H, pi_A, exercised)):
+        # One vehicle, one step (the live service): the same logic on Python scalars, without
+        # numpy's per-call overhead; the tests check it against the array form.
+        if is_H:
+            return not (pi_H and pi_A)
+        return bool(pi_H and (pi_A or exercised))
     is_H, pi_H, pi_A, exercised = (np.asarray(v, dtype=bool) for v in (is_H, pi_H, pi_A, exercised))
     handoff = pi_H & pi_A
     return np.where(is_H, ~handoff, handoff | (pi_H & ~pi_A & exercised))

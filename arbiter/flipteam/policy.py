@@ -22,7 +22,7 @@ import numpy as np
 from .model import TeamModel
 from .optimum import Optimum
 from .recursion import Schedule
-from .value import MinQuadratic, outer_flat, quad
+from .value import MinQuadratic, outer_flat
 
 RETAIN, OVERRIDE, HANDOFF = 0, 1, 2
 REGIME_NAMES = ("retain", "override", "handoff")
@@ -79,22 +79,47 @@ class TablePolicy(Policy):
         # V^H_{k+1}(Bt_k x) and V^A_{k+1}(Ct_k x) as functions of x_k, composed once.
         self._via_H = [V_H[i + 1].compose(model.Bt[i]) for i in range(model.L)]
         self._via_A = [V_A[i + 1].compose(model.Ct[i]) for i in range(model.L)]
+        # Every quadratic form of step k side by side (pieces of V^H, of V^A, then H_k and A_k),
+        # so that one product vec(x x') @ forms[k] evaluates them all.
+        self._forms = [np.hstack([self._via_H[i].flat, self._via_A[i].flat,
+                                  model.H[i].reshape(-1, 1), model.A[i].reshape(-1, 1)])
+                       for i in range(model.L)]
+        self._split = [len(self._via_H[i]) for i in range(model.L)]
+
+    @staticmethod
+    def entries(vH, vA, h, a, p):
+        """The entries of Xi^H (retain, handoff) and Xi^A (retain, override, handoff), eqs. 11-14,
+        without the stage cost common to all; from V^H_{k+1}(Bt x), V^A_{k+1}(Ct x), h(x), a(x)
+        and p_k. Arrays (a batch) or floats (one state) alike."""
+        return (vH, vA + h + a), (vA, p * vH + (1 - p) * vA + h, vH + h + a)
 
     def tables(self, k: int, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Relevant entries of Xi^H (N, 2: retain, handoff) and Xi^A (N, 3: retain, override,
-        handoff) at the rows of X; the stage cost, common to all entries, is left out."""
+        """Xi^H (N, 2) and Xi^A (N, 3) (see :meth:`entries`) at the rows of X."""
         i = k - 1
-        vH, vA = self._via_H[i](X), self._via_A[i](X)
-        XX = outer_flat(X)
-        h, a, p = quad(self.model.H[i], XX), quad(self.model.A[i], XX), self.model.p[i]
-        table_H = np.column_stack([vH, vA + h + a])
-        table_A = np.column_stack([vA, p * vH + (1 - p) * vA + h, vH + h + a])
-        return table_H, table_A
+        q = outer_flat(X) @ self._forms[i]
+        mH = self._split[i]
+        table_H, table_A = self.entries(q[:, :mH].min(axis=1), q[:, mH:-2].min(axis=1), q[:, -2], q[:, -1],
+                                        self.model.p[i])
+        return np.column_stack(table_H), np.column_stack(table_A)
 
     def decide_batch(self, k, X, is_H):
         table_H, table_A = self.tables(k, X)
-        code_H = np.where(np.argmin(table_H, axis=1) == 0, RETAIN, HANDOFF)
-        return np.where(is_H, code_H, np.argmin(table_A, axis=1)).astype(np.int8)
+        code_H = np.where(table_H[:, 1] < table_H[:, 0], HANDOFF, RETAIN)  # ties: no switch
+        return np.where(is_H, code_H, table_A.argmin(axis=1)).astype(np.int8)
+
+    def decide(self, k: int, x, authority: str) -> Decision:
+        """One state: the same :meth:`entries` on Python floats, without a batch's numpy overhead
+        (the live service's per-step call; the tests check it equals :meth:`decide_batch`)."""
+        i = k - 1
+        x = np.asarray(x, dtype=float)
+        q = ((x[:, None] * x).reshape(-1) @ self._forms[i]).tolist()
+        mH = self._split[i]
+        table_H, table_A = self.entries(min(q[:mH]), min(q[mH:-2]), q[-2], q[-1], float(self.model.p[i]))
+        if authority == "H":
+            code = HANDOFF if table_H[1] < table_H[0] else RETAIN
+        else:
+            code = min(range(3), key=table_A.__getitem__)  # the first minimum: ties go to the lower code
+        return Decision(REGIME_NAMES[code], int(PI_H[code]), int(PI_A[code]))
 
 
 class StatePolicy(TablePolicy):

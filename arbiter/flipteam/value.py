@@ -46,6 +46,11 @@ class MinQuadratic:
         """V at each row of ``X (N, n)``; shape (N,)."""
         return self.piece_values(X).min(axis=1)
 
+    @property
+    def flat(self) -> np.ndarray:
+        """The pieces as columns ``vec(P_i)``, shape (n*n, m): ``outer_flat(X) @ flat`` are the values."""
+        return self._flat
+
     def compose(self, M: np.ndarray) -> "MinQuadratic":
         """``x -> V(M x)``: pieces ``M' P_i M``."""
         return MinQuadratic(M.T @ self.pieces @ M)

@@ -1,0 +1,86 @@
+"""Control steps per second of the whole three-process loop in lockstep (issue 6: >= 1000).
+
+The vehicle (plant_sim, lockstep), the arbiter and the simulated operator run as processes on
+loopback, exactly as ``flipteam demo`` starts them; each control step is one telemetry sample ->
+decision over Zenoh -> the operator's intent (and setpoint) -> the forwarded setpoint -> the
+vehicle's next sample. The rate is taken from the arbiter's recording over the steady state
+(first to last forwarded setpoint: start-up, solves and resets between episodes included, process
+start-up excluded), and each step is split into its two round trips:
+
+  decision -> answer   telemetry received ... the operator's intent received (Zenoh, both ways)
+  answer -> sample     intent received ... the vehicle's next sample received (MAVLink, both ways)
+
+    .venv/bin/python bench/throughput.py [--episodes 100] [--policy optimal] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from arbiter.arbitration import Forward, Sample, Telemetry  # noqa: E402
+from arbiter.demo import run_live  # noqa: E402
+from arbiter.recording import read  # noqa: E402
+
+
+def measure(record: Path) -> dict:
+    _, records, _ = read(record)
+    fwd = [r.event.now for r in records for a in r.actions if isinstance(a, Forward) and not a.resend]
+    t_tel, to_answer, to_sample = None, [], []
+    t_answer = None
+    handle = [r for r in records]
+    for r in handle:
+        ev = r.event
+        if isinstance(ev, Telemetry):
+            if t_answer is not None:
+                to_sample.append(ev.now - t_answer)
+                t_answer = None
+            t_tel = ev.now
+        elif isinstance(ev, Sample) and ev.key.endswith("/operator/intent") and t_tel is not None:
+            to_answer.append(ev.now - t_tel)
+            t_answer, t_tel = ev.now, None
+    span = fwd[-1] - fwd[0]
+    return {"steps": len(fwd), "steps_per_s": (len(fwd) - 1) / span,
+            "decision_to_answer_ms": 1e3 * float(np.median(to_answer)),
+            "answer_to_sample_ms": 1e3 * float(np.median(to_sample))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--policy", default="optimal", choices=("theorem", "state", "optimal"))
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args(argv)
+    print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
+          f"{platform.python_version()}; lockstep, loopback; {args.episodes} episodes x 30 steps of "
+          f"quadrotor-altitude, {args.policy} policy, recording on; {args.repeat} runs")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.repeat):
+            run = run_live(args.policy, args.episodes, "quadrotor-altitude", i, False, Path(tmp) / f"r{i}")
+            rows.append(measure(run.record))
+            m = rows[-1]
+            steady = m["steps"] * (args.episodes - 1) / args.episodes  # after the first episode
+            for name, cpu in run.cpu.items():
+                m[f"cpu_us_per_step_{name}"] = 1e6 * cpu / steady
+            print(f"  run {i}: {m['steps']} steps, {m['steps_per_s']:.0f} steps/s; decision -> answer "
+                  f"{m['decision_to_answer_ms']:.3f} ms, answer -> next sample {m['answer_to_sample_ms']:.3f} ms")
+    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    print(f"median: {med['steps_per_s']:.0f} control steps/s (goal >= 1000); decision -> answer "
+          f"{med['decision_to_answer_ms']:.3f} ms, answer -> next sample {med['answer_to_sample_ms']:.3f} ms")
+    cpu = {k.rsplit("_", 1)[1]: v for k, v in med.items() if k.startswith("cpu_us_per_step_")}
+    print("CPU per control step (median, us): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
+          + f"; total {sum(cpu.values()):.0f} us = at most {2e6 / sum(cpu.values()):.0f} steps/s on 2 cores")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
