@@ -178,9 +178,21 @@ class ConfigurationError(ValueError):
     """The configuration cannot drive this scenario; one line."""
 
 
+_SOLVED: dict[tuple[str, int], tuple[object, Policy]] = {}
+
+
 def make_policy(name: str, model) -> Policy:
-    """The policy ``theorem``, ``state`` or ``optimal`` of ``model`` (the evaluation's own)."""
-    return policy_for(f"flipteam-{name}", Solved(model))
+    """The policy ``theorem``, ``state`` or ``optimal`` of ``model`` (the evaluation's own).
+    Policies are immutable: the vehicles of a fleet that share a model share one solve."""
+    key = (name, id(model))
+    hit = _SOLVED.get(key)
+    if hit is not None and hit[0] is model:
+        return hit[1]
+    policy = policy_for(f"flipteam-{name}", Solved(model))
+    if len(_SOLVED) >= 16:  # adaptive re-solves make new models: keep the cache small
+        _SOLVED.pop(next(iter(_SOLVED)))
+    _SOLVED[key] = (model, policy)
+    return policy
 
 
 class _Pending:
@@ -253,6 +265,7 @@ class Arbiter:
         self.is_H = False
         self.t0_ms = 0
         self.last_ms: int | None = None
+        self.went_back: int | None = None  # an earlier time_boot_ms than last_ms, not yet confirmed
         self.u_applied = 0.0
         self.pending: _Pending | None = None
         self.tally = _EpisodeTally()
@@ -519,6 +532,13 @@ class Arbiter:
                 self._resend(now)  # the vehicle still waits at the step we answered
             return
         if self.last_ms is not None and ms < self.last_ms:
+            if self.went_back is None or ms < self.went_back:
+                # A late copy of an earlier sample (a reordering link) or a restarted vehicle:
+                # the next sample tells. Until then this one is not acted on.
+                self.went_back = ms
+                self._refuse("telemetry/stale")
+                return
+            self.went_back = None  # a second sample on the earlier clock: the vehicle restarted
             self._refuse("telemetry/time-went-back")
             self._note(f"vehicle clock went back ({self.last_ms} -> {ms} ms): vehicle restarted?")
             self._abort_episode("vehicle restarted")
@@ -530,6 +550,7 @@ class Arbiter:
                 return
         tau = 0.0 if self.last_ms is None else (ms - self.last_ms) / 1000.0
         self.last_ms = ms
+        self.went_back = None
         if self.phase == "waiting":
             self._on_time(now)
         if self.phase == "starting":

@@ -77,6 +77,16 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec (Linu
         pass
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """CPU time (user + system) process ``pid`` has used so far (Linux /proc), None once it has gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 class Child:
     """A ``flipteam`` subcommand as a process; stderr read line by line on a thread."""
 
@@ -109,13 +119,7 @@ class Child:
         return self.proc.returncode
 
     def cpu_seconds(self) -> float | None:
-        """CPU time (user + system) the process has used so far, None once it has gone."""
-        try:
-            with open(f"/proc/{self.proc.pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (OSError, IndexError, ValueError):
-            return None
+        return cpu_seconds(self.proc.pid)
 
     def tail(self, n: int = 3) -> str:
         return " | ".join(self.lines[-n:])

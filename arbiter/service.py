@@ -1,11 +1,12 @@
 """``flipteam arbiter``: the long-running service, a thin I/O shell around :mod:`.arbitration`.
 
-Events reach ``core.handle`` under one lock, in the order they take it: MAVLink datagrams and
-Ticks from the loop's thread (``select`` on the MAVLink socket and a wake pipe; a Tick when the
-core's next deadline passes), Zenoh samples and liveliness changes on the Zenoh thread that
-delivers them (no hand-off: one thread switch less per control step; the loop is woken if its
-deadline moved earlier). Each event and its actions are recorded (``--record``) in that order and
-the actions carried out. HEARTBEAT to the vehicle at 1 Hz.
+One thread runs the loop: ``select`` on the MAVLink sockets and a wake pipe (Zenoh callbacks
+enqueue and write one byte), then every event, in arrival order, goes through its vehicle's
+``core.handle``; the event and its actions are recorded (``--record``) and the actions carried
+out. A Tick is fed when a core's next deadline passes. HEARTBEAT to each vehicle at 1 Hz.
+(Handling Zenoh samples on Zenoh's own thread, under a lock, saved a thread switch per step
+for one vehicle but starved that thread behind the loop's MAVLink work with many: a lock is not
+fair. One thread and one queue are.)
 
 Exit status: 0 after SIGINT/SIGTERM, ``--duration`` or ``--episodes``; 1 when the run cannot go on
 (the vehicle denied the reset); 2 for a bad configuration, as one line on stderr.
@@ -50,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
         "at every control step, decide who holds authority and forward that controller's setpoint."))
     a = ap.add_argument
     a("--vehicle", default="v1", help="vehicle id, the Zenoh subtree flipteam/<vehicle>/ (default v1)")
+    a("--fleet", type=int, metavar="N",
+      help="serve N vehicles v1..vN in this process: vehicle i on the --mavlink port + i - 1, "
+           "recorded into DIR/v<i>/ (default: one vehicle, --vehicle)")
     a("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file (default quadrotor-altitude)")
     a("--policy", choices=("theorem", "state", "optimal"), default="optimal",
       help="switching policy: Theorem 1's regimes, its tables at x, or the exact optimum (default optimal)")
@@ -96,7 +100,10 @@ def _configure(argv):
         P.validate_vehicle(args.vehicle)
     except ValueError as exc:
         raise _ConfigError(f"--vehicle: {exc}") from None
-    for flag, v, lo in (("--adapt-every", args.adapt_every, 1), ("--episodes", args.episodes, 1),
+    if args.fleet is not None and "--vehicle" in argv:
+        raise _ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
+    vehicles = [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(1, args.fleet + 1)]
+    for flag, v, lo in (("--fleet", args.fleet, 1), ("--adapt-every", args.adapt_every, 1), ("--episodes", args.episodes, 1),
                         ("--seed", args.seed, 0), ("--lease-ms", args.lease_ms, 1)):
         if v is not None and v < lo:
             raise _ConfigError(f"{flag}: must be >= {lo}, got {v}")
@@ -108,14 +115,15 @@ def _configure(argv):
         scenario = loads(label, text)
     except ModelError as exc:
         raise _ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
-    cfg = ArbiterConfig(
-        vehicle=args.vehicle, policy=args.policy, adaptive=args.adaptive, adapt_every=args.adapt_every,
+    cfg = dict(
+        policy=args.policy, adaptive=args.adaptive, adapt_every=args.adapt_every,
         autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude)
-    sender = P.new_sender_id("arbiter")
     try:
-        core = Arbiter(scenario, cfg, sender)
+        # In a fleet, vehicle i draws its x_1 from seed + i - 1: the vehicles are not clones.
+        cores = [Arbiter(scenario, ArbiterConfig(vehicle=v, **{**cfg, "seed": args.seed + i}), P.new_sender_id("arbiter"))
+                 for i, v in enumerate(vehicles)]
     except ConfigurationError as exc:
         raise _ConfigError(str(exc)) from None
     connect, listen = split_endpoints(args.connect), split_endpoints(args.listen)
@@ -142,127 +150,139 @@ def _configure(argv):
             raise _ConfigError(f"--signing-key: {exc}") from None
         if not args.quiet and not key_file_is_private(args.signing_key):
             print(f"{PROG}: warning: signing key file {args.signing_key!r} is readable by others", file=sys.stderr)
-    return args, core, zopts, key, (label, text)
+    return args, cores, zopts, key, (label, text)
 
 
 def _log(text: str) -> None:
     print(f"{PROG}: {text}", file=sys.stderr, flush=True)
 
 
-class Service:
-    """The loop: see the module docstring."""
+class Lane:
+    """One vehicle of the service: its core, its MAVLink link and its recording."""
 
-    def __init__(self, core, mav, zen, recorder=None, log=_log, progress=True):
-        self.core, self.mav, self.zen, self.recorder = core, mav, zen, recorder
+    def __init__(self, core, mav, recorder=None):
+        self.core, self.mav, self.recorder = core, mav, recorder
+
+
+class Service:
+    """The loop: see the module docstring. One process may serve many vehicles (``lanes``):
+    one core and one MAVLink link each, one Zenoh session for all."""
+
+    def __init__(self, lanes, zen, log=_log, progress=True):
+        self.lanes = list(lanes)
+        self.by_vehicle = {lane.core.keys.vehicle: lane for lane in self.lanes}
+        self.zen = zen
         self.log, self.progress = log, progress
         self.handle_times: list[float] = []
         self.events = 0
         self.worst_handle = 0.0
-        # The core is fed from this thread (MAVLink, ticks) and from Zenoh's (samples, handled
-        # where they arrive: no hand-off, one thread switch less per control step): one lock.
-        self._lock = threading.Lock()
-        self._sleep_until = 0.0  # unix time the loop's select sleeps until
-        self._wake_w: int | None = None
+
+    @property
+    def done(self) -> bool:
+        return all(lane.core.done for lane in self.lanes)
 
     def _stats(self) -> dict:
         t = sorted(self.handle_times)
         self.handle_times = []
         pct = (lambda q: round(t[min(len(t) - 1, int(q * len(t)))] * 1e6, 1)) if t else (lambda q: None)
         return {"events": self.events, "handle_p50_us": pct(0.5), "handle_p99_us": pct(0.99),
-                "frames_in": self.mav.frames_in, "frames_out": self.mav.frames_out, "published": self.zen.published}
+                "frames_in": sum(lane.mav.frames_in for lane in self.lanes),
+                "frames_out": sum(lane.mav.frames_out for lane in self.lanes), "published": self.zen.published,
+                "vehicles": len(self.lanes)}
 
-    def _execute(self, actions) -> None:
+    def _execute(self, lane, actions) -> None:
         from . import protocol as P
         from .arbitration import Note, Publish
 
+        core = lane.core
         for a in actions:
             if isinstance(a, Publish):
                 self.zen.publish(a.key, a.payload)
-                if self.progress and a.key == self.core.keys.episode:
+                if self.progress and a.key == core.keys.episode:
                     e = P.decode(a.payload)
-                    total = f"/{self.core.config.episodes}" if self.core.config.episodes else ""
-                    self.log(f"episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, "
+                    total = f"/{core.config.episodes}" if core.config.episodes else ""
+                    who = f"{e.vehicle} " if len(self.lanes) > 1 else ""
+                    self.log(f"{who}episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, "
                              f"{100 * e.human_fraction:.0f} % human, p_hat = {e.p_hat:.3f}"
                              + (f", {e.failsafes} failsafes" if e.failsafes else ""))
             elif isinstance(a, Note):
                 if self.progress:
-                    self.log(a.text)
+                    self.log(a.text if len(self.lanes) == 1 else f"{core.keys.vehicle}: {a.text}")
             else:
-                self.mav.execute(a)
+                lane.mav.execute(a)
 
-    def feed(self, ev) -> None:
-        with self._lock:
-            t0 = time.perf_counter()
-            actions = self.core.handle(ev)
-            dt = time.perf_counter() - t0
-            self.handle_times.append(dt)
-            self.worst_handle = max(self.worst_handle, dt)
-            self.events += 1
-            if self.recorder is not None:
-                self.recorder.write(ev, actions)
-            self._execute(actions)
-
-    def _feed_from_zenoh(self, ev) -> None:
-        self.feed(ev)
-        with self._lock:
-            deadline, done = self.core.next_deadline(), self.core.done
-        if done or (deadline is not None and deadline < self._sleep_until):
-            try:  # the loop must recompute its timeout
-                os.write(self._wake_w, b"w")
-            except (BlockingIOError, OSError, TypeError):
-                pass
+    def feed(self, lane, ev) -> None:
+        t0 = time.perf_counter()
+        actions = lane.core.handle(ev)
+        dt = time.perf_counter() - t0
+        self.handle_times.append(dt)
+        self.worst_handle = max(self.worst_handle, dt)
+        self.events += 1
+        if lane.recorder is not None:
+            lane.recorder.write(ev, actions)
+        self._execute(lane, actions)
 
     def run(self, stop: threading.Event, duration: float | None = None) -> None:
-        from .arbitration import Tick
-
         wake_r, wake_w = os.pipe()
         os.set_blocking(wake_r, False)
         os.set_blocking(wake_w, False)
-        self.zen.wake_fd = self._wake_w = wake_w
-        self.zen.on_event = self._feed_from_zenoh
+        self.zen.wake_fd = wake_w
         try:
             self.zen.open()
-            self._loop(stop, duration, wake_r, Tick)
+            self._loop(stop, duration, wake_r)
         finally:
             self.zen.close()
-            self.mav.close()
-            if self.recorder is not None:
-                self.recorder.close()
+            for lane in self.lanes:
+                lane.mav.close()
+                if lane.recorder is not None:
+                    lane.recorder.close()
             os.close(wake_r)
             os.close(wake_w)
 
-    def _loop(self, stop, duration, wake_r, Tick) -> None:
-        mav_fd = self.mav.fileno()
+    def _deadlines(self) -> list:
+        return [(lane, lane.core.next_deadline()) for lane in self.lanes]
+
+    def _loop(self, stop, duration, wake_r) -> None:
+        from .arbitration import Tick
+
+        sys.setswitchinterval(0.0005)  # Zenoh's threads get the GIL soon to enqueue a sample
+        by_fd = {lane.mav.fileno(): lane for lane in self.lanes}
+        fds = [*by_fd, wake_r]
         end = None if duration is None else time.monotonic() + duration
         next_heartbeat = time.monotonic()
-        while not stop.is_set() and not self.core.done:
+        while not stop.is_set() and not self.done:
             mono = time.monotonic()
             if end is not None and mono >= end:
                 break
-            with self._lock:
-                if mono >= next_heartbeat:
-                    self.mav.heartbeat()
-                    next_heartbeat = mono + 1.0
-                deadline = self.core.next_deadline()
-                timeout = min(0.2, next_heartbeat - mono)
-                if deadline is not None:
-                    timeout = min(timeout, deadline - time.time())
-                self._sleep_until = time.time() + timeout
-            ready, _, _ = select.select([mav_fd, wake_r], [], [], max(0.0, timeout))
-            if wake_r in ready:
-                try:
-                    os.read(wake_r, 4096)
-                except BlockingIOError:
-                    pass
-            events = self.mav.receive() + self.zen.receive()
-            events.sort(key=lambda e: e.now)  # stable: arrival order across the two links
-            for ev in events:
-                self.feed(ev)
+            if mono >= next_heartbeat:
+                for lane in self.lanes:
+                    lane.mav.heartbeat()
+                next_heartbeat = mono + 1.0
+            timeout = min(0.2, next_heartbeat - mono)
+            due = [d for _, d in self._deadlines() if d is not None]
+            if due:
+                timeout = min(timeout, min(due) - time.time())
+            ready, _, _ = select.select(fds, [], [], max(0.0, timeout))
+            events = []
+            for fd in ready:
+                if fd == wake_r:
+                    try:
+                        os.read(wake_r, 4096)
+                    except BlockingIOError:
+                        pass
+                    continue
+                lane = by_fd[fd]
+                events += [(lane, ev) for ev in lane.mav.receive()]
+            events += [(self.by_vehicle[v], ev) for v, ev in self.zen.receive()]
+            events.sort(key=lambda pair: pair[1].now)  # stable: arrival order across the links
+            for lane, ev in events:
+                self.feed(lane, ev)
             now = time.time()
-            with self._lock:
-                deadline = self.core.next_deadline()
-            if deadline is not None and now >= deadline:
-                self.feed(Tick(now=now, stats=self._stats()))
+            due = [lane for lane, d in self._deadlines() if d is not None and now >= d]
+            if due:
+                stats = self._stats()
+                for lane in due:
+                    self.feed(lane, Tick(now=now, stats=stats))
 
 
 def summary(core) -> str:
@@ -299,29 +319,39 @@ def _main(argv, stop) -> int:
     from .zenoh_link import ZenohLink
     from .zenoh_session import ZenohSetupError
 
-    args, core, zopts, key, (label, text) = _configure(argv)
-    recorder, tlog = None, None
+    args, cores, zopts, key, (label, text) = _configure(argv)
+    log = _log
+    fleet = args.fleet is not None
+    root = None
     if args.record:
         try:
-            d = recording.prepare(args.record)
+            root = recording.prepare(args.record)
         except recording.RecordingError as exc:
             raise _ConfigError(f"--record: {exc}") from None
-        tlog = str(d / recording.TLOG)
-    log = _log
+    scheme, _, rest = args.mavlink.partition(":")
+    host, _, port = rest.rpartition(":")
+    lanes = []
     try:
-        mav = MavlinkLink(args.mavlink, args.system_id, key, tlog, log=None if args.quiet else log)
-    except ConfigError as exc:
-        raise _ConfigError(str(exc)) from None
-    if args.record:
-        recorder = recording.EventLog(d, recording.Header(
-            format=recording.FORMAT, version=recording.VERSION, config=core.config, scenario_label=label,
-            scenario_text=text, sender=core.outbox.sender, started=time.time(), argv=list(argv)))
-    zen = ZenohLink(zopts, args.vehicle)
-    service = Service(core, mav, zen, recorder, log, progress=not args.quiet)
+        for i, core in enumerate(cores):
+            url = args.mavlink if not fleet else f"{scheme}:{host}:{int(port) + i}"
+            d = None if root is None else (recording.prepare(root / core.keys.vehicle) if fleet else root)
+            mav = MavlinkLink(url, args.system_id, key, None if d is None else str(d / recording.TLOG),
+                              log=None if args.quiet else log)
+            recorder = None if d is None else recording.EventLog(d, recording.Header(
+                format=recording.FORMAT, version=recording.VERSION, config=core.config, scenario_label=label,
+                scenario_text=text, sender=core.outbox.sender, started=time.time(), argv=list(argv)))
+            lanes.append(Lane(core, mav, recorder))
+    except (ConfigError, recording.RecordingError, ValueError) as exc:
+        for lane in lanes:
+            lane.mav.close()
+        raise _ConfigError(str(exc).splitlines()[0]) from None
+    zen = ZenohLink(zopts, [core.keys.vehicle for core in cores])
+    service = Service(lanes, zen, log, progress=not args.quiet)
     if not args.quiet:
-        log(f"vehicle {args.vehicle}: {args.policy} policy{' (adaptive)' if args.adaptive else ''}, "
-            f"MAVLink {args.mavlink} (system {args.system_id}, component 191), Zenoh {zopts.mode} "
-            f"listen {list(zopts.listen)} connect {list(zopts.connect)}, as {core.outbox.sender}")
+        who = f"vehicle {cores[0].keys.vehicle}" if not fleet else f"{len(cores)} vehicles v1..v{len(cores)}"
+        log(f"{who}: {args.policy} policy{' (adaptive)' if args.adaptive else ''}, "
+            f"MAVLink {args.mavlink}{' + i - 1' if fleet else ''} (system {args.system_id}, component 191), "
+            f"Zenoh {zopts.mode} listen {list(zopts.listen)} connect {list(zopts.connect)}")
     try:
         from .signals import freeze_heap
 
@@ -329,15 +359,18 @@ def _main(argv, stop) -> int:
         service.run(stop, args.duration)
     except ZenohSetupError as exc:
         raise _ConfigError(str(exc)) from None
-    if not args.quiet:
-        log(summary(core))
-    d = core.diagnostics(time.time())
-    print(f"{PROG}: stats " + json.dumps({"episodes": core.episodes_done, "failsafes": core.failsafes,
-                                           "refused": d["refused"], "counters": d["counters"],
-                                           "worst_handle_us": round(service.worst_handle * 1e6, 1)}),
-          file=sys.stderr, flush=True)
-    if core.done and core.config.episodes is not None and core.episodes_done < core.config.episodes:
-        print(f"{PROG}: error: stopped after {core.episodes_done} of {core.config.episodes} episodes "
-              f"(see the log above)", file=sys.stderr)
-        return 1
-    return 0
+    failed = False
+    for core in cores:
+        if not args.quiet:
+            log((f"{core.keys.vehicle}: " if fleet else "") + summary(core))
+        d = core.diagnostics(time.time())
+        print(f"{PROG}: stats " + json.dumps({"vehicle": core.keys.vehicle, "episodes": core.episodes_done,
+                                               "failsafes": core.failsafes, "refused": d["refused"],
+                                               "counters": d["counters"],
+                                               "worst_handle_us": round(service.worst_handle * 1e6, 1)}),
+              file=sys.stderr, flush=True)
+        if core.done and core.config.episodes is not None and core.episodes_done < core.config.episodes:
+            print(f"{PROG}: error: {core.keys.vehicle} stopped after {core.episodes_done} of "
+                  f"{core.config.episodes} episodes (see the log above)", file=sys.stderr)
+            failed = True
+    return 1 if failed else 0

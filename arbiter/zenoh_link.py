@@ -9,6 +9,7 @@ operator connects to it, no router needed; ``--connect`` joins a router instead 
 
 from __future__ import annotations
 
+import functools
 import os
 import queue
 import time
@@ -21,11 +22,14 @@ from .zenoh_session import ZenohOptions, close_session, open_session
 
 
 class ZenohLink:
-    """Subscriptions of one vehicle's arbiter: ``operator/*`` and ``autonomy/*`` data, and the
-    operator's liveliness token (with history, so a token declared before us is seen)."""
+    """One Zenoh session for the arbiter of one or many vehicles: per vehicle, subscriptions to
+    ``operator/*`` and ``autonomy/*`` data and to the operator's liveliness token (with history,
+    so a token declared before us is seen), and the arbiter's own token. Events are delivered as
+    ``on_event(vehicle, event)``, or queued for :meth:`receive` without an ``on_event``."""
 
-    def __init__(self, options: ZenohOptions, vehicle: str, wake_fd: int | None = None, clock=time.time):
-        self.keys = P.VehicleKeys(vehicle)
+    def __init__(self, options: ZenohOptions, vehicles, wake_fd: int | None = None, clock=time.time):
+        vehicles = [vehicles] if isinstance(vehicles, str) else list(vehicles)
+        self.keys = {v: P.VehicleKeys(v) for v in vehicles}
         self.options = options
         self.clock = clock
         self.wake_fd = wake_fd
@@ -34,15 +38,19 @@ class ZenohLink:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._decls: list = []
         self.published = 0
-        self.on_event = None  # callable(event): handle events on Zenoh's thread instead of queueing
+        self.on_event = None  # callable(vehicle, event): handle events on Zenoh's thread
 
     def open(self) -> None:
         s = self.session = open_session(self.options)
-        root = self.keys.root
-        self._decls = [s.declare_subscriber(f"{root}/operator/*", self._on_sample),
-                       s.declare_subscriber(f"{root}/autonomy/*", self._on_sample),
-                       s.liveliness().declare_subscriber(self.keys.operator_alive, self._on_alive, history=True)]
-        self._decls.append(s.liveliness().declare_token(self.keys.arbiter_alive))
+        for vehicle, keys in self.keys.items():
+            on_sample = functools.partial(self._on_sample, vehicle)
+            self._decls += [s.declare_subscriber(f"{keys.root}/operator/*", on_sample),
+                            s.declare_subscriber(f"{keys.root}/autonomy/*", on_sample),
+                            s.liveliness().declare_subscriber(keys.operator_alive,
+                                                              functools.partial(self._on_alive, vehicle),
+                                                              history=True)]
+        for keys in self.keys.values():
+            self._decls.append(s.liveliness().declare_token(keys.arbiter_alive))
 
     def _wake(self) -> None:
         if self.wake_fd is not None:
@@ -51,23 +59,24 @@ class ZenohLink:
             except (BlockingIOError, OSError):  # the pipe is full: the loop is awake anyway
                 pass
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, vehicle: str, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        self._deliver(Sample(now=self.clock(), key=str(sample.key_expr), payload=sample.payload.to_bytes()))
+        self._deliver(vehicle, Sample(now=self.clock(), key=str(sample.key_expr), payload=sample.payload.to_bytes()))
 
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        self._deliver(Liveliness(now=self.clock(), key=str(sample.key_expr),
-                                 alive=sample.kind == zenoh.SampleKind.PUT))
+    def _on_alive(self, vehicle: str, sample: zenoh.Sample) -> None:
+        self._deliver(vehicle, Liveliness(now=self.clock(), key=str(sample.key_expr),
+                                          alive=sample.kind == zenoh.SampleKind.PUT))
 
-    def _deliver(self, ev) -> None:
+    def _deliver(self, vehicle: str, ev) -> None:
         if self.on_event is not None:
-            self.on_event(ev)
+            self.on_event(vehicle, ev)
         else:
-            self.queue.put(ev)
+            self.queue.put((vehicle, ev))
             self._wake()
 
     def receive(self) -> list:
+        """``(vehicle, event)`` pairs queued so far (without an ``on_event``)."""
         events = []
         while True:
             try:
@@ -80,7 +89,7 @@ class ZenohLink:
         if pub is None:
             # Decisions must not be dropped (a lockstep operator would never answer): block
             # rather than drop; diagnostics are periodic and may be dropped under congestion.
-            cc = zenoh.CongestionControl.DROP if key_expr == self.keys.diagnostics else zenoh.CongestionControl.BLOCK
+            cc = zenoh.CongestionControl.DROP if key_expr.endswith("/diagnostics") else zenoh.CongestionControl.BLOCK
             pub = self._pubs[key_expr] = self.session.declare_publisher(key_expr, congestion_control=cc, express=True)
         pub.put(payload)
         self.published += 1

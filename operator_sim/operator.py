@@ -63,6 +63,7 @@ class OperatorNode:
         self._pending: list = []  # heap of (due monotonic, order, decision) with a response delay
         self._order = 0
         self._pubs = None
+        self._decls: list = []
         self.last_state: P.State | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -81,28 +82,36 @@ class OperatorNode:
         if self.log is not None:
             self.log(text)
 
+    def attach(self, s: zenoh.Session) -> None:
+        """Declare the publishers, then the subscriptions, then the liveliness token on ``s``
+        (a session of its own, or one shared by the operators of a fleet)."""
+        self._pubs = (s.declare_publisher(self.keys.operator_intent,
+                                          congestion_control=zenoh.CongestionControl.BLOCK, express=True),
+                      s.declare_publisher(self.keys.operator_setpoint,
+                                          congestion_control=zenoh.CongestionControl.BLOCK, express=True))
+        self._decls = [s.declare_subscriber(self.keys.decision, self._on_sample),
+                       s.declare_subscriber(self.keys.state, self._on_sample),
+                       s.liveliness().declare_token(self.keys.operator_alive)]
+
+    def detach(self) -> None:
+        for d in reversed(self._decls):
+            d.undeclare()
+        self._decls = []
+
     def run(self, stop: threading.Event, duration: float | None = None,
             ready: threading.Event | None = None) -> Stats:
         """Open the session, serve until ``stop`` or ``duration`` s, close. Raises
         :class:`arbiter.zenoh_session.ZenohSetupError` if the session cannot be opened."""
         s = open_session(self.options)
         try:
-            self._pubs = (s.declare_publisher(self.keys.operator_intent,
-                                              congestion_control=zenoh.CongestionControl.BLOCK, express=True),
-                          s.declare_publisher(self.keys.operator_setpoint,
-                                              congestion_control=zenoh.CongestionControl.BLOCK, express=True))
-            subs = [s.declare_subscriber(self.keys.decision, self._on_sample),
-                    s.declare_subscriber(self.keys.state, self._on_sample)]
-            token = s.liveliness().declare_token(self.keys.operator_alive)
+            self.attach(s)
             self._say(f"operator {self.keys.vehicle}: alive as {self.outbox.sender} "
                       f"({self.options.mode}; connect {list(self.options.connect)}, "
                       f"listen {list(self.options.listen)}; seed {self.human.seed})")
             if ready is not None:
                 ready.set()
             self._serve(stop, duration)
-            token.undeclare()
-            for sub in subs:
-                sub.undeclare()
+            self.detach()
         finally:
             close_session(s)
         return self.stats

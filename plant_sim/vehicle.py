@@ -502,6 +502,10 @@ class Vehicle:
         if self._lockstep:
             if m.time_boot_ms != self._time_boot_ms():
                 self._counters["setpoints_stale"] += 1
+                if (self._time_boot_ms() - m.time_boot_ms) & 0xFFFFFFFF == self._dt_us // 1000:
+                    # A copy of the setpoint of the step just taken: the controller resends when
+                    # this step's sample did not reach it. Send the sample again, now.
+                    self._send_telemetry(repeat=True)
                 return
             with self._batched():  # the echo and the next step's sample: one datagram
                 self._setpoint_accepted(u_up, m)

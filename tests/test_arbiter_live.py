@@ -3,22 +3,19 @@ UDP MAVLink and real Zenoh sessions. What each test reads back is the arbiter's 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import signal
 import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
-import zenoh
 
 from arbiter import protocol as P
-from arbiter.arbitration import Forward, Liveliness, Publish
-from arbiter.demo import Child, free_port
-from arbiter.recording import EVENTS, read
-from arbiter.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
+from arbiter.arbitration import Forward, Liveliness
+from arbiter.demo import free_port
+from arbiter.recording import EVENTS
+from stack import Stack, client, published
 
 PY = [sys.executable, "-m", "arbiter"]
 
@@ -89,65 +86,11 @@ def test_tlog_holds_both_directions(demo):
     assert seen[("HEARTBEAT", 191)] >= 1 and seen[("COMMAND_ACK", 1)] == 30
 
 
-class _Stack:
-    """plant + arbiter (+ operator) on fresh loopback ports."""
-
-    def __init__(self, tmp_path, *arbiter_args, clock="lockstep", operator=True):
-        self.udp, tcp = free_port(), free_port(__import__("socket").SOCK_STREAM)
-        self.endpoint = f"tcp/127.0.0.1:{tcp}"
-        self.record = tmp_path / "rec"
-        self.arbiter = Child("arbiter", ["arbiter", "--mavlink", f"udpin:127.0.0.1:{self.udp}", "--listen",
-                                         self.endpoint, "--reset-vehicle", "--await-operator", "10",
-                                         "--record", str(self.record), *arbiter_args])
-        self.operator = Child("operator", ["operator", "--connect", self.endpoint, "--lease-ms", "1000"]) \
-            if operator else None
-        self.plant = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{self.udp}", "--clock", clock])
-
-    def wait_arbiter(self, timeout=60.0) -> int:
-        self.arbiter.proc.wait(timeout)
-        return self.arbiter.stop()
-
-    def stop(self):
-        for c in (self.plant, self.operator, self.arbiter):
-            if c is not None:
-                c.stop()
-
-    def records(self):
-        return read(self.record)[1]
-
-    def stats(self) -> dict:
-        line = next(ln for ln in self.arbiter.lines if ln.startswith("flipteam arbiter: stats "))
-        return json.loads(line[len("flipteam arbiter: stats "):])
-
-
-@contextlib.contextmanager
-def _client(endpoint: str, timeout: float = 30.0):
-    """A client session to the arbiter's embedded Zenoh, once the arbiter listens."""
-    end = time.monotonic() + timeout
-    while True:
-        try:
-            s = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
-            break
-        except ZenohSetupError:
-            if time.monotonic() > end:
-                raise
-            time.sleep(0.1)
-    try:
-        yield s
-    finally:
-        close_session(s)
-
-
-def _published(records, channel):
-    return [(r.event.now, P.decode(a.payload)) for r in records for a in r.actions
-            if isinstance(a, Publish) and a.key.endswith("/" + channel)]
-
-
 def test_kill_9_of_the_operator_holding_authority_returns_it_to_autonomy(tmp_path):
-    st = _Stack(tmp_path, "--policy", "theorem", "--episodes", "2", clock="realtime")
+    st = Stack(tmp_path, "--policy", "theorem", "--episodes", "2", clock="realtime")
     try:
         held = []
-        with _client(st.endpoint) as s:
+        with client(st.endpoint) as s:
             sub = s.declare_subscriber("flipteam/v1/state", lambda smp: held.append(
                 P.decode(smp.payload.to_bytes()).authority == "H"))
             end = time.monotonic() + 30
@@ -167,17 +110,17 @@ def test_kill_9_of_the_operator_holding_authority_returns_it_to_autonomy(tmp_pat
           f"the liveliness DELETE")
     notes = [a.text for r in records for a in r.actions if type(a).__name__ == "Note"]
     assert any("FAILSAFE" in t and "operator lost" in t for t in notes), notes
-    diag = [d for _, d in _published(records[death.i:], "diagnostics")]
+    diag = [d for _, d in published(records[death.i:], "diagnostics")]
     assert diag and diag[-1].fields["sources"]["operator"] == "lost" and diag[-1].fields["failsafes"] == 1
     assert st.stats()["failsafes"] == 1
     assert st.plant.proc.returncode == 0  # stopped by us, not crashed
 
 
 def test_bad_zenoh_messages_are_refused_counted_and_never_acted_on(tmp_path):
-    st = _Stack(tmp_path, "--policy", "state", "--episodes", "15", "--seed", "2")
+    st = Stack(tmp_path, "--policy", "state", "--episodes", "15", "--seed", "2")
     try:
         genuine = []
-        with _client(st.endpoint) as s:
+        with client(st.endpoint) as s:
             sub = s.declare_subscriber("flipteam/v1/operator/intent", lambda smp: genuine.append(smp.payload.to_bytes()))
             end = time.monotonic() + 20
             while len(genuine) < 20 and time.monotonic() < end:
@@ -205,13 +148,13 @@ def test_bad_zenoh_messages_are_refused_counted_and_never_acted_on(tmp_path):
     from arbiter.demo import Run, compare
     from arbiter.flipteam.scenario import load
 
-    eps = [e for _, e in _published(st.records(), "episode")]
+    eps = [e for _, e in published(st.records(), "episode")]
     row = compare(Run("state", eps, 1.0, 1, st.record), load("quadrotor-altitude"), 2)
     assert row["episodes"] == 15 and row["max_abs_dJ"] < 1e-3
 
 
 def test_telemetry_loss_is_detected_and_reported(tmp_path):
-    st = _Stack(tmp_path, "--policy", "optimal", "--duration", "30", "--telemetry-timeout", "0.5")
+    st = Stack(tmp_path, "--policy", "optimal", "--duration", "30", "--telemetry-timeout", "0.5")
     try:
         end = time.monotonic() + 20
         while not any("episode 2" in ln for ln in st.arbiter.lines) and time.monotonic() < end:
@@ -220,17 +163,17 @@ def test_telemetry_loss_is_detected_and_reported(tmp_path):
         t_kill = time.time()
         while not any("telemetry lost" in ln for ln in st.arbiter.lines) and time.monotonic() < end + 5:
             time.sleep(0.02)
-        assert st.arbiter.proc.poll() is None  # still serving
+        assert st.arbiter.proc.poll() is None, st.arbiter.tail(20)  # still serving
     finally:
         st.stop()
     assert st.arbiter.proc.returncode == 0
     records = st.records()
-    alerts = [(t, a) for t, a in _published(records, "alert") if a.reason == "telemetry-lost"]
+    alerts = [(t, a) for t, a in published(records, "alert") if a.reason == "telemetry-lost"]
     assert len(alerts) == 1
     print(f"telemetry loss reported {alerts[0][0] - t_kill:.2f} s after kill -9 of the vehicle (timeout 0.5 s)")
     last_fwd = max(r.event.now for r in records for a in r.actions if isinstance(a, Forward))
     assert last_fwd < alerts[0][0]  # forwarding stopped
-    diag = [d for t, d in _published(records, "diagnostics") if t > alerts[0][0]]
+    diag = [d for t, d in published(records, "diagnostics") if t > alerts[0][0]]
     assert all(d.fields["sources"]["telemetry"] == "lost" for d in diag)
 
 

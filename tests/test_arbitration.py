@@ -194,6 +194,8 @@ def test_vehicle_restart_aborts_the_episode():
     _idle(core, op)
     core.handle(Telemetry(now=100.1, time_boot_ms=100, altitude=11.0, velocity=1.0))
     core.handle(Telemetry(now=100.2, time_boot_ms=0, altitude=5.0, velocity=0.0))
+    assert core.refused["telemetry/stale"] == 1 and core.counters["episodes_aborted"] == 0  # a late copy?
+    core.handle(Telemetry(now=101.2, time_boot_ms=0, altitude=5.0, velocity=0.0))  # no: the clock restarted
     assert core.refused["telemetry/time-went-back"] == 1 and core.counters["episodes_aborted"] == 1
     assert core.episode == 2 and core.k == 1
 

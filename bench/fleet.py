@@ -1,0 +1,282 @@
+"""Fleet scale: one arbiter process serving N vehicles, at 50 Hz telemetry and 10 Hz control.
+
+Three processes, whatever N:
+
+- ``arbiter``: ``flipteam arbiter --fleet N`` (vehicles v1..vN, one MAVLink udpin port each, one
+  embedded Zenoh session for all), optimal policy, internal autonomy;
+- ``vehicles``: this script in vehicle mode: N simulated vehicles in one process (the double
+  integrator of eq. 26 in real time, 50 Hz; each sample is one datagram of ALTITUDE,
+  GLOBAL_POSITION_INT and LOCAL_POSITION_NED, as plant_sim sends it), each on its own UDP socket
+  and applying the latest setpoint (zero-order hold). It measures the decision latency the way a
+  vehicle sees it: from sending the sample of a control step (every fifth sample) to receiving
+  the setpoint for that step; a control step with no setpoint before the next one is a drop;
+- ``operators``: this script in operator mode: N operator_sim human models (``OperatorNode``)
+  attached to one Zenoh session, each answering its vehicle's decisions.
+
+For each N the run lasts ``--seconds`` after a warm-up; the table gives the CPU of each process
+(share of one core), the latency p50/p99, drops, and the arbiter's own counts.
+
+    .venv/bin/python bench/fleet.py [--vehicles 1,10,50,100,200] [--seconds 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+_REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(_REPO))
+
+from arbiter.demo import cpu_seconds  # noqa: E402
+
+RATE_HZ = 50.0
+DT_MS = 100  # the scenario's control step
+
+
+def _free_ports(n: int, kind=socket.SOCK_DGRAM) -> int:
+    """A base port with n consecutive free UDP ports (probed)."""
+    for base in range(20000, 60000, 997):
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, kind)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no {n} consecutive free ports")
+
+
+# ---------------------------------------------------------------------- vehicles mode
+
+
+def run_vehicles(n: int, base_port: int, seconds: float, warmup: float) -> dict:
+    os.environ["MAVLINK20"] = "1"
+    from arbiter.mavlink_common import mavlink, parse_datagram
+
+    E = np.array([[1.0, 0.02], [0.0, 1.0]])
+    B = np.array([0.02 ** 2 / 2, 0.02])
+    sel = selectors.DefaultSelector()
+    vehicles = []
+    for i in range(n):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        v = {"sock": s, "dest": ("127.0.0.1", base_port + i), "x": np.array([11.0, 0.5]), "u": 0.0,
+             "tx": mavlink.MAVLink(None, srcSystem=1, srcComponent=1), "rx": mavlink.MAVLink(None),
+             "sent": {}, "answered": set()}
+        vehicles.append(v)
+        sel.register(s, selectors.EVENT_READ, v)
+    period = 1.0 / RATE_HZ
+    t_start = time.monotonic()
+    t_measure = t_start + warmup
+    t_end = t_measure + seconds
+    # Vehicle i samples at t_start + (tick + i / n) period: phases spread over the period, as
+    # independent vehicles would be, not a burst of n samples at once.
+    ticks = [0] * n
+    latencies: list[float] = []
+    steps = drops = 0
+
+    def due(i: int) -> float:
+        return t_start + (ticks[i] + i / n) * period
+
+    nxt = 0  # the vehicle whose sample is due next (round robin keeps the order of due times)
+    while True:
+        now = time.monotonic()
+        if now >= t_end:
+            break
+        if now >= due(nxt):
+            v, i = vehicles[nxt], nxt
+            ms = ticks[i] * int(period * 1000)
+            measuring = now >= t_measure
+            if ms % DT_MS == 0 and measuring and ms - DT_MS in v["sent"]:
+                steps += 1
+                drops += (ms - DT_MS) not in v["answered"]
+            v["x"] = E @ v["x"] + B * v["u"]
+            h, vel = float(v["x"][0]), float(v["x"][1])
+            tx = v["tx"]
+            frame = (tx.altitude_encode(ms * 1000, h, 488 + h, h, h, h, -1.0).pack(tx)
+                     + tx.global_position_int_encode(ms, 473977420, 85455940, int((488 + h) * 1000),
+                                                     int(h * 1000), 0, 0, int(-vel * 100), 65535).pack(tx)
+                     + tx.local_position_ned_encode(ms, 0.0, 0.0, -h, 0.0, 0.0, -vel).pack(tx))
+            if ms % DT_MS == 0:
+                v["sent"] = {k: t for k, t in v["sent"].items() if k >= ms - 5 * DT_MS}
+                v["answered"] = {k for k in v["answered"] if k in v["sent"]}
+                v["sent"][ms] = (time.perf_counter(), measuring)
+            try:
+                v["sock"].sendto(frame, v["dest"])
+            except OSError:
+                pass
+            ticks[i] += 1
+            nxt = (nxt + 1) % n
+            timeout = 0.0
+        else:
+            timeout = max(0.0, due(nxt) - now)
+        for key, _ in sel.select(timeout):
+            v = key.data
+            while True:
+                try:
+                    data = v["sock"].recv(65535)
+                except BlockingIOError:
+                    break
+                t1 = time.perf_counter()
+                for m in parse_datagram(v["rx"], data)[0]:
+                    if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                        v["u"] = -float(m.afz)
+                        sent = v["sent"].get(m.time_boot_ms)
+                        if sent is not None and m.time_boot_ms not in v["answered"]:
+                            v["answered"].add(m.time_boot_ms)
+                            if sent[1]:
+                                latencies.append(t1 - sent[0])
+    lat = np.array(latencies) * 1e3
+    return {"steps": steps, "drops": drops, "answered": int(lat.size),
+            "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+            "p99_ms": float(np.percentile(lat, 99)) if lat.size else None}
+
+
+# ---------------------------------------------------------------------- operators mode
+
+
+def run_operators(n: int, endpoint: str, stop: threading.Event) -> None:
+    from arbiter.flipteam.scenario import load
+    from arbiter.zenoh_session import ZenohOptions, close_session, open_session
+    from operator_sim.human import HumanModel
+    from operator_sim.operator import OperatorNode
+
+    model = load("quadrotor-altitude").model
+    opts = ZenohOptions(mode="peer", connect=(endpoint,))
+    s = open_session(opts)
+    nodes = [OperatorNode(HumanModel(model.p, model.K, seed=i), f"v{i}", opts) for i in range(1, n + 1)]
+    try:
+        for node in nodes:
+            node.attach(s)
+        stop.wait()
+        for node in nodes:
+            node.detach()
+    finally:
+        close_session(s)
+
+
+# ---------------------------------------------------------------------- orchestration
+
+
+def _spawn(argv: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=_REPO, start_new_session=True)
+
+
+class _Lines:
+    """A process's stderr, read on a thread (so the pipe never fills), searchable."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=lambda: self.lines.extend(ln.rstrip() for ln in proc.stderr), daemon=True)
+        self._t.start()
+
+    def wait_for(self, fragment: str, count: int, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while sum(fragment in ln for ln in list(self.lines)) < count:
+            if time.monotonic() > end:
+                raise RuntimeError(f"waited {timeout:g} s for {count} x {fragment!r}: {self.lines[-3:]}")
+            time.sleep(0.05)
+
+    def join(self) -> list[str]:
+        self._t.join(10)
+        return self.lines
+
+
+def one_run(n: int, seconds: float, warmup: float) -> dict:
+    base = _free_ports(n)
+    zport = _free_ports(1, socket.SOCK_STREAM)
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    me = [sys.executable, str(Path(__file__).resolve())]
+    arb = _spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(n), "--mavlink",
+                  f"udpin:127.0.0.1:{base}", "--listen", endpoint])
+    arb_log = _Lines(arb)
+    ops = None
+    try:
+        arb_log.wait_for(f"{n} vehicles v1..v{n}:", 1, 120)
+        ops = _spawn([*me, "--mode", "operators", "--n", str(n), "--endpoint", endpoint])
+        arb_log.wait_for("operator alive", n, 120)
+        veh = _spawn([*me, "--mode", "vehicles", "--n", str(n), "--base-port", str(base),
+                      "--seconds", str(seconds), "--warmup", str(warmup)])
+        time.sleep(warmup)
+        cpu0 = {name: cpu_seconds(p.pid) for name, p in (("arbiter", arb), ("vehicles", veh), ("operators", ops))}
+        t0 = time.monotonic()
+        time.sleep(seconds * 0.95)
+        cpu1 = {name: cpu_seconds(p.pid) for name, p in (("arbiter", arb), ("vehicles", veh), ("operators", ops))}
+        span = time.monotonic() - t0
+        out, err = veh.communicate(timeout=seconds + 60)
+        if veh.returncode != 0:
+            raise RuntimeError(f"vehicles exited {veh.returncode}: {err.strip().splitlines()[-1:]}")
+        res = json.loads(out.strip().splitlines()[-1])
+    finally:
+        for p in (ops, arb):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+    arb.wait(60)
+    arb_err = "\n".join(arb_log.join())
+    if ops is not None:
+        ops.communicate(timeout=60)
+    stats = [json.loads(line.split("stats ", 1)[1]) for line in arb_err.splitlines() if " stats " in line]
+    res["cpu"] = {k: (cpu1[k] - cpu0[k]) / span for k in cpu0 if cpu0[k] is not None and cpu1[k] is not None}
+    res["refused"] = sum(sum(s["refused"].values()) for s in stats)
+    res["failsafes"] = sum(s["failsafes"] for s in stats)
+    res["forwarded"] = sum(s["counters"]["forwarded"] for s in stats)
+    res["n"] = n
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mode", choices=("bench", "vehicles", "operators"), default="bench", help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--base-port", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--endpoint", help=argparse.SUPPRESS)
+    ap.add_argument("--vehicles", default="1,10,50,100,200", help="fleet sizes (default %(default)s)")
+    ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per size (default %(default)s)")
+    ap.add_argument("--warmup", type=float, default=5.0, help="seconds before measuring (default %(default)s)")
+    args = ap.parse_args(argv)
+    if args.mode == "vehicles":
+        print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup)))
+        return 0
+    if args.mode == "operators":
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        run_operators(args.n, args.endpoint, stop)
+        return 0
+    sizes = [int(v) for v in args.vehicles.split(",")]
+    print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
+          f"{platform.python_version()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
+          f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
+          f"measured after {args.warmup:g} s; CPU in cores")
+    print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
+          f"{'p50 ms':>7} {'p99 ms':>7} {'refused':>8} {'failsafes':>9}")
+    for n in sizes:
+        r = one_run(n, args.seconds, args.warmup)
+        c = r["cpu"]
+        print(f"{n:>4} {c.get('arbiter', float('nan')):>8.2f} {c.get('vehicles', float('nan')):>9.2f} "
+              f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
+              f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
+              f"{r['failsafes']:>9}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,177 @@
+"""Soak: the live loop (vehicle, arbiter, operator as processes on loopback) for a long time.
+
+    .venv/bin/python bench/soak.py [--minutes 10] [--clock lockstep|realtime] [--policy optimal]
+                                   [--warmup 30] [--record DIR]
+
+Prints, with the conditions: the RSS of each process after the warm-up and at the end (and its
+range over the run, sampled every 5 s), the message counts, the drops (setpoints forwarded by the
+arbiter but not taken by the vehicle, beyond those explained by aborted episodes), the decision
+latency (the core's handle time per event, p50/p99, from the arbiter's 1 Hz diagnostics; with
+--record also telemetry in -> setpoint out per step, from the recording). Goal: < 5 % RSS growth
+after the warm-up, zero unexplained drops. Not part of the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from arbiter import protocol as P  # noqa: E402
+from arbiter.demo import Child, free_port  # noqa: E402
+from arbiter.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session  # noqa: E402
+
+
+def rss_kib(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def stats_of(child: Child, prog: str) -> dict:
+    head = f"flipteam {prog}: stats "
+    line = next((ln for ln in reversed(child.lines) if ln.startswith(head)), None)
+    return json.loads(line[len(head):]) if line else {}
+
+
+def _session(endpoint: str, timeout: float = 30.0):
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return open_session(ZenohOptions(mode="client", connect=(endpoint,)))
+        except ZenohSetupError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.2)
+
+
+def _pct(values, q):
+    v = sorted(values)
+    return v[min(len(v) - 1, int(q * len(v)))] if v else float("nan")
+
+
+def step_latencies(record: Path) -> list[float]:
+    """Seconds from each step's telemetry sample to its forwarded setpoint (first copy)."""
+    from arbiter.arbitration import Forward, Publish, Telemetry
+    from arbiter.recording import read
+
+    _, records, _ = read(record)
+    t_state: dict[tuple[int, int], float] = {}
+    out = []
+    for r in records:
+        for a in r.actions:
+            if isinstance(a, Publish) and a.key.endswith("/state") and isinstance(r.event, Telemetry):
+                m = P.decode(a.payload)
+                t_state[(m.episode, m.k)] = r.event.now
+            elif isinstance(a, Forward) and not a.resend and (a.episode, a.k) in t_state:
+                out.append(r.event.now - t_state.pop((a.episode, a.k)))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=10.0, help="length of the run (default 10)")
+    ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--policy", choices=("theorem", "state", "optimal"), default="optimal")
+    ap.add_argument("--warmup", type=float, default=30.0, help="seconds before the first RSS figure (default 30)")
+    ap.add_argument("--record", metavar="DIR", help="record the arbiter (grows ~1.5 kB per step on disk)")
+    args = ap.parse_args(argv)
+
+    udp, tcp = free_port(), free_port(socket.SOCK_STREAM)
+    endpoint = f"tcp/127.0.0.1:{tcp}"
+    record = Path(args.record) if args.record else None
+    arbiter_argv = ["arbiter", "--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint, "--policy", args.policy,
+                    "--reset-vehicle", "--await-operator", "10", "--quiet"]
+    if record is not None:
+        arbiter_argv += ["--record", str(record)]
+    procs = {"arbiter": Child("arbiter", arbiter_argv)}
+    procs["operator"] = Child("operator", ["operator", "--connect", endpoint, "--quiet"])
+    procs["plant"] = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{udp}", "--clock", args.clock])
+    diags: list[dict] = []
+    session = _session(endpoint)
+    sub = session.declare_subscriber("flipteam/v1/diagnostics",
+                                     lambda s: diags.append(P.decode(s.payload.to_bytes()).fields))
+    t0 = time.monotonic()
+    end = t0 + 60 * args.minutes
+    samples: dict[str, list[int]] = {n: [] for n in procs}
+    warm: dict[str, int | None] = {}
+    warm_diag = None
+    try:
+        while time.monotonic() < end:
+            for name, c in procs.items():
+                if c.proc.poll() is not None:
+                    raise SystemExit(f"soak: {name} exited {c.proc.returncode}: {c.tail(5)}")
+            if not warm and time.monotonic() - t0 >= args.warmup:
+                warm = {n: rss_kib(c.proc.pid) for n, c in procs.items()}
+                warm_diag = diags[-1] if diags else None
+            if warm:
+                for n, c in procs.items():
+                    samples[n].append(rss_kib(c.proc.pid) or 0)
+            time.sleep(min(5.0, max(0.0, end - time.monotonic())))
+        final = {n: rss_kib(c.proc.pid) for n, c in procs.items()}
+        last_diag = diags[-1] if diags else None
+    finally:
+        sub.undeclare()
+        close_session(session)
+        for c in (procs["plant"], procs["operator"], procs["arbiter"]):
+            c.stop()
+    seconds = time.monotonic() - t0
+    a, p = stats_of(procs["arbiter"], "arbiter"), stats_of(procs["plant"], "plant")
+    c = a.get("counters", {})
+    print(f"soak: {args.clock}, {args.policy} policy, {seconds / 60:.1f} min ({seconds:.0f} s), warm-up {args.warmup:g} s, "
+          f"{os.cpu_count()} cores; record {'on' if record else 'off'}")
+    print(f"{'process':<10}{'RSS warm MiB':>14}{'RSS end MiB':>13}{'growth':>9}{'min..max MiB':>18}")
+    for n in procs:
+        w, f = warm.get(n), final.get(n)
+        g = f"{100 * (f - w) / w:+.1f} %" if w and f else "-"
+        rng = f"{min(samples[n]) / 1024:.1f}..{max(samples[n]) / 1024:.1f}" if samples[n] else "-"
+        print(f"{n:<10}{(w or 0) / 1024:>14.1f}{(f or 0) / 1024:>13.1f}{g:>9}{rng:>18}")
+    steps, forwarded, resent = c.get("steps", 0), c.get("forwarded", 0), c.get("resent", 0)
+    accepted, received = p.get("setpoints_accepted", 0), p.get("setpoints_received", 0)
+    aborted = c.get("episodes_aborted", 0)
+    # Lockstep: each forwarded step is taken exactly once; the setpoint of a step in progress at
+    # the stop may be in flight (1), an aborted episode's last one may be lost (1 each).
+    unexplained = forwarded - accepted - aborted - 1 if forwarded > accepted + aborted + 1 else 0
+    print(f"messages: arbiter telemetry {c.get('telemetry')}, decisions {c.get('decisions')}, steps {steps} "
+          f"({steps / seconds:.0f}/s), episodes {a.get('episodes')}, events {last_diag and last_diag['shell'].get('events')}, "
+          f"frames in/out {last_diag and last_diag['shell'].get('frames_in')}/{last_diag and last_diag['shell'].get('frames_out')}, "
+          f"published {last_diag and last_diag['shell'].get('published')}")
+    print(f"setpoints: forwarded {forwarded} + resent {resent} = {forwarded + resent} sent; vehicle received "
+          f"{received}, accepted {accepted}, stale {p.get('setpoints_stale')}, rejected "
+          f"{sum((p.get('setpoints_rejected') or {}).values())}; vehicle steps {p.get('steps')}, failsafes "
+          f"{p.get('failsafe_engagements')}")
+    print(f"drops: {forwarded + resent - received} setpoint frames not received, {forwarded - accepted} forwarded steps "
+          f"not taken ({aborted} aborted episodes); unexplained {unexplained}; refused {a.get('refused')}; "
+          f"failsafes {a.get('failsafes')}")
+    p50s = [d["shell"]["handle_p50_us"] for d in diags if d.get("shell", {}).get("handle_p50_us") is not None]
+    p99s = [d["shell"]["handle_p99_us"] for d in diags if d.get("shell", {}).get("handle_p99_us") is not None]
+    if p50s:
+        print(f"decision (core handle per event, per 1 s window over {len(p50s)} windows): p50 median "
+              f"{statistics.median(p50s):.0f} us, p99 median {statistics.median(p99s):.0f} us, worst window p99 "
+              f"{max(p99s):.0f} us, worst event {a.get('worst_handle_us')} us")
+    if record is not None:
+        lat = step_latencies(record)
+        if lat:
+            print(f"step latency (telemetry in -> setpoint out, incl. the operator's answer over Zenoh), "
+                  f"{len(lat)} steps: p50 {1e3 * _pct(lat, 0.5):.2f} ms, p99 {1e3 * _pct(lat, 0.99):.2f} ms, "
+                  f"max {1e3 * max(lat):.2f} ms")
+    if warm_diag is not None and last_diag is not None:
+        print(f"episodes done after warm-up: {last_diag['episodes_done'] - warm_diag['episodes_done']} "
+              f"(the core keeps every episode summary in Arbiter.results: {last_diag['episodes_done']} now)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
