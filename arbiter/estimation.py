@@ -26,6 +26,13 @@ def double_integrator(tau: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[1.0, tau], [0.0, 1.0]]), np.array([[tau * tau / 2.0], [tau]])
 
 
+def _inv2(S: np.ndarray) -> np.ndarray:
+    """The inverse of a 2x2 matrix in closed form (S = H P H' + R is symmetric positive definite)."""
+    a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+    det = a * d - b * c
+    return np.array([[d, -b], [-c, a]]) / det
+
+
 class AltitudeEstimator:
     """x_hat = (altitude error, vertical velocity) from altitude and velocity telemetry.
 
@@ -42,6 +49,7 @@ class AltitudeEstimator:
         self.q = float(q)
         self.kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=1)
         self.kf.H = np.eye(2)
+        self.kf.inv = _inv2  # filterpy's documented hook; numpy's general inverse was a third of update()
         self.kf.R = np.diag(np.square(np.asarray(sigma, dtype=float)))
         self.initialised = False
         self._cache: dict[float, tuple] = {}

@@ -101,3 +101,25 @@ def parse_datagram(mav, data: bytes) -> tuple[list, int, int]:
         mav.buf_index = 0
         mav.expected_length = mavlink.HEADER_LEN_V1 + 2
     return messages, errors, truncated
+
+
+def split_frames(data: bytes) -> list[tuple[int, bytes]] | None:
+    """``(msgid, frame)`` of every frame of a datagram, from the headers alone (no decoding, no
+    CRC check), or None if the bytes do not split cleanly into MAVLink 1/2 frames (then let
+    :func:`parse_datagram` sort them out). Lets a receiver decode only the messages it uses:
+    pymavlink's decoding is most of a telemetry sample's cost."""
+    frames, i, n = [], 0, len(data)
+    while i < n:
+        magic = data[i]
+        if magic == 0xFD and i + 10 <= n:
+            length = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+            msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+        elif magic == 0xFE and i + 6 <= n:
+            length, msgid = 8 + data[i + 1], data[i + 5]
+        else:
+            return None
+        if i + length > n:
+            return None
+        frames.append((msgid, data[i:i + length]))
+        i += length
+    return frames

@@ -16,7 +16,8 @@ import math
 import time
 
 from .arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
-from .mavlink_common import PARSE_ERRORS, ConfigError, guard_stream_timestamps, mavlink, mavutil, parse_datagram, parse_udp_url, probe_bind
+from .mavlink_common import (PARSE_ERRORS, ConfigError, guard_stream_timestamps, mavlink, mavutil, parse_datagram,
+                             parse_udp_url, probe_bind, split_frames)
 from .tlog import TlogWriter
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -26,6 +27,10 @@ MAV_CMD_SIM_RESET = mavlink.MAV_CMD_USER_1  # 31010, plant_sim's reset
 MAX_ABS_ALTITUDE = 1.0e5  # m: beyond this a sample is absurd
 MAX_ABS_VELOCITY = 1.0e3  # m/s
 _DRAIN_LIMIT = 256  # datagrams per call, so the loop is never starved by a flood
+#: the messages the arbiter acts on (LOCAL_POSITION_NED, HEARTBEAT, COMMAND_ACK, STATUSTEXT); the
+#: others are recorded as received and not decoded
+DECODED = frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+                     mavlink.MAVLINK_MSG_ID_COMMAND_ACK, mavlink.MAVLINK_MSG_ID_STATUSTEXT))
 
 
 class MavlinkLink:
@@ -61,6 +66,7 @@ class MavlinkLink:
         self.conn = conn
         self.frames_in = 0
         self.frames_out = 0
+        self.frames_passed = 0  # not decoded: messages the arbiter does not use
 
     def fileno(self) -> int:
         return self.conn.port.fileno()
@@ -87,6 +93,13 @@ class MavlinkLink:
             if not data:
                 break
             now = self.clock()
+            frames = split_frames(data)
+            if frames is not None and not any(msgid in DECODED for msgid, _ in frames):
+                self._pass_over(frames, now)
+                continue
+            if frames is not None:  # decode the frames we use, pass over the others
+                self._pass_over([f for f in frames if f[0] not in DECODED], now)
+                data = b"".join(f for msgid, f in frames if msgid in DECODED)
             messages, errors, truncated = parse_datagram(self.conn.mav, data)
             events += [MavlinkRefused(now=now, reason="parse-error")] * errors
             events += [MavlinkRefused(now=now, reason="truncated")] * truncated
@@ -98,6 +111,14 @@ class MavlinkLink:
                 if ev is not None:
                     events.append(ev)
         return events
+
+    def _pass_over(self, frames, now: float) -> None:
+        """Frames of messages the arbiter does not use (ALTITUDE and GLOBAL_POSITION_INT repeat
+        the sample, echoes ...): into the .tlog as received, not decoded."""
+        self.frames_passed += len(frames)
+        if self.tlog is not None:
+            for _, frame in frames:
+                self.tlog.write(frame, now)
 
     def _event(self, m, now: float):
         mtype = m.get_type()

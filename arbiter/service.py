@@ -176,6 +176,9 @@ class Service:
         self.handle_times: list[float] = []
         self.events = 0
         self.worst_handle = 0.0
+        # Each core's next deadline, refreshed when that core has handled an event (only its own
+        # events move it): the loop must not ask every core at every wake-up of a large fleet.
+        self.deadline = {id(lane): lane.core.next_deadline() for lane in self.lanes}
 
     @property
     def done(self) -> bool:
@@ -187,7 +190,8 @@ class Service:
         pct = (lambda q: round(t[min(len(t) - 1, int(q * len(t)))] * 1e6, 1)) if t else (lambda q: None)
         return {"events": self.events, "handle_p50_us": pct(0.5), "handle_p99_us": pct(0.99),
                 "frames_in": sum(lane.mav.frames_in for lane in self.lanes),
-                "frames_out": sum(lane.mav.frames_out for lane in self.lanes), "published": self.zen.published,
+                "frames_out": sum(lane.mav.frames_out for lane in self.lanes),
+                "frames_passed": sum(lane.mav.frames_passed for lane in self.lanes), "published": self.zen.published,
                 "vehicles": len(self.lanes)}
 
     def _execute(self, lane, actions) -> None:
@@ -221,6 +225,7 @@ class Service:
         if lane.recorder is not None:
             lane.recorder.write(ev, actions)
         self._execute(lane, actions)
+        self.deadline[id(lane)] = lane.core.next_deadline()
 
     def run(self, stop: threading.Event, duration: float | None = None) -> None:
         wake_r, wake_w = os.pipe()
@@ -239,9 +244,6 @@ class Service:
             os.close(wake_r)
             os.close(wake_w)
 
-    def _deadlines(self) -> list:
-        return [(lane, lane.core.next_deadline()) for lane in self.lanes]
-
     def _loop(self, stop, duration, wake_r) -> None:
         from .arbitration import Tick
 
@@ -259,9 +261,9 @@ class Service:
                     lane.mav.heartbeat()
                 next_heartbeat = mono + 1.0
             timeout = min(0.2, next_heartbeat - mono)
-            due = [d for _, d in self._deadlines() if d is not None]
-            if due:
-                timeout = min(timeout, min(due) - time.time())
+            first = min((d for d in self.deadline.values() if d is not None), default=None)
+            if first is not None:
+                timeout = min(timeout, first - time.time())
             ready, _, _ = select.select(fds, [], [], max(0.0, timeout))
             events = []
             for fd in ready:
@@ -278,7 +280,7 @@ class Service:
             for lane, ev in events:
                 self.feed(lane, ev)
             now = time.time()
-            due = [lane for lane, d in self._deadlines() if d is not None and now >= d]
+            due = [lane for lane in self.lanes if (d := self.deadline[id(lane)]) is not None and now >= d]
             if due:
                 stats = self._stats()
                 for lane in due:
