@@ -528,8 +528,12 @@ class Arbiter:
         if self.last_ms is not None and ms == self.last_ms:
             self.counters["telemetry_repeats"] += 1
             lf = self.last_forward
-            if self.phase == "idle" and lf is not None and lf.time_boot_ms == ms:
-                self._resend(now)  # the vehicle still waits at the step we answered
+            if (self.phase == "idle" and lf is not None and lf.time_boot_ms == ms
+                    and now - (self.t_resent or self.t_forward) >= self.config.resend_after):
+                # The vehicle still waits at the step we answered. Not sooner than resend_after
+                # after the last copy: the vehicle answers a copy with a repeat, and a repeat
+                # answered at once with a copy would ping-pong on a duplicating link.
+                self._resend(now)
             return
         if self.last_ms is not None and ms < self.last_ms:
             if self.went_back is None or ms < self.went_back:

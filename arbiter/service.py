@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--fleet", type=int, metavar="N",
       help="serve N vehicles v1..vN in this process: vehicle i on the --mavlink port + i - 1, "
            "recorded into DIR/v<i>/ (default: one vehicle, --vehicle)")
+    a("--fleet-start", type=int, default=1, metavar="S",
+      help="with --fleet: the vehicles are vS..vS+N-1 (several processes share a fleet; default 1)")
     a("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file (default quadrotor-altitude)")
     a("--policy", choices=("theorem", "state", "optimal"), default="optimal",
       help="switching policy: Theorem 1's regimes, its tables at x, or the exact optimum (default optimal)")
@@ -102,8 +104,9 @@ def _configure(argv):
         raise _ConfigError(f"--vehicle: {exc}") from None
     if args.fleet is not None and "--vehicle" in argv:
         raise _ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
-    vehicles = [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(1, args.fleet + 1)]
-    for flag, v, lo in (("--fleet", args.fleet, 1), ("--adapt-every", args.adapt_every, 1), ("--episodes", args.episodes, 1),
+    first = args.fleet_start
+    vehicles = [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(first, first + args.fleet)]
+    for flag, v, lo in (("--fleet", args.fleet, 1), ("--fleet-start", args.fleet_start, 1), ("--adapt-every", args.adapt_every, 1), ("--episodes", args.episodes, 1),
                         ("--seed", args.seed, 0), ("--lease-ms", args.lease_ms, 1)):
         if v is not None and v < lo:
             raise _ConfigError(f"{flag}: must be >= {lo}, got {v}")
@@ -350,7 +353,8 @@ def _main(argv, stop) -> int:
     zen = ZenohLink(zopts, [core.keys.vehicle for core in cores])
     service = Service(lanes, zen, log, progress=not args.quiet)
     if not args.quiet:
-        who = f"vehicle {cores[0].keys.vehicle}" if not fleet else f"{len(cores)} vehicles v1..v{len(cores)}"
+        who = f"vehicle {cores[0].keys.vehicle}" if not fleet else \
+            f"{len(cores)} vehicles {cores[0].keys.vehicle}..{cores[-1].keys.vehicle}"
         log(f"{who}: {args.policy} policy{' (adaptive)' if args.adaptive else ''}, "
             f"MAVLink {args.mavlink}{' + i - 1' if fleet else ''} (system {args.system_id}, component 191), "
             f"Zenoh {zopts.mode} listen {list(zopts.listen)} connect {list(zopts.connect)}")

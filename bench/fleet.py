@@ -160,7 +160,7 @@ def run_operators(n: int, endpoint: str, stop: threading.Event) -> None:
     from operator_sim.operator import OperatorNode
 
     model = load("quadrotor-altitude").model
-    opts = ZenohOptions(mode="peer", connect=(endpoint,))
+    opts = ZenohOptions(mode="peer", connect=tuple(endpoint.split(",")))
     s = open_session(opts)
     nodes = [OperatorNode(HumanModel(model.p, model.K, seed=i), f"v{i}", opts) for i in range(1, n + 1)]
     try:
@@ -201,41 +201,52 @@ class _Lines:
         return self.lines
 
 
-def one_run(n: int, seconds: float, warmup: float) -> dict:
+def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1) -> dict:
     base = _free_ports(n)
-    zport = _free_ports(1, socket.SOCK_STREAM)
-    endpoint = f"tcp/127.0.0.1:{zport}"
     me = [sys.executable, str(Path(__file__).resolve())]
-    arb = _spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(n), "--mavlink",
-                  f"udpin:127.0.0.1:{base}", "--listen", endpoint])
-    arb_log = _Lines(arb)
+    share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
+    starts = [1 + sum(share[:j]) for j in range(arbiters)]
+    endpoints = [f"tcp/127.0.0.1:{_free_ports(1, socket.SOCK_STREAM) + j}" for j in range(arbiters)]
+    arbs, logs = [], []
     ops = None
     try:
-        arb_log.wait_for(f"{n} vehicles v1..v{n}:", 1, 120)
-        ops = _spawn([*me, "--mode", "operators", "--n", str(n), "--endpoint", endpoint])
-        arb_log.wait_for("operator alive", n, 120)
+        for j in range(arbiters):
+            arbs.append(_spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(share[j]),
+                                "--fleet-start", str(starts[j]), "--mavlink", f"udpin:127.0.0.1:{base + starts[j] - 1}",
+                                "--listen", endpoints[j]]))
+            logs.append(_Lines(arbs[-1]))
+        for j, log in enumerate(logs):
+            log.wait_for(f"{share[j]} vehicles v{starts[j]}..v{starts[j] + share[j] - 1}:", 1, 120)
+        ops = _spawn([*me, "--mode", "operators", "--n", str(n), "--endpoint", ",".join(endpoints)])
+        for j, log in enumerate(logs):
+            log.wait_for("operator alive", share[j], 120)
         veh = _spawn([*me, "--mode", "vehicles", "--n", str(n), "--base-port", str(base),
                       "--seconds", str(seconds), "--warmup", str(warmup)])
         time.sleep(warmup)
-        cpu0 = {name: cpu_seconds(p.pid) for name, p in (("arbiter", arb), ("vehicles", veh), ("operators", ops))}
+        procs = [("arbiter", p) for p in arbs] + [("vehicles", veh), ("operators", ops)]
+        cpu0 = [cpu_seconds(p.pid) for _, p in procs]
         t0 = time.monotonic()
         time.sleep(seconds * 0.95)
-        cpu1 = {name: cpu_seconds(p.pid) for name, p in (("arbiter", arb), ("vehicles", veh), ("operators", ops))}
+        cpu1 = [cpu_seconds(p.pid) for _, p in procs]
         span = time.monotonic() - t0
         out, err = veh.communicate(timeout=seconds + 60)
         if veh.returncode != 0:
             raise RuntimeError(f"vehicles exited {veh.returncode}: {err.strip().splitlines()[-1:]}")
         res = json.loads(out.strip().splitlines()[-1])
     finally:
-        for p in (ops, arb):
+        for p in [ops, *arbs]:
             if p is not None and p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-    arb.wait(60)
-    arb_err = "\n".join(arb_log.join())
+    for p in arbs:
+        p.wait(60)
+    arb_err = "\n".join(line for log in logs for line in log.join())
     if ops is not None:
         ops.communicate(timeout=60)
     stats = [json.loads(line.split("stats ", 1)[1]) for line in arb_err.splitlines() if " stats " in line]
-    res["cpu"] = {k: (cpu1[k] - cpu0[k]) / span for k in cpu0 if cpu0[k] is not None and cpu1[k] is not None}
+    res["cpu"] = {}
+    for (name, _), a, b in zip(procs, cpu0, cpu1):
+        if a is not None and b is not None:
+            res["cpu"][name] = res["cpu"].get(name, 0.0) + (b - a) / span
     res["refused"] = sum(sum(s["refused"].values()) for s in stats)
     res["failsafes"] = sum(s["failsafes"] for s in stats)
     res["forwarded"] = sum(s["counters"]["forwarded"] for s in stats)
@@ -252,6 +263,8 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", default="1,10,50,100,200", help="fleet sizes (default %(default)s)")
     ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per size (default %(default)s)")
     ap.add_argument("--warmup", type=float, default=5.0, help="seconds before measuring (default %(default)s)")
+    ap.add_argument("--arbiters", type=int, default=1,
+                    help="arbiter processes sharing the fleet (vehicles partitioned; default %(default)s)")
     args = ap.parse_args(argv)
     if args.mode == "vehicles":
         print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup)))
@@ -265,11 +278,11 @@ def main(argv=None) -> int:
     print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; CPU in cores")
+          f"measured after {args.warmup:g} s; {args.arbiters} arbiter process(es); CPU in cores (arbiter: all of them)")
     print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
           f"{'p50 ms':>7} {'p99 ms':>7} {'refused':>8} {'failsafes':>9}")
     for n in sizes:
-        r = one_run(n, args.seconds, args.warmup)
+        r = one_run(n, args.seconds, args.warmup, args.arbiters)
         c = r["cpu"]
         print(f"{n:>4} {c.get('arbiter', float('nan')):>8.2f} {c.get('vehicles', float('nan')):>9.2f} "
               f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "

@@ -25,6 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from arbiter import protocol as P  # noqa: E402
+from arbiter.arbitration import RECENT_EPISODES  # noqa: E402
 from arbiter.demo import Child, free_port  # noqa: E402
 from arbiter.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session  # noqa: E402
 
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
                   f"max {1e3 * max(lat):.2f} ms")
     if warm_diag is not None and last_diag is not None:
         print(f"episodes done after warm-up: {last_diag['episodes_done'] - warm_diag['episodes_done']} "
-              f"(the core keeps every episode summary in Arbiter.results: {last_diag['episodes_done']} now)")
+              f"({last_diag['episodes_done']} in all; the core keeps the last {RECENT_EPISODES} summaries)")
     return 0
 
 

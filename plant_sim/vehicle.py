@@ -55,6 +55,7 @@ REJECT_REASONS = ("type_mask", "frame", "non_finite", "over_limit")
 # custom_mode in HEARTBEAT
 MODE_HOLD, MODE_OFFBOARD, MODE_FAILSAFE = 0, 1, 2
 MODE_NAMES = {MODE_HOLD: "hold", MODE_OFFBOARD: "offboard", MODE_FAILSAFE: "failsafe"}
+COPY_ANSWER_INTERVAL = 0.1  # s of wall clock between two repeats that answer setpoint copies
 MAX_DATAGRAM = 1200  # bytes: batched frames are flushed before a datagram grows past this
 MAX_ABS_ALTITUDE = 1.0e5  # m; a reset beyond this is refused as absurd
 MAX_ABS_VELOCITY = 1.0e3  # m/s
@@ -165,6 +166,7 @@ class Vehicle:
             raise ConfigError(str(e)) from None
         self._conn = None
         self._batch: list[bytes] | None = None  # frames waiting to go out as one datagram
+        self._last_copy_answer = -math.inf
         self._tlog: TlogWriter | None = None
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
@@ -502,9 +504,13 @@ class Vehicle:
         if self._lockstep:
             if m.time_boot_ms != self._time_boot_ms():
                 self._counters["setpoints_stale"] += 1
-                if (self._time_boot_ms() - m.time_boot_ms) & 0xFFFFFFFF == self._dt_us // 1000:
+                now = time.monotonic()
+                if ((self._time_boot_ms() - m.time_boot_ms) & 0xFFFFFFFF == self._dt_us // 1000
+                        and now - self._last_copy_answer >= COPY_ANSWER_INTERVAL):
                     # A copy of the setpoint of the step just taken: the controller resends when
-                    # this step's sample did not reach it. Send the sample again, now.
+                    # this step's sample did not reach it. Send the sample again, now (at most
+                    # every COPY_ANSWER_INTERVAL: a duplicating link must not start a ping-pong).
+                    self._last_copy_answer = now
                     self._send_telemetry(repeat=True)
                 return
             with self._batched():  # the echo and the next step's sample: one datagram

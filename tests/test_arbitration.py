@@ -246,3 +246,18 @@ def test_unanswered_setpoint_is_resent_before_the_vehicle_failsafe():
     assert [a for a in out if isinstance(a, Forward)] == [Forward(**{**_fields(fwd), "resend": True})]
     core.handle(Telemetry(now=100.3, time_boot_ms=100, altitude=11.1, velocity=1.0))
     assert core.counters["resent"] == 1 and core.phase == "awaiting"
+
+
+def test_a_repeat_right_after_a_copy_is_not_answered_with_another_copy():
+    """A duplicating link: the vehicle answers each setpoint copy with a repeat of its sample; the
+    arbiter must not answer each repeat with a copy at once (a ping-pong), only after resend_after."""
+    core, op = _core()
+    _start(core)
+    _idle(core, op)
+    core.handle(Telemetry(now=100.05, time_boot_ms=100, altitude=11.1, velocity=1.0))
+    _idle(core, op, now=100.06, k=2)
+    for i in range(20):  # repeats of the step just answered, 1 ms apart
+        core.handle(Telemetry(now=100.07 + i * 1e-3, time_boot_ms=100, altitude=11.1, velocity=1.0))
+    assert core.counters["resent"] == 0 and core.counters["telemetry_repeats"] == 20
+    core.handle(Telemetry(now=100.06 + core.config.resend_after, time_boot_ms=100, altitude=11.1, velocity=1.0))
+    assert core.counters["resent"] == 1

@@ -331,6 +331,7 @@ def test_lossy_mavlink_link(tmp_path, name):
     assert sum("aborted" in t for _, t in notes(records)) == len(cut)
     # The vehicle took every step forwarded once (the last of an aborted episode may be lost), and
     # beyond them only those its own failsafe hold took (test_a_resent_setpoint_brings_back_a_lost_sample).
+    assert c["resent"] <= 3 * c["steps"], c  # copies answer losses, not each other (no ping-pong)
     extra = plant["steps"] - c["steps"]
     assert -len(cut) <= extra if plant["failsafe_engagements"] else -len(cut) <= extra <= 0, (plant, c)
     err = [np.subtract(m.x_hat, [r.event.altitude - TARGET, r.event.velocity]) for r in records
