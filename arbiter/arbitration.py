@@ -80,6 +80,9 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     prior_weight: float = 1.0  # Beta pseudo-count of the prior in eq. 24
     clip: float = 0.01  # the adaptive profile is kept in [clip, 1 - clip]
     measurement_sigma: tuple[float, float] = (0.01, 0.01)  # Kalman R: altitude [m], velocity [m/s]
+    # The Kalman filter takes every sample ("telemetry"), or only those of control steps
+    # ("control": exact for the noise-free zero-order hold, a fifth of the cost at 50 Hz / 10 Hz).
+    estimator_rate: Literal["telemetry", "control"] = "telemetry"
     process_noise: float = 1e-3  # Kalman Q spectral density [m^2/s^3]
     diagnostics_period: float = 1.0  # s
     max_age: float = 2.0  # s: older Zenoh messages are stale
@@ -266,6 +269,7 @@ class Arbiter:
         self.t0_ms = 0
         self.last_ms: int | None = None
         self.went_back: int | None = None  # an earlier time_boot_ms than last_ms, not yet confirmed
+        self.kf_ms: int | None = None  # time_boot_ms of the last sample the Kalman filter took
         self.u_applied = 0.0
         self.pending: _Pending | None = None
         self.tally = _EpisodeTally()
@@ -552,7 +556,6 @@ class Arbiter:
             self._on_time(now)
             if self.phase == "resetting":
                 return
-        tau = 0.0 if self.last_ms is None else (ms - self.last_ms) / 1000.0
         self.last_ms = ms
         self.went_back = None
         if self.phase == "waiting":
@@ -561,9 +564,13 @@ class Arbiter:
             self._begin_episode(ms)
         elif self.phase == "awaiting" and ms >= self.t0_ms + self.k * self.dt_ms:
             self._resolve(now, force=True)  # realtime: the next step is due, decide without them
-        x = self.estimator.step(tau, self.u_applied, ev.altitude, ev.velocity)
-        if self.phase == "idle" and ms >= self.t0_ms + (self.k - 1) * self.dt_ms:
-            self._step(now, ms, x)
+        control = self.phase == "idle" and ms >= self.t0_ms + (self.k - 1) * self.dt_ms
+        if control or self.config.estimator_rate == "telemetry" or not self.estimator.initialised:
+            tau = 0.0 if self.kf_ms is None else (ms - self.kf_ms) / 1000.0
+            self.kf_ms = ms
+            x = self.estimator.step(tau, self.u_applied, ev.altitude, ev.velocity)
+            if control:
+                self._step(now, ms, x)
 
     def _step(self, now: float, ms: int, x: np.ndarray) -> None:
         if self.k == self.L + 1:

@@ -84,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
       help="simulation harness: reset the simulated vehicle to a drawn x_1 at each episode")
     a("--seed", type=int, default=0, help="seed of the x_1 draws with --reset-vehicle (default 0)")
     a("--target-altitude", type=_number, metavar="M", help="altitude to regulate to (default: the scenario's)")
+    a("--estimator-rate", choices=("telemetry", "control"), default="telemetry",
+      help="the Kalman filter takes every telemetry sample, or only those of control steps "
+           "(a fifth of the cost at 50 Hz telemetry and 10 Hz control; for large fleets)")
     a("--record", metavar="DIR", help="record events.jsonl and mavlink.tlog into DIR (a new directory)")
     a("--duration", type=_number, metavar="S", help="stop after S s of wall time")
     a("--quiet", action="store_true", help="print only errors")
@@ -122,7 +125,8 @@ def _configure(argv):
         policy=args.policy, adaptive=args.adaptive, adapt_every=args.adapt_every,
         autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
-        reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude)
+        reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,
+        estimator_rate=args.estimator_rate)
     try:
         # In a fleet, vehicle i draws its x_1 from seed + i - 1: the vehicles are not clones.
         cores = [Arbiter(scenario, ArbiterConfig(vehicle=v, **{**cfg, "seed": args.seed + i}), P.new_sender_id("arbiter"))

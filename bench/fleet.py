@@ -201,7 +201,7 @@ class _Lines:
         return self.lines
 
 
-def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1) -> dict:
+def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry") -> dict:
     base = _free_ports(n)
     me = [sys.executable, str(Path(__file__).resolve())]
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
@@ -213,7 +213,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1) -> dict:
         for j in range(arbiters):
             arbs.append(_spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(share[j]),
                                 "--fleet-start", str(starts[j]), "--mavlink", f"udpin:127.0.0.1:{base + starts[j] - 1}",
-                                "--listen", endpoints[j]]))
+                                "--listen", endpoints[j], "--estimator-rate", estimator_rate]))
             logs.append(_Lines(arbs[-1]))
         for j, log in enumerate(logs):
             log.wait_for(f"{share[j]} vehicles v{starts[j]}..v{starts[j] + share[j] - 1}:", 1, 120)
@@ -263,6 +263,8 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", default="1,10,50,100,200", help="fleet sizes (default %(default)s)")
     ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per size (default %(default)s)")
     ap.add_argument("--warmup", type=float, default=5.0, help="seconds before measuring (default %(default)s)")
+    ap.add_argument("--estimator-rate", choices=("telemetry", "control"), default="telemetry",
+                    help="the arbiters' Kalman filter rate (default %(default)s)")
     ap.add_argument("--arbiters", type=int, default=1,
                     help="arbiter processes sharing the fleet (vehicles partitioned; default %(default)s)")
     args = ap.parse_args(argv)
@@ -278,11 +280,11 @@ def main(argv=None) -> int:
     print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; {args.arbiters} arbiter process(es); CPU in cores (arbiter: all of them)")
+          f"measured after {args.warmup:g} s; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them)")
     print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
           f"{'p50 ms':>7} {'p99 ms':>7} {'refused':>8} {'failsafes':>9}")
     for n in sizes:
-        r = one_run(n, args.seconds, args.warmup, args.arbiters)
+        r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate)
         c = r["cpu"]
         print(f"{n:>4} {c.get('arbiter', float('nan')):>8.2f} {c.get('vehicles', float('nan')):>9.2f} "
               f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "

@@ -261,3 +261,27 @@ def test_a_repeat_right_after_a_copy_is_not_answered_with_another_copy():
     assert core.counters["resent"] == 0 and core.counters["telemetry_repeats"] == 20
     core.handle(Telemetry(now=100.06 + core.config.resend_after, time_boot_ms=100, altitude=11.1, velocity=1.0))
     assert core.counters["resent"] == 1
+
+
+def _realtime_forwards(estimator_rate: str) -> list:
+    """50 Hz noise-free telemetry, 10 Hz control, no operator: the forwarded setpoints."""
+    from plant_sim.dynamics import AltitudeDynamics
+
+    core, _ = _core(estimator_rate=estimator_rate, episodes=2)
+    dyn = AltitudeDynamics(0.02, (11.0, 0.5))
+    u, out = 0.0, []
+    for i in range(2 * 31 * 5 + 5):
+        h, v = dyn.x
+        for a in core.handle(Telemetry(now=100.0 + 0.02 * i, time_boot_ms=20 * i, altitude=float(h), velocity=float(v))):
+            if isinstance(a, Forward):
+                u = a.u[0]
+                out.append(a)
+        dyn.step(u)
+    return out
+
+
+def test_estimating_at_the_control_rate_gives_the_same_steps_without_noise():
+    every, control = _realtime_forwards("telemetry"), _realtime_forwards("control")
+    assert len(every) == len(control) == 2 * 30
+    assert [(a.k, a.time_boot_ms) for a in every] == [(a.k, a.time_boot_ms) for a in control]
+    np.testing.assert_allclose([a.u[0] for a in every], [a.u[0] for a in control], rtol=1e-6, atol=1e-6)
