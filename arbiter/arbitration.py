@@ -181,21 +181,9 @@ class ConfigurationError(ValueError):
     """The configuration cannot drive this scenario; one line."""
 
 
-_SOLVED: dict[tuple[str, int], tuple[object, Policy]] = {}
-
-
 def make_policy(name: str, model) -> Policy:
-    """The policy ``theorem``, ``state`` or ``optimal`` of ``model`` (the evaluation's own).
-    Policies are immutable: the vehicles of a fleet that share a model share one solve."""
-    key = (name, id(model))
-    hit = _SOLVED.get(key)
-    if hit is not None and hit[0] is model:
-        return hit[1]
-    policy = policy_for(f"flipteam-{name}", Solved(model))
-    if len(_SOLVED) >= 16:  # adaptive re-solves make new models: keep the cache small
-        _SOLVED.pop(next(iter(_SOLVED)))
-    _SOLVED[key] = (model, policy)
-    return policy
+    """The policy ``theorem``, ``state`` or ``optimal`` of ``model`` (the evaluation's own)."""
+    return policy_for(f"flipteam-{name}", Solved(model))
 
 
 class _Pending:
@@ -225,7 +213,9 @@ class Arbiter:
     """The arbitration core of one vehicle. ``handle(event)`` returns the actions to carry out;
     ``next_deadline()`` is when a :class:`Tick` is next needed; ``done`` once ``episodes`` ran."""
 
-    def __init__(self, scenario: Scenario, config: ArbiterConfig, sender: str):
+    def __init__(self, scenario: Scenario, config: ArbiterConfig, sender: str, policy: Policy | None = None):
+        """``policy``: the policy ``config.policy`` of ``scenario.model`` if already solved (the
+        vehicles of a fleet share one; policies are immutable); solved here otherwise."""
         model = scenario.model
         if model.n != 2 or model.B.shape[2] != 1:
             raise ConfigurationError(f"scenario {scenario.name!r}: the live vehicle needs n = 2, m = 1 "
@@ -255,7 +245,10 @@ class Arbiter:
         self.counts = EpisodeCounts(self.L, config.prior, config.prior_weight)
         self.smoothed = SmoothedPropensity(config.smoothing, config.prior)
         self.believed = model
-        self.policy = make_policy(config.policy, model if not config.adaptive else self._learnt_model())
+        if config.adaptive:
+            self.policy = make_policy(config.policy, self._learnt_model())
+        else:
+            self.policy = policy if policy is not None else make_policy(config.policy, model)
 
         self.phase = "waiting"  # waiting | resetting | starting | idle | awaiting | lost | done
         self.episode = 0  # episodes started (1-based number of the current one)

@@ -25,17 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .cliutil import ConfigError, OneLineParser
+
 PROG = "flipteam demo"
 POLICIES = ("theorem", "state", "optimal")
-
-
-class _ConfigError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise _ConfigError(message)
 
 
 def _policies(text: str) -> tuple[str, ...]:
@@ -47,7 +40,7 @@ def _policies(text: str) -> tuple[str, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog=PROG, description="Run vehicle, operator and arbiter as processes on loopback and "
+    ap = OneLineParser(prog=PROG, description="Run vehicle, operator and arbiter as processes on loopback and "
                                         "compare the live results with the offline Monte Carlo.")
     ap.add_argument("--episodes", type=int, help="episodes per policy (default 200 in lockstep, 5 with --realtime)")
     ap.add_argument("--policy", type=_policies, default=POLICIES, metavar="P[,P...]",
@@ -277,6 +270,10 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a in ("-h", "--help") for a in argv):
@@ -285,26 +282,26 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if args.episodes is not None and args.episodes < 2:
-            raise _ConfigError("--episodes: must be >= 2 (a confidence interval needs two)")
+            raise ConfigError("--episodes: must be >= 2 (a confidence interval needs two)")
         from .flipteam.model import ModelError
         from .flipteam.scenario import load
 
         try:
             scenario = load(args.scenario)
         except ModelError as exc:
-            raise _ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
+            raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
         if scenario.x1_mean is None:
-            raise _ConfigError(f"--scenario: {scenario.name} has no [task] x1_mean to reset the vehicle to")
+            raise ConfigError(f"--scenario: {scenario.name} has no [task] x1_mean to reset the vehicle to")
         root = None
         if args.record:
             root = Path(args.record)
             if root.exists() and any(root.iterdir()):
-                raise _ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
-    except _ConfigError as exc:
+                raise ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
+    except ConfigError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     episodes = args.episodes or (5 if args.realtime else 200)
-    previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the demo as Ctrl-C does
 
     def progress(policy, n, total):
         if n == total or n % max(1, total // 10) == 0:

@@ -14,39 +14,20 @@ Exit status: 0 after SIGINT/SIGTERM, ``--duration`` or ``--episodes``; 1 when th
 
 from __future__ import annotations
 
-import argparse
-import math
 import os
 import select
 import sys
 import threading
 import time
 
+from .cliutil import ConfigError, OneLineParser, finite
+
 PROG = "flipteam arbiter"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
-class _ConfigError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump
-        raise _ConfigError(message)
-
-
-def _number(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
-
-
-def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog=PROG, description=(
+def build_parser() -> OneLineParser:
+    ap = OneLineParser(prog=PROG, description=(
         "Flip-Team arbitration between a human operator (Zenoh) and autonomy for a MAVLink vehicle: "
         "at every control step, decide who holds authority and forward that controller's setpoint."))
     a = ap.add_argument
@@ -72,30 +53,30 @@ def build_parser() -> argparse.ArgumentParser:
     a("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (a router), repeatable")
     a("--auth-file", metavar="FILE", help="file with one line user:password for Zenoh authentication")
     a("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
-    a("--operator-timeout", type=_number, default=0.25, metavar="S",
+    a("--operator-timeout", type=finite, default=0.25, metavar="S",
       help="the operator's answer to a decision is due within S s, else it is absent for the step (default 0.25)")
-    a("--autonomy-timeout", type=_number, default=0.25, metavar="S", help="same for external autonomy (default 0.25)")
-    a("--telemetry-timeout", type=_number, default=1.5, metavar="S",
+    a("--autonomy-timeout", type=finite, default=0.25, metavar="S", help="same for external autonomy (default 0.25)")
+    a("--telemetry-timeout", type=finite, default=1.5, metavar="S",
       help="no telemetry for S s when due: telemetry lost, forwarding stops (default 1.5)")
-    a("--await-operator", type=_number, default=0.0, metavar="S",
+    a("--await-operator", type=finite, default=0.0, metavar="S",
       help="wait up to S s for an operator before the first episode (default 0)")
     a("--episodes", type=int, metavar="N", help="stop after N episodes (default: run until signalled)")
     a("--reset-vehicle", action="store_true",
       help="simulation harness: reset the simulated vehicle to a drawn x_1 at each episode")
     a("--seed", type=int, default=0, help="seed of the x_1 draws with --reset-vehicle (default 0)")
-    a("--target-altitude", type=_number, metavar="M", help="altitude to regulate to (default: the scenario's)")
+    a("--target-altitude", type=finite, metavar="M", help="altitude to regulate to (default: the scenario's)")
     a("--estimator-rate", choices=("telemetry", "control"), default="telemetry",
       help="the Kalman filter takes every telemetry sample, or only those of control steps "
            "(a fifth of the cost at 50 Hz telemetry and 10 Hz control; for large fleets)")
     a("--record", metavar="DIR", help="record events.jsonl and mavlink.tlog into DIR (a new directory)")
-    a("--duration", type=_number, metavar="S", help="stop after S s of wall time")
+    a("--duration", type=finite, metavar="S", help="stop after S s of wall time")
     a("--quiet", action="store_true", help="print only errors")
     return ap
 
 
 def _configure(argv):
     from . import protocol as P
-    from .arbitration import Arbiter, ArbiterConfig, ConfigurationError
+    from .arbitration import Arbiter, ArbiterConfig, ConfigurationError, make_policy
     from .flipteam.model import ModelError
     from .flipteam.scenario import loads, read_text
     from .zenoh_session import ZenohOptions, ZenohSetupError, check_endpoint, read_auth_file, split_endpoints
@@ -104,23 +85,23 @@ def _configure(argv):
     try:
         P.validate_vehicle(args.vehicle)
     except ValueError as exc:
-        raise _ConfigError(f"--vehicle: {exc}") from None
+        raise ConfigError(f"--vehicle: {exc}") from None
     if args.fleet is not None and "--vehicle" in argv:
-        raise _ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
+        raise ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
     first = args.fleet_start
     vehicles = [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(first, first + args.fleet)]
     for flag, v, lo in (("--fleet", args.fleet, 1), ("--fleet-start", args.fleet_start, 1), ("--adapt-every", args.adapt_every, 1), ("--episodes", args.episodes, 1),
                         ("--seed", args.seed, 0), ("--lease-ms", args.lease_ms, 1)):
         if v is not None and v < lo:
-            raise _ConfigError(f"{flag}: must be >= {lo}, got {v}")
+            raise ConfigError(f"{flag}: must be >= {lo}, got {v}")
     for flag, v in (("--await-operator", args.await_operator), ("--duration", args.duration)):
         if v is not None and v < 0:
-            raise _ConfigError(f"{flag}: must be >= 0, got {v}")
+            raise ConfigError(f"{flag}: must be >= 0, got {v}")
     try:
         label, text = read_text(args.scenario)
         scenario = loads(label, text)
     except ModelError as exc:
-        raise _ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
+        raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
     cfg = dict(
         policy=args.policy, adaptive=args.adaptive, adapt_every=args.adapt_every,
         autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
@@ -128,11 +109,12 @@ def _configure(argv):
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,
         estimator_rate=args.estimator_rate)
     try:
+        policy = None if args.adaptive else make_policy(args.policy, scenario.model)  # solved once for all
         # In a fleet, vehicle i draws its x_1 from seed + i - 1: the vehicles are not clones.
-        cores = [Arbiter(scenario, ArbiterConfig(vehicle=v, **{**cfg, "seed": args.seed + i}), P.new_sender_id("arbiter"))
-                 for i, v in enumerate(vehicles)]
+        cores = [Arbiter(scenario, ArbiterConfig(vehicle=v, **{**cfg, "seed": args.seed + i}), P.new_sender_id("arbiter"),
+                         policy) for i, v in enumerate(vehicles)]
     except ConfigurationError as exc:
-        raise _ConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     connect, listen = split_endpoints(args.connect), split_endpoints(args.listen)
     if not connect and not listen:
         listen = [DEFAULT_LISTEN]
@@ -146,7 +128,7 @@ def _configure(argv):
         if args.auth_file is not None:
             read_auth_file(args.auth_file)
     except ZenohSetupError as exc:
-        raise _ConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     key = None
     if args.signing_key is not None:
         from plant_sim.signing import KeyFileError, key_file_is_private, load_key
@@ -154,7 +136,7 @@ def _configure(argv):
         try:
             key = load_key(args.signing_key)
         except KeyFileError as exc:
-            raise _ConfigError(f"--signing-key: {exc}") from None
+            raise ConfigError(f"--signing-key: {exc}") from None
         if not args.quiet and not key_file_is_private(args.signing_key):
             print(f"{PROG}: warning: signing key file {args.signing_key!r} is readable by others", file=sys.stderr)
     return args, cores, zopts, key, (label, text)
@@ -314,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     with StopOnSignals(stop):  # before any Zenoh thread exists, so they inherit the signal mask
         try:
             return _main(argv, stop)
-        except _ConfigError as exc:
+        except ConfigError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
 
@@ -323,7 +305,7 @@ def _main(argv, stop) -> int:
     import json
 
     from . import recording
-    from .mavlink_common import ConfigError
+    from .mavlink_common import ConfigError as LinkConfigError
     from .mavlink_link import MavlinkLink
     from .zenoh_link import ZenohLink
     from .zenoh_session import ZenohSetupError
@@ -336,7 +318,7 @@ def _main(argv, stop) -> int:
         try:
             root = recording.prepare(args.record)
         except recording.RecordingError as exc:
-            raise _ConfigError(f"--record: {exc}") from None
+            raise ConfigError(f"--record: {exc}") from None
     scheme, _, rest = args.mavlink.partition(":")
     host, _, port = rest.rpartition(":")
     lanes = []
@@ -350,10 +332,10 @@ def _main(argv, stop) -> int:
                 format=recording.FORMAT, version=recording.VERSION, config=core.config, scenario_label=label,
                 scenario_text=text, sender=core.outbox.sender, started=time.time(), argv=list(argv)))
             lanes.append(Lane(core, mav, recorder))
-    except (ConfigError, recording.RecordingError, ValueError) as exc:
+    except (LinkConfigError, recording.RecordingError, ValueError) as exc:
         for lane in lanes:
             lane.mav.close()
-        raise _ConfigError(str(exc).splitlines()[0]) from None
+        raise ConfigError(str(exc).splitlines()[0]) from None
     zen = ZenohLink(zopts, [core.keys.vehicle for core in cores])
     service = Service(lanes, zen, log, progress=not args.quiet)
     if not args.quiet:
@@ -368,7 +350,7 @@ def _main(argv, stop) -> int:
         freeze_heap()
         service.run(stop, args.duration)
     except ZenohSetupError as exc:
-        raise _ConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     failed = False
     for core in cores:
         if not args.quiet:

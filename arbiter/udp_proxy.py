@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .cliutil import ConfigError, OneLineParser
+
 PROG = "udp_proxy"
 DIRECTIONS = ("to_ground", "to_vehicle")
 COUNTERS = ("received", "forwarded", "dropped", "duplicated", "reordered", "delayed",
@@ -290,15 +292,6 @@ class UdpProxy:
 # ---------------------------------------------------------------------- command line
 
 
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, not usage + error
-        raise _UsageError(message)
-
-
 def _port(text: str) -> int:
     try:
         v = int(text)
@@ -327,7 +320,7 @@ def _seconds(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description=(
+    p = OneLineParser(prog=PROG, description=(
         "Loopback UDP proxy between a vehicle (udpout to --vehicle-port) and a ground endpoint "
         "(udpin on --ground-port) that drops, duplicates, reorders and delays datagrams, per "
         "direction, reproducibly (--seed). Counters are printed as one JSON line on stderr at exit."))
@@ -350,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the proxy in the foreground; 0 after SIGINT/SIGTERM/--duration, 2 on a bad configuration."""
     try:
         args = build_parser().parse_args(argv)
-    except _UsageError as e:
+    except ConfigError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     except SystemExit as e:  # --help

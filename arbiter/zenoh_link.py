@@ -1,7 +1,7 @@
 """The arbiter's Zenoh shell: samples and liveliness changes in -> core events; Publish actions
-out. A callback stamps each sample with its arrival time and hands it to ``on_event`` (the
-service feeds the core right there) or, without one, queues it and wakes the loop; decoding and
-validation are the core's, so refusals are counted and recorded.
+out. A callback stamps each sample with its arrival time, queues it and wakes the service loop
+(a byte on ``wake_fd``); decoding and validation are the core's, so refusals are counted and
+recorded.
 
 Embedded by default: the arbiter's own peer session listens on a loopback endpoint and the
 operator connects to it, no router needed; ``--connect`` joins a router instead (fleets, docker).
@@ -24,8 +24,8 @@ from .zenoh_session import ZenohOptions, close_session, open_session
 class ZenohLink:
     """One Zenoh session for the arbiter of one or many vehicles: per vehicle, subscriptions to
     ``operator/*`` and ``autonomy/*`` data and to the operator's liveliness token (with history,
-    so a token declared before us is seen), and the arbiter's own token. Events are delivered as
-    ``on_event(vehicle, event)``, or queued for :meth:`receive` without an ``on_event``."""
+    so a token declared before us is seen), and the arbiter's own token. Events are queued as
+    ``(vehicle, event)`` for :meth:`receive`."""
 
     def __init__(self, options: ZenohOptions, vehicles, wake_fd: int | None = None, clock=time.time):
         vehicles = [vehicles] if isinstance(vehicles, str) else list(vehicles)
@@ -38,7 +38,6 @@ class ZenohLink:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._decls: list = []
         self.published = 0
-        self.on_event = None  # callable(vehicle, event): handle events on Zenoh's thread
 
     def open(self) -> None:
         s = self.session = open_session(self.options)
@@ -69,14 +68,11 @@ class ZenohLink:
                                           alive=sample.kind == zenoh.SampleKind.PUT))
 
     def _deliver(self, vehicle: str, ev) -> None:
-        if self.on_event is not None:
-            self.on_event(vehicle, ev)
-        else:
-            self.queue.put((vehicle, ev))
-            self._wake()
+        self.queue.put((vehicle, ev))
+        self._wake()
 
     def receive(self) -> list:
-        """``(vehicle, event)`` pairs queued so far (without an ``on_event``)."""
+        """``(vehicle, event)`` pairs queued so far."""
         events = []
         while True:
             try:

@@ -9,30 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import signal
 import sys
 
+from arbiter.cliutil import ConfigError as UsageError
+from arbiter.cliutil import OneLineParser
+from arbiter.cliutil import finite as _finite
+
 PROG = "flipteam plant"
-
-
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, not usage + error
-        raise _UsageError(message)
-
-
-def _finite(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return v
 
 
 def _positive(text: str) -> float:
@@ -68,7 +52,7 @@ def _noise_pair(text: str) -> tuple[float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description=(
+    p = OneLineParser(prog=PROG, description=(
         "Simulated MAVLink 2 vehicle: 1-D quadrotor altitude, the double integrator of the paper's "
         "eq. (26), flown by acceleration setpoints (SET_POSITION_TARGET_LOCAL_NED, type_mask 3135)."))
     a = p.add_argument
@@ -169,7 +153,7 @@ def _main(argv):
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except _UsageError as e:
+    except UsageError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     except SystemExit as e:  # --help
