@@ -10,6 +10,15 @@ tau with the exactly discretised model F(tau), B(tau) and the input the vehicle 
 forwarded setpoint), then update with the measured (h, v). Process noise is continuous white
 acceleration noise of spectral density q (filterpy's ``Q_continuous_white_noise``, the model of
 plant_sim's process noise), so the filter is right for any sample rate. Pure: no I/O, no clock.
+
+The covariance of a linear filter does not depend on the measurements: from P = R after a
+restart, the gaps tau alone fix every later P and gain K. So each (covariance, tau) transition is
+computed once, by filterpy's ``predict``/``update`` (Joseph form), and kept in a
+:class:`CovarianceChain` shared by every estimator of the same noise model (a fleet's vehicles,
+every episode); a sample then costs only the mean update x = F x + B u, x += K (z - x) in floats.
+The chain reaches filterpy's own fixed point bit for bit (after ~830 samples at 50 Hz), so the
+cache stays small; it is bounded anyway. Same numbers as a KalmanFilter stepped in full, to
+rounding (tests/test_estimation.py).
 """
 
 from __future__ import annotations
@@ -33,6 +42,64 @@ def _inv2(S: np.ndarray) -> np.ndarray:
     return np.array([[d, -b], [-c, a]]) / det
 
 
+class CovarianceChain:
+    """Covariances P_i reached from P_0 = R, and the transitions (i, tau) -> (j, F, B, K), each
+    computed once with a filterpy KalmanFilter. Deterministic (a memo of a pure function)."""
+
+    MAX_TRANSITIONS = 4096  # then start again from the covariances in use (irregular gaps)
+
+    def __init__(self, R: np.ndarray, q: float):
+        self.R, self.q = R, q
+        self.kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=1)
+        self.kf.H = np.eye(2)
+        self.kf.R = R
+        self.kf.inv = _inv2  # filterpy's documented hook; numpy's general inverse was a third of update()
+        self.Ps: list[np.ndarray] = []
+        self._index: dict[bytes, int] = {}
+        self._next: dict[tuple[int, float], tuple] = {}
+        self.start = self.index(R.copy())
+        self.computed = 0  # transitions computed (misses), for the tests
+
+    def index(self, P: np.ndarray) -> int:
+        key = P.tobytes()
+        i = self._index.get(key)
+        if i is None:
+            i = self._index[key] = len(self.Ps)
+            self.Ps.append(P)
+        return i
+
+    def transition(self, i: int, tau: float) -> tuple:
+        """``(j, F, B, K)``: predict over tau from P_i, then update; the new covariance is P_j."""
+        step = self._next.get((i, tau))
+        if step is None:
+            if len(self._next) >= self.MAX_TRANSITIONS:
+                P = self.Ps[i]
+                self.Ps, self._index, self._next = [], {}, {}
+                self.start = self.index(self.R.copy())
+                i = self.index(P)
+            kf = self.kf
+            kf.x, kf.P = np.zeros((2, 1)), self.Ps[i].copy()
+            F, B = double_integrator(tau)
+            if tau > 0:
+                Q = Q_continuous_white_noise(2, tau, self.q) if self.q > 0 else np.zeros((2, 2))
+                kf.predict(u=np.zeros((1, 1)), B=B, F=F, Q=Q)
+            kf.update(np.zeros(2))
+            step = self._next[(i, tau)] = (self.index(kf.P.copy()), F.tolist(), B[:, 0].tolist(), kf.K.tolist())
+            self.computed += 1
+        return step
+
+
+_chains: dict[tuple, CovarianceChain] = {}
+
+
+def _chain(sigma: tuple, q: float) -> CovarianceChain:
+    key = (tuple(float(s) for s in sigma), float(q))
+    chain = _chains.get(key)
+    if chain is None:
+        chain = _chains[key] = CovarianceChain(np.diag(np.square(np.asarray(key[0]))), key[1])
+    return chain
+
+
 class AltitudeEstimator:
     """x_hat = (altitude error, vertical velocity) from altitude and velocity telemetry.
 
@@ -46,13 +113,10 @@ class AltitudeEstimator:
         if not (math.isfinite(q) and q >= 0):
             raise ValueError(f"process noise q must be >= 0, got {q!r}")
         self.target = float(target_altitude)
-        self.q = float(q)
-        self.kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=1)
-        self.kf.H = np.eye(2)
-        self.kf.inv = _inv2  # filterpy's documented hook; numpy's general inverse was a third of update()
-        self.kf.R = np.diag(np.square(np.asarray(sigma, dtype=float)))
+        self.chain = _chain(sigma, q)
         self.initialised = False
-        self._cache: dict[float, tuple] = {}
+        self._x = (0.0, 0.0)
+        self._i = self.chain.start  # index of the covariance in the chain
 
     def restart(self, target_altitude: float | None = None) -> None:
         """Forget the estimate (a new episode after a reset, or a restarted vehicle)."""
@@ -62,34 +126,23 @@ class AltitudeEstimator:
 
     def step(self, tau: float, u: float, altitude: float, velocity: float) -> np.ndarray:
         """Predict over tau seconds under input u, update with (altitude, velocity); x_hat."""
-        z = np.array([altitude - self.target, velocity])
-        kf = self.kf
+        z0, z1 = altitude - self.target, float(velocity)
         if not self.initialised:
-            kf.x = z.reshape(2, 1)
-            kf.P = kf.R.copy()
+            self._x, self._i = (z0, z1), self.chain.start
             self.initialised = True
             return self.x_hat
-        if tau > 0:
-            F, B, Q = self._discretised(tau)
-            kf.predict(u=np.array([[u]]), B=B, F=F, Q=Q)
-        kf.update(z)
+        self._i, F, B, K = self.chain.transition(self._i, tau)
+        x0, x1 = self._x
+        if tau > 0:  # prior mean: F x + B u (eq. 26)
+            x0, x1 = F[0][0] * x0 + F[0][1] * x1 + B[0] * u, F[1][0] * x0 + F[1][1] * x1 + B[1] * u
+        y0, y1 = z0 - x0, z1 - x1  # innovation (H = I)
+        self._x = (x0 + K[0][0] * y0 + K[0][1] * y1, x1 + K[1][0] * y0 + K[1][1] * y1)
         return self.x_hat
-
-    def _discretised(self, tau: float):
-        """F, B, Q for a gap of tau s; cached, as the gaps repeat (dt, or the telemetry period)."""
-        cached = self._cache.get(tau)
-        if cached is None:
-            F, B = double_integrator(tau)
-            Q = Q_continuous_white_noise(2, tau, self.q) if self.q > 0 else np.zeros((2, 2))
-            cached = self._cache[tau] = (F, B, Q)
-            if len(self._cache) > 64:  # irregular gaps (realtime jitter): keep the cache small
-                self._cache.pop(next(iter(self._cache)))
-        return cached
 
     @property
     def x_hat(self) -> np.ndarray:
-        return self.kf.x[:, 0].copy()
+        return np.array(self._x)
 
     @property
     def P(self) -> np.ndarray:
-        return self.kf.P.copy()
+        return self.chain.Ps[self._i].copy()

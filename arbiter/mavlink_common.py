@@ -123,3 +123,32 @@ def split_frames(data: bytes) -> list[tuple[int, bytes]] | None:
         frames.append((msgid, data[i:i + length]))
         i += length
     return frames
+
+
+_LPN = mavlink.MAVLink_local_position_ned_message
+_LPN_STRUCT = struct.Struct(_LPN.native_format.decode())  # <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
+_LPN_LEN = _LPN_STRUCT.size  # 28
+_LPN_EXTRA = bytes((_LPN.crc_extra,))
+_x25crc = mavlink.x25crc
+
+
+def fast_local_position_ned(frame: bytes) -> tuple | None:
+    """``(system, component, time_boot_ms, x, y, z, vx, vy, vz)`` of an unsigned MAVLink 2
+    LOCAL_POSITION_NED frame whose CRC checks, else None (then pymavlink decodes it, and judges it).
+
+    The arbiter's one hot message, 50 times a second per vehicle: pymavlink's parser costs ~13 us
+    per frame, this ~2 us. Same checks as pymavlink's (magic, no signature, length, CRC with the
+    message's CRC_EXTRA), and MAVLink 2's truncated trailing zeros restored;
+    tests/test_fuzz.py holds the two to the same result on every frame."""
+    n = len(frame)
+    if n < 12 or frame[0] != 0xFD or frame[2] != 0:  # incompat_flags: a signed frame goes to pymavlink
+        return None
+    length = frame[1]
+    if length > _LPN_LEN or n != 12 + length or frame[7] != _LPN.id or frame[8] or frame[9]:
+        return None
+    crc = _x25crc(frame[1:10 + length])
+    crc.accumulate(_LPN_EXTRA)
+    if crc.crc != frame[10 + length] | frame[11 + length] << 8:
+        return None
+    payload = frame[10:10 + length] + bytes(_LPN_LEN - length)
+    return (frame[5], frame[6], *_LPN_STRUCT.unpack(payload))

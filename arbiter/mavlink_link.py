@@ -16,8 +16,8 @@ import math
 import time
 
 from .arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
-from .mavlink_common import (PARSE_ERRORS, ConfigError, guard_stream_timestamps, mavlink, mavutil, parse_datagram,
-                             parse_udp_url, probe_bind, split_frames)
+from .mavlink_common import (PARSE_ERRORS, ConfigError, fast_local_position_ned, guard_stream_timestamps, mavlink,
+                             mavutil, parse_datagram, parse_udp_url, probe_bind, split_frames)
 from .tlog import TlogWriter
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -29,8 +29,9 @@ MAX_ABS_VELOCITY = 1.0e3  # m/s
 _DRAIN_LIMIT = 256  # datagrams per call, so the loop is never starved by a flood
 #: the messages the arbiter acts on (LOCAL_POSITION_NED, HEARTBEAT, COMMAND_ACK, STATUSTEXT); the
 #: others are recorded as received and not decoded
-DECODED = frozenset((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_HEARTBEAT,
-                     mavlink.MAVLINK_MSG_ID_COMMAND_ACK, mavlink.MAVLINK_MSG_ID_STATUSTEXT))
+LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+DECODED = frozenset((LPN, mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
+                     mavlink.MAVLINK_MSG_ID_STATUSTEXT))
 
 
 class MavlinkLink:
@@ -94,31 +95,44 @@ class MavlinkLink:
                 break
             now = self.clock()
             frames = split_frames(data)
-            if frames is not None and not any(msgid in DECODED for msgid, _ in frames):
-                self._pass_over(frames, now)
+            if frames is None:  # not whole frames: pymavlink sorts the bytes out
+                events += self._decode(data, now)
                 continue
-            if frames is not None:  # decode the frames we use, pass over the others
-                self._pass_over([f for f in frames if f[0] not in DECODED], now)
-                data = b"".join(f for msgid, f in frames if msgid in DECODED)
-            messages, errors, truncated = parse_datagram(self.conn.mav, data)
-            events += [MavlinkRefused(now=now, reason="parse-error")] * errors
-            events += [MavlinkRefused(now=now, reason="truncated")] * truncated
-            for m in messages:
-                try:
-                    ev = self._event(m, now)
-                except PARSE_ERRORS + (AttributeError,):
-                    ev = MavlinkRefused(now=now, reason="parse-error")
-                if ev is not None:
-                    events.append(ev)
+            for msgid, frame in frames:  # in order: a reset's ACK comes before the next sample
+                if msgid not in DECODED:
+                    self._pass_over(frame, now)
+                elif msgid == LPN and self.signing_key is None and (lpn := fast_local_position_ned(frame)):
+                    self.frames_in += 1
+                    if self.tlog is not None:
+                        self.tlog.write(frame, now)
+                    ev = self._telemetry(now, lpn[0], lpn[1], lpn[2], lpn[5], lpn[8])
+                    if ev is not None:
+                        events.append(ev)
+                else:
+                    events += self._decode(frame, now)
         return events
 
-    def _pass_over(self, frames, now: float) -> None:
-        """Frames of messages the arbiter does not use (ALTITUDE and GLOBAL_POSITION_INT repeat
+    def _decode(self, data: bytes, now: float) -> list:
+        """Events of the frames in ``data``, decoded by pymavlink."""
+        events = []
+        messages, errors, truncated = parse_datagram(self.conn.mav, data)
+        events += [MavlinkRefused(now=now, reason="parse-error")] * errors
+        events += [MavlinkRefused(now=now, reason="truncated")] * truncated
+        for m in messages:
+            try:
+                ev = self._event(m, now)
+            except PARSE_ERRORS + (AttributeError,):
+                ev = MavlinkRefused(now=now, reason="parse-error")
+            if ev is not None:
+                events.append(ev)
+        return events
+
+    def _pass_over(self, frame: bytes, now: float) -> None:
+        """A frame of a message the arbiter does not use (ALTITUDE and GLOBAL_POSITION_INT repeat
         the sample, echoes ...): into the .tlog as received, not decoded."""
-        self.frames_passed += len(frames)
+        self.frames_passed += 1
         if self.tlog is not None:
-            for _, frame in frames:
-                self.tlog.write(frame, now)
+            self.tlog.write(frame, now)
 
     def _event(self, m, now: float):
         mtype = m.get_type()
@@ -127,6 +141,8 @@ class MavlinkLink:
         self.frames_in += 1
         if self.tlog is not None:
             self.tlog.write(m.get_msgbuf(), now)
+        if mtype == "LOCAL_POSITION_NED" and not (self.signing_key is not None and not m.get_signed()):
+            return self._telemetry(now, m.get_srcSystem(), m.get_srcComponent(), m.time_boot_ms, m.z, m.vz)
         if m.get_srcSystem() != self.system_id:
             return MavlinkRefused(now=now, reason="foreign-system")
         if m.get_srcComponent() != VEHICLE_COMPONENT:
@@ -134,13 +150,6 @@ class MavlinkLink:
         if self.signing_key is not None and not m.get_signed():
             signed = m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED
             return MavlinkRefused(now=now, reason="bad-signature" if signed else "unsigned")
-        if mtype == "LOCAL_POSITION_NED":
-            z, vz = float(m.z), float(m.vz)
-            if not (math.isfinite(z) and math.isfinite(vz)):
-                return MavlinkRefused(now=now, reason="non-finite")
-            if abs(z) > MAX_ABS_ALTITUDE or abs(vz) > MAX_ABS_VELOCITY:
-                return MavlinkRefused(now=now, reason="absurd")
-            return Telemetry(now=now, time_boot_ms=int(m.time_boot_ms), altitude=-z, velocity=-vz)
         if mtype == "HEARTBEAT":
             return VehicleHeartbeat(now=now, mode=int(m.custom_mode))
         if mtype == "COMMAND_ACK" and m.command == MAV_CMD_SIM_RESET:
@@ -148,6 +157,20 @@ class MavlinkLink:
         if mtype == "STATUSTEXT" and self.log is not None and m.severity <= mavlink.MAV_SEVERITY_WARNING:
             self.log(f"vehicle: {m.text}")
         return None  # ALTITUDE and GLOBAL_POSITION_INT repeat the sample; echoes are in the tlog
+
+    def _telemetry(self, now: float, system: int, component: int, time_boot_ms, z, vz):
+        """The Telemetry event of one LOCAL_POSITION_NED (decoded by pymavlink or by
+        :func:`fast_local_position_ned`), or the refusal; None for another component's."""
+        if system != self.system_id:
+            return MavlinkRefused(now=now, reason="foreign-system")
+        if component != VEHICLE_COMPONENT:
+            return None
+        z, vz = float(z), float(vz)
+        if not (math.isfinite(z) and math.isfinite(vz)):
+            return MavlinkRefused(now=now, reason="non-finite")
+        if abs(z) > MAX_ABS_ALTITUDE or abs(vz) > MAX_ABS_VELOCITY:
+            return MavlinkRefused(now=now, reason="absurd")
+        return Telemetry(now=now, time_boot_ms=int(time_boot_ms), altitude=-z, velocity=-vz)
 
     # ------------------------------------------------------------------ out
 

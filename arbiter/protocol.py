@@ -32,6 +32,7 @@ Everything here is pure: no clock (``now`` is passed in), no I/O, no globals.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import re
 import secrets
@@ -120,16 +121,17 @@ class VehicleKeys:
         """``flipteam/<vehicle>/**``: every key of the vehicle."""
         return f"{self.root}/**"
 
-    state = property(lambda self: key(self.vehicle, "state"))
-    decision = property(lambda self: key(self.vehicle, "decision"))
-    alert = property(lambda self: key(self.vehicle, "alert"))
-    diagnostics = property(lambda self: key(self.vehicle, "diagnostics"))
-    episode = property(lambda self: key(self.vehicle, "episode"))
-    operator_intent = property(lambda self: key(self.vehicle, "operator/intent"))
-    operator_setpoint = property(lambda self: key(self.vehicle, "operator/setpoint"))
-    autonomy_setpoint = property(lambda self: key(self.vehicle, "autonomy/setpoint"))
-    operator_alive = property(lambda self: key(self.vehicle, "operator/alive"))
-    arbiter_alive = property(lambda self: key(self.vehicle, "arbiter/alive"))
+    # The keys, validated once: looked up at every message of every vehicle.
+    state = functools.cached_property(lambda self: key(self.vehicle, "state"))
+    decision = functools.cached_property(lambda self: key(self.vehicle, "decision"))
+    alert = functools.cached_property(lambda self: key(self.vehicle, "alert"))
+    diagnostics = functools.cached_property(lambda self: key(self.vehicle, "diagnostics"))
+    episode = functools.cached_property(lambda self: key(self.vehicle, "episode"))
+    operator_intent = functools.cached_property(lambda self: key(self.vehicle, "operator/intent"))
+    operator_setpoint = functools.cached_property(lambda self: key(self.vehicle, "operator/setpoint"))
+    autonomy_setpoint = functools.cached_property(lambda self: key(self.vehicle, "autonomy/setpoint"))
+    operator_alive = functools.cached_property(lambda self: key(self.vehicle, "operator/alive"))
+    arbiter_alive = functools.cached_property(lambda self: key(self.vehicle, "arbiter/alive"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -329,6 +331,7 @@ class Outbox:
             raise ValueError(f"invalid sender id {sender!r}")
         self.sender = sender
         self.seq = 0
+        self._keys: dict[str, str] = {}  # channel -> key expression
 
     def make(self, kind: type, *, k: int, episode: int, stamp: float, **fields) -> Message:
         """A new message of type ``kind`` with the next seq; ``stamp`` is the caller's unix time."""
@@ -339,7 +342,11 @@ class Outbox:
     def encode(self, kind: type, **kwargs) -> tuple[str, bytes]:
         """``(key expression, payload)`` for a new message (see :meth:`make`)."""
         msg = self.make(kind, **kwargs)
-        return key(self.vehicle, channel_of(msg)), encode(msg)
+        channel = channel_of(msg)
+        key_expr = self._keys.get(channel)
+        if key_expr is None:
+            key_expr = self._keys[channel] = key(self.vehicle, channel)
+        return key_expr, encode(msg)
 
 
 # ---------------------------------------------------------------------------------------------

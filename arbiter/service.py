@@ -20,6 +20,8 @@ import sys
 import threading
 import time
 
+from . import protocol as P
+from .arbitration import Note, Publish, Tick
 from .cliutil import ConfigError, OneLineParser, finite
 
 PROG = "flipteam arbiter"
@@ -184,9 +186,6 @@ class Service:
                 "vehicles": len(self.lanes)}
 
     def _execute(self, lane, actions) -> None:
-        from . import protocol as P
-        from .arbitration import Note, Publish
-
         core = lane.core
         for a in actions:
             if isinstance(a, Publish):
@@ -234,8 +233,6 @@ class Service:
             os.close(wake_w)
 
     def _loop(self, stop, duration, wake_r) -> None:
-        from .arbitration import Tick
-
         sys.setswitchinterval(0.0005)  # Zenoh's threads get the GIL soon to enqueue a sample
         by_fd = {lane.mav.fileno(): lane for lane in self.lanes}
         fds = [*by_fd, wake_r]

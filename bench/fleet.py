@@ -22,6 +22,7 @@ For each N the run lasts ``--seconds`` after a warm-up; the table gives the CPU 
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import os
 import platform
@@ -66,7 +67,7 @@ def _free_ports(n: int, kind=socket.SOCK_DGRAM) -> int:
 # ---------------------------------------------------------------------- vehicles mode
 
 
-def run_vehicles(n: int, base_port: int, seconds: float, warmup: float) -> dict:
+def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned: bool = False) -> dict:
     os.environ["MAVLINK20"] = "1"
     from arbiter.mavlink_common import mavlink, parse_datagram
 
@@ -84,24 +85,26 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float) -> dict:
         vehicles.append(v)
         sel.register(s, selectors.EVENT_READ, v)
     period = 1.0 / RATE_HZ
+    per_step = int(round(DT_MS / 1000.0 / period))  # samples per control step (5)
     t_start = time.monotonic()
     t_measure = t_start + warmup
     t_end = t_measure + seconds
-    # Vehicle i samples at t_start + (tick + i / n) period: phases spread over the period, as
-    # independent vehicles would be, not a burst of n samples at once.
+    # Vehicle i starts at phase i / n of the control period (``--aligned``: of the sample period):
+    # independent vehicles' control steps fall anywhere in the 100 ms, not in the same 20 ms.
+    spread = (1 if aligned else per_step) * period
+    offset = [spread * i / n for i in range(n)]
     ticks = [0] * n
     latencies: list[float] = []
     steps = drops = 0
+    heap = [(t_start + offset[i], i) for i in range(n)]  # (due time of the next sample, vehicle)
+    heapq.heapify(heap)
 
-    def due(i: int) -> float:
-        return t_start + (ticks[i] + i / n) * period
-
-    nxt = 0  # the vehicle whose sample is due next (round robin keeps the order of due times)
     while True:
         now = time.monotonic()
         if now >= t_end:
             break
-        if now >= due(nxt):
+        if now >= heap[0][0]:
+            nxt = heap[0][1]
             v, i = vehicles[nxt], nxt
             ms = ticks[i] * int(period * 1000)
             measuring = now >= t_measure
@@ -124,10 +127,10 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float) -> dict:
             except OSError:
                 pass
             ticks[i] += 1
-            nxt = (nxt + 1) % n
+            heapq.heapreplace(heap, (t_start + offset[i] + ticks[i] * period, i))
             timeout = 0.0
         else:
-            timeout = max(0.0, due(nxt) - now)
+            timeout = max(0.0, heap[0][0] - now)
         for key, _ in sel.select(timeout):
             v = key.data
             while True:
@@ -201,7 +204,8 @@ class _Lines:
         return self.lines
 
 
-def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry") -> dict:
+def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry",
+            aligned: bool = False) -> dict:
     base = _free_ports(n)
     me = [sys.executable, str(Path(__file__).resolve())]
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
@@ -221,7 +225,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
         for j, log in enumerate(logs):
             log.wait_for("operator alive", share[j], 120)
         veh = _spawn([*me, "--mode", "vehicles", "--n", str(n), "--base-port", str(base),
-                      "--seconds", str(seconds), "--warmup", str(warmup)])
+                      "--seconds", str(seconds), "--warmup", str(warmup), *(("--aligned",) if aligned else ())])
         time.sleep(warmup)
         procs = [("arbiter", p) for p in arbs] + [("vehicles", veh), ("operators", ops)]
         cpu0 = [cpu_seconds(p.pid) for _, p in procs]
@@ -248,6 +252,11 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
         if a is not None and b is not None:
             res["cpu"][name] = res["cpu"].get(name, 0.0) + (b - a) / span
     res["refused"] = sum(sum(s["refused"].values()) for s in stats)
+    reasons: dict = {}
+    for st in stats:
+        for k, v in st["refused"].items():
+            reasons[k] = reasons.get(k, 0) + v
+    res["reasons"] = reasons
     res["failsafes"] = sum(s["failsafes"] for s in stats)
     res["forwarded"] = sum(s["counters"]["forwarded"] for s in stats)
     res["n"] = n
@@ -265,11 +274,14 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=float, default=5.0, help="seconds before measuring (default %(default)s)")
     ap.add_argument("--estimator-rate", choices=("telemetry", "control"), default="telemetry",
                     help="the arbiters' Kalman filter rate (default %(default)s)")
+    ap.add_argument("--aligned", action="store_true",
+                    help="every vehicle's control step in the same 20 ms of the 100 ms (a burst each "
+                         "control period; default: phases spread over the control period)")
     ap.add_argument("--arbiters", type=int, default=1,
                     help="arbiter processes sharing the fleet (vehicles partitioned; default %(default)s)")
     args = ap.parse_args(argv)
     if args.mode == "vehicles":
-        print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup)))
+        print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup, args.aligned)))
         return 0
     if args.mode == "operators":
         stop = threading.Event()
@@ -280,16 +292,16 @@ def main(argv=None) -> int:
     print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them)")
+          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them)")
     print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
           f"{'p50 ms':>7} {'p99 ms':>7} {'refused':>8} {'failsafes':>9}")
     for n in sizes:
-        r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate)
+        r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned)
         c = r["cpu"]
         print(f"{n:>4} {c.get('arbiter', float('nan')):>8.2f} {c.get('vehicles', float('nan')):>9.2f} "
               f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
               f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
-              f"{r['failsafes']:>9}", flush=True)
+              f"{r['failsafes']:>9}" + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
     return 0
 
 

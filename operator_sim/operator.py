@@ -34,7 +34,6 @@ from .human import HumanModel
 @dataclass
 class Stats:
     decisions: int = 0
-    states: int = 0
     intents: dict = field(default_factory=lambda: {"override": 0, "request-handoff": 0, "idle": 0})
     spontaneous: int = 0
     setpoints: int = 0
@@ -64,7 +63,6 @@ class OperatorNode:
         self._order = 0
         self._pubs = None
         self._decls: list = []
-        self.last_state: P.State | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -89,8 +87,9 @@ class OperatorNode:
                                           congestion_control=zenoh.CongestionControl.BLOCK, express=True),
                       s.declare_publisher(self.keys.operator_setpoint,
                                           congestion_control=zenoh.CongestionControl.BLOCK, express=True))
+        # Decisions only: a decision carries x_hat, and State (every step) is for displays; taking
+        # it too would cost this process a second sample per step.
         self._decls = [s.declare_subscriber(self.keys.decision, self._on_sample),
-                       s.declare_subscriber(self.keys.state, self._on_sample),
                        s.liveliness().declare_token(self.keys.operator_alive)]
 
     def detach(self) -> None:
@@ -143,9 +142,7 @@ class OperatorNode:
         if isinstance(msg, P.Refusal):
             self._say(f"refused ({msg}): {self.inbox.last_detail}")
             return
-        if isinstance(msg, P.State):
-            self.stats.states += 1
-            self.last_state = msg
+        if not isinstance(msg, P.Decision):
             return
         self.stats.decisions += 1
         if self.response_delay > 0:
@@ -178,7 +175,7 @@ class OperatorNode:
         st = self.stats
         refused = {k: v for k, v in self.inbox.refusals.items() if v}
         return (f"operator {self.keys.vehicle}: {st.decisions} decisions, intents {st.intents}"
-                f" ({st.spontaneous} spontaneous), {st.setpoints} setpoints, {st.states} states,"
+                f" ({st.spontaneous} spontaneous), {st.setpoints} setpoints,"
                 f" {st.errors} unanswerable, refused {refused or 0}")
 
 

@@ -16,6 +16,7 @@ import itertools
 import json
 import math
 import socket
+import struct
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -25,7 +26,7 @@ from arbiter import protocol as P
 from arbiter.arbitration import Arbiter, ArbiterConfig, Forward, Liveliness, MavlinkRefused, Sample, Telemetry
 from arbiter.demo import free_port
 from arbiter.flipteam.scenario import load
-from arbiter.mavlink_common import mavlink
+from arbiter.mavlink_common import fast_local_position_ned, mavlink, parse_datagram
 from arbiter.mavlink_link import MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, MavlinkLink
 from stack import report
 
@@ -152,6 +153,34 @@ def test_bad_mavlink_input_is_refused_counted_and_never_forwarded(wire, inputs):
     assert counted == {f"mavlink/{r}": sent.count(r) for r in set(sent)}
     assert core.counters["telemetry"] == 0
     _tally("mavlink", len(inputs), counted, sum(isinstance(a, Forward) for a in actions))
+
+
+@given(fields=st.tuples(st.integers(0, 2**32 - 1), *[st.floats(width=32)] * 6), system=st.integers(0, 255),
+       flips=st.lists(st.tuples(st.integers(0, 60), st.integers(1, 255)), max_size=2),
+       cut=st.integers(0, 3))
+def test_the_fast_lpn_decoder_agrees_with_pymavlink(fields, system, flips, cut):
+    """fast_local_position_ned takes a frame only if pymavlink decodes it to the same fields, and
+    never one pymavlink refuses: valid frames (trailing zeros truncated by MAVLink 2 included),
+    frames with flipped bytes, cut frames."""
+    original = _encoder(system, 1).local_position_ned_encode(*fields).pack(_encoder(system, 1))
+    frame = bytearray(original)
+    for i, x in flips:
+        if i < len(frame):
+            frame[i] ^= x
+    frame = bytes(frame[:len(frame) - cut])
+    fast = fast_local_position_ned(frame)
+    rx = mavlink.MAVLink(None)
+    rx.robust_parsing = True
+    messages, _, _ = parse_datagram(rx, frame)
+    good = [m for m in messages if m.get_type() == "LOCAL_POSITION_NED"]
+    if fast is None:
+        assert frame != original, "a valid frame was not taken"
+        return
+    assert len(good) == 1 and len(messages) == 1
+    m = good[0]
+    expected = (m.get_srcSystem(), m.get_srcComponent(), m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz)
+    assert [struct.pack("<f", v) if isinstance(v, float) else v for v in fast] == \
+        [struct.pack("<f", v) if isinstance(v, float) else v for v in expected]
 
 
 def test_valid_telemetry_after_bad_input_is_still_taken(wire):
