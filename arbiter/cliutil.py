@@ -26,3 +26,29 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         raise ConfigError(message)
+
+
+def run_command(prog: str, build_parser, body, argv: list[str] | None, errors: tuple = ()) -> int:
+    """The ``main()`` of a long-running command.
+
+    ``-h``/``--help`` prints the help and returns 0 (before anything heavy is set up). Otherwise
+    ``body(argv, stop)`` runs with SIGINT/SIGTERM setting ``stop``, blocked before any Zenoh
+    thread exists (:class:`arbiter.signals.StopOnSignals`), and returns the exit status; a
+    :class:`ConfigError`, or one of ``errors``, is printed as ``<prog>: error: <message>`` and
+    returns 2."""
+    import sys
+    import threading
+
+    from .signals import StopOnSignals
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("-h", "--help") for a in argv):
+        build_parser().print_help()
+        return 0
+    stop = threading.Event()
+    with StopOnSignals(stop):
+        try:
+            return body(argv, stop)
+        except (ConfigError, *errors) as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2

@@ -97,19 +97,21 @@ class MavlinkLink:
             frames = split_frames(data)
             if frames is None:  # not whole frames: pymavlink sorts the bytes out
                 events += self._decode(data, now)
-                continue
+                frames = ()
             for msgid, frame in frames:  # in order: a reset's ACK comes before the next sample
                 if msgid not in DECODED:
                     self._pass_over(frame, now)
                 elif msgid == LPN and self.signing_key is None and (lpn := fast_local_position_ned(frame)):
                     self.frames_in += 1
                     if self.tlog is not None:
-                        self.tlog.write(frame, now)
+                        self.tlog.write(frame, now, flush=False)
                     ev = self._telemetry(now, lpn[0], lpn[1], lpn[2], lpn[5], lpn[8])
                     if ev is not None:
                         events.append(ev)
                 else:
                     events += self._decode(frame, now)
+            if self.tlog is not None:
+                self.tlog.flush()  # the datagram's frames in one write
         return events
 
     def _decode(self, data: bytes, now: float) -> list:
@@ -132,7 +134,7 @@ class MavlinkLink:
         the sample, echoes ...): into the .tlog as received, not decoded."""
         self.frames_passed += 1
         if self.tlog is not None:
-            self.tlog.write(frame, now)
+            self.tlog.write(frame, now, flush=False)
 
     def _event(self, m, now: float):
         mtype = m.get_type()
@@ -140,7 +142,7 @@ class MavlinkLink:
             return MavlinkRefused(now=now, reason="bad-frame")
         self.frames_in += 1
         if self.tlog is not None:
-            self.tlog.write(m.get_msgbuf(), now)
+            self.tlog.write(m.get_msgbuf(), now, flush=False)
         if mtype == "LOCAL_POSITION_NED" and not (self.signing_key is not None and not m.get_signed()):
             return self._telemetry(now, m.get_srcSystem(), m.get_srcComponent(), m.time_boot_ms, m.z, m.vz)
         if m.get_srcSystem() != self.system_id:

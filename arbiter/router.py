@@ -32,8 +32,7 @@ import sys
 import threading
 import time
 
-from .cliutil import ConfigError, OneLineParser
-from .signals import StopOnSignals
+from .cliutil import ConfigError, OneLineParser, run_command
 from .zenoh_session import split_endpoints
 
 PROG = "flipteam router"
@@ -196,38 +195,37 @@ def _wait(stop: threading.Event, duration: float | None) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``flipteam router [options]``; returns the exit status."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in argv):
-        build_parser().print_help()
-        return 0
-    stop = threading.Event()
-    with StopOnSignals(stop):  # before any Zenoh thread exists
-        from .zenoh_session import ZenohSetupError, close_session, open_session
+    from .zenoh_session import ZenohSetupError
 
-        denials = None
-        try:
-            opts, duration, quiet, count = _options(argv)
-            if count:
-                denials = AclDenials(report=None if quiet else lambda text: print(
-                    f"{PROG}: {text}", file=sys.stderr, flush=True))
-                denials.start()
-            s = open_session(opts)
-        except (ConfigError, ZenohSetupError) as exc:
-            if denials is not None:
-                denials.stop()
-            print(f"{PROG}: error: {exc}", file=sys.stderr)
-            return 2
-        t0 = time.monotonic()
-        try:
-            if not quiet:
-                print(f"{PROG}: {s.zid()} listening on {', '.join(opts.listen)}"
-                      + (f", connecting to {', '.join(opts.connect)}" if opts.connect else "")
-                      + (" (authenticated)" if opts.auth_dictionary_file else ""), file=sys.stderr, flush=True)
-            _wait(stop, duration)
-        finally:
-            close_session(s)
-            if denials is not None:
-                denials.stop()
+    return run_command(PROG, build_parser, _main, argv, errors=(ZenohSetupError,))
+
+
+def _main(argv: list[str], stop: threading.Event) -> int:
+    from .zenoh_session import close_session, open_session
+
+    opts, duration, quiet, count = _options(argv)
+    denials = None
+    if count:
+        denials = AclDenials(report=None if quiet else lambda text: print(
+            f"{PROG}: {text}", file=sys.stderr, flush=True))
+        denials.start()
+    try:
+        s = open_session(opts)
+    except BaseException:
+        if denials is not None:
+            denials.stop()
+        raise
+    t0 = time.monotonic()
+    try:
+        if not quiet:
+            print(f"{PROG}: {s.zid()} listening on {', '.join(opts.listen)}"
+                  + (f", connecting to {', '.join(opts.connect)}" if opts.connect else "")
+                  + (" (authenticated)" if opts.auth_dictionary_file else ""), file=sys.stderr, flush=True)
+        _wait(stop, duration)
+    finally:
+        close_session(s)
+        if denials is not None:
+            denials.stop()
     if not quiet:
         print(f"{PROG}: stopped after {time.monotonic() - t0:.1f} s", file=sys.stderr, flush=True)
         if denials is not None:

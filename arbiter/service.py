@@ -22,7 +22,7 @@ import time
 
 from . import protocol as P
 from .arbitration import Note, Publish, Tick
-from .cliutil import ConfigError, OneLineParser, finite
+from .cliutil import ConfigError, OneLineParser, finite, run_command
 
 PROG = "flipteam arbiter"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -283,19 +283,7 @@ def summary(core) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .signals import StopOnSignals
-
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in argv):
-        build_parser().print_help()
-        return 0
-    stop = threading.Event()
-    with StopOnSignals(stop):  # before any Zenoh thread exists, so they inherit the signal mask
-        try:
-            return _main(argv, stop)
-        except ConfigError as exc:
-            print(f"{PROG}: error: {exc}", file=sys.stderr)
-            return 2
+    return run_command(PROG, build_parser, _main, argv)
 
 
 def _main(argv, stop) -> int:

@@ -58,3 +58,40 @@ def freeze_heap() -> None:
     objects only, not for traversing the whole start-up heap at every full collection."""
     gc.collect()
     gc.freeze()
+
+
+class StopRequest:
+    """A stop flag that also wakes a ``select`` loop: ``request()`` (safe from a signal handler
+    or another thread) sets it and makes :meth:`fileno` readable; the loop selects on it and
+    calls :meth:`drain` when it is."""
+
+    def __init__(self):
+        import socket
+
+        self.requested = False
+        self._r, self._w = socket.socketpair()
+        self._r.setblocking(False)
+        self._w.setblocking(False)
+
+    def fileno(self) -> int:
+        return self._r.fileno()
+
+    def request(self) -> None:
+        self.requested = True
+        try:
+            self._w.send(b"\0")
+        except OSError:  # full (a wake-up is pending anyway) or closed
+            pass
+
+    def drain(self) -> None:
+        try:
+            self._r.recv(64)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        for s in (self._r, self._w):
+            try:
+                s.close()
+            except OSError:
+                pass

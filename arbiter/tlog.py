@@ -8,7 +8,8 @@ pymavlink's own ``setup_logfile()`` writes nothing on UDP links, so the vehicle 
 record frames themselves: outgoing frames by wrapping the connection's ``write`` (one call per frame), incoming
 frames from ``msg.get_msgbuf()`` after decoding. Bytes that do not decode as a frame (bad CRC,
 garbage, truncated) are counted, not recorded: a reader could not resynchronise on them.
-Each record is flushed so that a crash or kill loses at most the record being written.
+Each record is flushed so that a crash or kill loses at most the record being written; a receiver
+may flush the frames of one datagram together (``flush=False``, then :meth:`TlogWriter.flush`).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ _STAMP = struct.Struct(">Q")
 
 
 class TlogWriter:
-    """Append-only .tlog writer, one flushed record per frame."""
+    """Append-only .tlog writer, one flushed record per frame (or per datagram)."""
 
     def __init__(self, path: str, clock=time.time) -> None:
         self.path = path
@@ -28,11 +29,15 @@ class TlogWriter:
         self._f = open(path, "wb")
         self.records = 0
 
-    def write(self, frame: bytes | bytearray, t_unix: float | None = None) -> None:
+    def write(self, frame: bytes | bytearray, t_unix: float | None = None, flush: bool = True) -> None:
         t = self._clock() if t_unix is None else t_unix
         self._f.write(_STAMP.pack(int(t * 1e6)) + bytes(frame))
-        self._f.flush()
+        if flush:
+            self._f.flush()
         self.records += 1
+
+    def flush(self) -> None:
+        self._f.flush()
 
     def close(self) -> None:
         if not self._f.closed:

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cliutil import ConfigError, OneLineParser
+from .signals import StopRequest
 
 PROG = "udp_proxy"
 DIRECTIONS = ("to_ground", "to_vehicle")
@@ -132,11 +133,10 @@ class UdpProxy:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
         self.vehicle_port = self._vsock.getsockname()[1]
         self._out = {"to_ground": self._gsock, "to_vehicle": self._vsock}
-        self._wake_r, self._wake_w = socket.socketpair()
+        self._stop = StopRequest()
         self._heap: list[tuple] = []  # (due, tie, direction, data): the delayed datagrams
         self._tie = 0
         self._lock = threading.Lock()  # guards the counters against stats() from another thread
-        self._stop = False
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ public
@@ -157,11 +157,7 @@ class UdpProxy:
 
     def request_stop(self) -> None:
         """Ask run() to return (safe from a signal handler or another thread)."""
-        self._stop = True
-        try:
-            self._wake_w.send(b"\0")
-        except OSError:
-            pass
+        self._stop.request()
 
     def __enter__(self) -> "UdpProxy":
         return self.start()
@@ -183,16 +179,16 @@ class UdpProxy:
 
     def run(self) -> None:
         """Serve until request_stop(): select on both sockets, sleeping until the next due datagram."""
-        socks = [self._vsock, self._gsock, self._wake_r]
-        while not self._stop:
+        socks = [self._vsock, self._gsock, self._stop]
+        while not self._stop.requested:
             now = time.monotonic()
             with self._lock:
                 self._release_due(now)
             due = self._next_due()
             timeout = None if due is None else max(0.0, due - time.monotonic())
             ready, _, _ = select.select(socks, [], [], timeout)
-            if self._wake_r in ready:
-                self._wake_r.recv(64)
+            if self._stop in ready:
+                self._stop.drain()
             with self._lock:
                 if self._vsock in ready:
                     self._drain(self._vsock, "to_ground")
@@ -284,7 +280,7 @@ class UdpProxy:
         return min(dues, default=None)
 
     def _close_sockets(self) -> None:
-        for s in (self._vsock, self._gsock, getattr(self, "_wake_r", None), getattr(self, "_wake_w", None)):
+        for s in (self._vsock, self._gsock, getattr(self, "_stop", None)):
             if s is not None:
                 s.close()
 

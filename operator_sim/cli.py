@@ -12,24 +12,16 @@ import math
 import sys
 import threading
 
-from arbiter.signals import StopOnSignals as _StopOnSignals
+from arbiter.cliutil import ConfigError, OneLineParser, run_command
 from arbiter.signals import freeze_heap
 from arbiter.zenoh_session import split_endpoints as _endpoints
 
+PROG = "flipteam operator"
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, no usage dump
-        raise _ConfigError(message)
-
-
-class _ConfigError(Exception):
-    pass
-
-
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="flipteam operator",
+    ap = OneLineParser(prog=PROG,
                  description="A simulated human operator: answers the arbiter's decisions over Zenoh.")
     ap.add_argument("--vehicle", default="v1", help="vehicle id (default v1)")
     ap.add_argument("--scenario", default="quadrotor-altitude",
@@ -59,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _configure(argv):
-    """Parse and validate everything; return (node, duration, quiet) or raise _ConfigError."""
+    """Parse and validate everything; return (node, duration, quiet) or raise ConfigError."""
     import numpy as np
 
     from arbiter.protocol import validate_vehicle
@@ -72,26 +64,26 @@ def _configure(argv):
     try:
         validate_vehicle(args.vehicle)
     except ValueError as exc:
-        raise _ConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     for name in ("spontaneous_rate", "response_delay", "max_age", "duration"):
         v = getattr(args, name)
         if v is not None and not math.isfinite(v):
-            raise _ConfigError(f"--{name.replace('_', '-')}: must be a finite number")
+            raise ConfigError(f"--{name.replace('_', '-')}: must be a finite number")
     if args.response_delay < 0:
-        raise _ConfigError("--response-delay: must be >= 0")
+        raise ConfigError("--response-delay: must be >= 0")
     if args.max_age <= 0:
-        raise _ConfigError("--max-age: must be > 0")
+        raise ConfigError("--max-age: must be > 0")
     if args.duration is not None and args.duration < 0:
-        raise _ConfigError("--duration: must be >= 0")
+        raise ConfigError("--duration: must be >= 0")
     if args.seed < 0:
-        raise _ConfigError("--seed: must be >= 0")
+        raise ConfigError("--seed: must be >= 0")
 
     from arbiter.flipteam.scenario import load
 
     try:
         scenario = load(args.scenario)
     except (ValueError, OSError) as exc:  # ModelError is a ValueError with a one-line message
-        raise _ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
+        raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
     model = scenario.model
     try:
         if args.profile is not None:
@@ -106,11 +98,11 @@ def _configure(argv):
             p = validate_profile(model.p, model.L)
     except ValueError as exc:
         opt = "--profile" if args.profile is not None else "--propensity" if args.propensity is not None else "--scenario p"
-        raise _ConfigError(f"{opt}: {exc}") from None
+        raise ConfigError(f"{opt}: {exc}") from None
     try:
         human = HumanModel(p, model.K, seed=args.seed, spontaneous_rate=args.spontaneous_rate)
     except ValueError as exc:
-        raise _ConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
 
     connect, listen = _endpoints(args.connect), _endpoints(args.listen)
     if not connect and not listen:
@@ -122,7 +114,7 @@ def _configure(argv):
             from arbiter.zenoh_session import read_auth_file
             read_auth_file(args.auth_file)
     except ZenohSetupError as exc:
-        raise _ConfigError(str(exc)) from None
+        raise ConfigError(str(exc)) from None
     node = OperatorNode(human, args.vehicle, opts, response_delay=args.response_delay,
                         max_age=args.max_age, log=None if args.quiet else stderr_log)
     return node, args.duration, args.quiet
@@ -130,28 +122,15 @@ def _configure(argv):
 
 def main(argv: list[str] | None = None) -> int:
     """``flipteam operator [options]``; returns the exit status."""
-    prog = "flipteam operator"
-    if argv is None:
-        argv = sys.argv[1:]
-    if any(a in ("-h", "--help") for a in argv):
-        build_parser().print_help()
-        return 0
-    stop = threading.Event()
-    with _StopOnSignals(stop):
-        try:
-            node, duration, quiet = _configure(argv)
-        except _ConfigError as exc:
-            print(f"{prog}: error: {exc}", file=sys.stderr)
-            return 2
+    from arbiter.zenoh_session import ZenohSetupError
 
-        from arbiter.zenoh_session import ZenohSetupError
+    return run_command(PROG, build_parser, _main, argv, errors=(ZenohSetupError,))
 
-        try:
-            freeze_heap()
-            node.run(stop, duration)
-        except ZenohSetupError as exc:
-            print(f"{prog}: error: {exc}", file=sys.stderr)
-            return 2
+
+def _main(argv: list[str], stop: threading.Event) -> int:
+    node, duration, quiet = _configure(argv)
+    freeze_heap()
+    node.run(stop, duration)
     if not quiet:
         print(node.summary(), file=sys.stderr, flush=True)
     return 0

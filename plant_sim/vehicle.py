@@ -20,7 +20,6 @@ import errno
 import math
 import os
 import select
-import socket
 import time
 from dataclasses import dataclass, field
 
@@ -35,6 +34,7 @@ mavlink = mavutil.mavlink
 from .dynamics import AltitudeDynamics, HoldController, check_acceleration, validate_accel_limit  # noqa: E402
 from arbiter.mavlink_common import (PARSE_ERRORS, ConfigError, guard_stream_timestamps, parse_datagram,  # noqa: E402
                                     parse_udp_url, probe_bind)
+from arbiter.signals import StopRequest  # noqa: E402
 from arbiter.tlog import TlogWriter  # noqa: E402
 
 SYSTEM_ID = 1
@@ -168,10 +168,7 @@ class Vehicle:
         self._batch: list[bytes] | None = None  # frames waiting to go out as one datagram
         self._last_copy_answer = -math.inf
         self._tlog: TlogWriter | None = None
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
-        self._stop = False
+        self._stop = StopRequest()
         self._last_text: dict[str, float] = {}
         self._counters = {
             "frames_sent": 0, "frames_received": 0, "bad_frames": 0, "parse_errors": 0,
@@ -236,19 +233,11 @@ class Vehicle:
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None
-        for s in (self._wake_r, self._wake_w):
-            try:
-                s.close()
-            except OSError:
-                pass
+        self._stop.close()
 
     def request_stop(self) -> None:
         """Ask ``run()`` to return; safe from a signal handler or another thread."""
-        self._stop = True
-        try:
-            self._wake_w.send(b"\0")
-        except OSError:
-            pass
+        self._stop.request()
 
     def stats(self) -> dict:
         """Counters: frames, setpoints (accepted, rejected by reason, stale), failsafe, resets."""
@@ -272,7 +261,7 @@ class Vehicle:
         self._next_heartbeat = now + 1.0
         self._send_telemetry()
         sock = self._conn.port
-        while not self._stop:
+        while not self._stop.requested:
             now = time.monotonic()
             if end is not None and now >= end:
                 break
@@ -280,16 +269,13 @@ class Vehicle:
             deadline = min(d for d in (self._next_deadline(), end) if d is not None)
             timeout = max(0.0, deadline - time.monotonic())
             try:
-                ready, _, _ = select.select([sock, self._wake_r], [], [], timeout)
+                ready, _, _ = select.select([sock, self._stop], [], [], timeout)
             except OSError as e:
                 if e.errno == errno.EBADF:
                     break
                 raise
-            if self._wake_r in ready:
-                try:
-                    self._wake_r.recv(64)
-                except OSError:
-                    pass
+            if self._stop in ready:
+                self._stop.drain()
             if sock in ready:
                 self._drain()
 
