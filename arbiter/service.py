@@ -14,6 +14,7 @@ Exit status: 0 after SIGINT/SIGTERM, ``--duration`` or ``--episodes``; 1 when th
 
 from __future__ import annotations
 
+import heapq
 import os
 import select
 import sys
@@ -148,11 +149,44 @@ def _log(text: str) -> None:
     print(f"{PROG}: {text}", file=sys.stderr, flush=True)
 
 
+class Deadlines:
+    """The cores' next deadlines, earliest first: a heap with lazy deletion, O(log N) per change
+    and per look. (A scan of every core at every wake-up made a fleet's cost grow as N^2.)"""
+
+    def __init__(self):
+        self.at: dict[int, float | None] = {}  # lane index -> its current deadline
+        self._heap: list[tuple[float, int]] = []
+
+    def set(self, i: int, deadline: float | None) -> None:
+        if self.at.get(i) == deadline:
+            return
+        self.at[i] = deadline
+        if deadline is not None:
+            heapq.heappush(self._heap, (deadline, i))
+
+    def first(self) -> float | None:
+        heap = self._heap
+        while heap and self.at.get(heap[0][1]) != heap[0][0]:  # superseded entries
+            heapq.heappop(heap)
+        return heap[0][0] if heap else None
+
+    def pop_due(self, now: float) -> list[int]:
+        """The lanes whose deadline has passed, in deadline order; their deadlines are cleared."""
+        due = []
+        while (d := self.first()) is not None and d <= now:
+            i = heapq.heappop(self._heap)[1]
+            self.at[i] = None
+            due.append(i)
+        return due
+
+
 class Lane:
     """One vehicle of the service: its core, its MAVLink link and its recording."""
 
     def __init__(self, core, mav, recorder=None):
         self.core, self.mav, self.recorder = core, mav, recorder
+        self.index = 0  # in the service's lanes
+        self.finished = core.done
 
 
 class Service:
@@ -169,11 +203,15 @@ class Service:
         self.worst_handle = 0.0
         # Each core's next deadline, refreshed when that core has handled an event (only its own
         # events move it): the loop must not ask every core at every wake-up of a large fleet.
-        self.deadline = {id(lane): lane.core.next_deadline() for lane in self.lanes}
+        self.deadlines = Deadlines()
+        for i, lane in enumerate(self.lanes):
+            lane.index = i
+            self.deadlines.set(i, lane.core.next_deadline())
+        self.running = sum(not lane.core.done for lane in self.lanes)  # cores not done
 
     @property
     def done(self) -> bool:
-        return all(lane.core.done for lane in self.lanes)
+        return self.running == 0
 
     def _stats(self) -> dict:
         t = sorted(self.handle_times)
@@ -213,7 +251,10 @@ class Service:
         if lane.recorder is not None:
             lane.recorder.write(ev, actions)
         self._execute(lane, actions)
-        self.deadline[id(lane)] = lane.core.next_deadline()
+        self.deadlines.set(lane.index, lane.core.next_deadline())
+        if lane.core.done and not lane.finished:
+            lane.finished = True
+            self.running -= 1
 
     def run(self, stop: threading.Event, duration: float | None = None) -> None:
         wake_r, wake_w = os.pipe()
@@ -235,42 +276,51 @@ class Service:
     def _loop(self, stop, duration, wake_r) -> None:
         sys.setswitchinterval(0.0005)  # Zenoh's threads get the GIL soon to enqueue a sample
         by_fd = {lane.mav.fileno(): lane for lane in self.lanes}
-        fds = [*by_fd, wake_r]
+        # epoll: the cost of a wake-up is O(ready sockets), not O(N) as with select (Linux; poll()
+        # elsewhere, which takes milliseconds)
+        epoll = hasattr(select, "epoll")
+        poller, scale = (select.epoll(), 1.0) if epoll else (select.poll(), 1000.0)
+        for fd in (*by_fd, wake_r):
+            poller.register(fd, select.POLLIN)
         end = None if duration is None else time.monotonic() + duration
         next_heartbeat = time.monotonic()
-        while not stop.is_set() and not self.done:
-            mono = time.monotonic()
-            if end is not None and mono >= end:
-                break
-            if mono >= next_heartbeat:
-                for lane in self.lanes:
-                    lane.mav.heartbeat()
-                next_heartbeat = mono + 1.0
-            timeout = min(0.2, next_heartbeat - mono)
-            first = min((d for d in self.deadline.values() if d is not None), default=None)
-            if first is not None:
-                timeout = min(timeout, first - time.time())
-            ready, _, _ = select.select(fds, [], [], max(0.0, timeout))
-            events = []
-            for fd in ready:
-                if fd == wake_r:
-                    try:
-                        os.read(wake_r, 4096)
-                    except BlockingIOError:
-                        pass
-                    continue
-                lane = by_fd[fd]
-                events += [(lane, ev) for ev in lane.mav.receive()]
-            events += [(self.by_vehicle[v], ev) for v, ev in self.zen.receive()]
-            events.sort(key=lambda pair: pair[1].now)  # stable: arrival order across the links
-            for lane, ev in events:
-                self.feed(lane, ev)
-            now = time.time()
-            due = [lane for lane in self.lanes if (d := self.deadline[id(lane)]) is not None and now >= d]
-            if due:
-                stats = self._stats()
-                for lane in due:
-                    self.feed(lane, Tick(now=now, stats=stats))
+        try:
+            while not stop.is_set() and not self.done:
+                mono = time.monotonic()
+                if end is not None and mono >= end:
+                    break
+                if mono >= next_heartbeat:
+                    for lane in self.lanes:
+                        lane.mav.heartbeat()
+                    next_heartbeat = mono + 1.0
+                timeout = min(0.2, next_heartbeat - mono)
+                first = self.deadlines.first()
+                if first is not None:
+                    timeout = min(timeout, first - time.time())
+                events = []
+                for fd, _ in poller.poll(max(0.0, timeout) * scale):
+                    if fd == wake_r:
+                        try:
+                            os.read(wake_r, 4096)
+                        except BlockingIOError:
+                            pass
+                        continue
+                    lane = by_fd[fd]
+                    events += [(lane, ev) for ev in lane.mav.receive()]
+                events += [(self.by_vehicle[v], ev) for v, ev in self.zen.receive()]
+                if len(events) > 1:
+                    events.sort(key=lambda pair: pair[1].now)  # stable: arrival order across the links
+                for lane, ev in events:
+                    self.feed(lane, ev)
+                now = time.time()
+                due = self.deadlines.pop_due(now)
+                if due:
+                    stats = self._stats()
+                    for i in due:
+                        self.feed(self.lanes[i], Tick(now=now, stats=stats))
+        finally:
+            if epoll:
+                poller.close()
 
 
 def summary(core) -> str:

@@ -41,6 +41,7 @@ _REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(_REPO))
 
 from arbiter.demo import cpu_seconds  # noqa: E402
+from bench.host import HostLoad  # noqa: E402
 
 RATE_HZ = 50.0
 DT_MS = 100  # the scenario's control step
@@ -230,7 +231,8 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
         procs = [("arbiter", p) for p in arbs] + [("vehicles", veh), ("operators", ops)]
         cpu0 = [cpu_seconds(p.pid) for _, p in procs]
         t0 = time.monotonic()
-        time.sleep(seconds * 0.95)
+        with HostLoad() as host:
+            time.sleep(seconds * 0.95)
         cpu1 = [cpu_seconds(p.pid) for _, p in procs]
         span = time.monotonic() - t0
         out, err = veh.communicate(timeout=seconds + 60)
@@ -260,6 +262,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
     res["failsafes"] = sum(s["failsafes"] for s in stats)
     res["forwarded"] = sum(s["counters"]["forwarded"] for s in stats)
     res["n"] = n
+    res["steal"] = host.steal
     return res
 
 
@@ -292,16 +295,17 @@ def main(argv=None) -> int:
     print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them)")
+          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them); steal: the host's CPU time taken by the hypervisor")
     print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
-          f"{'p50 ms':>7} {'p99 ms':>7} {'refused':>8} {'failsafes':>9}")
+          f"{'p50 ms':>7} {'p99 ms':>7} {'refused':>8} {'failsafes':>9} {'steal':>6}")
     for n in sizes:
         r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned)
         c = r["cpu"]
         print(f"{n:>4} {c.get('arbiter', float('nan')):>8.2f} {c.get('vehicles', float('nan')):>9.2f} "
               f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
               f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
-              f"{r['failsafes']:>9}" + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
+              f"{r['failsafes']:>9} {100 * r['steal']:>5.0f}%"
+              + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
     return 0
 
 

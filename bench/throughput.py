@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from arbiter.arbitration import Forward, Sample, Telemetry  # noqa: E402
 from arbiter.demo import run_live  # noqa: E402
 from arbiter.recording import read  # noqa: E402
+from bench.host import HostLoad  # noqa: E402
 
 
 def measure(record: Path) -> dict:
@@ -65,14 +66,15 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeat):
-            run = run_live(args.policy, args.episodes, "quadrotor-altitude", i, False, Path(tmp) / f"r{i}")
+            with HostLoad() as host:
+                run = run_live(args.policy, args.episodes, "quadrotor-altitude", i, False, Path(tmp) / f"r{i}")
             rows.append(measure(run.record))
             m = rows[-1]
             steady = m["steps"] * (args.episodes - 1) / args.episodes  # after the first episode
             for name, cpu in run.cpu.items():
                 m[f"cpu_us_per_step_{name}"] = 1e6 * cpu / steady
             print(f"  run {i}: {m['steps']} steps, {m['steps_per_s']:.0f} steps/s; decision -> answer "
-                  f"{m['decision_to_answer_ms']:.3f} ms, answer -> next sample {m['answer_to_sample_ms']:.3f} ms")
+                  f"{m['decision_to_answer_ms']:.3f} ms, answer -> next sample {m['answer_to_sample_ms']:.3f} ms; {host}")
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     print(f"median: {med['steps_per_s']:.0f} control steps/s (goal >= 1000); decision -> answer "
           f"{med['decision_to_answer_ms']:.3f} ms, answer -> next sample {med['answer_to_sample_ms']:.3f} ms")

@@ -285,3 +285,23 @@ def test_estimating_at_the_control_rate_gives_the_same_steps_without_noise():
     assert len(every) == len(control) == 2 * 30
     assert [(a.k, a.time_boot_ms) for a in every] == [(a.k, a.time_boot_ms) for a in control]
     np.testing.assert_allclose([a.u[0] for a in every], [a.u[0] for a in control], rtol=1e-6, atol=1e-6)
+
+
+def test_the_services_deadline_heap_gives_each_lanes_latest_deadline_in_order():
+    from arbiter.service import Deadlines
+
+    d = Deadlines()
+    d.set(0, 5.0)
+    d.set(1, 3.0)
+    d.set(2, None)
+    d.set(1, 7.0)  # superseded: 3.0 is no longer lane 1's deadline
+    d.set(0, 5.0)  # unchanged
+    assert d.first() == 5.0
+    assert d.pop_due(4.0) == []
+    d.set(2, 1.0)
+    assert d.pop_due(6.0) == [2, 0]
+    assert d.first() == 7.0 and d.at[0] is None
+    d.set(1, 2.0)
+    d.set(1, 7.0)  # back to an earlier value: one lane, one due
+    assert d.pop_due(10.0) == [1]
+    assert d.first() is None
