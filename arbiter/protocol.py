@@ -262,9 +262,14 @@ def channel_of(msg: Message) -> str:
     """The channel a message is published on."""
     if isinstance(msg, Setpoint):
         return f"{msg.source}/setpoint"
-    if isinstance(msg, Intent):
-        return "operator/intent"
-    return msg.__struct_config__.tag
+    kind = type(msg)
+    channel = _CHANNEL.get(kind)
+    if channel is None:  # msgspec builds a new StructConfig at every access: look it up once
+        channel = _CHANNEL[kind] = "operator/intent" if issubclass(kind, Intent) else msg.__struct_config__.tag
+    return channel
+
+
+_CHANNEL: dict[type, str] = {}
 
 
 def _enc_hook(obj):
