@@ -1,9 +1,10 @@
 """``flipteam arbiter``: the long-running service, a thin I/O shell around :mod:`.arbitration`.
 
-One thread runs the loop: ``select`` on the MAVLink sockets and a wake pipe (Zenoh callbacks
+One thread runs the loop: ``epoll`` on the MAVLink sockets and a wake pipe (Zenoh callbacks
 enqueue and write one byte), then every event, in arrival order, goes through its vehicle's
-``core.handle``; the event and its actions are recorded (``--record``) and the actions carried
-out. A Tick is fed when a core's next deadline passes. HEARTBEAT to each vehicle at 1 Hz.
+``core.handle``; the event and its actions are recorded (``--record``, before they are carried
+out: a crash never loses the record of a setpoint sent) and the actions carried out. A Tick is
+fed when a core's next deadline passes (:class:`Deadlines`). HEARTBEAT to each vehicle at 1 Hz.
 (Handling Zenoh samples on Zenoh's own thread, under a lock, saved a thread switch per step
 for one vehicle but starved that thread behind the loop's MAVLink work with many: a lock is not
 fair. One thread and one queue are.)
