@@ -71,7 +71,7 @@ def build_parser() -> OneLineParser:
     a("--target-altitude", type=finite, metavar="M", help="altitude to regulate to (default: the scenario's)")
     a("--estimator-rate", choices=("telemetry", "control"), default="telemetry",
       help="the Kalman filter takes every telemetry sample, or only those of control steps "
-           "(a fifth of the cost at 50 Hz telemetry and 10 Hz control; for large fleets)")
+           "(a fifth of the Kalman steps at 50 Hz telemetry and 10 Hz control)")
     a("--record", metavar="DIR", help="record events.jsonl and mavlink.tlog into DIR (a new directory)")
     a("--duration", type=finite, metavar="S", help="stop after S s of wall time")
     a("--quiet", action="store_true", help="print only errors")
