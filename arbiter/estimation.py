@@ -17,7 +17,7 @@ computed once, by filterpy's ``predict``/``update`` (Joseph form), and kept in a
 :class:`CovarianceChain` shared by every estimator of the same noise model (a fleet's vehicles,
 every episode); a sample then costs only the mean update x = F x + B u, x += K (z - x) in floats.
 The chain reaches filterpy's own fixed point bit for bit (after ~830 samples at 50 Hz), so the
-cache stays small; it is bounded anyway. Same numbers as a KalmanFilter stepped in full, to
+cache stays small; it is bounded anyway (cleared when full, which only costs recomputing). Same numbers as a KalmanFilter stepped in full, to
 rounding (tests/test_estimation.py).
 """
 
@@ -43,10 +43,11 @@ def _inv2(S: np.ndarray) -> np.ndarray:
 
 
 class CovarianceChain:
-    """Covariances P_i reached from P_0 = R, and the transitions (i, tau) -> (j, F, B, K), each
-    computed once with a filterpy KalmanFilter. Deterministic (a memo of a pure function)."""
+    """The transitions (P, tau) -> (P', F, B, K), each computed once with a filterpy KalmanFilter.
+    A covariance is named by its bytes (``P.tobytes()``), so an estimator's name for its P stays
+    valid when the cache is cleared. Deterministic: a memo of a pure function."""
 
-    MAX_TRANSITIONS = 4096  # then start again from the covariances in use (irregular gaps)
+    MAX_TRANSITIONS = 4096  # then cleared (irregular gaps), and filled again as they come
 
     def __init__(self, R: np.ndarray, q: float):
         self.R, self.q = R, q
@@ -54,39 +55,33 @@ class CovarianceChain:
         self.kf.H = np.eye(2)
         self.kf.R = R
         self.kf.inv = _inv2  # filterpy's documented hook; numpy's general inverse was a third of update()
-        self.Ps: list[np.ndarray] = []
-        self._index: dict[bytes, int] = {}
-        self._next: dict[tuple[int, float], tuple] = {}
-        self.start = self.index(R.copy())
+        self.start = R.tobytes()  # P after a restart
+        self._next: dict[tuple[bytes, float], tuple] = {}
         self.computed = 0  # transitions computed (misses), for the tests
 
-    def index(self, P: np.ndarray) -> int:
-        key = P.tobytes()
-        i = self._index.get(key)
-        if i is None:
-            i = self._index[key] = len(self.Ps)
-            self.Ps.append(P)
-        return i
+    @staticmethod
+    def matrix(P: bytes) -> np.ndarray:
+        return np.frombuffer(P).reshape(2, 2).copy()
 
-    def transition(self, i: int, tau: float) -> tuple:
-        """``(j, F, B, K)``: predict over tau from P_i, then update; the new covariance is P_j."""
-        step = self._next.get((i, tau))
+    def transition(self, P: bytes, tau: float) -> tuple:
+        """``(P', F, B, K)``: predict over tau from P, then update; P' is the new covariance."""
+        step = self._next.get((P, tau))
         if step is None:
             if len(self._next) >= self.MAX_TRANSITIONS:
-                P = self.Ps[i]
-                self.Ps, self._index, self._next = [], {}, {}
-                self.start = self.index(self.R.copy())
-                i = self.index(P)
+                self._next.clear()
             kf = self.kf
-            kf.x, kf.P = np.zeros((2, 1)), self.Ps[i].copy()
+            kf.x, kf.P = np.zeros((2, 1)), self.matrix(P)
             F, B = double_integrator(tau)
             if tau > 0:
                 Q = Q_continuous_white_noise(2, tau, self.q) if self.q > 0 else np.zeros((2, 2))
                 kf.predict(u=np.zeros((1, 1)), B=B, F=F, Q=Q)
             kf.update(np.zeros(2))
-            step = self._next[(i, tau)] = (self.index(kf.P.copy()), F.tolist(), B[:, 0].tolist(), kf.K.tolist())
+            step = self._next[(P, tau)] = (kf.P.tobytes(), F.tolist(), B[:, 0].tolist(), kf.K.tolist())
             self.computed += 1
         return step
+
+    def __len__(self) -> int:
+        return len(self._next)
 
 
 _chains: dict[tuple, CovarianceChain] = {}
@@ -116,7 +111,7 @@ class AltitudeEstimator:
         self.chain = _chain(sigma, q)
         self.initialised = False
         self._x = (0.0, 0.0)
-        self._i = self.chain.start  # index of the covariance in the chain
+        self._P = self.chain.start  # the covariance, named by its bytes
 
     def restart(self, target_altitude: float | None = None) -> None:
         """Forget the estimate (a new episode after a reset, or a restarted vehicle)."""
@@ -128,10 +123,10 @@ class AltitudeEstimator:
         """Predict over tau seconds under input u, update with (altitude, velocity); x_hat."""
         z0, z1 = altitude - self.target, float(velocity)
         if not self.initialised:
-            self._x, self._i = (z0, z1), self.chain.start
+            self._x, self._P = (z0, z1), self.chain.start
             self.initialised = True
             return self.x_hat
-        self._i, F, B, K = self.chain.transition(self._i, tau)
+        self._P, F, B, K = self.chain.transition(self._P, tau)
         x0, x1 = self._x
         if tau > 0:  # prior mean: F x + B u (eq. 26)
             x0, x1 = F[0][0] * x0 + F[0][1] * x1 + B[0] * u, F[1][0] * x0 + F[1][1] * x1 + B[1] * u
@@ -145,4 +140,4 @@ class AltitudeEstimator:
 
     @property
     def P(self) -> np.ndarray:
-        return self.chain.Ps[self._i].copy()
+        return self.chain.matrix(self._P)

@@ -70,10 +70,33 @@ def test_regular_samples_reuse_the_chain_across_episodes_and_estimators():
 def test_irregular_gaps_keep_the_cache_bounded_and_the_estimate_exact():
     chain = CovarianceChain(np.diag(np.square(SIGMA)), Q)
     rng = np.random.default_rng(2)
-    i = chain.start
+    P = chain.start
     for tau in rng.uniform(0.001, 0.2, size=CovarianceChain.MAX_TRANSITIONS + 500):
-        i = chain.transition(i, float(tau))[0]
-        assert len(chain._next) <= CovarianceChain.MAX_TRANSITIONS
+        P = chain.transition(P, float(tau))[0]
+        assert len(chain) <= CovarianceChain.MAX_TRANSITIONS
     taus = rng.uniform(0.001, 0.2, size=600).tolist()
     ours, theirs = run_both(taus, seed=3)
     assert max(float(np.max(np.abs(a[0] - b[0]))) for a, b in zip(ours, theirs)) < 1e-12
+
+
+def test_a_cleared_cache_leaves_the_other_estimators_of_the_chain_exact(monkeypatch):
+    """Estimators of a fleet share one chain: one that fills it (irregular gaps) must not spoil
+    the covariance the others are at."""
+    monkeypatch.setattr(CovarianceChain, "MAX_TRANSITIONS", 64)
+    rng = np.random.default_rng(4)
+    other, kf = AltitudeEstimator(TARGET, SIGMA, Q), full_filter()
+    filler = AltitudeEstimator(TARGET, SIGMA, Q)
+    assert other.chain is filler.chain
+    kf.x, kf.P = np.array([[0.1], [0.0]]), kf.R.copy()
+    other.step(0.0, 0.0, TARGET + 0.1, 0.0)
+    worst = 0.0
+    for n in range(300):
+        for tau in rng.uniform(0.001, 0.2, size=5):  # fills the cache, clears it
+            filler.step(float(tau), 0.0, TARGET, 0.0)
+        u, h, v = rng.normal(), TARGET + rng.normal(0, 0.1), rng.normal(0, 0.1)
+        x = other.step(0.02, u, h, v)
+        F, B = double_integrator(0.02)
+        kf.predict(u=np.array([[u]]), B=B, F=F, Q=Q_continuous_white_noise(2, 0.02, Q))
+        kf.update(np.array([h - TARGET, v]))
+        worst = max(worst, float(np.max(np.abs(x - kf.x[:, 0]))))
+    assert worst < 1e-12, worst
