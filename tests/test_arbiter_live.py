@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -246,3 +247,54 @@ def test_demo_stops_everything_when_interrupted_or_killed(sig):
 def test_python_m_arbiter_runs_the_service():
     r = subprocess.run([*PY, "--policy", "nope"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and r.stderr.startswith("flipteam arbiter: error: ")
+
+
+def test_one_arbiter_serves_a_fleet_each_vehicle_on_its_own_port_subtree_and_recording(tmp_path):
+    """``--fleet 3``: three lockstep vehicles on consecutive ports and three operators, one per
+    Zenoh subtree, against one arbiter process; every vehicle flies its episodes, from its own
+    x_1 draws, and each recording replays identical."""
+    from arbiter.demo import Child
+    from arbiter.recording import read, replay
+
+
+    n, episodes = 3, 4
+    base = next(b for b in range(21000, 60000, 113)
+                if all(_udp_free(b + i) for i in range(n)))
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    rec = tmp_path / "fleet"
+    procs = [Child("arbiter", ["arbiter", "--fleet", str(n), "--mavlink", f"udpin:127.0.0.1:{base}",
+                               "--listen", endpoint, "--reset-vehicle", "--await-operator", "10",
+                               "--episodes", str(episodes), "--operator-timeout", "2", "--record", str(rec)])]
+    try:
+        for i in range(1, n + 1):
+            procs.append(Child(f"operator{i}", ["operator", "--vehicle", f"v{i}", "--connect", endpoint,
+                                                 "--seed", str(i), "--quiet"]))
+            procs.append(Child(f"plant{i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i - 1}",
+                                              "--clock", "lockstep", "--setpoint-timeout", "5", "--quiet"]))
+        assert procs[0].proc.wait(120) == 0, procs[0].tail(5)
+    finally:
+        for c in reversed(procs):
+            c.stop()
+    stats = [json.loads(ln.split(" stats ", 1)[1]) for ln in procs[0].lines if " stats " in ln]
+    assert sorted(s["vehicle"] for s in stats) == ["v1", "v2", "v3"]
+    assert all(s["episodes"] == episodes and s["failsafes"] == 0 for s in stats), stats
+    first_x = []
+    for i in range(1, n + 1):
+        _, records, cut = read(rec / f"v{i}")
+        assert cut is None
+        eps = [P.decode(a.payload) for r in records for a in r.actions
+               if type(a).__name__ == "Publish" and a.key == f"flipteam/v{i}/episode"]
+        assert len(eps) == episodes and all(e.vehicle == f"v{i}" for e in eps)
+        first_x.append(next(a.altitude for r in records for a in r.actions if type(a).__name__ == "ResetVehicle"))
+        result = replay(rec / f"v{i}")
+        assert result.difference is None and result.actions > 0, result
+    assert len(set(first_x)) == n  # vehicle i draws from seed + i - 1: not clones
+
+
+def _udp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
