@@ -256,7 +256,6 @@ def test_one_arbiter_serves_a_fleet_each_vehicle_on_its_own_port_subtree_and_rec
     from arbiter.demo import Child
     from arbiter.recording import read, replay
 
-
     n, episodes = 3, 4
     base = next(b for b in range(21000, 60000, 113)
                 if all(_udp_free(b + i) for i in range(n)))
