@@ -1,5 +1,6 @@
 """MAVLink plumbing shared by the vehicle (plant_sim) and the arbiter: UDP URLs, a port probe,
-robust datagram parsing and a fix for pymavlink's signing timestamps. pymavlink 2.4.x, MAVLink 2."""
+robust datagram parsing, frame splitting, a fast decoder for the one hot message and a fix for
+pymavlink's signing timestamps. pymavlink 2.4.x, MAVLink 2."""
 
 from __future__ import annotations
 
@@ -137,7 +138,7 @@ def fast_local_position_ned(frame: bytes) -> tuple | None:
     LOCAL_POSITION_NED frame whose CRC checks, else None (then pymavlink decodes it, and judges it).
 
     The arbiter's one hot message, 50 times a second per vehicle: pymavlink's parser costs ~13 us
-    per frame, this ~2 us. Same checks as pymavlink's (magic, no signature, length, CRC with the
+    per frame, this ~3 us. Same checks as pymavlink's (magic, no signature, length, CRC with the
     message's CRC_EXTRA), and MAVLink 2's truncated trailing zeros restored;
     tests/test_fuzz.py holds the two to the same result on every frame."""
     n = len(frame)
