@@ -18,23 +18,7 @@ import zenoh
 
 from . import protocol as P
 from .arbitration import Liveliness, Sample
-from .zenoh_session import ZenohOptions, close_session, open_session
-
-
-def _on_network_thread(fn):
-    """``fn`` run on the Zenoh thread that received the sample, not on a Python thread of its own.
-
-    zenoh-python's default (``indirect=True``) gives every subscriber a Python thread and hands
-    it each sample: a fleet of N vehicles had 3N such threads, each woken for its samples. Our
-    callbacks only stamp and enqueue, so they may run where the sample arrived: at 100 vehicles
-    this took the drops from 1564-3035 to 3-21 in 15 s (bench/fleet.py, alternated runs), and it
-    changes nothing measurable for one vehicle in lockstep. (A callback that answers, as the
-    operator's does, is better on its own thread: bench/zenoh_pingpong.py.) ``indirect`` is
-    marked unstable in zenoh 1.x: without it, the default stays."""
-    try:
-        return zenoh.handlers.Callback(fn, indirect=False)
-    except TypeError:
-        return fn
+from .zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 
 
 class ZenohLink:
@@ -59,10 +43,10 @@ class ZenohLink:
         s = self.session = open_session(self.options)
         for vehicle, keys in self.keys.items():
             on_sample = functools.partial(self._on_sample, vehicle)
-            self._decls += [s.declare_subscriber(f"{keys.root}/operator/*", _on_network_thread(on_sample)),
-                            s.declare_subscriber(f"{keys.root}/autonomy/*", _on_network_thread(on_sample)),
+            self._decls += [s.declare_subscriber(f"{keys.root}/operator/*", on_zenoh_thread(on_sample)),
+                            s.declare_subscriber(f"{keys.root}/autonomy/*", on_zenoh_thread(on_sample)),
                             s.liveliness().declare_subscriber(
-                                keys.operator_alive, _on_network_thread(functools.partial(self._on_alive, vehicle)),
+                                keys.operator_alive, on_zenoh_thread(functools.partial(self._on_alive, vehicle)),
                                 history=True)]
         for keys in self.keys.values():
             self._decls.append(s.liveliness().declare_token(keys.arbiter_alive))

@@ -33,8 +33,10 @@ Close sessions: a process whose session is still open with a callback subscriber
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import re
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -227,3 +229,32 @@ def close_session(s: zenoh.Session) -> None:
             s.close()
     except zenoh.ZError:
         pass
+
+
+_KEPT: set[int] = set()  # the Zenoh threads whose Python thread state is kept
+_ENSURE = ctypes.pythonapi.PyGILState_Ensure
+
+
+def on_zenoh_thread(fn):
+    """``fn`` as a subscriber callback run on the Zenoh thread that received the sample.
+
+    zenoh-python's default (``indirect=True``) hands every sample to a Python thread of the
+    subscriber's own: one more thread wake-up per sample, and one thread per subscriber (3N for
+    a fleet of N vehicles). On Zenoh's own thread, though, each call paid for a Python thread
+    state created and destroyed around it (a foreign thread: pyo3's ``with_gil`` ends with
+    ``PyGILState_Release`` at count 0; strace showed an mmap, munmap and gettid per sample), and a
+    round trip was slower than with the default. So the first call on each Zenoh thread takes one
+    more ``PyGILState_Ensure`` that is never released: the thread state then lives as long as the
+    thread, and later calls only take and drop the GIL (CPython's documented gilstate counting).
+    ``indirect`` is marked unstable in zenoh 1.x: without it, the default stays."""
+    def call(sample):
+        ident = threading.get_ident()
+        if ident not in _KEPT:
+            _ENSURE()  # never released, on purpose: see above
+            _KEPT.add(ident)
+        fn(sample)
+
+    try:
+        return zenoh.handlers.Callback(call, indirect=False)
+    except TypeError:
+        return fn

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from arbiter import protocol as P
-from arbiter.zenoh_session import ZenohOptions, close_session, open_session
+from arbiter.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 
 from .human import HumanModel
 
@@ -71,8 +71,8 @@ class OperatorNode:
         if self.response_delay > 0:
             self._queue.put(item)  # answered later by the thread in run()
             return
-        # No reaction time: answer on Zenoh's thread; a hand-off to ours would add a thread
-        # switch to every control step of a lockstep loop.
+        # No reaction time: answer on Zenoh's receiving thread (on_zenoh_thread); a hand-off to
+        # ours would add a thread switch to every control step of a lockstep loop.
         with self._lock:
             self._receive(*item)
 
@@ -89,7 +89,7 @@ class OperatorNode:
                                           congestion_control=zenoh.CongestionControl.BLOCK, express=True))
         # Decisions only: a decision carries x_hat, and State (every step) is for displays; taking
         # it too would cost this process a second sample per step.
-        self._decls = [s.declare_subscriber(self.keys.decision, self._on_sample),
+        self._decls = [s.declare_subscriber(self.keys.decision, on_zenoh_thread(self._on_sample)),
                        s.liveliness().declare_token(self.keys.operator_alive)]
 
     def detach(self) -> None:
