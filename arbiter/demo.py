@@ -63,6 +63,24 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
         return s.getsockname()[1]
 
 
+def free_ports(n: int, kind=socket.SOCK_DGRAM) -> int:
+    """A base port with ``n`` consecutive free ports (probed): a fleet's vehicle i is on base + i - 1."""
+    for base in range(20000, 60000, 997):
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, kind)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no {n} consecutive free ports")
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec (Linux)
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG

@@ -40,29 +40,11 @@ import numpy as np
 _REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(_REPO))
 
-from arbiter.demo import cpu_seconds  # noqa: E402
+from arbiter.demo import cpu_seconds, free_ports  # noqa: E402
 from bench.host import HostLoad  # noqa: E402
 
 RATE_HZ = 50.0
 DT_MS = 100  # the scenario's control step
-
-
-def _free_ports(n: int, kind=socket.SOCK_DGRAM) -> int:
-    """A base port with n consecutive free UDP ports (probed)."""
-    for base in range(20000, 60000, 997):
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, kind)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no {n} consecutive free ports")
 
 
 # ---------------------------------------------------------------------- vehicles mode
@@ -207,11 +189,11 @@ class _Lines:
 
 def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry",
             aligned: bool = False) -> dict:
-    base = _free_ports(n)
+    base = free_ports(n)
     me = [sys.executable, str(Path(__file__).resolve())]
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
     starts = [1 + sum(share[:j]) for j in range(arbiters)]
-    endpoints = [f"tcp/127.0.0.1:{_free_ports(1, socket.SOCK_STREAM) + j}" for j in range(arbiters)]
+    endpoints = [f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM) + j}" for j in range(arbiters)]
     arbs, logs = [], []
     ops = None
     try:

@@ -4,6 +4,7 @@ a subscriber in another process on loopback; 5000 puts of a 300-byte payload (a 
     .venv/bin/python bench/zenoh_put.py
 """
 
+import socket
 import subprocess
 import sys
 import time
@@ -26,7 +27,7 @@ time.sleep(float(sys.argv[2]))
 
 
 def main() -> int:
-    endpoint = f"tcp/127.0.0.1:{free_port(__import__('socket').SOCK_STREAM)}"
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     s = open_session(ZenohOptions(mode="peer", listen=(endpoint,)))
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, "10"], cwd=Path(__file__).resolve().parent.parent)
     time.sleep(3)  # the subscriber is connected and declared

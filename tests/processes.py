@@ -12,15 +12,15 @@ import sys
 import time
 from pathlib import Path
 
+from arbiter.demo import free_port as _free_port
 from arbiter.zenoh_session import ZenohOptions, ZenohSetupError, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """:func:`arbiter.demo.free_port`, TCP by default (a Zenoh endpoint)."""
+    return _free_port(kind)
 
 
 def flipteam_command() -> list[str]:

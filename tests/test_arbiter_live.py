@@ -14,7 +14,7 @@ import pytest
 
 from arbiter import protocol as P
 from arbiter.arbitration import Forward, Liveliness
-from arbiter.demo import free_port
+from arbiter.demo import free_port, free_ports
 from arbiter.recording import EVENTS
 from stack import Stack, client, published
 
@@ -257,8 +257,7 @@ def test_one_arbiter_serves_a_fleet_each_vehicle_on_its_own_port_subtree_and_rec
     from arbiter.recording import read, replay
 
     n, episodes = 3, 4
-    base = next(b for b in range(21000, 60000, 113)
-                if all(_udp_free(b + i) for i in range(n)))
+    base = free_ports(n)
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     rec = tmp_path / "fleet"
     procs = [Child("arbiter", ["arbiter", "--fleet", str(n), "--mavlink", f"udpin:127.0.0.1:{base}",
@@ -289,11 +288,3 @@ def test_one_arbiter_serves_a_fleet_each_vehicle_on_its_own_port_subtree_and_rec
         assert result.difference is None and result.actions > 0, result
     assert len(set(first_x)) == n  # vehicle i draws from seed + i - 1: not clones
 
-
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -210,7 +211,7 @@ def test_arbiter_kill_9_then_restart(tmp_path):
 
 
 def test_router_restart(tmp_path):
-    port = free_port(__import__("socket").SOCK_STREAM)
+    port = free_port(socket.SOCK_STREAM)
     ep = f"tcp/127.0.0.1:{port}"
     router = Child("router", ["router", "--listen", ep])
     st = None
