@@ -151,9 +151,10 @@ class Run:
 
 
 def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: bool, record: Path,
-             progress=None) -> Run:
+             progress=None, lowlatency: bool = True) -> Run:
     udp, tcp = free_port(), free_port(socket.SOCK_STREAM)
     endpoint = f"tcp/127.0.0.1:{tcp}"
+    transport = () if lowlatency else ("--no-lowlatency",)
     done = [0]
 
     cpu_first: dict = {}
@@ -173,13 +174,13 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
         arbiter = Child("arbiter", ["arbiter", "--scenario", scenario, "--policy", policy,
                                     "--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint,
                                     "--episodes", str(episodes), "--reset-vehicle", "--seed", str(seed),
-                                    "--await-operator", "10", "--record", str(record),
+                                    "--await-operator", "10", "--record", str(record), *transport,
                                     # Lockstep is simulated time: waiting longer costs nothing, and a
                                     # loaded machine must not turn a slow answer into a failsafe.
                                     *(() if realtime else ("--operator-timeout", "2"))], on_arbiter_line)
         children.append(arbiter)
         children.append(Child("operator", ["operator", "--scenario", scenario, "--connect", endpoint,
-                                           "--seed", str(seed), "--quiet"]))
+                                           "--seed", str(seed), "--quiet", *transport]))
         children.append(Child("plant", ["plant", "--scenario", scenario, "--mavlink", f"udpout:127.0.0.1:{udp}",
                                         "--clock", "realtime" if realtime else "lockstep", "--quiet",
                                         *(() if realtime else ("--setpoint-timeout", "5"))]))

@@ -33,7 +33,7 @@ import threading
 import time
 
 from .cliutil import ConfigError, OneLineParser, run_command
-from .zenoh_session import split_endpoints
+from .zenoh_session import add_transport_flag, split_endpoints
 
 PROG = "flipteam router"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="do not count ACL denials (counting turns on zenoh's TRACE log of its interceptors, "
                          "which costs router CPU on every message; docs/security.md)")
     ap.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
+    add_transport_flag(ap)
     ap.add_argument("--duration", type=float, metavar="S", help="exit 0 after S seconds (default: run until signalled)")
     ap.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return ap
@@ -89,7 +90,7 @@ def _options(argv):
     try:
         opts = ZenohOptions(mode="router", listen=tuple(split_endpoints(args.listen) or [DEFAULT_LISTEN]),
                             connect=tuple(split_endpoints(args.connect)), lease_ms=args.lease_ms,
-                            auth_dictionary_file=args.users, extra=extra)
+                            auth_dictionary_file=args.users, lowlatency=args.lowlatency, extra=extra)
     except ZenohSetupError as exc:
         raise ConfigError(str(exc)) from None
     return opts, args.duration, args.quiet, args.acl is not None and not args.no_acl_count

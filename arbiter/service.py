@@ -25,6 +25,7 @@ import time
 from . import protocol as P
 from .arbitration import Note, Publish, Tick
 from .cliutil import ConfigError, OneLineParser, finite, run_command
+from .zenoh_session import add_transport_flag
 
 PROG = "flipteam arbiter"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -57,6 +58,7 @@ def build_parser() -> OneLineParser:
     a("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (a router), repeatable")
     a("--auth-file", metavar="FILE", help="file with one line user:password for Zenoh authentication")
     a("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
+    add_transport_flag(ap)
     a("--operator-timeout", type=finite, default=0.25, metavar="S",
       help="the operator's answer to a decision is due within S s, else it is absent for the step (default 0.25)")
     a("--autonomy-timeout", type=finite, default=0.25, metavar="S", help="same for external autonomy (default 0.25)")
@@ -128,7 +130,7 @@ def _configure(argv):
         for ep in listen:
             check_endpoint(ep, role="listen")
         zopts = ZenohOptions(mode=args.mode, connect=tuple(connect), listen=tuple(listen),
-                             lease_ms=args.lease_ms, auth_file=args.auth_file)
+                             lease_ms=args.lease_ms, auth_file=args.auth_file, lowlatency=args.lowlatency)
         if args.auth_file is not None:
             read_auth_file(args.auth_file)
     except ZenohSetupError as exc:

@@ -3,8 +3,9 @@
 :func:`make_config` builds a ``zenoh.Config`` that uses only what it is told: the mode, the
 ``connect`` and ``listen`` endpoints (an empty ``listen`` list means: listen nowhere, not zenoh's
 default of every address), multicast and gossip scouting off unless asked for,
-``scouting/delay: 0`` (open takes ~3 ms instead of ~500 ms), an optional lease, and optional
-user/password authentication read from a file (never from the command line).
+``scouting/delay: 0`` (open takes ~3 ms instead of ~500 ms), an optional lease, optional
+user/password authentication read from a file (never from the command line), and zenoh's
+low-latency unicast transport (:data:`LOWLATENCY`).
 
 :func:`open_session` turns zenoh's errors into one-line :class:`ZenohSetupError` messages that
 name the endpoint. Measured with eclipse-zenoh 1.10.2 on loopback:
@@ -49,6 +50,21 @@ _OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock", "serial")
 _HOST = r"(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+)"
 _ENDPOINT_RE = re.compile(rf"(?P<proto>{'|'.join(_HOSTPORT_PROTOCOLS)})/(?P<host>{_HOST}):(?P<port>\d{{1,5}})"
                           r"(?:\?[^#\s]*)?(?:#\S*)?")
+
+
+# Zenoh's low-latency unicast transport: a put is written to the link on the publisher's thread,
+# where the default transport queues it for a TX thread to batch (one more thread wake-up per
+# sample, at both ends of a decision's round trip). It needs QoS off, so priorities are not kept
+# (flipteam sets none) and messages are not fragmented (flipteam's are < 1 kB). It is negotiated
+# per link: a peer or router with the default transport still connects, on the default transport.
+# Measured: bench/throughput.py --transport-ab (docs/measurements.md).
+LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
+
+
+def add_transport_flag(ap) -> None:
+    """The ``--no-lowlatency`` flag of every flipteam command that opens a Zenoh session."""
+    ap.add_argument("--no-lowlatency", dest="lowlatency", action="store_false",
+                    help="Zenoh's default batched transport with QoS, instead of the low-latency one")
 
 
 class ZenohSetupError(RuntimeError):
@@ -110,6 +126,7 @@ class ZenohOptions:
     dictionary file (``user:password`` lines) against which this session checks the others
     (a router that authenticates its clients). connect_timeout_ms: fail ``open`` if no connect
     endpoint is reachable within this time (peer mode; client mode always fails at once).
+    lowlatency: zenoh's low-latency unicast transport (:data:`LOWLATENCY`), else the default.
     """
 
     mode: str = "peer"
@@ -121,6 +138,7 @@ class ZenohOptions:
     connect_timeout_ms: int | None = None
     multicast_scouting: bool = False
     gossip_scouting: bool = False
+    lowlatency: bool = True
     extra: dict = field(default_factory=dict)  # further raw json5 key -> value inserts
 
     def __post_init__(self) -> None:
@@ -174,6 +192,9 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
         if not Path(opts.auth_dictionary_file).is_file():
             raise ZenohSetupError(f"auth dictionary file {opts.auth_dictionary_file}: no such file")
         put("transport/auth/usrpwd/dictionary_file", str(opts.auth_dictionary_file))
+    if opts.lowlatency:
+        for key, value in LOWLATENCY.items():
+            put(key, value)
     for key, value in opts.extra.items():
         put(key, value)
     return conf

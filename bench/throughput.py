@@ -10,7 +10,10 @@ start-up excluded), and each step is split into its two round trips:
   decision -> answer   telemetry received ... the operator's intent received (Zenoh, both ways)
   answer -> sample     intent received ... the vehicle's next sample received (MAVLink, both ways)
 
-    .venv/bin/python bench/throughput.py [--episodes 100] [--policy optimal] [--repeat 3]
+    .venv/bin/python bench/throughput.py [--episodes 100] [--policy optimal] [--repeat 3] [--transport-ab]
+
+With ``--transport-ab`` the runs alternate between Zenoh's low-latency transport (what flipteam
+uses) and its default batched transport (``--no-lowlatency``), and both are reported.
 """
 
 from __future__ import annotations
@@ -54,33 +57,56 @@ def measure(record: Path) -> dict:
             "answer_to_sample_ms": 1e3 * float(np.median(to_sample))}
 
 
+def run_once(args, i: int, tmp: Path, lowlatency: bool, label: str) -> dict:
+    with HostLoad() as host:
+        run = run_live(args.policy, args.episodes, "quadrotor-altitude", i, False, tmp / f"r{i}-{label}",
+                       lowlatency=lowlatency)
+    m = measure(run.record)
+    steady = m["steps"] * (args.episodes - 1) / args.episodes  # after the first episode
+    for name, cpu in run.cpu.items():
+        m[f"cpu_us_per_step_{name}"] = 1e6 * cpu / steady
+    m["steal"] = host.steal
+    print(f"  run {i}{' ' + label if label else ''}: {m['steps']} steps, {m['steps_per_s']:.0f} steps/s; decision -> "
+          f"answer {m['decision_to_answer_ms']:.3f} ms, answer -> next sample {m['answer_to_sample_ms']:.3f} ms; {host}")
+    return m
+
+
+def report(rows: list[dict], label: str = "") -> dict:
+    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    print(f"median{' ' + label if label else ''}: {med['steps_per_s']:.0f} control steps/s (goal >= 1000); "
+          f"decision -> answer {med['decision_to_answer_ms']:.3f} ms, answer -> next sample "
+          f"{med['answer_to_sample_ms']:.3f} ms; host steal {100 * med['steal']:.0f} %")
+    cpu = {k.rsplit("_", 1)[1]: v for k, v in med.items() if k.startswith("cpu_us_per_step_")}
+    print("  CPU per control step (median, us): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
+          + f"; total {sum(cpu.values()):.0f} us = at most {2e6 / sum(cpu.values()):.0f} steps/s on 2 cores")
+    return med
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--policy", default="optimal", choices=("theorem", "state", "optimal"))
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--transport-ab", action="store_true",
+                    help="alternate runs on Zenoh's low-latency transport (the default) and on its "
+                         "default batched one (--no-lowlatency), and compare")
     args = ap.parse_args(argv)
     print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; lockstep, loopback; {args.episodes} episodes x 30 steps of "
-          f"quadrotor-altitude, {args.policy} policy, recording on; {args.repeat} runs")
-    rows = []
+          f"quadrotor-altitude, {args.policy} policy, recording on; {args.repeat} runs"
+          + (" per transport, alternated" if args.transport_ab else ""))
+    settings = [(True, "lowlatency"), (False, "batched")] if args.transport_ab else [(True, "")]
+    rows: dict = {label: [] for _, label in settings}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeat):
-            with HostLoad() as host:
-                run = run_live(args.policy, args.episodes, "quadrotor-altitude", i, False, Path(tmp) / f"r{i}")
-            rows.append(measure(run.record))
-            m = rows[-1]
-            steady = m["steps"] * (args.episodes - 1) / args.episodes  # after the first episode
-            for name, cpu in run.cpu.items():
-                m[f"cpu_us_per_step_{name}"] = 1e6 * cpu / steady
-            print(f"  run {i}: {m['steps']} steps, {m['steps_per_s']:.0f} steps/s; decision -> answer "
-                  f"{m['decision_to_answer_ms']:.3f} ms, answer -> next sample {m['answer_to_sample_ms']:.3f} ms; {host}")
-    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
-    print(f"median: {med['steps_per_s']:.0f} control steps/s (goal >= 1000); decision -> answer "
-          f"{med['decision_to_answer_ms']:.3f} ms, answer -> next sample {med['answer_to_sample_ms']:.3f} ms")
-    cpu = {k.rsplit("_", 1)[1]: v for k, v in med.items() if k.startswith("cpu_us_per_step_")}
-    print("CPU per control step (median, us): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
-          + f"; total {sum(cpu.values()):.0f} us = at most {2e6 / sum(cpu.values()):.0f} steps/s on 2 cores")
+            for lowlatency, label in settings:
+                rows[label].append(run_once(args, i, Path(tmp), lowlatency, label))
+    med = {label: report(rows[label], label) for _, label in settings}
+    if args.transport_ab:
+        a, b = med["lowlatency"], med["batched"]
+        print(f"ratio lowlatency / batched: steps/s {a['steps_per_s'] / b['steps_per_s']:.2f}, decision -> answer "
+              f"{a['decision_to_answer_ms'] / b['decision_to_answer_ms']:.2f}, answer -> next sample "
+              f"{a['answer_to_sample_ms'] / b['answer_to_sample_ms']:.2f}")
     return 0
 
 

@@ -3,11 +3,14 @@ Python thread of the subscriber's own (``indirect=True``, eclipse-zenoh's defaul
 the Zenoh thread that received the sample (``indirect=False``), and so with that thread's Python
 thread state kept between calls (:func:`arbiter.zenoh_session.on_zenoh_thread`, what flipteam uses).
 
+Both sessions use Zenoh's low-latency transport, as flipteam's do; ``--transport-ab`` runs the
+kept setting on both transports instead (low-latency, and the default batched one).
+
 One process echoes every ``ping`` sample on ``pong`` from its callback (as operator_sim answers a
 decision); the other times put -> echo received. Each setting is run ``--repeat`` times,
 alternated, and the medians are printed side by side.
 
-    .venv/bin/python bench/zenoh_pingpong.py [--n 2000] [--repeat 3]
+    .venv/bin/python bench/zenoh_pingpong.py [--n 2000] [--repeat 3] [--transport-ab]
 """
 
 from __future__ import annotations
@@ -39,8 +42,8 @@ def _callback(fn, mode: str):
     return zenoh.handlers.Callback(fn, indirect=mode == "default")
 
 
-def echo(endpoint: str, mode: str, seconds: float) -> None:
-    s = open_session(ZenohOptions(mode="peer", listen=(endpoint,)))
+def echo(endpoint: str, mode: str, seconds: float, lowlatency: bool) -> None:
+    s = open_session(ZenohOptions(mode="peer", listen=(endpoint,), lowlatency=lowlatency))
     pub = s.declare_publisher("bench/pong", express=True)
     sub = s.declare_subscriber("bench/ping", _callback(lambda smp: pub.put(smp.payload.to_bytes()), mode))
     time.sleep(seconds)
@@ -48,8 +51,8 @@ def echo(endpoint: str, mode: str, seconds: float) -> None:
     close_session(s)
 
 
-def ping(endpoint: str, mode: str, n: int) -> np.ndarray:
-    s = open_session(ZenohOptions(mode="peer", connect=(endpoint,)))
+def ping(endpoint: str, mode: str, n: int, lowlatency: bool) -> np.ndarray:
+    s = open_session(ZenohOptions(mode="peer", connect=(endpoint,), lowlatency=lowlatency))
     got = threading.Event()
     pub = s.declare_publisher("bench/ping", express=True)
     sub = s.declare_subscriber("bench/pong", _callback(lambda smp: got.set(), mode))
@@ -68,16 +71,16 @@ def ping(endpoint: str, mode: str, n: int) -> np.ndarray:
     return np.array(rt[100:])  # after a warm-up
 
 
-def one(mode: str, n: int) -> np.ndarray:
+def one(mode: str, n: int, lowlatency: bool = True) -> np.ndarray:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen([sys.executable, __file__, "--echo", endpoint, "--cb", mode,
-                             "--seconds", str(30 + n / 500)])
+                             "--seconds", str(30 + n / 500), *(() if lowlatency else ("--no-lowlatency",))])
     try:
         time.sleep(1.0)
-        return ping(endpoint, mode, n)
+        return ping(endpoint, mode, n, lowlatency)
     finally:
         proc.terminate()
         proc.wait(10)
@@ -90,23 +93,28 @@ def main(argv=None) -> int:
     ap.add_argument("--echo", help=argparse.SUPPRESS)
     ap.add_argument("--cb", choices=MODES, default="default", help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, default=30, help=argparse.SUPPRESS)
+    ap.add_argument("--no-lowlatency", dest="lowlatency", action="store_false", help=argparse.SUPPRESS)
+    ap.add_argument("--transport-ab", action="store_true",
+                    help="the kept setting on the low-latency and on the batched transport, alternated")
     args = ap.parse_args(argv)
     if args.echo:
-        echo(args.echo, args.cb, args.seconds)
+        echo(args.echo, args.cb, args.seconds, args.lowlatency)
         return 0
+    settings = ({"kept/lowlatency": ("kept", True), "kept/batched": ("kept", False)} if args.transport_ab
+                else {m: (m, True) for m in MODES})
     print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; two processes on loopback, peer to peer over TCP, express puts of "
-          f"200 B; {args.n} round trips per run, {args.repeat} runs per setting, alternated")
-    p50: dict = {m: [] for m in MODES}
-    p99: dict = {m: [] for m in MODES}
+          f"200 B; {'both transports' if args.transport_ab else 'low-latency transport'}; {args.n} round trips per run, {args.repeat} runs per setting, alternated")
+    p50: dict = {m: [] for m in settings}
+    p99: dict = {m: [] for m in settings}
     for i in range(args.repeat):
-        for mode in MODES:
-            rt = one(mode, args.n) * 1e6
+        for mode, (cb, lowlatency) in settings.items():
+            rt = one(cb, args.n, lowlatency) * 1e6
             p50[mode].append(float(np.median(rt)))
             p99[mode].append(float(np.percentile(rt, 99)))
-            print(f"  run {i} {mode:8}: p50 {p50[mode][-1]:6.0f} us, p99 {p99[mode][-1]:6.0f} us")
+            print(f"  run {i} {mode:16}: p50 {p50[mode][-1]:6.0f} us, p99 {p99[mode][-1]:6.0f} us")
     print("median of runs: " + "; ".join(
-        f"{m} p50 {np.median(p50[m]):.0f} us, p99 {np.median(p99[m]):.0f} us" for m in MODES)
+        f"{m} p50 {np.median(p50[m]):.0f} us, p99 {np.median(p99[m]):.0f} us" for m in settings)
         + " (default: the subscriber's own Python thread; direct: Zenoh's thread; kept: Zenoh's "
           "thread with its Python thread state kept)")
     return 0

@@ -14,6 +14,7 @@ import threading
 
 from arbiter.cliutil import ConfigError, OneLineParser, run_command
 from arbiter.signals import freeze_heap
+from arbiter.zenoh_session import add_transport_flag
 from arbiter.zenoh_session import split_endpoints as _endpoints
 
 PROG = "flipteam operator"
@@ -34,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Zenoh endpoint to listen on, repeatable or comma-separated (default none)")
     ap.add_argument("--auth-file", metavar="FILE", help="file with one line user:password for Zenoh auth")
     ap.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
+    add_transport_flag(ap)
     ap.add_argument("--seed", type=int, default=0, help="seed of the human's draws (default 0)")
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--profile", metavar="P1,P2,...",
@@ -109,7 +111,7 @@ def _configure(argv):
         connect = [DEFAULT_CONNECT]
     try:
         opts = ZenohOptions(mode=args.mode, connect=tuple(connect), listen=tuple(listen),
-                            lease_ms=args.lease_ms, auth_file=args.auth_file)
+                            lease_ms=args.lease_ms, auth_file=args.auth_file, lowlatency=args.lowlatency)
         if args.auth_file is not None:  # read it now, so a bad file is a config error
             from arbiter.zenoh_session import read_auth_file
             read_auth_file(args.auth_file)
