@@ -4,6 +4,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -138,3 +139,38 @@ def test_peer_connect_timeout():
     with pytest.raises(ZenohSetupError) as e:
         open_session(ZenohOptions(mode="peer", connect=(ep,), connect_timeout_ms=200))
     assert ep in str(e.value) and "timed out" in str(e.value)
+
+
+def test_lowlatency_transport_is_configured_and_meets_the_default_one():
+    """flipteam's sessions ask for zenoh's low-latency transport (with QoS off, which it needs);
+    ``lowlatency=False`` leaves zenoh's defaults. A session of either kind still exchanges
+    samples with one of the other kind: the transport is negotiated per link."""
+    import json
+    import threading
+
+    from arbiter.zenoh_session import LOWLATENCY, make_config
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    on = make_config(ZenohOptions(mode="peer", listen=(ep,)))
+    off = make_config(ZenohOptions(mode="peer", listen=(ep,), lowlatency=False))
+    for key, value in LOWLATENCY.items():
+        assert json.loads(on.get_json(key)) == value
+        assert json.loads(off.get_json(key)) != value
+    for listener_ll, connector_ll in ((True, False), (False, True), (True, True)):
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        got = threading.Event()
+        a = open_session(ZenohOptions(mode="peer", listen=(ep,), lowlatency=listener_ll))
+        b = None
+        try:
+            sub = a.declare_subscriber("flipteam-test/ll", lambda s: got.set())
+            b = open_session(ZenohOptions(mode="peer", connect=(ep,), lowlatency=connector_ll))
+            deadline = time.monotonic() + 10
+            while not got.is_set() and time.monotonic() < deadline:
+                b.put("flipteam-test/ll", b"x")
+                got.wait(0.1)
+            assert got.is_set(), (listener_ll, connector_ll)
+            sub.undeclare()
+        finally:
+            if b is not None:
+                b.close()
+            a.close()
