@@ -1,10 +1,12 @@
 """MAVLink plumbing shared by the vehicle (plant_sim) and the arbiter: UDP URLs, a port probe,
-robust datagram parsing, frame splitting, a fast decoder for the one hot message and a fix for
-pymavlink's signing timestamps. pymavlink 2.4.x, MAVLink 2."""
+robust datagram parsing, frame splitting, direct frame packing and reading for the messages of
+every control step (:class:`FrameCodec`) and a fix for pymavlink's signing timestamps. pymavlink 2.4.x, MAVLink 2."""
 
 from __future__ import annotations
 
+import collections
 import errno
+import operator
 import os
 import socket
 import struct
@@ -126,30 +128,82 @@ def split_frames(data: bytes) -> list[tuple[int, bytes]] | None:
     return frames
 
 
-_LPN = mavlink.MAVLink_local_position_ned_message
-_LPN_STRUCT = struct.Struct(_LPN.native_format.decode())  # <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
-_LPN_LEN = _LPN_STRUCT.size  # 28
-_LPN_EXTRA = bytes((_LPN.crc_extra,))
-_x25crc = mavlink.x25crc
+_HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, incompat, compat, seq, system, component, msgid
+_CRC = struct.Struct("<H")
+_mcrf4xx = getattr(mavlink, "mcrf4xx", None)  # fastcrc's, as pymavlink's own x25crc uses when it can
 
 
-def fast_local_position_ned(frame: bytes) -> tuple | None:
-    """``(system, component, time_boot_ms, x, y, z, vx, vy, vz)`` of an unsigned MAVLink 2
-    LOCAL_POSITION_NED frame whose CRC checks, else None (then pymavlink decodes it, and judges it).
+def _checksum(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` (its header after the magic, payload, CRC_EXTRA)."""
+    return _mcrf4xx(data, 0xFFFF) if _mcrf4xx is not None else mavlink.x25crc(data).crc
 
-    The arbiter's one hot message, 50 times a second per vehicle: pymavlink's parser costs ~13 us
-    per frame, this ~3 us. Same checks as pymavlink's (magic, no signature, length, CRC with the
-    message's CRC_EXTRA), and MAVLink 2's truncated trailing zeros restored;
-    tests/test_fuzz.py holds the two to the same result on every frame."""
-    n = len(frame)
-    if n < 12 or frame[0] != 0xFD or frame[2] != 0:  # incompat_flags: a signed frame goes to pymavlink
-        return None
-    length = frame[1]
-    if length > _LPN_LEN or n != 12 + length or frame[7] != _LPN.id or frame[8] or frame[9]:
-        return None
-    crc = _x25crc(frame[1:10 + length])
-    crc.accumulate(_LPN_EXTRA)
-    if crc.crc != frame[10 + length] | frame[11 + length] << 8:
-        return None
-    payload = frame[10:10 + length] + bytes(_LPN_LEN - length)
-    return (frame[5], frame[6], *_LPN_STRUCT.unpack(payload))
+
+class FrameCodec:
+    """One MAVLink 2 message type packed into, and read from, its frame directly.
+
+    For the few messages sent or read at every control step (the setpoint, the telemetry
+    triple, the echo): pymavlink builds a message object and a header object for every frame,
+    ~8 us to pack one and 10-13 us to parse one; this takes 2-3 us. Unsigned frames only, and
+    messages of scalar fields only: everything else goes to pymavlink. tests/test_fuzz.py holds
+    both directions to pymavlink, byte for byte and field for field.
+    """
+
+    def __init__(self, msg_class):
+        if any(msg_class.array_lengths):
+            raise ValueError(f"{msg_class.msgname}: array fields are not supported")
+        self.msg_class = msg_class
+        self.id = msg_class.id
+        self.name = msg_class.msgname
+        self._extra = bytes((msg_class.crc_extra,))
+        self._struct = struct.Struct(msg_class.native_format.decode())
+        self.size = self._struct.size
+        declared, wire = msg_class.fieldnames, msg_class.ordered_fieldnames
+        self._to_wire = operator.itemgetter(*[declared.index(f) for f in wire])
+        self._to_declared = operator.itemgetter(*[wire.index(f) for f in declared])
+        self.fields = collections.namedtuple(msg_class.msgname.title().replace("_", ""), declared)
+        self._send = f"{msg_class.msgname.lower()}_send"
+
+    def frame(self, seq: int, system: int, component: int, *fields) -> bytes:
+        """The unsigned frame of ``fields`` (pymavlink's argument order), with trailing zero bytes
+        of the payload cut as MAVLink 2 does (one byte kept)."""
+        payload = self._struct.pack(*self._to_wire(fields)).rstrip(b"\0") or b"\0"
+        head = _HEADER.pack(0xFD, len(payload), 0, 0, seq, system, component, self.id & 0xFFFF, self.id >> 16)
+        return head + payload + _CRC.pack(_checksum(head[1:] + payload + self._extra))
+
+    def send(self, mav, *fields) -> None:
+        """What ``mav.<message>_send(*fields)`` does: one frame with mav's next seq, written to
+        ``mav.file``, mav's counters advanced; a signing ``mav`` sends through pymavlink."""
+        if mav.signing.sign_outgoing:
+            getattr(mav, self._send)(*fields)
+            return
+        buf = self.frame(mav.seq, mav.srcSystem, mav.srcComponent, *fields)
+        mav.file.write(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+
+    def read(self, frame: bytes) -> tuple | None:
+        """``(system, component, fields)`` of an unsigned MAVLink 2 frame of this message whose
+        CRC checks, ``fields`` a namedtuple; else None (then pymavlink decodes it, and judges it).
+        Same checks as pymavlink's (magic, no signature, length, CRC with the message's
+        CRC_EXTRA), and the payload's cut trailing zeros restored."""
+        n = len(frame)
+        if n < 12 or frame[0] != 0xFD or frame[2] != 0:  # incompat_flags: a signed frame goes to pymavlink
+            return None
+        length = frame[1]
+        msgid = self.id
+        if (length > self.size or n != 12 + length or frame[7] != msgid & 0xFF or frame[8] != (msgid >> 8) & 0xFF
+                or frame[9] != msgid >> 16):
+            return None
+        if _checksum(frame[1:10 + length] + self._extra) != frame[10 + length] | frame[11 + length] << 8:
+            return None
+        payload = frame[10:10 + length] + bytes(self.size - length)
+        return frame[5], frame[6], self.fields._make(self._to_declared(self._struct.unpack(payload)))
+
+
+#: The messages of every control step (docs/wire.md).
+LOCAL_POSITION_NED = FrameCodec(mavlink.MAVLink_local_position_ned_message)
+ALTITUDE = FrameCodec(mavlink.MAVLink_altitude_message)
+GLOBAL_POSITION_INT = FrameCodec(mavlink.MAVLink_global_position_int_message)
+SET_POSITION_TARGET_LOCAL_NED = FrameCodec(mavlink.MAVLink_set_position_target_local_ned_message)
+POSITION_TARGET_LOCAL_NED = FrameCodec(mavlink.MAVLink_position_target_local_ned_message)

@@ -16,8 +16,9 @@ import math
 import time
 
 from .arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
-from .mavlink_common import (PARSE_ERRORS, ConfigError, fast_local_position_ned, guard_stream_timestamps, mavlink,
-                             mavutil, parse_datagram, parse_udp_url, probe_bind, split_frames)
+from .mavlink_common import (LOCAL_POSITION_NED, PARSE_ERRORS, SET_POSITION_TARGET_LOCAL_NED, ConfigError,
+                             guard_stream_timestamps, mavlink, mavutil, parse_datagram, parse_udp_url, probe_bind,
+                             split_frames)
 from .tlog import TlogWriter
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -101,11 +102,12 @@ class MavlinkLink:
             for msgid, frame in frames:  # in order: a reset's ACK comes before the next sample
                 if msgid not in DECODED:
                     self._pass_over(frame, now)
-                elif msgid == LPN and self.signing_key is None and (lpn := fast_local_position_ned(frame)):
+                elif msgid == LPN and self.signing_key is None and (lpn := LOCAL_POSITION_NED.read(frame)):
                     self.frames_in += 1
                     if self.tlog is not None:
                         self.tlog.write(frame, now, flush=False)
-                    ev = self._telemetry(now, lpn[0], lpn[1], lpn[2], lpn[5], lpn[8])
+                    system, component, f = lpn
+                    ev = self._telemetry(now, system, component, f.time_boot_ms, f.z, f.vz)
                     if ev is not None:
                         events.append(ev)
                 else:
@@ -162,7 +164,7 @@ class MavlinkLink:
 
     def _telemetry(self, now: float, system: int, component: int, time_boot_ms, z, vz):
         """The Telemetry event of one LOCAL_POSITION_NED (decoded by pymavlink or by
-        :func:`fast_local_position_ned`), or the refusal; None for another component's."""
+        ``LOCAL_POSITION_NED.read``), or the refusal; None for another component's."""
         if system != self.system_id:
             return MavlinkRefused(now=now, reason="foreign-system")
         if component != VEHICLE_COMPONENT:
@@ -178,9 +180,9 @@ class MavlinkLink:
 
     def execute(self, action) -> None:
         mav = self.conn.mav
-        if isinstance(action, Forward):
-            mav.set_position_target_local_ned_send(
-                action.time_boot_ms & 0xFFFFFFFF, self.system_id, VEHICLE_COMPONENT, mavlink.MAV_FRAME_LOCAL_NED,
+        if isinstance(action, Forward):  # directly into its frame (mavlink_common.FrameCodec)
+            SET_POSITION_TARGET_LOCAL_NED.send(
+                mav, action.time_boot_ms & 0xFFFFFFFF, self.system_id, VEHICLE_COMPONENT, mavlink.MAV_FRAME_LOCAL_NED,
                 TYPE_MASK_ACCELERATION, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -action.u[0], 0.0, 0.0)
         elif isinstance(action, ResetVehicle):
             mav.command_long_send(self.system_id, VEHICLE_COMPONENT, MAV_CMD_SIM_RESET, 0,

@@ -32,8 +32,10 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someon
 mavlink = mavutil.mavlink
 
 from .dynamics import AltitudeDynamics, HoldController, check_acceleration, validate_accel_limit  # noqa: E402
-from arbiter.mavlink_common import (PARSE_ERRORS, ConfigError, guard_stream_timestamps, parse_datagram,  # noqa: E402
-                                    parse_udp_url, probe_bind)
+from arbiter.mavlink_common import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,  # noqa: E402
+                                    PARSE_ERRORS, POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED,
+                                    ConfigError, guard_stream_timestamps, parse_datagram, parse_udp_url, probe_bind,
+                                    split_frames)
 from arbiter.signals import StopRequest  # noqa: E402
 from arbiter.tlog import TlogWriter  # noqa: E402
 
@@ -421,6 +423,27 @@ class Vehicle:
             self._handle_datagram(data)
 
     def _handle_datagram(self, data: bytes) -> None:
+        # Unsigned: the setpoint frames straight from their bytes (FrameCodec), the rest through
+        # pymavlink, in frame order. Signed, or not whole frames: all through pymavlink.
+        frames = split_frames(data) if self.cfg.signing_key is None else None
+        if frames is None:
+            self._parse(data)
+            return
+        for msgid, frame in frames:
+            sp = SET_POSITION_TARGET_LOCAL_NED.read(frame) if msgid == SET_POSITION_TARGET_LOCAL_NED.id else None
+            if sp is None:
+                self._parse(frame)
+                continue
+            self._counters["frames_received"] += 1
+            if self._tlog is not None:
+                self._tlog.write(frame)
+            try:
+                if self._addressed(sp[2]):
+                    self._on_setpoint(sp[2])
+            except PARSE_ERRORS + (AttributeError,):  # as for a frame pymavlink decoded
+                self._counters["parse_errors"] += 1
+
+    def _parse(self, data: bytes) -> None:
         messages, parse_errors, truncated = parse_datagram(self._conn.mav, data)
         self._counters["parse_errors"] += parse_errors
         self._counters["truncated_datagrams"] += truncated
@@ -558,17 +581,17 @@ class Vehicle:
             cfg = self.cfg
             ms = self._time_boot_ms()
             mav = self._conn.mav
-            mav.altitude_send(self._sim_us, h, cfg.home_amsl + h, h, h, h, -1.0)
+            ALTITUDE.send(mav, self._sim_us, h, cfg.home_amsl + h, h, h, h, -1.0)
             i32 = (-(2**31), 2**31 - 1)
-            mav.global_position_int_send(
-                ms, _clamp_int(cfg.home_lat * 1e7, *i32), _clamp_int(cfg.home_lon * 1e7, *i32),
+            GLOBAL_POSITION_INT.send(
+                mav, ms, _clamp_int(cfg.home_lat * 1e7, *i32), _clamp_int(cfg.home_lon * 1e7, *i32),
                 _clamp_int((cfg.home_amsl + h) * 1000.0, *i32), _clamp_int(h * 1000.0, *i32),
                 0, 0, _clamp_int(-v * 100.0, -32768, 32767), 65535)
-            mav.local_position_ned_send(ms, 0.0, 0.0, -h, 0.0, 0.0, -v)
+            LOCAL_POSITION_NED.send(mav, ms, 0.0, 0.0, -h, 0.0, 0.0, -v)
 
     def _send_echo(self, m, u_up: float) -> None:
-        self._conn.mav.position_target_local_ned_send(
-            self._time_boot_ms(), m.coordinate_frame, TYPE_MASK_ACCELERATION,
+        POSITION_TARGET_LOCAL_NED.send(
+            self._conn.mav, self._time_boot_ms(), m.coordinate_frame, TYPE_MASK_ACCELERATION,
             0.0, 0.0, 0.0, 0.0, 0.0, 0.0, m.afx, m.afy, -u_up, 0.0, 0.0)
 
     def _ack(self, m, result: int) -> None:

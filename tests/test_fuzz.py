@@ -26,7 +26,8 @@ from arbiter import protocol as P
 from arbiter.arbitration import Arbiter, ArbiterConfig, Forward, Liveliness, MavlinkRefused, Sample, Telemetry
 from arbiter.demo import free_port
 from arbiter.flipteam.scenario import load
-from arbiter.mavlink_common import fast_local_position_ned, mavlink, parse_datagram
+from arbiter.mavlink_common import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, POSITION_TARGET_LOCAL_NED,
+                                    SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram)
 from arbiter.mavlink_link import MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, MavlinkLink
 from stack import report
 
@@ -155,32 +156,76 @@ def test_bad_mavlink_input_is_refused_counted_and_never_forwarded(wire, inputs):
     _tally("mavlink", len(inputs), counted, sum(isinstance(a, Forward) for a in actions))
 
 
-@given(fields=st.tuples(st.integers(0, 2**32 - 1), *[st.floats(width=32)] * 6), system=st.integers(0, 255),
-       flips=st.lists(st.tuples(st.integers(0, 60), st.integers(1, 255)), max_size=2),
-       cut=st.integers(0, 3))
-def test_the_fast_lpn_decoder_agrees_with_pymavlink(fields, system, flips, cut):
-    """fast_local_position_ned takes a frame only if pymavlink decodes it to the same fields, and
-    never one pymavlink refuses: valid frames (trailing zeros truncated by MAVLink 2 included),
-    frames with flipped bytes, cut frames."""
-    original = _encoder(system, 1).local_position_ned_encode(*fields).pack(_encoder(system, 1))
+CODECS = (LOCAL_POSITION_NED, ALTITUDE, GLOBAL_POSITION_INT, SET_POSITION_TARGET_LOCAL_NED, POSITION_TARGET_LOCAL_NED)
+_INTS = {"B": (0, 2**8 - 1), "b": (-2**7, 2**7 - 1), "H": (0, 2**16 - 1), "h": (-2**15, 2**15 - 1),
+         "I": (0, 2**32 - 1), "i": (-2**31, 2**31 - 1), "Q": (0, 2**64 - 1), "q": (-2**63, 2**63 - 1)}
+
+
+def _fields(codec):
+    """A strategy for the fields of ``codec``'s message, in pymavlink's argument order: any value
+    of each field's wire type (floats: NaN, infinities and zeros included)."""
+    cls = codec.msg_class
+    wire = cls.native_format.decode()[1:]
+    kinds = [wire[cls.ordered_fieldnames.index(f)] for f in cls.fieldnames]
+    return st.tuples(*[st.floats(width=32) if k == "f" else st.floats() if k == "d" else st.integers(*_INTS[k])
+                       for k in kinds])
+
+
+def _same(a, b) -> bool:
+    """Field values equal bit for bit (NaN equals NaN)."""
+    return [struct.pack("<d", v) if isinstance(v, float) else v for v in a] == \
+        [struct.pack("<d", v) if isinstance(v, float) else v for v in b]
+
+
+@given(data=st.data(), codec=st.sampled_from(CODECS), seq=st.integers(0, 255), system=st.integers(0, 255),
+       component=st.integers(0, 255))
+def test_the_frame_codec_packs_what_pymavlink_packs(data, codec, seq, system, component):
+    """FrameCodec.send writes pymavlink's bytes for the same fields (MAVLink 2's trailing zeros
+    cut the same way) and advances the seq and the counters as pymavlink's send does."""
+    fields = data.draw(_fields(codec))
+
+    class Out:
+        def __init__(self):
+            self.frames = []
+
+        def write(self, buf):
+            self.frames.append(bytes(buf))
+
+    ours, theirs = (mavlink.MAVLink(Out(), srcSystem=system, srcComponent=component) for _ in range(2))
+    for mav in (ours, theirs):
+        mav.seq = seq
+    codec.send(ours, *fields)
+    getattr(theirs, f"{codec.name.lower()}_send")(*fields)
+    assert ours.file.frames == theirs.file.frames
+    assert (ours.seq, ours.total_packets_sent, ours.total_bytes_sent) == \
+        (theirs.seq, theirs.total_packets_sent, theirs.total_bytes_sent)
+
+
+@given(data=st.data(), codec=st.sampled_from(CODECS), system=st.integers(0, 255),
+       flips=st.lists(st.tuples(st.integers(0, 60), st.integers(1, 255)), max_size=2), cut=st.integers(0, 3))
+def test_the_frame_codec_reads_only_what_pymavlink_reads_the_same(data, codec, system, flips, cut):
+    """FrameCodec.read takes a frame only if pymavlink decodes it to the same fields, and never
+    one pymavlink refuses: valid frames (trailing zeros cut by MAVLink 2 included), frames with
+    flipped bytes, cut frames."""
+    fields = data.draw(_fields(codec))
+    original = codec.msg_class(*fields).pack(_encoder(system, 1))
     frame = bytearray(original)
     for i, x in flips:
         if i < len(frame):
             frame[i] ^= x
     frame = bytes(frame[:len(frame) - cut])
-    fast = fast_local_position_ned(frame)
+    fast = codec.read(frame)
     rx = mavlink.MAVLink(None)
     rx.robust_parsing = True
     messages, _, _ = parse_datagram(rx, frame)
-    good = [m for m in messages if m.get_type() == "LOCAL_POSITION_NED"]
+    good = [m for m in messages if m.get_type() == codec.name]
     if fast is None:
         assert frame != original, "a valid frame was not taken"
         return
     assert len(good) == 1 and len(messages) == 1
     m = good[0]
-    expected = (m.get_srcSystem(), m.get_srcComponent(), m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz)
-    assert [struct.pack("<f", v) if isinstance(v, float) else v for v in fast] == \
-        [struct.pack("<f", v) if isinstance(v, float) else v for v in expected]
+    assert fast[:2] == (m.get_srcSystem(), m.get_srcComponent())
+    assert _same(fast[2], [getattr(m, f) for f in codec.msg_class.fieldnames])
 
 
 def test_valid_telemetry_after_bad_input_is_still_taken(wire):
