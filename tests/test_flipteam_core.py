@@ -108,3 +108,23 @@ def test_single_state_decide_equals_the_batch_path(data):
             for authority in ("H", "A"):
                 batch = policy.decide_batch(k, X, np.full(len(X), authority == "H"))
                 assert [policy.decide(k, x, authority).regime for x in X] == [REGIME_NAMES[c] for c in batch]
+
+
+@settings(max_examples=30, deadline=None)
+@given(data=st.data())
+def test_stage_and_terminal_cost_in_floats_equal_the_matrix_forms(data):
+    """eq. 5 for one state, computed in floats (cost.quadratic), equals x'Gx + pi_H x'Hx + pi_A x'Ax
+    with numpy, for models of 1 to 4 states."""
+    from arbiter.flipteam.cost import stage_cost, terminal_cost
+
+    model = random_model(data.draw(st.integers(0, 10**6)), n=data.draw(st.integers(1, 4)), L=3)
+    rng = np.random.default_rng(data.draw(st.integers(0, 10**6)))
+    for x in rng.normal(0, 3, size=(20, model.n)):
+        for k in range(1, model.L + 1):
+            for is_H, pi_H, pi_A in ((True, 0, 0), (True, 1, 0), (False, 0, 1), (False, 1, 1)):
+                G = model.G_H[k - 1] if is_H else model.G_A[k - 1]
+                want = x @ G @ x + pi_H * (x @ model.H[k - 1] @ x) + pi_A * (x @ model.A[k - 1] @ x)
+                assert stage_cost(model, k, x, is_H, pi_H, pi_A) == pytest.approx(want, rel=1e-12, abs=1e-12)
+        for is_H in (True, False):
+            G = model.G_H_terminal if is_H else model.G_A_terminal
+            assert terminal_cost(model, list(x), is_H) == pytest.approx(x @ G @ x, rel=1e-12, abs=1e-12)

@@ -8,20 +8,33 @@ a batch with :func:`arbiter.flipteam.value.quad`.
 
 from __future__ import annotations
 
-import numpy as np
-
 from .model import TeamModel
+
+
+def quadratic(M: list, x: list) -> float:
+    """``x' M x`` for one state, in floats, summed as numpy's ``(x @ M) @ x`` is."""
+    total = 0.0
+    for j, xj in enumerate(x):
+        column = 0.0
+        for i, xi in enumerate(x):
+            column += xi * M[i][j]
+        total += column * xj
+    return total
 
 
 def stage_cost(model: TeamModel, k: int, x, is_H: bool, pi_H: int, pi_A: int) -> float:
     """Cost paid at step k (1-based), eq. 5."""
-    i = k - 1
-    x = np.asarray(x, dtype=float)
-    G = model.G_H[i] if is_H else model.G_A[i]
-    return float(x @ G @ x + pi_H * (x @ model.H[i] @ x) + pi_A * (x @ model.A[i] @ x))
+    G_H, G_A, H, A = model.cost_forms[0][k - 1]
+    x = [float(v) for v in x]
+    cost = quadratic(G_H if is_H else G_A, x)
+    if pi_H:
+        cost += pi_H * quadratic(H, x)
+    if pi_A:
+        cost += pi_A * quadratic(A, x)
+    return cost
 
 
 def terminal_cost(model: TeamModel, x, is_H: bool) -> float:
     """Terminal cost at step L+1, eq. 5."""
-    x = np.asarray(x, dtype=float)
-    return float(x @ (model.G_H_terminal if is_H else model.G_A_terminal) @ x)
+    G_H, G_A = model.cost_forms[1]
+    return quadratic(G_H if is_H else G_A, [float(v) for v in x])

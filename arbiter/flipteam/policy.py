@@ -85,6 +85,9 @@ class TablePolicy(Policy):
                                   model.H[i].reshape(-1, 1), model.A[i].reshape(-1, 1)])
                        for i in range(model.L)]
         self._split = [len(self._via_H[i]) for i in range(model.L)]
+        # Where each group of columns starts (V^H pieces, V^A pieces, H_k, A_k): one
+        # np.minimum.reduceat gives min V^H, min V^A, h and a of one state.
+        self._groups = [np.array([0, m, f.shape[1] - 2, f.shape[1] - 1]) for m, f in zip(self._split, self._forms)]
 
     @staticmethod
     def entries(vH, vA, h, a, p):
@@ -112,9 +115,9 @@ class TablePolicy(Policy):
         (the live service's per-step call; the tests check it equals :meth:`decide_batch`)."""
         i = k - 1
         x = np.asarray(x, dtype=float)
-        q = ((x[:, None] * x).reshape(-1) @ self._forms[i]).tolist()
-        mH = self._split[i]
-        table_H, table_A = self.entries(min(q[:mH]), min(q[mH:-2]), q[-2], q[-1], float(self.model.p[i]))
+        q = (x[:, None] * x).reshape(-1) @ self._forms[i]
+        vH, vA, h, a = np.minimum.reduceat(q, self._groups[i]).tolist()
+        table_H, table_A = self.entries(vH, vA, h, a, float(self.model.p[i]))
         if authority == "H":
             code = HANDOFF if table_H[1] < table_H[0] else RETAIN
         else:
