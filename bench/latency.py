@@ -45,7 +45,10 @@ from pathlib import Path
 
 import numpy as np
 
-from plant_sim.harness import GroundLink, free_udp_port, mavlink  # MAVLink 2, as the vehicle speaks
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.host import HostLoad  # noqa: E402
+from plant_sim.harness import GroundLink, free_udp_port, mavlink  # noqa: E402  (MAVLink 2, as the vehicle speaks)
 
 PROG = "latency"
 K = (-1.63558709, -2.43850759)  # the paper's human LQR gain: what the responder computes
@@ -397,11 +400,12 @@ def main(argv: list[str] | None = None) -> int:
                     Harness(args.rate, args.warmup, args.timeout, args.startup, args.step_ms))
                 h.connect(SYSTEMS[name](h))
             done = 0
-            while done < args.samples:
-                n = min(args.block, args.samples - done)
-                for name, h in harnesses.items():
-                    h.block(n)
-                done += n
+            with HostLoad() as host:
+                while done < args.samples:
+                    n = min(args.block, args.samples - done)
+                    for name, h in harnesses.items():
+                        h.block(n)
+                    done += n
             results = {name: h.result for name, h in harnesses.items()}
     except BenchError as e:
         print(f"{PROG}: error: {name}: {e}", file=sys.stderr)
@@ -410,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: interrupted; processes stopped", file=sys.stderr)
         return 130
     print(table(results))
+    print(f"over the measured blocks: {host}")
     if args.json:
         print(json.dumps({n: {"p50_us": r.percentile(50), "p99_us": r.percentile(99), "lost": r.lost,
                               "samples": len(r.latencies_us)} for n, r in results.items()}))
