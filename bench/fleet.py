@@ -29,6 +29,7 @@ import platform
 import selectors
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -50,21 +51,41 @@ DT_MS = 100  # the scenario's control step
 # ---------------------------------------------------------------------- vehicles mode
 
 
-def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned: bool = False) -> dict:
-    os.environ["MAVLINK20"] = "1"
-    from arbiter.mavlink_common import mavlink, parse_datagram
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: the kernel stamps each datagram's arrival
+_TIMESPEC = struct.Struct("qq")
 
-    E = np.array([[1.0, 0.02], [0.0, 1.0]])
-    B = np.array([0.02 ** 2 / 2, 0.02])
+
+def _arrival(ancillary) -> float | None:
+    """The kernel's arrival time (unix s) of a datagram, from its SO_TIMESTAMPNS ancillary data."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack(data[:_TIMESPEC.size])
+            return sec + nsec * 1e-9
+    return None
+
+
+def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned: bool = False) -> dict:
+    """N simulated vehicles in one process (module docstring). A setpoint's latency is taken from
+    the sample's send to the setpoint's arrival as the kernel stamped it (SO_TIMESTAMPNS), so that
+    this process's own delay in getting to it (its other vehicles' work: N real vehicles would
+    each have their own CPU) is not counted against the arbiter; the latency as this process saw
+    it is kept too (``p99_seen_ms``). The telemetry frames are packed with
+    :class:`arbiter.mavlink_common.FrameCodec`, the setpoints read with it (pymavlink's own
+    packing made this load generator take 0.38 cores at 100 vehicles)."""
+    os.environ["MAVLINK20"] = "1"
+    from arbiter.mavlink_common import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,
+                                        SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram, split_frames)
+
+    dt = 0.02
     sel = selectors.DefaultSelector()
     vehicles = []
     for i in range(n):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind(("127.0.0.1", 0))
         s.setblocking(False)
-        v = {"sock": s, "dest": ("127.0.0.1", base_port + i), "x": np.array([11.0, 0.5]), "u": 0.0,
-             "tx": mavlink.MAVLink(None, srcSystem=1, srcComponent=1), "rx": mavlink.MAVLink(None),
-             "sent": {}, "answered": set()}
+        s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        v = {"sock": s, "dest": ("127.0.0.1", base_port + i), "h": 11.0, "vel": 0.5, "u": 0.0, "seq": 0,
+             "rx": mavlink.MAVLink(None), "sent": {}, "answered": set()}
         vehicles.append(v)
         sel.register(s, selectors.EVENT_READ, v)
     period = 1.0 / RATE_HZ
@@ -77,10 +98,19 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
     spread = (1 if aligned else per_step) * period
     offset = [spread * i / n for i in range(n)]
     ticks = [0] * n
-    latencies: list[float] = []
+    latencies: list[float] = []  # sent -> arrival (kernel stamp)
+    seen: list[float] = []  # sent -> read by this process
     steps = drops = 0
     heap = [(t_start + offset[i], i) for i in range(n)]  # (due time of the next sample, vehicle)
     heapq.heapify(heap)
+
+    def setpoints(rx, data: bytes) -> list:
+        frames = split_frames(data)
+        if frames is not None:
+            read = [SET_POSITION_TARGET_LOCAL_NED.read(f) for _, f in frames]
+            if all(r is not None for r in read):
+                return [r[2] for r in read]
+        return [m for m in parse_datagram(rx, data)[0] if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
 
     while True:
         now = time.monotonic()
@@ -94,17 +124,20 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
             if ms % DT_MS == 0 and measuring and ms - DT_MS in v["sent"]:
                 steps += 1
                 drops += (ms - DT_MS) not in v["answered"]
-            v["x"] = E @ v["x"] + B * v["u"]
-            h, vel = float(v["x"][0]), float(v["x"][1])
-            tx = v["tx"]
-            frame = (tx.altitude_encode(ms * 1000, h, 488 + h, h, h, h, -1.0).pack(tx)
-                     + tx.global_position_int_encode(ms, 473977420, 85455940, int((488 + h) * 1000),
-                                                     int(h * 1000), 0, 0, int(-vel * 100), 65535).pack(tx)
-                     + tx.local_position_ned_encode(ms, 0.0, 0.0, -h, 0.0, 0.0, -vel).pack(tx))
+            # the double integrator of eq. 26, one 20 ms zero-order-hold step
+            h, vel, u = v["h"], v["vel"], v["u"]
+            h, vel = h + dt * vel + dt * dt / 2 * u, vel + dt * u
+            v["h"], v["vel"] = h, vel
+            seq = v["seq"]
+            frame = (ALTITUDE.frame(seq, 1, 1, ms * 1000, h, 488 + h, h, h, h, -1.0)
+                     + GLOBAL_POSITION_INT.frame((seq + 1) % 256, 1, 1, ms, 473977420, 85455940,
+                                                 int((488 + h) * 1000), int(h * 1000), 0, 0, int(-vel * 100), 65535)
+                     + LOCAL_POSITION_NED.frame((seq + 2) % 256, 1, 1, ms, 0.0, 0.0, -h, 0.0, 0.0, -vel))
+            v["seq"] = (seq + 3) % 256
             if ms % DT_MS == 0:
                 v["sent"] = {k: t for k, t in v["sent"].items() if k >= ms - 5 * DT_MS}
                 v["answered"] = {k for k in v["answered"] if k in v["sent"]}
-                v["sent"][ms] = (time.perf_counter(), measuring)
+                v["sent"][ms] = (time.time(), measuring)
             try:
                 v["sock"].sendto(frame, v["dest"])
             except OSError:
@@ -118,22 +151,24 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
             v = key.data
             while True:
                 try:
-                    data = v["sock"].recv(65535)
+                    data, ancillary, _, _ = v["sock"].recvmsg(65535, socket.CMSG_SPACE(_TIMESPEC.size))
                 except BlockingIOError:
                     break
-                t1 = time.perf_counter()
-                for m in parse_datagram(v["rx"], data)[0]:
-                    if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-                        v["u"] = -float(m.afz)
-                        sent = v["sent"].get(m.time_boot_ms)
-                        if sent is not None and m.time_boot_ms not in v["answered"]:
-                            v["answered"].add(m.time_boot_ms)
-                            if sent[1]:
-                                latencies.append(t1 - sent[0])
-    lat = np.array(latencies) * 1e3
+                t_read = time.time()
+                t_arrival = _arrival(ancillary) or t_read
+                for m in setpoints(v["rx"], data):
+                    v["u"] = -float(m.afz)
+                    sent = v["sent"].get(m.time_boot_ms)
+                    if sent is not None and m.time_boot_ms not in v["answered"]:
+                        v["answered"].add(m.time_boot_ms)
+                        if sent[1]:
+                            latencies.append(t_arrival - sent[0])
+                            seen.append(t_read - sent[0])
+    lat, saw = np.array(latencies) * 1e3, np.array(seen) * 1e3
     return {"steps": steps, "drops": drops, "answered": int(lat.size),
             "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
-            "p99_ms": float(np.percentile(lat, 99)) if lat.size else None}
+            "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+            "p99_seen_ms": float(np.percentile(saw, 99)) if saw.size else None}
 
 
 # ---------------------------------------------------------------------- operators mode
@@ -277,15 +312,16 @@ def main(argv=None) -> int:
     print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them); steal: the host's CPU time taken by the hypervisor")
+          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them); latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles process read it; steal: the host's CPU time taken by the hypervisor")
     print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
-          f"{'p50 ms':>7} {'p99 ms':>7} {'refused':>8} {'failsafes':>9} {'steal':>6}")
+          f"{'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'refused':>8} {'failsafes':>9} {'steal':>6}")
     for n in sizes:
         r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned)
         c = r["cpu"]
         print(f"{n:>4} {c.get('arbiter', float('nan')):>8.2f} {c.get('vehicles', float('nan')):>9.2f} "
               f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
-              f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
+              f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} "
+              f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
               f"{r['failsafes']:>9} {100 * r['steal']:>5.0f}%"
               + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
     return 0
