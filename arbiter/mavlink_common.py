@@ -1,6 +1,7 @@
 """MAVLink plumbing shared by the vehicle (plant_sim) and the arbiter: UDP URLs, a port probe,
 robust datagram parsing, frame splitting, direct frame packing and reading for the messages of
-every control step (:class:`FrameCodec`) and a fix for pymavlink's signing timestamps. pymavlink 2.4.x, MAVLink 2."""
+every control step (:class:`FrameCodec`) and a fix for pymavlink's signing timestamps.
+pymavlink 2.4.x, MAVLink 2."""
 
 from __future__ import annotations
 
