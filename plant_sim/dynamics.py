@@ -110,6 +110,10 @@ class AltitudeDynamics:
         if not (np.all(np.isfinite(sigma)) and np.all(sigma >= 0.0)):
             raise ValueError(f"measurement noise must be two numbers >= 0, got {measurement_noise!r}")
         self.sigma = sigma
+        self._measurement_noisy = bool(np.any(sigma > 0.0))
+        # Cholesky factor of the nominal step's process-noise covariance, once (every step's but
+        # an irregular one's)
+        self._L = np.linalg.cholesky(process_noise_covariance(self.dt, self.q)) if self.q > 0.0 else None
         if not math.isfinite(disturbance):
             raise ValueError(f"disturbance must be finite, got {disturbance!r}")
         self.d = float(disturbance)
@@ -155,7 +159,7 @@ class AltitudeDynamics:
         x = E @ self._x + B[:, 0] * a
         if self.q > 0.0:
             # Cholesky of the 2x2 CWNA covariance; PD for dt > 0 and q > 0.
-            L = np.linalg.cholesky(process_noise_covariance(step, self.q))
+            L = self._L if step == self.dt else np.linalg.cholesky(process_noise_covariance(step, self.q))
             x = x + L @ self._process_rng.standard_normal(2)
         self._x = x
         return x.copy()
@@ -163,7 +167,7 @@ class AltitudeDynamics:
     def measure(self) -> np.ndarray:
         """A measurement of the state: (altitude, velocity) plus the measurement noise."""
         y = self._x.copy()
-        if np.any(self.sigma > 0.0):
+        if self._measurement_noisy:
             y = y + self.sigma * self._measurement_rng.standard_normal(2)
         return y
 
