@@ -12,7 +12,7 @@ from .model import TeamModel
 
 
 def quadratic(M: list, x: list) -> float:
-    """``x' M x`` for one state, in floats, summed as numpy's ``(x @ M) @ x`` is."""
+    """``x' M x`` for one state, in floats: the columns of ``x @ M``, then their dot with x."""
     total = 0.0
     for j, xj in enumerate(x):
         column = 0.0
