@@ -1,7 +1,7 @@
 """The arbiter's Zenoh shell: samples and liveliness changes in -> core events; Publish actions
 out. A callback stamps each sample with its arrival time, queues it and wakes the service loop
-(a byte on ``wake_fd``); decoding and validation are the core's, so refusals are counted and
-recorded.
+(a byte on ``wake_fd``, unless a wake-up is already on its way); decoding and validation are the
+core's, so refusals are counted and recorded.
 
 Embedded by default: the arbiter's own peer session listens on a loopback endpoint and the
 operator connects to it, no router needed; ``--connect`` joins a router instead (fleets, docker).
@@ -34,6 +34,9 @@ class ZenohLink:
         self.clock = clock
         self.wake_fd = wake_fd
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        # A byte is on its way to wake the loop, which has not drained the queue since: a
+        # callback need not write another (one write, and one wake-up, for a burst of samples).
+        self._wake_pending = False
         self.session = None
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._decls: list = []
@@ -52,7 +55,8 @@ class ZenohLink:
             self._decls.append(s.liveliness().declare_token(keys.arbiter_alive))
 
     def _wake(self) -> None:
-        if self.wake_fd is not None:
+        if self.wake_fd is not None and not self._wake_pending:
+            self._wake_pending = True
             try:
                 os.write(self.wake_fd, b"z")
             except (BlockingIOError, OSError):  # the pipe is full: the loop is awake anyway
@@ -73,6 +77,9 @@ class ZenohLink:
 
     def receive(self) -> list:
         """``(vehicle, event)`` pairs queued so far."""
+        # Cleared before the queue is drained: a sample queued after this point either is
+        # drained below or writes its own wake-up byte.
+        self._wake_pending = False
         events = []
         while True:
             try:
