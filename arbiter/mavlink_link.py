@@ -83,10 +83,10 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------ in
 
-    def receive(self) -> list:
-        """Events of every datagram waiting on the socket (non-blocking)."""
+    def receive(self, limit: int = _DRAIN_LIMIT) -> list:
+        """Events of the datagrams waiting on the socket, at most ``limit`` of them (non-blocking)."""
         events = []
-        for _ in range(_DRAIN_LIMIT):
+        for _ in range(limit):
             try:
                 data = self.conn.recv()
             except OSError:

@@ -309,7 +309,11 @@ class Service:
                             pass
                         continue
                     lane = by_fd[fd]
-                    events += [(lane, ev) for ev in lane.mav.receive()]
+                    # One datagram per readiness: epoll is level-triggered, so a socket with
+                    # more waiting is reported again at once. Draining each socket would cost
+                    # a recv that fails (EAGAIN) per datagram when, as in a fleet, one is waiting,
+                    # and would let a flooded link hold up the others.
+                    events += [(lane, ev) for ev in lane.mav.receive(1)]
                 events += [(self.by_vehicle[v], ev) for v, ev in self.zen.receive()]
                 if len(events) > 1:
                     events.sort(key=lambda pair: pair[1].now)  # stable: arrival order across the links
