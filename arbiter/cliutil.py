@@ -28,6 +28,13 @@ class OneLineParser(argparse.ArgumentParser):
         raise ConfigError(message)
 
 
+def add_transport_flag(ap) -> None:
+    """The ``--no-lowlatency`` flag of every flipteam command that opens a Zenoh session
+    (``ZenohOptions.lowlatency``; zenoh_session.LOWLATENCY says what it changes)."""
+    ap.add_argument("--no-lowlatency", dest="lowlatency", action="store_false",
+                    help="Zenoh's default batched transport with QoS, instead of the low-latency one")
+
+
 def run_command(prog: str, build_parser, body, argv: list[str] | None, errors: tuple = ()) -> int:
     """The ``main()`` of a long-running command.
 

@@ -32,8 +32,8 @@ import sys
 import threading
 import time
 
-from .cliutil import ConfigError, OneLineParser, run_command
-from .zenoh_session import add_transport_flag, split_endpoints
+from .cliutil import ConfigError, OneLineParser, add_transport_flag, run_command
+from .zenoh_session import split_endpoints
 
 PROG = "flipteam router"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"

@@ -24,8 +24,7 @@ import time
 
 from . import protocol as P
 from .arbitration import Note, Publish, Tick
-from .cliutil import ConfigError, OneLineParser, finite, run_command
-from .zenoh_session import add_transport_flag
+from .cliutil import ConfigError, OneLineParser, add_transport_flag, finite, run_command
 
 PROG = "flipteam arbiter"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"

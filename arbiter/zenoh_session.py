@@ -61,12 +61,6 @@ _ENDPOINT_RE = re.compile(rf"(?P<proto>{'|'.join(_HOSTPORT_PROTOCOLS)})/(?P<host
 LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
 
 
-def add_transport_flag(ap) -> None:
-    """The ``--no-lowlatency`` flag of every flipteam command that opens a Zenoh session."""
-    ap.add_argument("--no-lowlatency", dest="lowlatency", action="store_false",
-                    help="Zenoh's default batched transport with QoS, instead of the low-latency one")
-
-
 class ZenohSetupError(RuntimeError):
     """A Zenoh session could not be configured or opened; the message is one line."""
 

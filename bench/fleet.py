@@ -76,7 +76,6 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
     from arbiter.mavlink_common import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,
                                         SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram, split_frames)
 
-    dt = 0.02
     sel = selectors.DefaultSelector()
     vehicles = []
     for i in range(n):
@@ -88,7 +87,7 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
              "rx": mavlink.MAVLink(None), "sent": {}, "answered": set()}
         vehicles.append(v)
         sel.register(s, selectors.EVENT_READ, v)
-    period = 1.0 / RATE_HZ
+    period = dt = 1.0 / RATE_HZ
     per_step = int(round(DT_MS / 1000.0 / period))  # samples per control step (5)
     t_start = time.monotonic()
     t_measure = t_start + warmup

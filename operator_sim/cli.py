@@ -12,9 +12,8 @@ import math
 import sys
 import threading
 
-from arbiter.cliutil import ConfigError, OneLineParser, run_command
+from arbiter.cliutil import ConfigError, OneLineParser, add_transport_flag, run_command
 from arbiter.signals import freeze_heap
-from arbiter.zenoh_session import add_transport_flag
 from arbiter.zenoh_session import split_endpoints as _endpoints
 
 PROG = "flipteam operator"

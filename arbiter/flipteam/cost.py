@@ -24,7 +24,7 @@ def quadratic(M: list, x: list) -> float:
 
 def stage_cost(model: TeamModel, k: int, x, is_H: bool, pi_H: int, pi_A: int) -> float:
     """Cost paid at step k (1-based), eq. 5."""
-    G_H, G_A, H, A = model.cost_forms[0][k - 1]
+    G_H, G_A, H, A = model.stage_forms[k - 1]
     x = [float(v) for v in x]
     cost = quadratic(G_H if is_H else G_A, x)
     if pi_H:
@@ -36,5 +36,5 @@ def stage_cost(model: TeamModel, k: int, x, is_H: bool, pi_H: int, pi_A: int) ->
 
 def terminal_cost(model: TeamModel, x, is_H: bool) -> float:
     """Terminal cost at step L+1, eq. 5."""
-    G_H, G_A = model.cost_forms[1]
+    G_H, G_A = model.terminal_forms
     return quadratic(G_H if is_H else G_A, [float(v) for v in x])

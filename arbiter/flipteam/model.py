@@ -130,12 +130,15 @@ class TeamModel:
         return int(self.E.shape[-1])
 
     @cached_property
-    def cost_forms(self) -> tuple:
-        """``(G_H, G_A, H, A)`` of each step and ``(G_H, G_A)`` terminal, as nested Python lists:
-        eq. 5 for one state in floats (:mod:`.cost`), where numpy's per-call overhead would be
-        most of the cost of a 2x2 form."""
-        steps = tuple(tuple(M[i].tolist() for M in (self.G_H, self.G_A, self.H, self.A)) for i in range(self.L))
-        return steps, (self.G_H_terminal.tolist(), self.G_A_terminal.tolist())
+    def stage_forms(self) -> tuple:
+        """``(G_H, G_A, H, A)`` of each step as nested Python lists: eq. 5 for one state in floats
+        (:mod:`.cost`), where numpy's per-call overhead would be most of the cost of a 2x2 form."""
+        return tuple(tuple(M[i].tolist() for M in (self.G_H, self.G_A, self.H, self.A)) for i in range(self.L))
+
+    @cached_property
+    def terminal_forms(self) -> tuple:
+        """``(G_H, G_A)`` of step L+1 as nested Python lists (see :attr:`stage_forms`)."""
+        return self.G_H_terminal.tolist(), self.G_A_terminal.tolist()
 
     @cached_property
     def Bt(self) -> np.ndarray:
