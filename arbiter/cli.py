@@ -17,7 +17,7 @@ import numpy as np
 from .flipteam.model import ModelError
 
 # Subcommands served by another package's own CLI: ``flipteam plant ARGS`` == ``python -m plant_sim ARGS``.
-DELEGATED = {"arbiter": "arbiter.service", "demo": "arbiter.demo", "replay": "arbiter.replay", "plant": "plant_sim.cli", "operator": "operator_sim.cli", "router": "arbiter.router"}
+DELEGATED = {"arbiter": "arbiter.service.loop", "demo": "arbiter.tools.demo", "replay": "arbiter.service.replay", "plant": "plant_sim.cli", "operator": "operator_sim.cli", "router": "arbiter.tools.router"}
 
 
 class UsageError(Exception):

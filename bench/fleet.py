@@ -41,7 +41,7 @@ import numpy as np
 _REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(_REPO))
 
-from arbiter.demo import cpu_seconds, free_ports  # noqa: E402
+from arbiter.tools.demo import cpu_seconds, free_ports  # noqa: E402
 from bench.host import HostLoad  # noqa: E402
 
 RATE_HZ = 50.0
@@ -73,7 +73,7 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
     :class:`arbiter.mavlink_common.FrameCodec`, the setpoints read with it (pymavlink's own
     packing made this load generator take 0.38 cores at 100 vehicles)."""
     os.environ["MAVLINK20"] = "1"
-    from arbiter.mavlink_common import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,
+    from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,
                                         SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram, split_frames)
 
     sel = selectors.DefaultSelector()
@@ -175,7 +175,7 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
 
 def run_operators(n: int, endpoint: str, stop: threading.Event) -> None:
     from arbiter.flipteam.scenario import load
-    from arbiter.zenoh_session import ZenohOptions, close_session, open_session
+    from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
     from operator_sim.human import HumanModel
     from operator_sim.operator import OperatorNode
 

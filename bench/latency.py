@@ -48,7 +48,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.host import HostLoad  # noqa: E402
-from plant_sim.harness import GroundLink, free_udp_port, mavlink  # noqa: E402  (MAVLink 2, as the vehicle speaks)
+from tests.support.harness import GroundLink, free_udp_port, mavlink  # noqa: E402  (MAVLink 2, as the vehicle speaks)
 
 PROG = "latency"
 K = (-1.63558709, -2.43850759)  # the paper's human LQR gain: what the responder computes

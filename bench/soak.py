@@ -24,10 +24,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from arbiter import protocol as P  # noqa: E402
-from arbiter.arbitration import RECENT_EPISODES  # noqa: E402
-from arbiter.demo import Child, free_port  # noqa: E402
-from arbiter.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session  # noqa: E402
+from arbiter.core import protocol as P  # noqa: E402
+from arbiter.core.arbitration import RECENT_EPISODES  # noqa: E402
+from arbiter.tools.demo import Child, free_port  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session  # noqa: E402
 
 
 def rss_kib(pid: int) -> int | None:
@@ -65,8 +65,8 @@ def _pct(values, q):
 
 def step_latencies(record: Path) -> list[float]:
     """Seconds from each step's telemetry sample to its forwarded setpoint (first copy)."""
-    from arbiter.arbitration import Forward, Publish, Telemetry
-    from arbiter.recording import read
+    from arbiter.core.arbitration import Forward, Publish, Telemetry
+    from arbiter.io.recording import read
 
     _, records, _ = read(record)
     t_state: dict[tuple[int, int], float] = {}

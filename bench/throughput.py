@@ -29,9 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from arbiter.arbitration import Forward, Sample, Telemetry  # noqa: E402
-from arbiter.demo import run_live  # noqa: E402
-from arbiter.recording import read  # noqa: E402
+from arbiter.core.arbitration import Forward, Sample, Telemetry  # noqa: E402
+from arbiter.tools.demo import run_live  # noqa: E402
+from arbiter.io.recording import read  # noqa: E402
 from bench.host import HostLoad  # noqa: E402
 
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from arbiter.demo import free_port  # noqa: E402
-from arbiter.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
+from arbiter.tools.demo import free_port  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
 from bench.zenoh_pingpong import MODES, _callback  # noqa: E402
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from arbiter.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session  # noqa: E402
 
 MODES = ("default", "direct", "kept")
 

@@ -14,12 +14,12 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from arbiter.demo import free_port  # noqa: E402
-from arbiter.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
+from arbiter.tools.demo import free_port  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
 
 SUBSCRIBER = """
 import sys, time
-from arbiter.zenoh_session import ZenohOptions, open_session
+from arbiter.io.zenoh_session import ZenohOptions, open_session
 s = open_session(ZenohOptions(mode="peer", connect=(sys.argv[1],)))
 sub = s.declare_subscriber("bench/**", lambda sample: None)
 time.sleep(float(sys.argv[2]))

@@ -23,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from arbiter.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
 
 
 def subscriber(endpoint: str, lowlatency: bool) -> None:

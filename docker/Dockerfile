@@ -29,7 +29,7 @@ WORKDIR /home/flipteam
 EXPOSE 7447/tcp 14540/udp
 # No image-level check: one image serves four roles, and each role's check differs (router admits
 # a session, arbiter/operator hold their liveliness tokens, telemetry flows). compose.yaml gives
-# each service its own `python -m arbiter.health ...`.
+# each service its own `python -m arbiter.tools.health ...`.
 HEALTHCHECK NONE
 ENTRYPOINT ["flipteam"]
 CMD ["--help"]

@@ -35,7 +35,7 @@ services:
       - "${FLIPTEAM_ROUTER_PORT:-7447}:7447/tcp"  # routers, arbiters and operators on other machines
     healthcheck:
       <<: *health
-      test: ["CMD", "python", "-m", "arbiter.health", "--connect", "tcp/127.0.0.1:7447"]
+      test: ["CMD", "python", "-m", "arbiter.tools.health", "--connect", "tcp/127.0.0.1:7447"]
 
   arbiter:
     <<: *flipteam
@@ -45,7 +45,7 @@ services:
       router: {condition: service_healthy}
     healthcheck:
       <<: *health
-      test: ["CMD", "python", "-m", "arbiter.health", "--connect", "tcp/router:7447",
+      test: ["CMD", "python", "-m", "arbiter.tools.health", "--connect", "tcp/router:7447",
              "--alive", "flipteam/v1/arbiter/alive"]
 
   plant:
@@ -55,7 +55,7 @@ services:
       arbiter: {condition: service_started}  # its name must resolve before udpout opens
     healthcheck:  # healthy = its telemetry reaches the arbiter, which publishes the vehicle's state
       <<: *health
-      test: ["CMD", "python", "-m", "arbiter.health", "--connect", "tcp/router:7447",
+      test: ["CMD", "python", "-m", "arbiter.tools.health", "--connect", "tcp/router:7447",
              "--sample", "flipteam/v1/state", "--within", "5"]
 
   operator:
@@ -65,5 +65,5 @@ services:
       router: {condition: service_healthy}
     healthcheck:
       <<: *health
-      test: ["CMD", "python", "-m", "arbiter.health", "--connect", "tcp/router:7447",
+      test: ["CMD", "python", "-m", "arbiter.tools.health", "--connect", "tcp/router:7447",
              "--alive", "flipteam/v1/operator/alive"]

@@ -26,7 +26,7 @@ MAVLINK_PORT = 14540
 
 
 def _health(*args: str) -> str:
-    return json.dumps(["CMD", "python", "-m", "arbiter.health", "--connect", "tcp/router:7447", *args])
+    return json.dumps(["CMD", "python", "-m", "arbiter.tools.health", "--connect", "tcp/router:7447", *args])
 
 
 def vehicle(k: int, mavlink_host_port: int | None = None) -> str:

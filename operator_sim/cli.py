@@ -12,9 +12,9 @@ import math
 import sys
 import threading
 
-from arbiter.cliutil import ConfigError, OneLineParser, add_transport_flag, run_command
-from arbiter.signals import freeze_heap
-from arbiter.zenoh_session import split_endpoints as _endpoints
+from arbiter.io.cli import ConfigError, OneLineParser, add_transport_flag, run_command
+from arbiter.io.signals import freeze_heap
+from arbiter.io.zenoh_session import split_endpoints as _endpoints
 
 PROG = "flipteam operator"
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -55,8 +55,8 @@ def _configure(argv):
     """Parse and validate everything; return (node, duration, quiet) or raise ConfigError."""
     import numpy as np
 
-    from arbiter.protocol import validate_vehicle
-    from arbiter.zenoh_session import ZenohOptions, ZenohSetupError
+    from arbiter.core.protocol import validate_vehicle
+    from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError
 
     from .human import HumanModel, validate_profile
     from .operator import OperatorNode, stderr_log
@@ -112,7 +112,7 @@ def _configure(argv):
         opts = ZenohOptions(mode=args.mode, connect=tuple(connect), listen=tuple(listen),
                             lease_ms=args.lease_ms, auth_file=args.auth_file, lowlatency=args.lowlatency)
         if args.auth_file is not None:  # read it now, so a bad file is a config error
-            from arbiter.zenoh_session import read_auth_file
+            from arbiter.io.zenoh_session import read_auth_file
             read_auth_file(args.auth_file)
     except ZenohSetupError as exc:
         raise ConfigError(str(exc)) from None
@@ -123,7 +123,7 @@ def _configure(argv):
 
 def main(argv: list[str] | None = None) -> int:
     """``flipteam operator [options]``; returns the exit status."""
-    from arbiter.zenoh_session import ZenohSetupError
+    from arbiter.io.zenoh_session import ZenohSetupError
 
     return run_command(PROG, build_parser, _main, argv, errors=(ZenohSetupError,))
 

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from arbiter import protocol as P
-from arbiter.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
+from arbiter.core import protocol as P
+from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 
 from .human import HumanModel
 

@@ -12,9 +12,9 @@ import json
 import signal
 import sys
 
-from arbiter.cliutil import ConfigError as UsageError
-from arbiter.cliutil import OneLineParser
-from arbiter.cliutil import finite as _finite
+from arbiter.io.cli import ConfigError as UsageError
+from arbiter.io.cli import OneLineParser
+from arbiter.io.cli import finite as _finite
 
 PROG = "flipteam plant"
 
@@ -101,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def build_config(args):
     """VehicleConfig from parsed options; ConfigError/ScenarioError/KeyFileError if unusable."""
-    from . import scenario, signing
+    from . import scenario
+    from arbiter.io import signing
     from .vehicle import ConfigError, VehicleConfig
 
     sc = scenario.load(args.scenario)
@@ -176,7 +177,7 @@ def _main(argv):
 
 def _serve(args, stop: _Stop) -> int:
     from .scenario import ScenarioError
-    from .signing import KeyFileError
+    from arbiter.io.signing import KeyFileError
     from .vehicle import ConfigError, Vehicle
 
     def log(line: str) -> None:
@@ -199,7 +200,7 @@ def _serve(args, stop: _Stop) -> int:
             + (f" x{cfg.speed:g}" if cfg.clock == "accelerated" else "")
             + f", dt {cfg.dt:g} s, rate {cfg.rate:g} Hz, signing {'on' if cfg.signing_key else 'off'}")
         if not stop.requested:
-            from arbiter.signals import freeze_heap
+            from arbiter.io.signals import freeze_heap
 
             freeze_heap()
             vehicle.run()

@@ -32,12 +32,12 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someon
 mavlink = mavutil.mavlink
 
 from .dynamics import AltitudeDynamics, HoldController, check_acceleration, validate_accel_limit  # noqa: E402
-from arbiter.mavlink_common import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,  # noqa: E402
+from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,  # noqa: E402
                                     PARSE_ERRORS, POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED,
                                     ConfigError, guard_stream_timestamps, parse_datagram, parse_udp_url, probe_bind,
                                     split_frames)
-from arbiter.signals import StopRequest  # noqa: E402
-from arbiter.tlog import TlogWriter  # noqa: E402
+from arbiter.io.signals import StopRequest  # noqa: E402
+from arbiter.io.tlog import TlogWriter  # noqa: E402
 
 SYSTEM_ID = 1
 COMPONENT_ID = 1

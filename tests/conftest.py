@@ -3,7 +3,6 @@ import sys
 
 from hypothesis import settings
 
-sys.path.insert(0, os.path.dirname(__file__))  # tests/models.py
 settings.register_profile("ci", max_examples=60, deadline=None)
 settings.register_profile("dev", max_examples=40, deadline=None)
 settings.load_profile("ci" if os.environ.get("CI") else "dev")

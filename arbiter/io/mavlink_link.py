@@ -1,0 +1,197 @@
+"""The arbiter's MAVLink shell (pymavlink, MAVLink 2 over UDP): frames in -> core events, core
+actions -> frames out. It validates the wire (frame, sender, field values) and the core validates
+the meaning; every refusal becomes a :class:`MavlinkRefused` event, so it is counted in the
+diagnostics and recorded.
+
+Identity: the companion computer, the vehicle's system id, component 191
+(MAV_COMP_ID_ONBOARD_COMPUTER), HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER. It reads
+LOCAL_POSITION_NED (the last of each telemetry triple, see docs/wire.md), HEARTBEAT and COMMAND_ACK
+of the vehicle (component 1), and sends SET_POSITION_TARGET_LOCAL_NED (acceleration only,
+type_mask 3135, afz = -u: NED z is down) and the simulator's reset (COMMAND_LONG 31010).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from ..core.arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
+from .mavlink import (LOCAL_POSITION_NED, PARSE_ERRORS, SET_POSITION_TARGET_LOCAL_NED, ConfigError,
+                             guard_stream_timestamps, mavlink, mavutil, parse_datagram, parse_udp_url, probe_bind,
+                             split_frames)
+from .tlog import TlogWriter
+
+COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+VEHICLE_COMPONENT = 1
+TYPE_MASK_ACCELERATION = 3135
+MAV_CMD_SIM_RESET = mavlink.MAV_CMD_USER_1  # 31010, plant_sim's reset
+MAX_ABS_ALTITUDE = 1.0e5  # m: beyond this a sample is absurd
+MAX_ABS_VELOCITY = 1.0e3  # m/s
+_DRAIN_LIMIT = 256  # datagrams per call, so the loop is never starved by a flood
+#: the messages the arbiter acts on (LOCAL_POSITION_NED, HEARTBEAT, COMMAND_ACK, STATUSTEXT); the
+#: others are recorded as received and not decoded
+LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+DECODED = frozenset((LPN, mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
+                     mavlink.MAVLINK_MSG_ID_STATUSTEXT))
+
+
+class MavlinkLink:
+    """One vehicle's MAVLink link. ``receive()`` drains the socket into events; ``execute()``
+    carries out Forward and ResetVehicle actions; ``heartbeat()`` is due at 1 Hz."""
+
+    def __init__(self, url: str, system_id: int = 1, signing_key: bytes | None = None,
+                 tlog_path: str | None = None, clock=time.time, log=None):
+        server, host, port = parse_udp_url(url)
+        if not 1 <= system_id <= 255:
+            raise ConfigError(f"--system-id: must be 1..255, got {system_id}")
+        self.url, self.system_id, self.clock, self.log = url, system_id, clock, log
+        self.signing_key = signing_key
+        if server:
+            probe_bind(host, port, url)
+        self.tlog = TlogWriter(tlog_path) if tlog_path else None
+        try:
+            conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=COMPONENT_ID)
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"--mavlink {url!r}: {getattr(e, 'strerror', None) or e}") from None
+        inner_write = conn.write
+
+        def write(buf):  # one frame per call: record it
+            if self.tlog is not None:
+                self.tlog.write(buf)
+            return inner_write(buf)
+
+        conn.write = write
+        if signing_key is not None:
+            # Decode everything, refuse unsigned or badly signed frames ourselves (counted by reason).
+            conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda mav, i: True)
+            guard_stream_timestamps(conn.mav)
+        self.conn = conn
+        self.frames_in = 0
+        self.frames_out = 0
+        self.frames_passed = 0  # not decoded: messages the arbiter does not use
+
+    def fileno(self) -> int:
+        return self.conn.port.fileno()
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+        if self.tlog is not None:
+            self.tlog.close()
+
+    # ------------------------------------------------------------------ in
+
+    def receive(self, limit: int = _DRAIN_LIMIT) -> list:
+        """Events of the datagrams waiting on the socket, at most ``limit`` of them (non-blocking)."""
+        events = []
+        for _ in range(limit):
+            try:
+                data = self.conn.recv()
+            except OSError:
+                events.append(MavlinkRefused(now=self.clock(), reason="socket-error"))
+                break
+            if not data:
+                break
+            now = self.clock()
+            frames = split_frames(data)
+            if frames is None:  # not whole frames: pymavlink sorts the bytes out
+                events += self._decode(data, now)
+                frames = ()
+            for msgid, frame in frames:  # in order: a reset's ACK comes before the next sample
+                if msgid not in DECODED:
+                    self._pass_over(frame, now)
+                elif msgid == LPN and self.signing_key is None and (lpn := LOCAL_POSITION_NED.read(frame)):
+                    self.frames_in += 1
+                    if self.tlog is not None:
+                        self.tlog.write(frame, now, flush=False)
+                    system, component, f = lpn
+                    ev = self._telemetry(now, system, component, f.time_boot_ms, f.z, f.vz)
+                    if ev is not None:
+                        events.append(ev)
+                else:
+                    events += self._decode(frame, now)
+            if self.tlog is not None:
+                self.tlog.flush()  # the datagram's frames in one write
+        return events
+
+    def _decode(self, data: bytes, now: float) -> list:
+        """Events of the frames in ``data``, decoded by pymavlink."""
+        events = []
+        messages, errors, truncated = parse_datagram(self.conn.mav, data)
+        events += [MavlinkRefused(now=now, reason="parse-error")] * errors
+        events += [MavlinkRefused(now=now, reason="truncated")] * truncated
+        for m in messages:
+            try:
+                ev = self._event(m, now)
+            except PARSE_ERRORS + (AttributeError,):
+                ev = MavlinkRefused(now=now, reason="parse-error")
+            if ev is not None:
+                events.append(ev)
+        return events
+
+    def _pass_over(self, frame: bytes, now: float) -> None:
+        """A frame of a message the arbiter does not use (ALTITUDE and GLOBAL_POSITION_INT repeat
+        the sample, echoes ...): into the .tlog as received, not decoded."""
+        self.frames_passed += 1
+        if self.tlog is not None:
+            self.tlog.write(frame, now, flush=False)
+
+    def _event(self, m, now: float):
+        mtype = m.get_type()
+        if mtype == "BAD_DATA":
+            return MavlinkRefused(now=now, reason="bad-frame")
+        self.frames_in += 1
+        if self.tlog is not None:
+            self.tlog.write(m.get_msgbuf(), now, flush=False)
+        if mtype == "LOCAL_POSITION_NED" and not (self.signing_key is not None and not m.get_signed()):
+            return self._telemetry(now, m.get_srcSystem(), m.get_srcComponent(), m.time_boot_ms, m.z, m.vz)
+        if m.get_srcSystem() != self.system_id:
+            return MavlinkRefused(now=now, reason="foreign-system")
+        if m.get_srcComponent() != VEHICLE_COMPONENT:
+            return None  # another component of our system (a camera, a GCS relay ...): not ours to judge
+        if self.signing_key is not None and not m.get_signed():
+            signed = m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED
+            return MavlinkRefused(now=now, reason="bad-signature" if signed else "unsigned")
+        if mtype == "HEARTBEAT":
+            return VehicleHeartbeat(now=now, mode=int(m.custom_mode))
+        if mtype == "COMMAND_ACK" and m.command == MAV_CMD_SIM_RESET:
+            return ResetAck(now=now, accepted=m.result == mavlink.MAV_RESULT_ACCEPTED)
+        if mtype == "STATUSTEXT" and self.log is not None and m.severity <= mavlink.MAV_SEVERITY_WARNING:
+            self.log(f"vehicle: {m.text}")
+        return None  # ALTITUDE and GLOBAL_POSITION_INT repeat the sample; echoes are in the tlog
+
+    def _telemetry(self, now: float, system: int, component: int, time_boot_ms, z, vz):
+        """The Telemetry event of one LOCAL_POSITION_NED (decoded by pymavlink or by
+        ``LOCAL_POSITION_NED.read``), or the refusal; None for another component's."""
+        if system != self.system_id:
+            return MavlinkRefused(now=now, reason="foreign-system")
+        if component != VEHICLE_COMPONENT:
+            return None
+        z, vz = float(z), float(vz)
+        if not (math.isfinite(z) and math.isfinite(vz)):
+            return MavlinkRefused(now=now, reason="non-finite")
+        if abs(z) > MAX_ABS_ALTITUDE or abs(vz) > MAX_ABS_VELOCITY:
+            return MavlinkRefused(now=now, reason="absurd")
+        return Telemetry(now=now, time_boot_ms=int(time_boot_ms), altitude=-z, velocity=-vz)
+
+    # ------------------------------------------------------------------ out
+
+    def execute(self, action) -> None:
+        mav = self.conn.mav
+        if isinstance(action, Forward):  # directly into its frame (mavlink_common.FrameCodec)
+            SET_POSITION_TARGET_LOCAL_NED.send(
+                mav, action.time_boot_ms & 0xFFFFFFFF, self.system_id, VEHICLE_COMPONENT, mavlink.MAV_FRAME_LOCAL_NED,
+                TYPE_MASK_ACCELERATION, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -action.u[0], 0.0, 0.0)
+        elif isinstance(action, ResetVehicle):
+            mav.command_long_send(self.system_id, VEHICLE_COMPONENT, MAV_CMD_SIM_RESET, 0,
+                                  action.altitude, action.velocity, math.nan, math.nan, 0, 0, 0)
+        else:
+            raise TypeError(f"not a MAVLink action: {type(action).__name__}")
+        self.frames_out += 1
+
+    def heartbeat(self) -> None:
+        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                     0, 0, mavlink.MAV_STATE_ACTIVE)
+        self.frames_out += 1

@@ -1,0 +1,111 @@
+"""The arbiter's Zenoh shell: samples and liveliness changes in -> core events; Publish actions
+out. A callback stamps each sample with its arrival time, queues it and wakes the service loop
+(a byte on ``wake_fd``, unless a wake-up is already on its way); decoding and validation are the
+core's, so refusals are counted and recorded.
+
+Embedded by default: the arbiter's own peer session listens on a loopback endpoint and the
+operator connects to it, no router needed; ``--connect`` joins a router instead (fleets, docker).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import queue
+import time
+
+import zenoh
+
+from ..core import protocol as P
+from ..core.arbitration import Liveliness, Sample
+from .zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
+
+
+class ZenohLink:
+    """One Zenoh session for the arbiter of one or many vehicles: per vehicle, subscriptions to
+    ``operator/*`` and ``autonomy/*`` data and to the operator's liveliness token (with history,
+    so a token declared before us is seen), and the arbiter's own token. Events are queued as
+    ``(vehicle, event)`` for :meth:`receive`."""
+
+    def __init__(self, options: ZenohOptions, vehicles, wake_fd: int | None = None, clock=time.time):
+        vehicles = [vehicles] if isinstance(vehicles, str) else list(vehicles)
+        self.keys = {v: P.VehicleKeys(v) for v in vehicles}
+        self.options = options
+        self.clock = clock
+        self.wake_fd = wake_fd
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        # A byte is on its way to wake the loop, which has not drained the queue since: a
+        # callback need not write another (one write, and one wake-up, for a burst of samples).
+        self._wake_pending = False
+        self.session = None
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._decls: list = []
+        self.published = 0
+
+    def open(self) -> None:
+        s = self.session = open_session(self.options)
+        for vehicle, keys in self.keys.items():
+            on_sample = functools.partial(self._on_sample, vehicle)
+            self._decls += [s.declare_subscriber(f"{keys.root}/operator/*", on_zenoh_thread(on_sample)),
+                            s.declare_subscriber(f"{keys.root}/autonomy/*", on_zenoh_thread(on_sample)),
+                            s.liveliness().declare_subscriber(
+                                keys.operator_alive, on_zenoh_thread(functools.partial(self._on_alive, vehicle)),
+                                history=True)]
+        for keys in self.keys.values():
+            self._decls.append(s.liveliness().declare_token(keys.arbiter_alive))
+
+    def _wake(self) -> None:
+        if self.wake_fd is not None and not self._wake_pending:
+            self._wake_pending = True
+            try:
+                os.write(self.wake_fd, b"z")
+            except (BlockingIOError, OSError):  # the pipe is full: the loop is awake anyway
+                pass
+
+    def _on_sample(self, vehicle: str, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        self._deliver(vehicle, Sample(now=self.clock(), key=str(sample.key_expr), payload=sample.payload.to_bytes()))
+
+    def _on_alive(self, vehicle: str, sample: zenoh.Sample) -> None:
+        self._deliver(vehicle, Liveliness(now=self.clock(), key=str(sample.key_expr),
+                                          alive=sample.kind == zenoh.SampleKind.PUT))
+
+    def _deliver(self, vehicle: str, ev) -> None:
+        self.queue.put((vehicle, ev))
+        self._wake()
+
+    def receive(self) -> list:
+        """``(vehicle, event)`` pairs queued so far."""
+        # Cleared before the queue is drained: a sample queued after this point either is
+        # drained below or writes its own wake-up byte.
+        self._wake_pending = False
+        events = []
+        while True:
+            try:
+                events.append(self.queue.get_nowait())
+            except queue.Empty:
+                return events
+
+    def publish(self, key_expr: str, payload: bytes) -> None:
+        pub = self._pubs.get(key_expr)
+        if pub is None:
+            # Decisions must not be dropped (a lockstep operator would never answer): block
+            # rather than drop; diagnostics are periodic and may be dropped under congestion.
+            cc = zenoh.CongestionControl.DROP if key_expr.endswith("/diagnostics") else zenoh.CongestionControl.BLOCK
+            pub = self._pubs[key_expr] = self.session.declare_publisher(key_expr, congestion_control=cc, express=True)
+        pub.put(payload)
+        self.published += 1
+
+    def close(self) -> None:
+        if self.session is None:
+            return
+        for d in list(self._pubs.values()) + self._decls:
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
+        self._pubs.clear()
+        self._decls = []
+        close_session(self.session)
+        self.session = None

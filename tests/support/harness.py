@@ -1,0 +1,192 @@
+"""A ground-side harness for the simulated vehicle: start it as a process, talk to it over UDP.
+
+Used by the tests and handy for experiments; it speaks the wire contract of plant_sim/README.md
+with plain pymavlink (no mocks)::
+
+    port = free_udp_port()
+    with PlantProcess(port, "--clock", "lockstep") as plant, GroundLink(port) as link:
+        link.wait_heartbeat()
+        state = link.reset(11.0, 1.0)              # -> LOCAL_POSITION_NED of step k = 1 (t = 0)
+        state = link.step(state.time_boot_ms, -u)  # afz = -u (NED); -> telemetry of the next step
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+    mavutil.set_dialect(mavutil.current_dialect)
+mavlink = mavutil.mavlink
+
+TYPE_MASK_ACCELERATION = 3135
+_REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class PlantProcess:
+    """``python -m plant_sim`` sending to udpin 127.0.0.1:``port``; terminated on exit.
+
+    stderr goes to a temporary file (a pipe could fill and block the vehicle); after
+    ``stop()``, ``returncode``, ``stderr`` and ``stats`` (the parsed exit summary) are set.
+    """
+
+    def __init__(self, port: int | None, *args: str, url: str | None = None) -> None:
+        self.argv = [sys.executable, "-m", "plant_sim"]
+        if url is not None:
+            self.argv += ["--mavlink", url]
+        elif port is not None:
+            self.argv += ["--mavlink", f"udpout:127.0.0.1:{port}"]
+        self.argv += list(args)
+        self.proc: subprocess.Popen | None = None
+        self.returncode: int | None = None
+        self.stderr = ""
+        self.stats: dict | None = None
+
+    def start(self) -> "PlantProcess":
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_REPO_ROOT), env.get("PYTHONPATH")) if p)
+        self._err = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=self._err, env=env)
+        return self
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+        """Signal the vehicle, wait for it (kill if it does not stop), collect stderr and stats."""
+        if self.proc is None:
+            return self.returncode
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.returncode = self.proc.returncode
+        self._err.seek(0)
+        self.stderr = self._err.read()
+        self._err.close()
+        self.proc = None
+        import json
+
+        for line in self.stderr.splitlines():
+            if line.startswith("flipteam plant: stats "):
+                self.stats = json.loads(line[len("flipteam plant: stats "):])
+        return self.returncode
+
+    def __enter__(self) -> "PlantProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+class GroundLink:
+    """A pymavlink udpin endpoint (the arbiter's side) that keeps every message it received."""
+
+    def __init__(self, port: int, key: bytes | None = None, source_system: int = 1,
+                 source_component: int = 191, dt_ms: int = 100) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=source_system,
+                                               source_component=source_component)
+        self.dt_ms = dt_ms
+        self.received: list = []
+        if key is not None:
+            self.sign_with(key)
+
+    def sign_with(self, key: bytes | None, initial_timestamp: int | None = None, link_id: int = 0) -> None:
+        """Sign what is sent with ``key`` (None: send unsigned).
+
+        Received frames are decoded whether or not their signature verifies; ``msg.get_signed()``
+        tells which did.
+        """
+        if key is None:
+            self.conn.disable_signing()
+        else:
+            self.conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=lambda mav, i: True,
+                                    initial_timestamp=initial_timestamp, link_id=link_id)
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def __enter__(self) -> "GroundLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def vehicle_address(self):
+        return next(iter(self.conn.clients), None)
+
+    def wait(self, predicate, timeout: float = 5.0):
+        """The first message received from now on for which predicate(msg) holds, or None."""
+        end = time.monotonic() + timeout
+        while True:
+            remaining = end - time.monotonic()
+            if remaining <= 0:
+                return None
+            m = self.conn.recv_msg()
+            if m is None:
+                self.conn.select(min(remaining, 0.05))
+                continue
+            if m.get_type() == "BAD_DATA":
+                continue
+            self.received.append(m)
+            if predicate(m):
+                return m
+
+    def wait_type(self, mtype: str, timeout: float = 5.0, **fields):
+        return self.wait(lambda m: m.get_type() == mtype
+                         and all(getattr(m, k) == v for k, v in fields.items()), timeout)
+
+    def wait_heartbeat(self, timeout: float = 10.0):
+        return self.wait_type("HEARTBEAT", timeout)
+
+    def texts(self) -> list[str]:
+        """Every STATUSTEXT received so far."""
+        return [m.text for m in self.received if m.get_type() == "STATUSTEXT"]
+
+    def wait_text(self, fragment: str, timeout: float = 5.0):
+        for t in self.texts():
+            if fragment in t:
+                return t
+        m = self.wait(lambda m: m.get_type() == "STATUSTEXT" and fragment in m.text, timeout)
+        return None if m is None else m.text
+
+    def send_setpoint(self, time_boot_ms: int, afz: float, type_mask: int = TYPE_MASK_ACCELERATION,
+                      target_system: int = 1, target_component: int = 1,
+                      frame: int = mavlink.MAV_FRAME_LOCAL_NED) -> None:
+        self.conn.mav.set_position_target_local_ned_send(
+            time_boot_ms, target_system, target_component, frame, type_mask,
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, afz, 0.0, 0.0)
+
+    def reset(self, altitude: float, velocity: float, seed: float = math.nan, hold: float = math.nan,
+              timeout: float = 5.0):
+        """MAV_CMD_USER_1; returns the LOCAL_POSITION_NED at t = 0 (None if denied or lost)."""
+        self.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_USER_1, 0, altitude, velocity, seed, hold,
+                                        0, 0, 0)
+        ack = self.wait_type("COMMAND_ACK", timeout, command=mavlink.MAV_CMD_USER_1)
+        if ack is None or ack.result != mavlink.MAV_RESULT_ACCEPTED:
+            return None
+        return self.wait_type("LOCAL_POSITION_NED", timeout, time_boot_ms=0)
+
+    def step(self, time_boot_ms: int, afz: float, timeout: float = 5.0):
+        """Lockstep: the setpoint for step ``time_boot_ms``; returns the next step's LOCAL_POSITION_NED."""
+        self.send_setpoint(time_boot_ms, afz)
+        return self.wait_type("LOCAL_POSITION_NED", timeout, time_boot_ms=time_boot_ms + self.dt_ms)

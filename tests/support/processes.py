@@ -1,0 +1,98 @@
+"""Real processes on loopback for the router and docker tests: start, wait until a Zenoh router
+admits a session, SIGTERM, and check that nothing was left behind."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from arbiter.tools.demo import free_port as _free_port
+from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, open_session
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port(kind=socket.SOCK_STREAM) -> int:
+    """:func:`arbiter.demo.free_port`, TCP by default (a Zenoh endpoint)."""
+    return _free_port(kind)
+
+
+def flipteam_command() -> list[str]:
+    """The installed ``flipteam`` script (what the image's ENTRYPOINT runs), else ``python -m arbiter``."""
+    script = Path(sys.executable).with_name("flipteam")
+    if script.exists():
+        return [str(script)]
+    found = shutil.which("flipteam")
+    return [found] if found else [sys.executable, "-m", "arbiter"]
+
+
+def start(args: list[str]) -> subprocess.Popen:
+    """``flipteam ARGS`` as a child process, stdout/stderr captured."""
+    env = dict(os.environ, PYTHONFAULTHANDLER="1")
+    return subprocess.Popen(flipteam_command() + list(args), cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (read from /proc)."""
+    parents: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            parents.setdefault(ppid, []).append(int(d.name))
+    out, todo = set(), [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            out.add(child)
+            todo.append(child)
+    return out
+
+
+def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int | None, str]:
+    """SIGTERM; return ``(exit status, stderr)``, status None if it had to be killed. Asserts that no
+    child process of it outlives it."""
+    kids = descendants(proc.pid)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=timeout)
+        rc = proc.returncode
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)  # PYTHONFAULTHANDLER: the threads' stacks go to stderr
+        _, err = proc.communicate()
+        rc = None
+    orphans = [p for p in kids if Path(f"/proc/{p}").exists()]
+    assert not orphans, f"left behind: {orphans}"
+    return rc, err
+
+
+def wait_for_router(endpoint: str, proc: subprocess.Popen | None = None, timeout: float = 10.0) -> float:
+    """Seconds until a client session to ``endpoint`` opens (and is closed again)."""
+    t0 = time.monotonic()
+    while True:
+        try:
+            open_session(ZenohOptions(mode="client", connect=(endpoint,))).close()
+            return time.monotonic() - t0
+        except ZenohSetupError:
+            if proc is not None and proc.poll() is not None:
+                raise AssertionError(f"exited {proc.returncode}: {proc.communicate()[1]}") from None
+            if time.monotonic() - t0 > timeout:
+                raise
+            time.sleep(0.05)
+
+
+def one_line_error(rc: int, err: str, prog: str) -> str:
+    """The single stderr line of a usage error (exit 2, no traceback)."""
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, (rc, err)
+    assert lines[0].startswith(f"{prog}: error: "), lines
+    return lines[0]

@@ -1,0 +1,167 @@
+"""The live system on loopback for the integration and fault tests: plant_sim, the arbiter and
+operator_sim as real processes (``flipteam`` subcommands), real UDP MAVLink, real Zenoh sessions.
+What the tests read back is the arbiter's own recording (:mod:`arbiter.recording`) and the
+processes' ``stats`` lines."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+from arbiter.core import protocol as P
+from arbiter.core.arbitration import Forward, Note, Publish
+from arbiter.tools.demo import Child, free_port
+from arbiter.io.recording import read
+from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
+
+
+def wait_until(predicate, timeout: float, what: str = "condition", poll: float = 0.02):
+    """Poll ``predicate`` until it returns something true; AssertionError after ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while True:
+        v = predicate()
+        if v:
+            return v
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(poll)
+
+
+def stats_line(child: Child, prog: str) -> dict:
+    """The JSON of a process's last ``flipteam PROG: stats {...}`` line (printed at exit)."""
+    head = f"flipteam {prog}: stats "
+    line = next(ln for ln in reversed(child.lines) if ln.startswith(head))
+    return json.loads(line[len(head):])
+
+
+class Stack:
+    """plant + arbiter (+ operator) on fresh loopback ports.
+
+    ``mavlink_port``: the port the plant sends to (default: the arbiter's; a fault proxy's
+    vehicle port to put one in between). ``router``: a Zenoh router endpoint; both sessions then
+    run in client mode through it instead of the arbiter's embedded peer listener.
+    """
+
+    def __init__(self, tmp_path, *arbiter_args, clock="lockstep", operator=True, operator_args=(),
+                 plant_args=(), udp=None, mavlink_port=None, router=None, reset_vehicle=True,
+                 await_operator=10, start=True):
+        self.tmp_path = Path(tmp_path)
+        self.udp = udp if udp is not None else free_port()
+        self.mavlink_port = self.udp if mavlink_port is None else mavlink_port
+        self.endpoint = router or f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        self.router = router
+        self.record = self.tmp_path / "rec"
+        self.arbiter_args = list(arbiter_args) + (["--reset-vehicle"] if reset_vehicle else []) \
+            + ["--await-operator", str(await_operator)]
+        self.operator_args = list(operator_args)
+        self.plant_args = ["--clock", clock, *plant_args]
+        self.arbiter = self.operator = self.plant = None
+        self.plants: list[Child] = []  # every plant started, the current one last
+        if start:
+            self.start_arbiter()
+            if operator:
+                self.start_operator()
+            self.start_plant()
+
+    def zenoh_args(self, role: str) -> list[str]:
+        if self.router is not None:
+            return ["--mode", "client", "--connect", self.router]
+        return ["--listen" if role == "arbiter" else "--connect", self.endpoint]
+
+    def start_arbiter(self, record=None, args=None) -> Child:
+        """The arbiter (again, after a crash: ``record`` a new directory; ``args`` instead of the
+        constructor's)."""
+        self.record = Path(record) if record is not None else self.record
+        self.arbiter = Child("arbiter", ["arbiter", "--mavlink", f"udpin:127.0.0.1:{self.udp}",
+                                         *self.zenoh_args("arbiter"), "--record", str(self.record),
+                                         *(self.arbiter_args if args is None else args)])
+        return self.arbiter
+
+    def start_operator(self) -> Child:
+        self.operator = Child("operator", ["operator", *self.zenoh_args("operator"), "--lease-ms", "1000",
+                                           *self.operator_args])
+        return self.operator
+
+    def start_plant(self, extra=()) -> Child:
+        self.plant = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{self.mavlink_port}",
+                                     *self.plant_args, *extra])
+        self.plants.append(self.plant)
+        return self.plant
+
+    def wait_line(self, child: Child, fragment: str, timeout: float = 30.0, after: int = 0) -> int:
+        """Index of the first stderr line of ``child`` from ``after`` on holding ``fragment``."""
+        def found():
+            if child.proc.poll() is not None and not any(fragment in ln for ln in child.lines[after:]):
+                raise AssertionError(f"{child.name} exited {child.proc.returncode} before "
+                                     f"{fragment!r}: {child.tail(5)}")
+            return next((i + 1 for i, ln in enumerate(child.lines[after:], start=after) if fragment in ln), None)
+
+        return wait_until(found, timeout, f"{child.name}: {fragment!r}") - 1
+
+    def wait_arbiter(self, timeout=60.0) -> int:
+        self.arbiter.proc.wait(timeout)
+        return self.arbiter.stop()
+
+    def stop(self):
+        for c in (*self.plants, self.operator, self.arbiter):
+            if c is not None:
+                c.stop()
+
+    def records(self, record=None):
+        return read(record if record is not None else self.record)[1]
+
+    def stats(self) -> dict:
+        return stats_line(self.arbiter, "arbiter")
+
+
+@contextlib.contextmanager
+def client(endpoint: str, timeout: float = 30.0):
+    """A client session to the arbiter's embedded Zenoh (or a router), once it listens."""
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            s = open_session(ZenohOptions(mode="client", connect=(endpoint,)))
+            break
+        except ZenohSetupError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(0.1)
+    try:
+        yield s
+    finally:
+        close_session(s)
+
+
+def published(records, channel):
+    """``(now, message)`` of every publication of the core on ``flipteam/<v>/<channel>``."""
+    return [(r.event.now, P.decode(a.payload)) for r in records for a in r.actions
+            if isinstance(a, Publish) and a.key.endswith("/" + channel)]
+
+
+def forwards(records):
+    """``(now, Forward)`` of every setpoint the core forwarded (resends included)."""
+    return [(r.event.now, a) for r in records for a in r.actions if isinstance(a, Forward)]
+
+
+def notes(records):
+    return [(r.event.now, a.text) for r in records for a in r.actions if isinstance(a, Note)]
+
+
+REPORT_ENV = "FLIPTEAM_FAULT_REPORT"
+
+
+def report(test: str, fault: str, behaviour: str, recovery: str, lost: str, **figures) -> None:
+    """One row of docs/faults.md: appended as a JSON line to the file named by
+    ``$FLIPTEAM_FAULT_REPORT`` when it is set (``bench/fault_report.py`` sets it and assembles the
+    table); always printed."""
+    row = {"test": test, "fault": fault, "behaviour": behaviour, "recovery": recovery, "lost": lost,
+           "figures": figures}
+    print(f"fault report: {json.dumps(row)}")
+    path = os.environ.get(REPORT_ENV)
+    if path:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(row) + "\n")

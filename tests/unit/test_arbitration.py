@@ -1,0 +1,346 @@
+"""The arbitration core without I/O (tests/pure_loop.py): the live decision path equals the
+offline evaluation, and the safety rules (failsafe, refusals, hold, resend) do what they say."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arbiter.core import protocol as P
+from arbiter.core.arbitration import (Arbiter, ArbiterConfig, ConfigurationError, Forward, Liveliness, Note,
+                                 Publish, Sample, Telemetry, Tick, make_policy)
+from arbiter.evaluation.montecarlo import Draws, episode_x1, simulate
+from arbiter.flipteam.scenario import load
+from tests.support.pure_loop import PureLoop
+
+EPISODES = 30
+OVERRIDE_PRONE = str(Path(__file__).parents[1] / "scenarios" / "override-prone.toml")
+
+
+def offline_same_draws(loop: PureLoop, policy: str, episodes: int):
+    sc, m = loop.scenario, loop.scenario.model
+    x1 = np.array([episode_x1(sc.x1_mean, sc.x1_cov, loop.core.config.seed, e) for e in range(1, episodes + 1)])
+    U = np.array([[loop.human.uniform(e, k) for k in range(1, m.L + 1)] for e in range(1, episodes + 1)])
+    return simulate(m, make_policy(policy, m), Draws(x1, U), start_H=False)
+
+
+@pytest.mark.parametrize("policy", ["theorem", "state", "optimal"])
+def test_live_core_equals_offline_monte_carlo(policy):
+    """Same x_1, same operator draws: the same cost, switches and authority, episode by episode."""
+    loop = PureLoop(ArbiterConfig(policy=policy, episodes=EPISODES, reset_vehicle=True, seed=5), human_seed=5)
+    res = loop.run()
+    assert len(res) == EPISODES
+    off = offline_same_draws(loop, policy, EPISODES)
+    np.testing.assert_allclose([e.J for e in res], off.cost, rtol=1e-9, atol=1e-9)
+    assert [e.switches for e in res] == off.switches.tolist()
+    np.testing.assert_allclose([e.human_fraction for e in res], off.human_fraction)
+    assert [e.opportunity_steps for e in res] == [list(np.flatnonzero(o) + 1) for o in off.opportunities]
+
+
+def test_without_reset_episodes_chain_on_the_same_vehicle():
+    loop = PureLoop(ArbiterConfig(policy="state", episodes=3, reset_vehicle=False))
+    res = loop.run()
+    assert [e.episode for e in res] == [1, 2, 3]
+    forwards = [a for a in loop.actions if isinstance(a, Forward)]
+    assert len(forwards) == 3 * loop.scenario.model.L  # sample L+1 is also x_1 of the next episode
+
+
+def _drop_operator_when(loop: PureLoop, predicate):
+    """Run until predicate(core) holds, then withdraw the operator's liveliness token."""
+    while not predicate(loop.core):
+        if not loop.queue:
+            loop.queue.append(Tick(now=loop.now + 1e-3))
+        loop.feed(loop.queue.popleft())
+    loop.operator_on = False
+    loop.push(Liveliness, key=loop.keys.operator_alive, alive=False)
+    return len(loop.actions)
+
+
+def test_operator_lost_while_holding_authority_is_a_failsafe_to_autonomy():
+    loop = PureLoop(ArbiterConfig(policy="theorem", episodes=2, reset_vehicle=True, seed=1), human_seed=1)
+    mark = _drop_operator_when(loop, lambda c: c.is_H and c.k > 3)
+    loop.run()
+    after = loop.actions[mark:]
+    fwd = [a for a in after if isinstance(a, Forward)]
+    assert fwd and all(a.source == "autonomy" for a in fwd)
+    assert any(isinstance(a, Note) and "FAILSAFE" in a.text for a in after)
+    assert loop.core.failsafes == 1
+    alerts = [P.decode(a.payload) for a in after if isinstance(a, Publish) and a.key.endswith("/alert")]
+    assert any(a.reason.startswith("failsafe") for a in alerts)
+    assert loop.core.diagnostics(loop.now)["sources"]["operator"] == "lost"
+
+
+def test_silent_operator_times_out_and_authority_returns_to_autonomy():
+    loop = PureLoop(ArbiterConfig(policy="theorem", episodes=1, reset_vehicle=True, seed=1), human_seed=1)
+    while not (loop.core.is_H and loop.core.k > 3):
+        loop.feed(loop.queue.popleft())
+    loop.operator_on = False  # alive, but answers nothing from now on
+    t_silent = loop.now
+    loop.run()
+    fwd = [a for a in loop.actions if isinstance(a, Forward)]
+    first_after = next(a for a in loop.actions[::-1] if isinstance(a, Forward))
+    assert first_after.source == "autonomy" and loop.core.failsafes == 1
+    assert loop.now - t_silent >= loop.core.config.operator_timeout
+    assert all(a.source != "operator" for a in fwd[-(loop.scenario.model.L - 4):])
+
+
+def test_spontaneous_override_is_honoured():
+    """The human has the higher authority: an override the policy did not call for is obeyed."""
+    loop = PureLoop(ArbiterConfig(policy="optimal", episodes=5, reset_vehicle=True), spontaneous_rate=0.2)
+    res = loop.run()
+    assert sum(e.spontaneous for e in res) > 0
+    assert all(e.human_fraction > 0 for e in res if e.spontaneous)
+
+
+def _core(**kw) -> tuple[Arbiter, P.Outbox]:
+    core = Arbiter(load("quadrotor-altitude"), ArbiterConfig(**kw), "arbiter-test")
+    return core, P.Outbox("v1", "operator-test")
+
+
+def _start(core, now=100.0):
+    keys = core.keys
+    core.handle(Liveliness(now=now, key=keys.operator_alive, alive=True))
+    return core.handle(Telemetry(now=now, time_boot_ms=0, altitude=11.0, velocity=1.0))
+
+
+def _idle(core, op, now=100.01, k=1):
+    """The operator's idle answer to the decision of step k of episode 1."""
+    payload = P.encode(op.make(P.Intent, k=k, episode=1, stamp=now, intent="idle", pi_H=0))
+    return core.handle(Sample(now=now, key=core.keys.operator_intent, payload=payload))
+
+
+def test_refusals_are_counted_and_never_acted_on():
+    core, op = _core()
+    out = _start(core)
+    assert core.phase == "awaiting" and any(isinstance(a, Publish) and a.key.endswith("/decision") for a in out)
+    k = core.keys
+    now = 100.001
+    bad = [
+        (k.operator_intent, b"\x00garbage"),
+        (k.operator_intent, P.encode(op.make(P.Intent, k=1, episode=1, stamp=now - 10, intent="idle", pi_H=0))),
+        (k.operator_intent, P.encode(op.make(P.Intent, k=1, episode=1, stamp=now + 10, intent="idle", pi_H=0))),
+        (k.operator_intent, P.encode(P.Outbox("v2", "operator-x").make(P.Intent, k=1, episode=1, stamp=now,
+                                                                        intent="idle", pi_H=0))),
+        (k.operator_intent, P.encode(op.make(P.Intent, k=7, episode=1, stamp=now, intent="idle", pi_H=0))),
+        (k.operator_setpoint, P.encode(op.make(P.Setpoint, k=1, episode=1, stamp=now, u=[1.0, 2.0], source="operator"))),
+        (k.operator_setpoint, P.encode(op.make(P.Setpoint, k=1, episode=1, stamp=now, u=[1e6], source="operator"))),
+        (k.autonomy_setpoint, P.encode(op.make(P.Setpoint, k=1, episode=1, stamp=now, u=[0.0], source="autonomy"))),
+    ]
+    for key, payload in bad:
+        assert not any(isinstance(a, Forward) for a in core.handle(Sample(now=now, key=key, payload=payload)))
+    good = P.encode(op.make(P.Intent, k=1, episode=1, stamp=now, intent="idle", pi_H=0))
+    out = core.handle(Sample(now=now, key=k.operator_intent, payload=good))
+    assert [a.source for a in out if isinstance(a, Forward)] == ["autonomy"]
+    core.handle(Sample(now=now, key=k.operator_intent, payload=good))  # the same message again
+    refused = core.diagnostics(now)["refused"]
+    assert refused == {"zenoh/malformed": 1, "zenoh/stale": 1, "zenoh/from-the-future": 1,
+                       "zenoh/foreign-vehicle": 1, "zenoh/duplicate": 1, "step/not-awaited": 1,
+                       "step/wrong-dimension": 1, "step/over-limit": 1, "step/autonomy-is-internal": 1}
+
+
+def test_lost_setpoint_is_resent_when_the_vehicle_repeats_its_step():
+    core, op = _core()
+    _start(core)
+    out = _idle(core, op)
+    fwd = next(a for a in out if isinstance(a, Forward))
+    again = core.handle(Telemetry(now=101.0, time_boot_ms=0, altitude=11.0, velocity=1.0))
+    assert [a for a in again if isinstance(a, Forward)] == [Forward(**{**_fields(fwd), "resend": True})]
+
+
+def _fields(s):
+    return {f: getattr(s, f) for f in s.__struct_fields__}
+
+
+def test_external_autonomy_missing_gives_a_hold_setpoint():
+    """No usable source: a stale (here: never heard) external autonomy is not waited for."""
+    core, op = _core(autonomy="external")
+    _start(core)
+    out = _idle(core, op)
+    fwd = [a for a in out if isinstance(a, Forward)]
+    assert [a.source for a in fwd] == ["hold"] and fwd[0].u == [-(1.0 * 1.0 + 2.0 * 1.0)]
+    assert core.diagnostics(100.02)["sources"]["autonomy"] == "never"
+
+
+def test_external_autonomy_setpoint_is_forwarded():
+    core, op = _core(autonomy="external")
+    _start(core)
+    auto = P.Outbox("v1", "autonomy-test")
+    core.handle(Sample(now=100.01, key=core.keys.autonomy_setpoint,
+                       payload=P.encode(auto.make(P.Setpoint, k=1, episode=1, stamp=100.01, u=[0.5], source="autonomy"))))
+    out = core.handle(Sample(now=100.02, key=core.keys.operator_intent,
+                             payload=P.encode(op.make(P.Intent, k=1, episode=1, stamp=100.02, intent="idle", pi_H=0))))
+    assert [(a.source, a.u) for a in out if isinstance(a, Forward)] == [("autonomy", [0.5])]
+
+
+def test_telemetry_loss_is_detected_and_reported():
+    core, op = _core()
+    _start(core)
+    _idle(core, op)
+    assert core.next_deadline() <= 100.01 + core.config.telemetry_timeout
+    out = core.handle(Tick(now=100.02 + core.config.telemetry_timeout))
+    assert core.phase == "lost"
+    assert any(isinstance(a, Note) and "telemetry lost" in a.text for a in out)
+    assert any(isinstance(a, Publish) and a.key.endswith("/alert") and b"telemetry-lost" in a.payload for a in out)
+    assert core.diagnostics(102.0)["sources"]["telemetry"] == "lost"
+    core.handle(Telemetry(now=103.0, time_boot_ms=100, altitude=10.5, velocity=0.0))
+    assert core.phase == "awaiting" and core.episode == 2  # restarted on the restored telemetry
+
+
+def test_vehicle_restart_aborts_the_episode():
+    core, op = _core()
+    _start(core)
+    _idle(core, op)
+    core.handle(Telemetry(now=100.1, time_boot_ms=100, altitude=11.0, velocity=1.0))
+    core.handle(Telemetry(now=100.2, time_boot_ms=0, altitude=5.0, velocity=0.0))
+    assert core.refused["telemetry/stale"] == 1 and core.counters["episodes_aborted"] == 0  # a late copy?
+    core.handle(Telemetry(now=101.2, time_boot_ms=0, altitude=5.0, velocity=0.0))  # no: the clock restarted
+    assert core.refused["telemetry/time-went-back"] == 1 and core.counters["episodes_aborted"] == 1
+    assert core.episode == 2 and core.k == 1
+
+
+def test_low_propensity_raises_the_alert():
+    loop = PureLoop(ArbiterConfig(policy="theorem", episodes=3, reset_vehicle=True), scenario=OVERRIDE_PRONE,
+                    p_true=np.full(30, 0.05))
+    loop.run()
+    alerts = [P.decode(a.payload) for a in loop.actions if isinstance(a, Publish) and a.key.endswith("/alert")]
+    assert alerts and all(a.p_hat < a.p_lower for a in alerts if a.reason.startswith("p_hat"))
+
+
+def test_counts_learn_the_true_profile_from_overrides():
+    """The policy believes p = 0.7; the operator's true p is 0.3: eq. 24 finds 0.3."""
+    p = np.full(30, 0.3)
+    loop = PureLoop(ArbiterConfig(policy="theorem", episodes=60, reset_vehicle=True), scenario=OVERRIDE_PRONE, p_true=p)
+    loop.run()
+    c = loop.core.counts
+    seen = c.N > 20
+    assert seen.sum() >= 3
+    # eq. 24 with a Beta(1) prior of 0.5: within 4 binomial standard errors of the true p
+    se = np.sqrt(p * (1 - p) / np.maximum(c.N, 1))
+    assert np.all(np.abs(c.p_hat - p)[seen] < 4 * se[seen] + 0.5 / c.N[seen])
+
+
+def test_adaptive_decides_on_the_learnt_profile():
+    loop = PureLoop(ArbiterConfig(policy="state", adaptive=True, adapt_every=5, episodes=10, reset_vehicle=True),
+                    scenario=OVERRIDE_PRONE, p_true=np.full(30, 0.3))
+    loop.run()
+    core = loop.core
+    np.testing.assert_array_equal(core.believed.p, np.clip(core.counts.p_hat, 0.01, 0.99))
+    assert core.counts.N.sum() > 0 and not np.allclose(core.believed.p, core.model.p)
+    assert sum(isinstance(a, Note) and a.text.startswith("adaptive") for a in loop.actions) == 2
+
+
+def test_configuration_errors_are_one_line():
+    with pytest.raises(ConfigurationError, match="operator-timeout"):
+        Arbiter(load("quadrotor-altitude"), ArbiterConfig(operator_timeout=0.0), "a")
+
+
+def test_unanswered_setpoint_is_resent_before_the_vehicle_failsafe():
+    core, op = _core()
+    _start(core)
+    out = _idle(core, op)
+    fwd = next(a for a in out if isinstance(a, Forward))
+    assert core.next_deadline() == pytest.approx(100.01 + core.config.resend_after)
+    out = core.handle(Tick(now=100.01 + core.config.resend_after))
+    assert [a for a in out if isinstance(a, Forward)] == [Forward(**{**_fields(fwd), "resend": True})]
+    core.handle(Telemetry(now=100.3, time_boot_ms=100, altitude=11.1, velocity=1.0))
+    assert core.counters["resent"] == 1 and core.phase == "awaiting"
+
+
+def test_a_repeat_right_after_a_copy_is_not_answered_with_another_copy():
+    """A duplicating link: the vehicle answers each setpoint copy with a repeat of its sample; the
+    arbiter must not answer each repeat with a copy at once (a ping-pong), only after resend_after."""
+    core, op = _core()
+    _start(core)
+    _idle(core, op)
+    core.handle(Telemetry(now=100.05, time_boot_ms=100, altitude=11.1, velocity=1.0))
+    _idle(core, op, now=100.06, k=2)
+    for i in range(20):  # repeats of the step just answered, 1 ms apart
+        core.handle(Telemetry(now=100.07 + i * 1e-3, time_boot_ms=100, altitude=11.1, velocity=1.0))
+    assert core.counters["resent"] == 0 and core.counters["telemetry_repeats"] == 20
+    core.handle(Telemetry(now=100.06 + core.config.resend_after, time_boot_ms=100, altitude=11.1, velocity=1.0))
+    assert core.counters["resent"] == 1
+
+
+def _realtime_forwards(estimator_rate: str) -> list:
+    """50 Hz noise-free telemetry, 10 Hz control, no operator: the forwarded setpoints."""
+    from plant_sim.dynamics import AltitudeDynamics
+
+    core, _ = _core(estimator_rate=estimator_rate, episodes=2)
+    dyn = AltitudeDynamics(0.02, (11.0, 0.5))
+    u, out = 0.0, []
+    for i in range(2 * 31 * 5 + 5):
+        h, v = dyn.x
+        for a in core.handle(Telemetry(now=100.0 + 0.02 * i, time_boot_ms=20 * i, altitude=float(h), velocity=float(v))):
+            if isinstance(a, Forward):
+                u = a.u[0]
+                out.append(a)
+        dyn.step(u)
+    return out
+
+
+def test_estimating_at_the_control_rate_gives_the_same_steps_without_noise():
+    every, control = _realtime_forwards("telemetry"), _realtime_forwards("control")
+    assert len(every) == len(control) == 2 * 30
+    assert [(a.k, a.time_boot_ms) for a in every] == [(a.k, a.time_boot_ms) for a in control]
+    np.testing.assert_allclose([a.u[0] for a in every], [a.u[0] for a in control], rtol=1e-6, atol=1e-6)
+
+
+def test_the_services_deadline_heap_gives_each_lanes_latest_deadline_in_order():
+    from arbiter.service.loop import Deadlines
+
+    d = Deadlines()
+    d.set(0, 5.0)
+    d.set(1, 3.0)
+    d.set(2, None)
+    d.set(1, 7.0)  # superseded: 3.0 is no longer lane 1's deadline
+    d.set(0, 5.0)  # unchanged
+    assert d.first() == 5.0
+    assert d.pop_due(4.0) == []
+    d.set(2, 1.0)
+    assert d.pop_due(6.0) == [2, 0]
+    assert d.first() == 7.0 and d.at[0] is None
+    d.set(1, 2.0)
+    d.set(1, 7.0)  # back to an earlier value: one lane, one due
+    assert d.pop_due(10.0) == [1]
+    assert d.first() is None
+
+
+def test_zenoh_callbacks_write_one_wake_up_byte_per_drain():
+    """A burst of samples queued while the service loop is busy writes one byte to its wake pipe,
+    not one per sample; once the loop has drained the queue, the next sample writes again. Nothing
+    queued is missed: every sample comes out of receive(), in order."""
+    import os
+
+    from arbiter.core.arbitration import Sample
+    from arbiter.io.zenoh_link import ZenohLink
+    from arbiter.io.zenoh_session import ZenohOptions
+
+    r, w = os.pipe()
+    os.set_blocking(r, False)
+    try:
+        link = ZenohLink(ZenohOptions(mode="peer", listen=("tcp/127.0.0.1:7447",)), "v1", wake_fd=w)
+
+        def deliver(i):
+            link._deliver("v1", Sample(now=float(i), key="flipteam/v1/operator/intent", payload=b"{}"))
+
+        def pending_bytes():
+            try:
+                return len(os.read(r, 4096))
+            except BlockingIOError:
+                return 0
+
+        for i in range(5):
+            deliver(i)
+        assert pending_bytes() == 1
+        assert [ev.now for _, ev in link.receive()] == [0.0, 1.0, 2.0, 3.0, 4.0]
+        deliver(5)
+        assert pending_bytes() == 1
+        deliver(6)  # before the loop drains: no second byte
+        assert pending_bytes() == 0
+        assert [ev.now for _, ev in link.receive()] == [5.0, 6.0]
+        assert link.receive() == [] and pending_bytes() == 0
+    finally:
+        os.close(r)
+        os.close(w)

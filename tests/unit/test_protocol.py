@@ -1,0 +1,234 @@
+"""arbiter.protocol: key expressions, payload round trips, every refusal reason, garbage never raises."""
+
+import json
+import math
+
+import msgspec
+import pytest
+from hypothesis import given, strategies as st
+
+from arbiter.core import protocol as P
+
+NOW = 1_700_000_000.0
+
+
+def outbox(vehicle="v1", sender="arbiter-test"):
+    return P.Outbox(vehicle, sender)
+
+
+def one_of_each(o: P.Outbox, stamp=NOW):
+    return [
+        o.make(P.State, k=1, episode=0, stamp=stamp, authority="A", x_hat=[1.0, -0.5], t=0.0),
+        o.make(P.Decision, k=1, episode=0, stamp=stamp, pi_H=1, pi_A=0, regime="override",
+               authority="A", x_hat=[1.0, -0.5], p_hat=0.4, policy="flip-team"),
+        o.make(P.Decision, k=2, episode=0, stamp=stamp, pi_H=1, pi_A=1, regime="handoff",
+               authority="H", x_hat=[1.0, -0.5]),
+        o.make(P.Intent, k=1, episode=0, stamp=stamp, intent="override", pi_H=1, spontaneous=True),
+        o.make(P.Intent, k=1, episode=0, stamp=stamp, intent="request-handoff", pi_H=1),
+        o.make(P.Intent, k=1, episode=0, stamp=stamp, intent="idle", pi_H=0),
+        o.make(P.Setpoint, k=1, episode=0, stamp=stamp, u=[0.25], source="operator"),
+        o.make(P.Setpoint, k=1, episode=0, stamp=stamp, u=[-0.25], source="autonomy"),
+        o.make(P.Alert, k=3, episode=0, stamp=stamp, reason="p_hat below p_lower", p_hat=0.1,
+               p_lower=0.6, p_upper=0.6),
+        o.make(P.Diagnostics, k=0, episode=0, stamp=stamp, fields={"rate_hz": 10.0, "selected": "H"}),
+        o.make(P.Episode, k=30, episode=0, stamp=stamp, J=43.2, switches=2, human_fraction=0.5),
+    ]
+
+
+def test_keys_and_vehicle_validation():
+    keys = P.VehicleKeys("uav-7_b")
+    assert keys.decision == "flipteam/uav-7_b/decision"
+    assert keys.operator_intent == "flipteam/uav-7_b/operator/intent"
+    assert keys.autonomy_setpoint == "flipteam/uav-7_b/autonomy/setpoint"
+    assert keys.operator_alive == "flipteam/uav-7_b/operator/alive"
+    assert keys.arbiter_alive == "flipteam/uav-7_b/arbiter/alive"
+    assert {keys.state, keys.alert, keys.diagnostics, keys.episode, keys.operator_setpoint} == {
+        f"flipteam/uav-7_b/{c}" for c in ("state", "alert", "diagnostics", "episode", "operator/setpoint")}
+    assert P.parse_key("flipteam/v1/operator/intent") == ("v1", "operator/intent")
+    assert P.parse_key("flipteam/v1/nope") is None
+    assert P.parse_key("other/v1/state") is None
+    for bad in ["", "a/b", "a*", "$x", "a b", "x" * 65, "v1/**", "é", None, 3]:
+        with pytest.raises(ValueError):
+            P.validate_vehicle(bad)
+    with pytest.raises(ValueError):
+        P.key("v1", "nope")
+    P.validate_vehicle("x" * 64)
+
+
+def test_round_trip_every_kind():
+    o = outbox()
+    for msg in one_of_each(o):
+        raw = P.encode(msg)
+        doc = json.loads(raw)
+        assert doc["schema"] == 1 and doc["kind"] == msg.__struct_config__.tag
+        for field in ("vehicle", "sender", "seq", "k", "episode", "stamp"):
+            assert field in doc
+        assert P.decode(raw) == msg
+    seqs = [m.seq for m in one_of_each(o)]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
+def test_outbox_encode_gives_the_channel_key():
+    o = outbox()
+    assert o.encode(P.Intent, k=1, episode=0, stamp=NOW, intent="idle", pi_H=0)[0] == "flipteam/v1/operator/intent"
+    assert o.encode(P.Setpoint, k=1, episode=0, stamp=NOW, u=[0.0], source="autonomy")[0] == "flipteam/v1/autonomy/setpoint"
+    assert o.encode(P.Decision, k=1, episode=0, stamp=NOW, pi_H=0, pi_A=0, regime="retain",
+                    authority="H", x_hat=[0.0])[0] == "flipteam/v1/decision"
+
+
+def test_regime_of_matches_eqs_3_4():
+    assert P.regime_of("A", 0, 0) == "retain"
+    assert P.regime_of("A", 1, 0) == "override"
+    assert P.regime_of("A", 1, 1) == "handoff"
+    assert P.regime_of("A", 0, 1) == "retain"
+    assert P.regime_of("H", 1, 1) == "handoff"
+    assert P.regime_of("H", 1, 0) == "retain"
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_refused_on_encode(bad):
+    o = outbox()
+    with pytest.raises(P.ProtocolError) as e:
+        P.encode(o.make(P.State, k=1, episode=0, stamp=NOW, authority="H", x_hat=[bad], t=0.0))
+    assert e.value.reason is P.Refusal.MALFORMED
+    with pytest.raises(P.ProtocolError):
+        P.encode(o.make(P.Setpoint, k=1, episode=0, stamp=NOW, u=[0.0, bad], source="operator"))
+
+
+def test_inconsistent_messages_refused():
+    o = outbox()
+    with pytest.raises((ValueError, msgspec.ValidationError)):
+        o.make(P.Decision, k=1, episode=0, stamp=NOW, pi_H=1, pi_A=0, regime="retain", authority="A", x_hat=[0.0])
+    with pytest.raises((ValueError, msgspec.ValidationError)):
+        o.make(P.Intent, k=1, episode=0, stamp=NOW, intent="idle", pi_H=1)
+    with pytest.raises((ValueError, msgspec.ValidationError)):
+        o.make(P.Intent, k=1, episode=0, stamp=NOW, intent="request-handoff", pi_H=1, spontaneous=True)
+
+
+def _decision_bytes(**over):
+    o = outbox(sender=over.pop("sender", "arbiter-test"))
+    o.seq = over.pop("seq", 1) - 1
+    msg = o.make(P.Decision, k=1, episode=0, stamp=over.pop("stamp", NOW), pi_H=1, pi_A=0,
+                 regime="override", authority="A", x_hat=[1.0, 2.0])
+    doc = json.loads(P.encode(msg))
+    doc.update(over)
+    return json.dumps(doc).encode()
+
+
+def test_every_refusal_reason_is_produced_and_counted():
+    ib = P.Inbox("v1", max_age=1.0, future_tolerance=0.2)
+    key = "flipteam/v1/decision"
+    cases = [
+        (b"not json", key, P.Refusal.MALFORMED),
+        (b'{"kind": "decision"}', key, P.Refusal.MALFORMED),
+        (_decision_bytes(pi_H="1"), key, P.Refusal.MALFORMED),          # wrong type, no coercion
+        (_decision_bytes(pi_H=True), key, P.Refusal.MALFORMED),         # bool is not an int
+        (_decision_bytes(k=1.0), key, P.Refusal.MALFORMED),            # float for an int
+        (_decision_bytes(k=0.5), key, P.Refusal.MALFORMED),
+        (_decision_bytes(x_hat=[]), key, P.Refusal.MALFORMED),
+        (_decision_bytes(extra=1), key, P.Refusal.MALFORMED),           # unknown field
+        (_decision_bytes().replace(b"[1.0, 2.0]", b"[1e999, 2.0]"), key, P.Refusal.MALFORMED),
+        (_decision_bytes().replace(b"[1.0, 2.0]", b"[NaN, 2.0]"), key, P.Refusal.MALFORMED),
+        (_decision_bytes(regime="handoff"), key, P.Refusal.MALFORMED),  # contradicts (pi_H, pi_A)
+        (_decision_bytes(), "flipteam/v1", P.Refusal.MALFORMED),        # not a data key
+        (_decision_bytes(schema=2), key, P.Refusal.WRONG_SCHEMA_VERSION),
+        (_decision_bytes(schema=2, bogus=[1]), key, P.Refusal.WRONG_SCHEMA_VERSION),
+        (_decision_bytes(), "flipteam/v2/decision", P.Refusal.FOREIGN_VEHICLE),
+        (_decision_bytes(vehicle="v2"), key, P.Refusal.FOREIGN_VEHICLE),
+        (_decision_bytes(), "flipteam/v1/state", P.Refusal.WRONG_KIND),
+        (_decision_bytes(), "flipteam/v1/operator/alive", P.Refusal.WRONG_KIND),
+        (_decision_bytes(stamp=NOW - 1.5), key, P.Refusal.STALE),
+        (_decision_bytes(stamp=NOW + 0.5), key, P.Refusal.FROM_THE_FUTURE),
+    ]
+    for raw, k, reason in cases:
+        assert ib.receive(raw, k, NOW) is reason, (raw, k)
+    assert ib.accepted == 0
+    # seq: 5 accepted, 5 again duplicate, 3 out of order, 6 accepted, 5 still a duplicate
+    assert isinstance(ib.receive(_decision_bytes(seq=5), key, NOW), P.Decision)
+    assert ib.receive(_decision_bytes(seq=5), key, NOW) is P.Refusal.DUPLICATE
+    assert ib.receive(_decision_bytes(seq=3), key, NOW) is P.Refusal.OUT_OF_ORDER
+    assert isinstance(ib.receive(_decision_bytes(seq=6), key, NOW), P.Decision)
+    assert ib.receive(_decision_bytes(seq=5), key, NOW) is P.Refusal.DUPLICATE
+    # a restarted sender has a new id and starts fresh
+    assert isinstance(ib.receive(_decision_bytes(seq=1, sender="arbiter-restarted"), key, NOW), P.Decision)
+    # within tolerance both ways is fine
+    assert isinstance(ib.receive(_decision_bytes(seq=7, stamp=NOW - 0.9), key, NOW), P.Decision)
+    assert isinstance(ib.receive(_decision_bytes(seq=8, stamp=NOW + 0.1), key, NOW), P.Decision)
+    expected = {r.value: 0 for r in P.Refusal}
+    for _, _, reason in cases:
+        expected[reason.value] += 1
+    expected["duplicate"] += 2
+    expected["out-of-order"] += 1
+    assert ib.refusals == expected
+    assert set(ib.refusals) == {r.value for r in P.Refusal}
+    assert ib.accepted == 5 and ib.refused == sum(expected.values())
+
+
+def test_refused_messages_do_not_advance_seq():
+    ib = P.Inbox("v1", max_age=1.0)
+    key = "flipteam/v1/decision"
+    assert ib.receive(_decision_bytes(seq=10, stamp=NOW - 5), key, NOW) is P.Refusal.STALE
+    assert isinstance(ib.receive(_decision_bytes(seq=9), key, NOW), P.Decision)
+
+
+def test_kinds_filter_and_forget():
+    ib = P.Inbox("v1", kinds=(P.Decision,))
+    o = outbox()
+    k, raw = o.encode(P.State, k=1, episode=0, stamp=NOW, authority="H", x_hat=[0.0], t=0.0)
+    assert ib.receive(raw, k, NOW) is P.Refusal.WRONG_KIND
+    assert isinstance(ib.receive(_decision_bytes(seq=4), "flipteam/v1/decision", NOW), P.Decision)
+    ib.forget("arbiter-test")
+    assert isinstance(ib.receive(_decision_bytes(seq=4), "flipteam/v1/decision", NOW), P.Decision)
+
+
+def test_seq_tracked_per_channel():
+    """One seq counter per sender over all keys; the receiver tracks (sender, channel), so
+    interleaved channels never look out of order."""
+    ib = P.Inbox("v1")
+    o = outbox()
+    k2, state = o.encode(P.State, k=1, episode=0, stamp=NOW, authority="A", x_hat=[0.0], t=0.0)
+    k1, dec = o.encode(P.Decision, k=1, episode=0, stamp=NOW, pi_H=0, pi_A=0, regime="retain",
+                       authority="A", x_hat=[0.0])
+    assert isinstance(ib.receive(dec, k1, NOW), P.Decision)
+    assert isinstance(ib.receive(state, k2, NOW), P.State)
+
+
+def test_new_sender_ids_differ():
+    ids = {P.new_sender_id("operator") for _ in range(100)}
+    assert len(ids) == 100 and all(i.startswith("operator-") for i in ids)
+
+
+KEYS = st.sampled_from(["flipteam/v1/decision", "flipteam/v1/state", "flipteam/v2/decision",
+                        "flipteam/v1/operator/intent", "junk", "flipteam/v1/operator/alive", ""])
+
+
+@given(raw=st.binary(max_size=300), key=KEYS, now=st.floats(allow_nan=True, allow_infinity=True))
+def test_random_bytes_never_raise_always_counted(raw, key, now):
+    ib = P.Inbox("v1")
+    out = ib.receive(raw, key, now)
+    assert isinstance(out, P.Refusal)
+    assert ib.refused == 1 and ib.refusals[out.value] == 1
+
+
+JSONISH = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+    max_leaves=12)
+
+
+@given(mutation=st.dictionaries(st.sampled_from(
+    ["kind", "schema", "vehicle", "sender", "seq", "k", "episode", "stamp", "pi_H", "pi_A",
+     "regime", "authority", "x_hat", "p_hat", "policy", "zzz"]), JSONISH, min_size=1, max_size=4))
+def test_mutated_decisions_never_raise(mutation):
+    """Valid decisions with fields replaced by arbitrary JSON: a Decision or a counted refusal."""
+    doc = json.loads(_decision_bytes())
+    doc.update(mutation)
+    raw = json.dumps(doc, allow_nan=True).encode()
+    ib = P.Inbox("v1")
+    out = ib.receive(raw, "flipteam/v1/decision", NOW)
+    if isinstance(out, P.Refusal):
+        assert ib.refused == 1
+    else:
+        assert isinstance(out, P.Decision) and ib.accepted == 1
+        assert all(math.isfinite(v) for v in out.x_hat)
+        assert out.regime == P.regime_of(out.authority, out.pi_H, out.pi_A)
