@@ -1,0 +1,2 @@
+"""The arbiter service: :mod:`.loop` (``flipteam arbiter``: one thread, epoll, the cores of a fleet)
+and :mod:`.replay` (``flipteam replay``)."""

@@ -1,0 +1,1 @@
+"""System tests: real processes, UDP sockets and Zenoh sessions on loopback."""
