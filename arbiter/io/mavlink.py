@@ -19,11 +19,30 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someon
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
+from .cli import ConfigError as _UsageError  # noqa: E402
+
 PARSE_ERRORS = (mavlink.MAVError, struct.error, ValueError, IndexError, KeyError, TypeError)
 
+# The wire contract's facts (docs/wire.md), defined here once for the vehicle, the arbiter and
+# the test harness.
+#: SET_POSITION_TARGET_LOCAL_NED as an acceleration setpoint: ignore x, y, z, vx, vy, vz
+#: (bits 0-5), yaw (bit 10), yaw rate (bit 11); use afx, afy, afz as acceleration (bits 6-8
+#: clear, FORCE_SET bit 9 clear). 1+2+4+8+16+32+1024+2048 = 3135.
+TYPE_MASK_ACCELERATION = 3135
+#: plant_sim's reset (COMMAND_LONG): param1 altitude [m, up], param2 velocity [m/s, up],
+#: param3 seed (NaN: keep the noise streams), param4 hold altitude (NaN: keep it)
+MAV_CMD_SIM_RESET = mavlink.MAV_CMD_USER_1  # 31010
+#: plausibility bounds of a state on the wire: a sample, a reset or a configured state beyond
+#: them is absurd (refused), whoever sends it
+MAX_ABS_ALTITUDE = 1.0e5  # m
+MAX_ABS_VELOCITY = 1.0e3  # m/s
 
-class ConfigError(ValueError):
-    """A configuration problem; the message is one line naming it."""
+
+class ConfigError(_UsageError, ValueError):
+    """A configuration problem; the message is one line naming it.
+
+    The commands' one configuration error (:class:`arbiter.io.cli.ConfigError`), and still a
+    ValueError for the callers that catch it as one."""
 
 
 def parse_udp_url(url: str) -> tuple[bool, str, int]:

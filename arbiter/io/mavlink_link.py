@@ -16,17 +16,13 @@ import math
 import time
 
 from ..core.arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
-from .mavlink import (LOCAL_POSITION_NED, PARSE_ERRORS, SET_POSITION_TARGET_LOCAL_NED, ConfigError,
-                             guard_stream_timestamps, mavlink, mavutil, parse_datagram, parse_udp_url, probe_bind,
-                             split_frames)
+from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, PARSE_ERRORS,
+                      SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, ConfigError, guard_stream_timestamps,
+                      mavlink, mavutil, parse_datagram, parse_udp_url, probe_bind, split_frames)
 from .tlog import TlogWriter
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 VEHICLE_COMPONENT = 1
-TYPE_MASK_ACCELERATION = 3135
-MAV_CMD_SIM_RESET = mavlink.MAV_CMD_USER_1  # 31010, plant_sim's reset
-MAX_ABS_ALTITUDE = 1.0e5  # m: beyond this a sample is absurd
-MAX_ABS_VELOCITY = 1.0e3  # m/s
 _DRAIN_LIMIT = 256  # datagrams per call, so the loop is never starved by a flood
 #: the messages the arbiter acts on (LOCAL_POSITION_NED, HEARTBEAT, COMMAND_ACK, STATUSTEXT); the
 #: others are recorded as received and not decoded
