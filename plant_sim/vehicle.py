@@ -285,31 +285,37 @@ class Vehicle:
         Telemetry's three frames in one), unless the caller batches them together."""
         mav = self._conn.mav
         for o in outputs:
-            if isinstance(o, Telemetry):
-                self._send_telemetry(mav, o)
-            elif isinstance(o, Echo):
-                POSITION_TARGET_LOCAL_NED.send(mav, o.time_boot_ms, o.coordinate_frame, TYPE_MASK_ACCELERATION,
-                                               0.0, 0.0, 0.0, 0.0, 0.0, 0.0, o.afx, o.afy, o.afz, 0.0, 0.0)
-            elif isinstance(o, StatusText):
-                mav.statustext_send(o.severity, o.text.encode("utf-8")[:50])
-            elif isinstance(o, Heartbeat):
-                mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
-                                   _HEARTBEAT_BASE_MODE, o.custom_mode, o.system_status)
-            elif isinstance(o, Ack):
-                mav.command_ack_send(o.command, o.result, 0, 0, o.target_system, o.target_component)
-            elif isinstance(o, Log):
+            if isinstance(o, Log):
                 self._log(o.text)
+            elif isinstance(o, Telemetry):
+                with self._batched():
+                    _pack_telemetry(mav, self.cfg, o)
             else:
-                raise TypeError(f"unknown autopilot output {o!r}")
+                _pack(mav, o)
 
-    def _send_telemetry(self, mav, t: Telemetry) -> None:
-        """ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED of one sample, one datagram."""
-        cfg = self.cfg
-        h, v, ms = t.altitude, t.velocity, t.time_boot_ms
-        with self._batched():
-            ALTITUDE.send(mav, t.time_usec, h, cfg.home_amsl + h, h, h, h, -1.0)
-            GLOBAL_POSITION_INT.send(
-                mav, ms, _clamp_int(cfg.home_lat * 1e7, *_I32), _clamp_int(cfg.home_lon * 1e7, *_I32),
-                _clamp_int((cfg.home_amsl + h) * 1000.0, *_I32), _clamp_int(h * 1000.0, *_I32),
-                0, 0, _clamp_int(-v * 100.0, -32768, 32767), 65535)
-            LOCAL_POSITION_NED.send(mav, ms, 0.0, 0.0, -h, 0.0, 0.0, -v)
+
+def _pack(mav, o) -> None:
+    """Send one autopilot record other than Telemetry as its MAVLink frame."""
+    if isinstance(o, Echo):
+        POSITION_TARGET_LOCAL_NED.send(mav, o.time_boot_ms, o.coordinate_frame, TYPE_MASK_ACCELERATION,
+                                       0.0, 0.0, 0.0, 0.0, 0.0, 0.0, o.afx, o.afy, o.afz, 0.0, 0.0)
+    elif isinstance(o, StatusText):
+        mav.statustext_send(o.severity, o.text.encode("utf-8")[:50])
+    elif isinstance(o, Heartbeat):
+        mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
+                           _HEARTBEAT_BASE_MODE, o.custom_mode, o.system_status)
+    elif isinstance(o, Ack):
+        mav.command_ack_send(o.command, o.result, 0, 0, o.target_system, o.target_component)
+    else:
+        raise TypeError(f"unknown autopilot output {o!r}")
+
+
+def _pack_telemetry(mav, cfg: VehicleConfig, t: Telemetry) -> None:
+    """ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED of one sample (docs/wire.md: units, signs)."""
+    h, v, ms = t.altitude, t.velocity, t.time_boot_ms
+    ALTITUDE.send(mav, t.time_usec, h, cfg.home_amsl + h, h, h, h, -1.0)
+    GLOBAL_POSITION_INT.send(
+        mav, ms, _clamp_int(cfg.home_lat * 1e7, *_I32), _clamp_int(cfg.home_lon * 1e7, *_I32),
+        _clamp_int((cfg.home_amsl + h) * 1000.0, *_I32), _clamp_int(h * 1000.0, *_I32),
+        0, 0, _clamp_int(-v * 100.0, -32768, 32767), 65535)
+    LOCAL_POSITION_NED.send(mav, ms, 0.0, 0.0, -h, 0.0, 0.0, -v)

@@ -22,14 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402
+# MAVLink 2 pymavlink (``mavlink``, ``mavutil``: the tests import them from here) and the wire's facts
+from arbiter.io.mavlink import MAV_CMD_SIM_RESET, TYPE_MASK_ACCELERATION, mavlink, mavutil  # noqa: F401
 
-if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
-    mavutil.set_dialect(mavutil.current_dialect)
-mavlink = mavutil.mavlink
-
-TYPE_MASK_ACCELERATION = 3135
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -178,10 +173,10 @@ class GroundLink:
 
     def reset(self, altitude: float, velocity: float, seed: float = math.nan, hold: float = math.nan,
               timeout: float = 5.0):
-        """MAV_CMD_USER_1; returns the LOCAL_POSITION_NED at t = 0 (None if denied or lost)."""
-        self.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_USER_1, 0, altitude, velocity, seed, hold,
+        """MAV_CMD_SIM_RESET; returns the LOCAL_POSITION_NED at t = 0 (None if denied or lost)."""
+        self.conn.mav.command_long_send(1, 1, MAV_CMD_SIM_RESET, 0, altitude, velocity, seed, hold,
                                         0, 0, 0)
-        ack = self.wait_type("COMMAND_ACK", timeout, command=mavlink.MAV_CMD_USER_1)
+        ack = self.wait_type("COMMAND_ACK", timeout, command=MAV_CMD_SIM_RESET)
         if ack is None or ack.result != mavlink.MAV_RESULT_ACCEPTED:
             return None
         return self.wait_type("LOCAL_POSITION_NED", timeout, time_boot_ms=0)

@@ -111,12 +111,13 @@ def test_duration_ends_the_run_and_udpin_serves_a_client_that_sends_first():
     port = free_udp_port()
     plant = PlantProcess(None, "--clock", "lockstep", "--duration", "2.5", url=f"udpin:127.0.0.1:{port}").start()
     try:
+        from arbiter.io.mavlink import MAV_CMD_SIM_RESET
         from tests.support.harness import mavlink, mavutil
         client = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=191)
         try:
             ack = None
             for _ in range(40):  # until the vehicle is up: it learns our address from what we send
-                client.mav.command_long_send(1, 1, mavlink.MAV_CMD_USER_1, 0, 11, 0, float("nan"),
+                client.mav.command_long_send(1, 1, MAV_CMD_SIM_RESET, 0, 11, 0, float("nan"),
                                              float("nan"), 0, 0, 0)
                 ack = client.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.25)
                 if ack is not None:

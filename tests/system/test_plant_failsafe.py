@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from arbiter.io.mavlink import TYPE_MASK_ACCELERATION
 from tests.support.harness import GroundLink, PlantProcess, free_udp_port, mavlink
 
 
@@ -104,7 +105,7 @@ def test_garbage_bad_crc_and_truncated_frames_never_stop_the_vehicle():
 
     def frame(t, afz):
         return encoder.set_position_target_local_ned_encode(
-            t, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 3135, 0, 0, 0, 0, 0, 0, 0, 0, afz, 0, 0).pack(encoder)
+            t, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_ACCELERATION, 0, 0, 0, 0, 0, 0, 0, 0, afz, 0, 0).pack(encoder)
 
     with plant("--clock", "lockstep") as (proc, link):
         assert link.reset(11.0, 0.0) is not None

@@ -5,6 +5,7 @@ import time
 
 import pytest
 
+from arbiter.io.mavlink import MAV_CMD_SIM_RESET, TYPE_MASK_ACCELERATION
 from tests.support.harness import GroundLink, PlantProcess, free_udp_port, mavlink
 from arbiter.io.signing import KeyFileError, load_key
 
@@ -40,7 +41,7 @@ def test_signed_vehicle_refuses_unsigned_and_badly_signed_frames(tmp_path):
 
         # unsigned: dropped
         link.sign_with(None)
-        link.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_USER_1, 0, 11, 0, float("nan"),
+        link.conn.mav.command_long_send(1, 1, MAV_CMD_SIM_RESET, 0, 11, 0, float("nan"),
                                         float("nan"), 0, 0, 0)
         link.send_setpoint(0, 0.0)
         assert link.wait_type("COMMAND_ACK", 0.7) is None
@@ -77,7 +78,7 @@ def test_replayed_signed_frame_is_dropped(tmp_path):
         assert link.wait_heartbeat(15) is not None
         assert link.reset(11.0, 0.0) is not None
         frame = encoder.set_position_target_local_ned_encode(
-            0, 1, 1, 1, 3135, 0, 0, 0, 0, 0, 0, 0, 0, 0.0, 0, 0).pack(encoder)
+            0, 1, 1, 1, TYPE_MASK_ACCELERATION, 0, 0, 0, 0, 0, 0, 0, 0, 0.0, 0, 0).pack(encoder)
         link.conn.port.sendto(frame, link.vehicle_address)
         assert link.wait_type("LOCAL_POSITION_NED", 3, time_boot_ms=100) is not None
         link.conn.port.sendto(frame, link.vehicle_address)  # the same bytes again

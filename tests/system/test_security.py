@@ -30,7 +30,7 @@ from arbiter.core.arbitration import Sample
 from arbiter.tools.demo import Run, compare
 from arbiter.tools.health import probe
 from arbiter.flipteam.scenario import load
-from arbiter.io.mavlink import mavlink
+from arbiter.io.mavlink import TYPE_MASK_ACCELERATION, mavlink
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
 from tests.support.processes import ROOT, free_port, start, stop
 from tests.support.stack import Stack, published, stats_line, wait_until
@@ -124,7 +124,8 @@ def test_signed_link_runs_and_forgeries_are_dropped_and_counted(tmp_path):
         plant_port = wait_until(lambda: _udp_port(st.plant.proc.pid), 10, "the plant's UDP port")
         wrong = secrets.token_bytes(32)
         to_plant = [  # SET_POSITION_TARGET_LOCAL_NED, acceleration only, afz = -5
-            *[(_encoder(191, None), 3135)] * 3, (_encoder(191, wrong, 2**46), 3135), *[(_encoder(191, wrong), 3135)] * 2,
+            *[(_encoder(191, None), TYPE_MASK_ACCELERATION)] * 3, (_encoder(191, wrong, 2**46), TYPE_MASK_ACCELERATION),
+            *[(_encoder(191, wrong), TYPE_MASK_ACCELERATION)] * 2,
             (_encoder(191, key), 0)]  # the control: signed with the key, so it is checked (and rejected: type_mask)
         for enc, mask in to_plant:
             forged.sendto(enc.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 0, 0, 0, 0, 0, 0, 0, 0, -5.0, 0, 0)
