@@ -299,3 +299,29 @@ def test_a_long_stall_resynchronises_and_counts_an_overrun():
 def test_an_unusable_config_is_one_config_error():
     with pytest.raises(ConfigError, match="setpoint timeout"):
         Autopilot(VehicleConfig(setpoint_timeout=0.0))
+
+
+# ---------------------------------------------------------------------- the shell's packing
+
+
+def test_telemetry_units_and_signs_follow_the_spec():
+    from plant_sim.vehicle import _pack_telemetry
+
+    class Wire:
+        def __init__(self):
+            self.data = b""
+
+        def write(self, buf):
+            self.data += bytes(buf)
+
+    wire = Wire()
+    _pack_telemetry(mavlink.MAVLink(wire, srcSystem=1, srcComponent=1), VehicleConfig(home_amsl=400.0),
+                    Telemetry(0, 0, 12.5, -2.0))
+    alt, gpi, lpn = mavlink.MAVLink(None).parse_buffer(wire.data)
+    assert [m.get_type() for m in (alt, gpi, lpn)] == ["ALTITUDE", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"]
+    assert alt.time_usec == 0 and gpi.time_boot_ms == 0 and lpn.time_boot_ms == 0
+    assert (alt.altitude_local, alt.altitude_relative, alt.altitude_amsl) == (12.5, 12.5, 412.5)
+    assert gpi.relative_alt == 12500 and gpi.alt == 412500  # mm; alt is AMSL
+    assert gpi.vz == 200  # cm/s, down positive: climbing at -2 m/s up is descending
+    assert gpi.hdg == 65535  # unknown
+    assert (lpn.z, lpn.vz) == (-12.5, 2.0)  # NED
