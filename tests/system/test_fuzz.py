@@ -93,7 +93,7 @@ def _lpn(system, component, z, vz, ms=0) -> bytes:
 
 
 FLOATS = st.one_of(st.floats(width=32, allow_nan=True, allow_infinity=True),
-                   st.sampled_from([math.nan, math.inf, -math.inf, 3.0e38, -1.0e6, 2.0e3, 1.0e5 + 1]))
+                   st.sampled_from([math.nan, math.inf, -math.inf, 3.0e38, -1.0e6, 2.0e3, MAX_ABS_ALTITUDE + 1]))
 
 
 @st.composite
