@@ -11,14 +11,9 @@ uniforms: the live run's "seed") and on 10^4 fresh trajectories.
 from __future__ import annotations
 
 import argparse
-import ctypes
-import os
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io.cli import ConfigError, OneLineParser
+from .processes import Child, free_endpoint, free_port
 
 PROG = "flipteam demo"
 POLICIES = ("theorem", "state", "optimal")
@@ -54,89 +50,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ---------------------------------------------------------------------------------------------
-# processes
-
-
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_ports(n: int, kind=socket.SOCK_DGRAM) -> int:
-    """A base port with ``n`` consecutive free ports (probed): a fleet's vehicle i is on base + i - 1."""
-    for base in range(20000, 60000, 997):
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, kind)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no {n} consecutive free ports")
-
-
-def _die_with_parent() -> None:  # runs in the child between fork and exec (Linux)
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """CPU time (user + system) process ``pid`` has used so far (Linux /proc), None once it has gone."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
-
-
-class Child:
-    """A ``flipteam`` subcommand as a process; stderr read line by line on a thread."""
-
-    def __init__(self, name: str, argv: list[str], on_line=None):
-        self.name = name
-        self.lines: list[str] = []
-        self.on_line = on_line
-        self.proc = subprocess.Popen([sys.executable, "-m", "arbiter", *argv], stdin=subprocess.DEVNULL,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                     preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            line = line.rstrip("\n")
-            self.lines.append(line)
-            if self.on_line is not None:
-                self.on_line(line)
-
-    def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._reader.join(2.0)
-        return self.proc.returncode
-
-    def cpu_seconds(self) -> float | None:
-        return cpu_seconds(self.proc.pid)
-
-    def tail(self, n: int = 3) -> str:
-        return " | ".join(self.lines[-n:])
-
-
-# ---------------------------------------------------------------------------------------------
 # one live run and its offline twin
 
 
@@ -152,8 +65,7 @@ class Run:
 
 def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: bool, record: Path,
              progress=None, lowlatency: bool = True) -> Run:
-    udp, tcp = free_port(), free_port(socket.SOCK_STREAM)
-    endpoint = f"tcp/127.0.0.1:{tcp}"
+    udp, endpoint = free_port(), free_endpoint()
     transport = () if lowlatency else ("--no-lowlatency",)
     done = [0]
 

@@ -3,7 +3,7 @@
 Used by the tests and handy for experiments; it speaks the wire contract of plant_sim/README.md
 with plain pymavlink (no mocks)::
 
-    port = free_udp_port()
+    port = free_port()
     with PlantProcess(port, "--clock", "lockstep") as plant, GroundLink(port) as link:
         link.wait_heartbeat()
         state = link.reset(11.0, 1.0)              # -> LOCAL_POSITION_NED of step k = 1 (t = 0)
@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,19 +24,14 @@ from pathlib import Path
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
+from arbiter.tools.processes import free_port  # noqa: E402, F401  (the plant tests take it from here)
+
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
 TYPE_MASK_ACCELERATION = 3135
 _REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class PlantProcess:

@@ -6,21 +6,15 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from arbiter.tools.demo import free_port as _free_port
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, open_session
+from arbiter.tools.processes import free_endpoint, free_port  # noqa: F401  (the tests take them from here)
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    """:func:`arbiter.demo.free_port`, TCP by default (a Zenoh endpoint)."""
-    return _free_port(kind)
 
 
 def flipteam_command() -> list[str]:

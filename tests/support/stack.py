@@ -14,7 +14,7 @@ from pathlib import Path
 
 from arbiter.core import protocol as P
 from arbiter.core.arbitration import Forward, Note, Publish
-from arbiter.tools.demo import Child, free_port
+from arbiter.tools.processes import Child, free_port
 from arbiter.io.recording import read
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
 

@@ -14,7 +14,7 @@ import pytest
 
 from arbiter.core import protocol as P
 from arbiter.core.arbitration import Forward, Liveliness
-from arbiter.tools.demo import free_port, free_ports
+from arbiter.tools.processes import free_port, free_ports
 from arbiter.io.recording import EVENTS
 from tests.support.stack import Stack, client, published
 

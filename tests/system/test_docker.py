@@ -181,7 +181,7 @@ class Loopback:
     the arbiter's MAVLink link."""
 
     def __init__(self):
-        self.zenoh, self.mavlink = free_port(), free_port(socket.SOCK_DGRAM)
+        self.zenoh, self.mavlink = free_port(socket.SOCK_STREAM), free_port()
         self.table = [("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{self.zenoh}"),
                       ("tcp/router:7447", f"tcp/127.0.0.1:{self.zenoh}"),
                       ("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{self.zenoh}"),

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from arbiter.core.arbitration import Liveliness, Sample, Telemetry, VehicleHeartbeat
-from arbiter.tools.demo import Child, free_port
+from arbiter.tools.processes import Child, free_port
 from arbiter.io.recording import read
 from tests.support.udp_proxy import Faults, UdpProxy
 from tests.support.harness import GroundLink, PlantProcess

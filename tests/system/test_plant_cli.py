@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from plant_sim import cli
-from tests.support.harness import GroundLink, PlantProcess, free_udp_port
+from tests.support.harness import GroundLink, PlantProcess, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -97,7 +97,7 @@ def test_help_exits_zero(capsys):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_signals_stop_cleanly(sig):
-    port = free_udp_port()
+    port = free_port()
     with GroundLink(port) as link:
         plant = PlantProcess(port).start()
         try:
@@ -108,7 +108,7 @@ def test_signals_stop_cleanly(sig):
 
 
 def test_duration_ends_the_run_and_udpin_serves_a_client_that_sends_first():
-    port = free_udp_port()
+    port = free_port()
     plant = PlantProcess(None, "--clock", "lockstep", "--duration", "2.5", url=f"udpin:127.0.0.1:{port}").start()
     try:
         from tests.support.harness import mavlink, mavutil

@@ -6,12 +6,12 @@ import time
 
 import numpy as np
 
-from tests.support.harness import GroundLink, PlantProcess, free_udp_port, mavlink
+from tests.support.harness import GroundLink, PlantProcess, free_port, mavlink
 
 
 @contextlib.contextmanager
 def plant(*args):
-    port = free_udp_port()
+    port = free_port()
     with GroundLink(port) as link, PlantProcess(port, *args) as proc:
         assert link.wait_heartbeat(15) is not None, "no HEARTBEAT from the vehicle"
         yield proc, link

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from plant_sim.dynamics import AltitudeDynamics, transition_matrices
-from tests.support.harness import GroundLink, PlantProcess, free_udp_port, mavlink
+from tests.support.harness import GroundLink, PlantProcess, free_port, mavlink
 
 K = np.array([-1.63558709, -2.43850759])  # the paper's human LQR gain, u = K x
 TARGET = 10.0
@@ -21,7 +21,7 @@ L = 30
 
 @contextlib.contextmanager
 def lockstep_plant(*args):
-    port = free_udp_port()
+    port = free_port()
     with GroundLink(port) as link, PlantProcess(port, "--clock", "lockstep", *args) as plant:
         assert link.wait_heartbeat(15) is not None, "no HEARTBEAT from the vehicle"
         yield plant, link

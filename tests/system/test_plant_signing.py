@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from tests.support.harness import GroundLink, PlantProcess, free_udp_port, mavlink
+from tests.support.harness import GroundLink, PlantProcess, free_port, mavlink
 from arbiter.io.signing import KeyFileError, load_key
 
 KEY = bytes(range(32))
@@ -32,7 +32,7 @@ def test_key_file_formats(tmp_path):
 
 def test_signed_vehicle_refuses_unsigned_and_badly_signed_frames(tmp_path):
     key_file = write_key(tmp_path, KEY.hex() + "\n")
-    port = free_udp_port()
+    port = free_port()
     with GroundLink(port) as link, PlantProcess(port, "--clock", "lockstep",
                                                 "--signing-key", str(key_file)) as plant:
         hb = link.wait_heartbeat(15)
@@ -66,7 +66,7 @@ def test_signed_vehicle_refuses_unsigned_and_badly_signed_frames(tmp_path):
 
 def test_replayed_signed_frame_is_dropped(tmp_path):
     key_file = write_key(tmp_path, KEY)
-    port = free_udp_port()
+    port = free_port()
     encoder = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
     encoder.signing.secret_key = KEY
     encoder.signing.sign_outgoing = True

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.support.harness import GroundLink, PlantProcess, free_udp_port, mavlink
+from tests.support.harness import GroundLink, PlantProcess, free_port, mavlink
 
 KEY = bytes(range(32))
 LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d\.\d+: ([A-Z0-9_]+) \{")
@@ -41,7 +41,7 @@ def test_tlog_holds_every_frame_and_mavlogdump_reads_it(tmp_path, signed):
         os.chmod(tmp_path / "key", 0o600)
         args += ["--signing-key", str(tmp_path / "key")]
         key = KEY
-    port = free_udp_port()
+    port = free_port()
     t0 = time.time()
     with GroundLink(port, key=key) as link, PlantProcess(port, *args) as plant:
         assert link.wait_heartbeat(15) is not None

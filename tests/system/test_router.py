@@ -10,7 +10,7 @@ import pytest
 
 from arbiter.tools.router import main
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, open_session, session
-from tests.support.processes import free_port, one_line_error, start, stop, wait_for_router
+from tests.support.processes import free_endpoint, one_line_error, start, stop, wait_for_router
 
 
 def put_until_received(sender, receiver, key, timeout=5.0) -> bytes:
@@ -32,7 +32,7 @@ def put_until_received(sender, receiver, key, timeout=5.0) -> bytes:
 
 
 def test_put_crosses_the_router_and_sigterm_exits_0():
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = free_endpoint()
     router = start(["router", "--listen", ep])
     try:
         wait_for_router(ep, router)
@@ -47,7 +47,7 @@ def test_put_crosses_the_router_and_sigterm_exits_0():
 
 def test_routers_chain_with_connect():
     """Two machines' routers: B --connect A; a client of B reaches a client of A."""
-    ep_a, ep_b = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    ep_a, ep_b = (free_endpoint() for _ in range(2))
     a = start(["router", "--listen", ep_a, "--quiet"])
     b = start(["router", "--listen", ep_b, "--connect", ep_a, "--quiet"])
     try:
@@ -82,7 +82,7 @@ def test_users_and_acl(tmp_path):
     (tmp_path / "acl.json").write_text(json.dumps(ACL))
     for name, cred in [("op", "op:secret"), ("viewer", "viewer:seen"), ("bad", "op:wrong")]:
         (tmp_path / name).write_text(cred + "\n")
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = free_endpoint()
     router = start(["router", "--listen", ep, "--users", str(tmp_path / "users"), "--acl", str(tmp_path / "acl.json")])
     try:
         def client(name):
@@ -119,7 +119,7 @@ def test_users_and_acl(tmp_path):
 
 def test_duration_and_quiet():
     t0 = time.monotonic()
-    proc = start(["router", "--listen", f"tcp/127.0.0.1:{free_port()}", "--duration", "0.2", "--quiet"])
+    proc = start(["router", "--listen", free_endpoint(), "--duration", "0.2", "--quiet"])
     out, err = proc.communicate(timeout=10)
     assert (proc.returncode, out, err) == (0, "", "") and time.monotonic() - t0 < 8
 

@@ -32,7 +32,7 @@ from arbiter.tools.health import probe
 from arbiter.flipteam.scenario import load
 from arbiter.io.mavlink import mavlink
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
-from tests.support.processes import ROOT, free_port, start, stop
+from tests.support.processes import ROOT, free_endpoint, free_port, start, stop
 from tests.support.stack import Stack, published, stats_line, wait_until
 
 SCENARIO = str(ROOT / "tests" / "scenarios" / "override-prone.toml")
@@ -166,9 +166,9 @@ def test_signed_link_runs_and_forgeries_are_dropped_and_counted(tmp_path):
 @pytest.mark.parametrize("role", ["arbiter", "plant"])
 def test_key_file_readable_by_others_is_warned_once(tmp_path, role):
     key = secrets.token_bytes(32)
-    port = free_port(socket.SOCK_DGRAM)
+    port = free_port()
     argv = {"arbiter": ["arbiter", "--mavlink", f"udpin:127.0.0.1:{port}", "--listen",
-                        f"tcp/127.0.0.1:{free_port()}", "--duration", "0.3"],
+                        free_endpoint(), "--duration", "0.3"],
             "plant": ["plant", "--mavlink", f"udpout:127.0.0.1:{port}", "--duration", "0.3"]}[role]
     out = {}
     for mode in (0o644, 0o600):
@@ -194,7 +194,7 @@ def _acl(*argv: str) -> dict:
 
 def _router(tmp_path: Path, acl: dict, users: dict[str, str]):
     """A ``flipteam router --users --acl`` on a fresh port; credentials files by user name."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = free_endpoint()
     users_file = _secret_file(tmp_path, "users", "".join(f"{u}:{p}\n" for u, p in users.items()))
     acl_file = tmp_path / "acl.json"
     acl_file.write_text(json.dumps(acl))

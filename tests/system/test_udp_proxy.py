@@ -19,7 +19,7 @@ from scipy.stats import binom
 
 from tests.support.udp_proxy import DIRECTIONS, Faults, UdpProxy
 from plant_sim.dynamics import AltitudeDynamics
-from tests.support.harness import _REPO_ROOT, GroundLink, PlantProcess, free_udp_port
+from tests.support.harness import _REPO_ROOT, GroundLink, PlantProcess, free_port
 
 K = np.array([-1.63558709, -2.43850759])  # the paper's human LQR gain, u = K x
 TARGET = 10.0
@@ -33,7 +33,7 @@ def f32(x):
 @contextlib.contextmanager
 def proxied(*plant_args, to_ground=Faults(), to_vehicle=Faults(), seed=0):
     """GroundLink <- UdpProxy <- PlantProcess, started in that order so nothing sent is lost."""
-    ground_port = free_udp_port()
+    ground_port = free_port()
     with GroundLink(ground_port) as link, \
             UdpProxy(0, ground_port, to_ground=to_ground, to_vehicle=to_vehicle, seed=seed) as proxy:
         link.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)  # no loss of our own
@@ -43,7 +43,7 @@ def proxied(*plant_args, to_ground=Faults(), to_vehicle=Faults(), seed=0):
 
 @contextlib.contextmanager
 def direct(*plant_args):
-    port = free_udp_port()
+    port = free_port()
     with GroundLink(port) as link, PlantProcess(port, *plant_args) as plant:
         yield plant, link, None
 
@@ -234,14 +234,14 @@ def test_bad_flags_give_one_line_and_exit_2(args, fragment):
 
 
 def test_a_busy_port_gives_one_line_and_exit_2():
-    with GroundLink(port := free_udp_port()):  # pymavlink binds with SO_REUSEADDR
+    with GroundLink(port := free_port()):  # pymavlink binds with SO_REUSEADDR
         r = run_cli("--vehicle-port", str(port), "--ground-port", "2")
     assert r.returncode == 2
     assert r.stderr.startswith(f"udp_proxy: error: cannot listen on 127.0.0.1:{port}") and r.stderr.count("\n") == 1
 
 
 def test_as_a_process_it_relays_and_prints_its_counters_at_exit():
-    ground, vport = free_udp_port(), free_udp_port()
+    ground, vport = free_port(), free_port()
     proc = subprocess.Popen([sys.executable, "-m", "tests.support.udp_proxy", "--vehicle-port", str(vport),
                              "--ground-port", str(ground), "--to-vehicle", "delay=1,jitter=1"],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

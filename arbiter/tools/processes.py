@@ -1,0 +1,107 @@
+"""Child processes and loopback ports: what ``flipteam demo``, the tests and the benchmarks share.
+
+Here rather than in tests/ because the demo needs them too (``arbiter.*`` never imports tests);
+tests/ and bench/ import them from here.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A port on 127.0.0.1 that was free a moment ago: UDP (MAVLink) by default, ``socket.SOCK_STREAM``
+    for TCP (a Zenoh endpoint). Another process may take it before it is used: good enough on loopback."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_endpoint() -> str:
+    """A Zenoh TCP endpoint on loopback that was free a moment ago: ``tcp/127.0.0.1:PORT``."""
+    return f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+
+
+def free_ports(n: int, kind: int = socket.SOCK_DGRAM) -> int:
+    """A base port with ``n`` consecutive free ports (probed): a fleet's vehicle i is on base + i - 1."""
+    for base in range(20000, 60000, 997):
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, kind)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no {n} consecutive free ports")
+
+
+def die_with_parent(sig: int = signal.SIGTERM):
+    """A ``preexec_fn``: the child gets ``sig`` when its parent dies, even by SIGKILL (Linux prctl
+    PR_SET_PDEATHSIG; elsewhere nothing), so no run leaves orphans behind."""
+    def arm() -> None:  # runs in the child between fork and exec
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, sig)
+        except (OSError, AttributeError):
+            pass
+    return arm if sys.platform.startswith("linux") else None
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """CPU time (user + system) process ``pid`` has used so far (Linux /proc), None once it has gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class Child:
+    """A ``flipteam`` subcommand as a process (``python -m arbiter ARGV``); stderr read line by line
+    on a thread (so the pipe never fills), ``on_line`` called with each line."""
+
+    def __init__(self, name: str, argv: list[str], on_line=None):
+        self.name = name
+        self.lines: list[str] = []
+        self.on_line = on_line
+        self.proc = subprocess.Popen([sys.executable, "-m", "arbiter", *argv], stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                     preexec_fn=die_with_parent())
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            line = line.rstrip("\n")
+            self.lines.append(line)
+            if self.on_line is not None:
+                self.on_line(line)
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGTERM, SIGKILL after ``timeout`` s; the exit status."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._reader.join(2.0)
+        return self.proc.returncode
+
+    def cpu_seconds(self) -> float | None:
+        return cpu_seconds(self.proc.pid)
+
+    def tail(self, n: int = 3) -> str:
+        return " | ".join(self.lines[-n:])
