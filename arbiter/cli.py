@@ -12,41 +12,26 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+from .io.cli import ConfigError, OneLineParser, floats, non_negative_int, positive_int, run_command
 
-from .flipteam.model import ModelError
-
-# Subcommands served by another package's own CLI: ``flipteam plant ARGS`` == ``python -m plant_sim ARGS``.
-DELEGATED = {"arbiter": "arbiter.service.loop", "demo": "arbiter.tools.demo", "replay": "arbiter.service.replay", "plant": "plant_sim.cli", "operator": "operator_sim.cli", "router": "arbiter.tools.router"}
-
-
-class UsageError(Exception):
-    """A bad command line, reported as one line."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, not usage + error
-        raise UsageError(f"{self.prog}: {message}")
-
-
-def _vector(text: str) -> np.ndarray:
-    try:
-        v = np.array([float(t) for t in text.split(",")])
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not np.all(np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"non-finite value in {text!r}")
-    return v
+# Subcommands served by another module's own main(): ``flipteam plant ARGS`` == ``python -m plant_sim ARGS``.
+# name -> (module, one line of help). numpy is imported only by the subcommands that need it, so
+# that ``flipteam health`` starts as fast as ``python -m arbiter.tools.health``.
+DELEGATED = {
+    "arbiter": ("arbiter.service.loop", "the arbitration service for one vehicle or a fleet"),
+    "demo": ("arbiter.tools.demo", "vehicle, operator and arbiter on loopback, live beside offline"),
+    "replay": ("arbiter.service.replay", "replay a recording through the core, bit for bit"),
+    "plant": ("plant_sim.cli", "the simulated MAVLink vehicle"),
+    "operator": ("operator_sim.cli", "the simulated operator"),
+    "router": ("arbiter.tools.router", "a Zenoh router"),
+    "health": ("arbiter.tools.health", "a health probe over Zenoh (container healthchecks)"),
+}
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
+def _vector(text: str):
+    import numpy as np
+
+    return np.array(floats(text))
 
 
 def _load(args):
@@ -57,11 +42,13 @@ def _load(args):
 
 def _state_arg(model, x, flag):
     if x is not None and x.shape != (model.n,):
-        raise UsageError(f"{flag}: expected {model.n} comma-separated values, got {x.shape[0]}")
+        raise ConfigError(f"{flag}: expected {model.n} comma-separated values, got {x.shape[0]}")
     return x
 
 
 def cmd_solve(args) -> int:
+    import numpy as np
+
     from .flipteam.recursion import theorem1
 
     sc = _load(args)
@@ -122,7 +109,7 @@ def cmd_evaluate(args) -> int:
     names = args.strategies or list(strategies.STRATEGIES)
     for name in names:
         if name not in strategies.STRATEGIES:
-            raise UsageError(f"--strategies: unknown strategy {name!r} (known: {', '.join(strategies.STRATEGIES)})")
+            raise ConfigError(f"--strategies: unknown strategy {name!r} (known: {', '.join(strategies.STRATEGIES)})")
     solved = strategies.Solved(model)
     if args.exact:
         x1 = _state_arg(model, args.x1 if args.x1 is not None else sc.x1_mean, "--x1")
@@ -146,7 +133,7 @@ def cmd_evaluate(args) -> int:
             print(f"  {'team optimum':<22} {opt:10.4f}")
         return 0
     if args.x1 is not None or args.alpha1 is not None:
-        raise UsageError("--x1 and --alpha1 go with --exact")
+        raise ConfigError("--x1 and --alpha1 go with --exact")
     draws = draw(args.trajectories, model.L, sc.x1_mean, sc.x1_cov, args.seed)
     progress = _Progress(len(names), sys.stderr.isatty() and not args.json)
     t0 = time.perf_counter()
@@ -166,7 +153,7 @@ def cmd_evaluate(args) -> int:
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise UsageError(f"--plots: cannot create {out}: {exc.strerror}") from None
+            raise ConfigError(f"--plots: cannot create {out}: {exc.strerror}") from None
         plots.policy_timeline(solved.schedule, results.get("flipteam-optimal"), out / "policy_timeline.png")
         plots.cost_to_go(results, out / "cost_to_go.png")
     if args.json:
@@ -181,8 +168,8 @@ def cmd_evaluate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="flipteam", description="Flip-Team authority arbitration: the mathematics, the evaluation and the simulators.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = OneLineParser(prog="flipteam", description="Flip-Team authority arbitration: the mathematics, the evaluation and the simulators.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
 
     def model_arg(p, flag="--model"):
         p.add_argument(flag, "--scenario", dest="model", default="quadrotor-altitude",
@@ -201,8 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="the paper's evaluation: Monte Carlo table and figures, or --exact")
     model_arg(p)
-    p.add_argument("--trajectories", type=_positive_int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trajectories", type=positive_int, default=1000)
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--strategies", type=lambda s: s.split(","), help="comma-separated subset")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", metavar="DIR", help="write the paper's two figures as PNG into DIR")
@@ -211,8 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha1", choices=("H", "A"), help="initial authority for --exact (default: each strategy's own)")
     p.set_defaults(func=cmd_evaluate)
 
-    for name, module in DELEGATED.items():
-        p = sub.add_parser(name, help=f"run {module.removesuffix('.cli')} (see 'flipteam {name} --help')", add_help=False)
+    for name, (module, text) in DELEGATED.items():
+        sub.add_parser(name, help=f"{text} (see 'flipteam {name} --help')", add_help=False)
     return parser
 
 
@@ -221,15 +208,16 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in DELEGATED:
         import importlib
 
-        return importlib.import_module(DELEGATED[argv[0]]).main(argv[1:])
-    try:
-        args = build_parser().parse_args(argv)
-        return args.func(args)
-    except (UsageError, ModelError) as exc:
-        print(f"flipteam: error: {exc}" if isinstance(exc, ModelError) else f"{exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+        return importlib.import_module(DELEGATED[argv[0]][0]).main(argv[1:])
+    from .flipteam.model import ModelError
+
+    # build_parser=None: "flipteam solve --help" is the subcommand's help, printed by its parser.
+    return run_command("flipteam", None, _main, argv, errors=(ModelError,), signals=False)
+
+
+def _main(argv: list[str], stop) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
 
 
 if __name__ == "__main__":

@@ -8,13 +8,12 @@ reported as one line on stderr.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import threading
 
-from arbiter.io.cli import ConfigError, OneLineParser, add_transport_flag, run_command
+from arbiter.io.cli import (ConfigError, OneLineParser, add_zenoh_flags, floats, non_negative, non_negative_int, positive,
+                            probability, run_command, zenoh_options)
 from arbiter.io.signals import freeze_heap
-from arbiter.io.zenoh_session import split_endpoints as _endpoints
 
 PROG = "flipteam operator"
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -26,27 +25,22 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--vehicle", default="v1", help="vehicle id (default v1)")
     ap.add_argument("--scenario", default="quadrotor-altitude",
                     help="packaged scenario name or TOML file (default quadrotor-altitude)")
-    ap.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default peer)")
-    ap.add_argument("--connect", action="append", metavar="ENDPOINT",
-                    help=f"Zenoh endpoint to connect to, repeatable or comma-separated "
-                         f"(default {DEFAULT_CONNECT} when no --listen is given)")
-    ap.add_argument("--listen", action="append", metavar="ENDPOINT",
-                    help="Zenoh endpoint to listen on, repeatable or comma-separated (default none)")
-    ap.add_argument("--auth-file", metavar="FILE", help="file with one line user:password for Zenoh auth")
-    ap.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
-    add_transport_flag(ap)
-    ap.add_argument("--seed", type=int, default=0, help="seed of the human's draws (default 0)")
+    add_zenoh_flags(ap, connect=f"Zenoh endpoint to connect to (default {DEFAULT_CONNECT} when no --listen is given)",
+                    listen="Zenoh endpoint to listen on (default none)")
+    ap.add_argument("--seed", type=non_negative_int, default=0, help="seed of the human's draws (default 0)")
     g = ap.add_mutually_exclusive_group()
-    g.add_argument("--profile", metavar="P1,P2,...",
+    g.add_argument("--profile", type=floats, metavar="P1,P2,...",
                    help="true override propensity per step, L values in (0, 1) (default: the scenario's p)")
+    # float, not finite: validate_profile names a NaN "outside (0, 1)", as for a profile's values
     g.add_argument("--propensity", type=float, metavar="P", help="constant true propensity in (0, 1)")
-    ap.add_argument("--spontaneous-rate", type=float, default=0.0, metavar="R",
-                    help="per-step probability of an uncalled-for override under A (default 0)")
-    ap.add_argument("--response-delay", type=float, default=0.0, metavar="S",
+    ap.add_argument("--spontaneous-rate", type=probability, default=0.0, metavar="R",
+                    help="per-step probability of an uncalled-for override under A, below 1 (default 0)")
+    ap.add_argument("--response-delay", type=non_negative, default=0.0, metavar="S",
                     help="seconds between a decision and the answer (default 0)")
-    ap.add_argument("--max-age", type=float, default=2.0, metavar="S",
+    ap.add_argument("--max-age", type=positive, default=2.0, metavar="S",
                     help="refuse decisions whose stamp is older than this (default 2 s)")
-    ap.add_argument("--duration", type=float, metavar="S", help="exit 0 after S seconds (default: run until signalled)")
+    ap.add_argument("--duration", type=non_negative, metavar="S",
+                    help="exit 0 after S seconds (default: run until signalled)")
     ap.add_argument("--quiet", action="store_true", help="no startup line, no summary at exit")
     return ap
 
@@ -56,7 +50,6 @@ def _configure(argv):
     import numpy as np
 
     from arbiter.core.protocol import validate_vehicle
-    from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError
 
     from .human import HumanModel, validate_profile
     from .operator import OperatorNode, stderr_log
@@ -66,18 +59,6 @@ def _configure(argv):
         validate_vehicle(args.vehicle)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    for name in ("spontaneous_rate", "response_delay", "max_age", "duration"):
-        v = getattr(args, name)
-        if v is not None and not math.isfinite(v):
-            raise ConfigError(f"--{name.replace('_', '-')}: must be a finite number")
-    if args.response_delay < 0:
-        raise ConfigError("--response-delay: must be >= 0")
-    if args.max_age <= 0:
-        raise ConfigError("--max-age: must be > 0")
-    if args.duration is not None and args.duration < 0:
-        raise ConfigError("--duration: must be >= 0")
-    if args.seed < 0:
-        raise ConfigError("--seed: must be >= 0")
 
     from arbiter.flipteam.scenario import load
 
@@ -88,11 +69,7 @@ def _configure(argv):
     model = scenario.model
     try:
         if args.profile is not None:
-            try:
-                values = [float(v) for v in args.profile.split(",")]
-            except ValueError:
-                raise ValueError(f"not a comma-separated list of numbers: {args.profile!r}") from None
-            p = validate_profile(values, model.L)
+            p = validate_profile(args.profile, model.L)
         elif args.propensity is not None:
             p = validate_profile(np.full(model.L, args.propensity), model.L)
         else:
@@ -105,17 +82,7 @@ def _configure(argv):
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
-    connect, listen = _endpoints(args.connect), _endpoints(args.listen)
-    if not connect and not listen:
-        connect = [DEFAULT_CONNECT]
-    try:
-        opts = ZenohOptions(mode=args.mode, connect=tuple(connect), listen=tuple(listen),
-                            lease_ms=args.lease_ms, auth_file=args.auth_file, lowlatency=args.lowlatency)
-        if args.auth_file is not None:  # read it now, so a bad file is a config error
-            from arbiter.io.zenoh_session import read_auth_file
-            read_auth_file(args.auth_file)
-    except ZenohSetupError as exc:
-        raise ConfigError(str(exc)) from None
+    opts = zenoh_options(args, default_connect=[DEFAULT_CONNECT])
     node = OperatorNode(human, args.vehicle, opts, response_delay=args.response_delay,
                         max_age=args.max_age, log=None if args.quiet else stderr_log)
     return node, args.duration, args.quiet

@@ -13,41 +13,16 @@ import signal
 import sys
 
 from arbiter.io.cli import ConfigError as UsageError
-from arbiter.io.cli import OneLineParser
-from arbiter.io.cli import finite as _finite
+from arbiter.io.cli import OneLineParser, finite, non_negative, non_negative_int, positive, run_command
 
 PROG = "flipteam plant"
-
-
-def _positive(text: str) -> float:
-    v = _finite(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return v
-
-
-def _non_negative(text: str) -> float:
-    v = _finite(text)
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text, 0)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return v
 
 
 def _noise_pair(text: str) -> tuple[float, float]:
     parts = text.split(",")
     if len(parts) > 2:
         raise argparse.ArgumentTypeError(f"expected SIGMA_ALT[,SIGMA_VEL], got {text!r}")
-    values = [_non_negative(p.strip()) for p in parts]
+    values = [non_negative(p.strip()) for p in parts]
     return (values[0], values[1] if len(values) == 2 else 0.0)
 
 
@@ -63,37 +38,37 @@ def build_parser() -> argparse.ArgumentParser:
       help="scenario giving dt and the target altitude (default %(default)s)")
     a("--clock", choices=("realtime", "accelerated", "lockstep"), default="realtime",
       help="realtime (wall clock), accelerated (--speed), lockstep (one dt per setpoint); default %(default)s")
-    a("--speed", type=_positive, metavar="FACTOR", default=None,
+    a("--speed", type=positive, metavar="FACTOR", default=None,
       help="sim seconds per wall second with --clock accelerated (default 10)")
-    a("--rate", type=_positive, metavar="HZ", default=50.0,
+    a("--rate", type=positive, metavar="HZ", default=50.0,
       help="telemetry rate and physics step in realtime/accelerated, Hz of sim time (default %(default)s)")
-    a("--accel-limit", type=_positive, metavar="M/S2", default=20.0,
+    a("--accel-limit", type=positive, metavar="M/S2", default=20.0,
       help="largest |acceleration setpoint| accepted, m/s^2 (default %(default)s)")
-    a("--setpoint-timeout", type=_positive, metavar="S", default=1.0,
+    a("--setpoint-timeout", type=positive, metavar="S", default=1.0,
       help="failsafe after this long without a valid setpoint, s (default %(default)s, like PX4 COM_OF_LOSS_T)")
-    a("--initial-altitude", type=_finite, metavar="M", default=None,
+    a("--initial-altitude", type=finite, metavar="M", default=None,
       help="initial altitude above home, m up (default: the scenario's target altitude, else 10)")
-    a("--initial-velocity", type=_finite, metavar="M/S", default=0.0,
+    a("--initial-velocity", type=finite, metavar="M/S", default=0.0,
       help="initial vertical velocity, m/s up (default %(default)s)")
-    a("--hold-altitude", type=_finite, metavar="M", default=None,
+    a("--hold-altitude", type=finite, metavar="M", default=None,
       help="altitude the failsafe holds (default: the scenario's target altitude, else the altitude "
            "where the hold begins)")
-    a("--process-noise", type=_non_negative, metavar="Q", default=0.0,
+    a("--process-noise", type=non_negative, metavar="Q", default=0.0,
       help="spectral density of white acceleration noise, m^2/s^3 (default 0: off)")
     a("--measurement-noise", type=_noise_pair, metavar="SIGMA_ALT[,SIGMA_VEL]", default=(0.0, 0.0),
       help="std of the reported altitude [m] and velocity [m/s] (default 0: off)")
-    a("--disturbance", type=_finite, metavar="M/S2", default=0.0,
+    a("--disturbance", type=finite, metavar="M/S2", default=0.0,
       help="constant disturbance acceleration, m/s^2 up (default %(default)s)")
-    a("--seed", type=_seed, default=None, help="noise seed (default: fresh entropy)")
-    a("--home-amsl", type=_finite, metavar="M", default=488.0,
+    a("--seed", type=non_negative_int, default=None, help="noise seed (default: fresh entropy)")
+    a("--home-amsl", type=finite, metavar="M", default=488.0,
       help="home altitude above mean sea level, m (default %(default)s)")
-    a("--home-lat", type=_finite, metavar="DEG", default=47.397742, help="home latitude (default %(default)s)")
-    a("--home-lon", type=_finite, metavar="DEG", default=8.545594, help="home longitude (default %(default)s)")
+    a("--home-lat", type=finite, metavar="DEG", default=47.397742, help="home latitude (default %(default)s)")
+    a("--home-lon", type=finite, metavar="DEG", default=8.545594, help="home longitude (default %(default)s)")
     a("--signing-key", metavar="FILE", default=None,
       help="MAVLink 2 signing key file: 32 raw bytes or 64 hex characters; when given, unsigned or "
            "badly signed setpoints and commands are dropped and everything sent is signed")
     a("--tlog", metavar="FILE", default=None, help="record every frame sent and received (.tlog)")
-    a("--duration", type=_positive, metavar="S", default=None,
+    a("--duration", type=positive, metavar="S", default=None,
       help="stop after this many wall-clock seconds (default: run until SIGINT/SIGTERM)")
     a("--quiet", action="store_true", help="print nothing but errors")
     return p
@@ -130,11 +105,12 @@ def build_config(args):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the vehicle; the exit status (0 clean stop, 2 bad configuration)."""
-    try:
-        return _main(argv)
-    except KeyboardInterrupt:  # SIGINT before the handlers were installed: still a clean stop
-        return 0
+    """Run the vehicle; the exit status (0 clean stop, 2 bad configuration).
+
+    signals=False: the vehicle installs its own handlers (:class:`_Stop`), which must forward a
+    stop to the running vehicle; interrupted=0: a SIGINT before they are installed is still a
+    clean stop."""
+    return run_command(PROG, build_parser, _main, argv, signals=False, interrupted=0)
 
 
 class _Stop:
@@ -150,15 +126,8 @@ class _Stop:
             self.vehicle.request_stop()
 
 
-def _main(argv):
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except UsageError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
-    except SystemExit as e:  # --help
-        return e.code if isinstance(e.code, int) else 0
+def _main(argv, _):
+    args = build_parser().parse_args(argv)
 
     # Handlers first: a SIGTERM while pymavlink is still importing must also be a clean stop.
     stop = _Stop()
@@ -192,8 +161,8 @@ def _serve(args, stop: _Stop) -> int:
     except (ConfigError, ScenarioError, KeyFileError) as e:
         if vehicle is not None:
             vehicle.close()
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
+        # plant_sim's own errors (imported late, after the signal handlers): reported as the toolkit's
+        raise UsageError(str(e)) from None
     stop.vehicle = vehicle
     try:
         log(f"system 1/1 on {cfg.mavlink}, clock {cfg.clock}"

@@ -24,7 +24,8 @@ import time
 
 from ..core import protocol as P
 from ..core.arbitration import Note, Publish, Tick
-from ..io.cli import ConfigError, OneLineParser, add_transport_flag, finite, run_command
+from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, non_negative, non_negative_int, positive,
+                      positive_int, run_command, zenoh_options)
 
 PROG = "flipteam arbiter"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -36,45 +37,40 @@ def build_parser() -> OneLineParser:
         "at every control step, decide who holds authority and forward that controller's setpoint."))
     a = ap.add_argument
     a("--vehicle", default="v1", help="vehicle id, the Zenoh subtree flipteam/<vehicle>/ (default v1)")
-    a("--fleet", type=int, metavar="N",
+    a("--fleet", type=positive_int, metavar="N",
       help="serve N vehicles v1..vN in this process: vehicle i on the --mavlink port + i - 1, "
            "recorded into DIR/v<i>/ (default: one vehicle, --vehicle)")
-    a("--fleet-start", type=int, default=1, metavar="S",
+    a("--fleet-start", type=positive_int, default=1, metavar="S",
       help="with --fleet: the vehicles are vS..vS+N-1 (several processes share a fleet; default 1)")
     a("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file (default quadrotor-altitude)")
     a("--policy", choices=("theorem", "state", "optimal"), default="optimal",
       help="switching policy: Theorem 1's regimes, its tables at x, or the exact optimum (default optimal)")
     a("--adaptive", action="store_true", help="decide on the learnt propensity profile (eq. 24) instead of the scenario's p")
-    a("--adapt-every", type=int, default=10, metavar="N", help="episodes between re-solves with --adaptive (default 10)")
+    a("--adapt-every", type=positive_int, default=10, metavar="N", help="episodes between re-solves with --adaptive (default 10)")
     a("--autonomy", choices=("internal", "external"), default="internal",
       help="internal: w = W x_hat in the arbiter; external: setpoints on flipteam/<vehicle>/autonomy/setpoint")
     a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
     a("--system-id", type=int, default=1, help="the vehicle's MAVLink system id (default 1)")
     a("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters)")
-    a("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default peer)")
-    a("--listen", action="append", metavar="ENDPOINT",
-      help=f"Zenoh endpoint to listen on, repeatable (default {DEFAULT_LISTEN} when no --connect is given)")
-    a("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (a router), repeatable")
-    a("--auth-file", metavar="FILE", help="file with one line user:password for Zenoh authentication")
-    a("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
-    add_transport_flag(ap)
-    a("--operator-timeout", type=finite, default=0.25, metavar="S",
+    add_zenoh_flags(ap, listen=f"Zenoh endpoint to listen on (default {DEFAULT_LISTEN} when no --connect is given)",
+                    connect="Zenoh endpoint to connect to (a router)")
+    a("--operator-timeout", type=positive, default=0.25, metavar="S",
       help="the operator's answer to a decision is due within S s, else it is absent for the step (default 0.25)")
-    a("--autonomy-timeout", type=finite, default=0.25, metavar="S", help="same for external autonomy (default 0.25)")
-    a("--telemetry-timeout", type=finite, default=1.5, metavar="S",
+    a("--autonomy-timeout", type=positive, default=0.25, metavar="S", help="same for external autonomy (default 0.25)")
+    a("--telemetry-timeout", type=positive, default=1.5, metavar="S",
       help="no telemetry for S s when due: telemetry lost, forwarding stops (default 1.5)")
-    a("--await-operator", type=finite, default=0.0, metavar="S",
+    a("--await-operator", type=non_negative, default=0.0, metavar="S",
       help="wait up to S s for an operator before the first episode (default 0)")
-    a("--episodes", type=int, metavar="N", help="stop after N episodes (default: run until signalled)")
+    a("--episodes", type=positive_int, metavar="N", help="stop after N episodes (default: run until signalled)")
     a("--reset-vehicle", action="store_true",
       help="simulation harness: reset the simulated vehicle to a drawn x_1 at each episode")
-    a("--seed", type=int, default=0, help="seed of the x_1 draws with --reset-vehicle (default 0)")
+    a("--seed", type=non_negative_int, default=0, help="seed of the x_1 draws with --reset-vehicle (default 0)")
     a("--target-altitude", type=finite, metavar="M", help="altitude to regulate to (default: the scenario's)")
     a("--estimator-rate", choices=("telemetry", "control"), default="telemetry",
       help="the Kalman filter takes every telemetry sample, or only those of control steps "
            "(a fifth of the Kalman steps at 50 Hz telemetry and 10 Hz control)")
     a("--record", metavar="DIR", help="record events.jsonl and mavlink.tlog into DIR (a new directory)")
-    a("--duration", type=finite, metavar="S", help="stop after S s of wall time")
+    a("--duration", type=non_negative, metavar="S", help="stop after S s of wall time")
     a("--quiet", action="store_true", help="print only errors")
     return ap
 
@@ -84,7 +80,6 @@ def _configure(argv):
     from ..core.arbitration import Arbiter, ArbiterConfig, ConfigurationError, make_policy
     from ..flipteam.model import ModelError
     from ..flipteam.scenario import loads, read_text
-    from ..io.zenoh_session import ZenohOptions, ZenohSetupError, check_endpoint, read_auth_file, split_endpoints
 
     args = build_parser().parse_args(argv)
     try:
@@ -95,13 +90,6 @@ def _configure(argv):
         raise ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
     first = args.fleet_start
     vehicles = [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(first, first + args.fleet)]
-    for flag, v, lo in (("--fleet", args.fleet, 1), ("--fleet-start", args.fleet_start, 1), ("--adapt-every", args.adapt_every, 1), ("--episodes", args.episodes, 1),
-                        ("--seed", args.seed, 0), ("--lease-ms", args.lease_ms, 1)):
-        if v is not None and v < lo:
-            raise ConfigError(f"{flag}: must be >= {lo}, got {v}")
-    for flag, v in (("--await-operator", args.await_operator), ("--duration", args.duration)):
-        if v is not None and v < 0:
-            raise ConfigError(f"{flag}: must be >= 0, got {v}")
     try:
         label, text = read_text(args.scenario)
         scenario = loads(label, text)
@@ -120,20 +108,7 @@ def _configure(argv):
                          policy) for i, v in enumerate(vehicles)]
     except ConfigurationError as exc:
         raise ConfigError(str(exc)) from None
-    connect, listen = split_endpoints(args.connect), split_endpoints(args.listen)
-    if not connect and not listen:
-        listen = [DEFAULT_LISTEN]
-    try:
-        for ep in connect:
-            check_endpoint(ep, role="connect")
-        for ep in listen:
-            check_endpoint(ep, role="listen")
-        zopts = ZenohOptions(mode=args.mode, connect=tuple(connect), listen=tuple(listen),
-                             lease_ms=args.lease_ms, auth_file=args.auth_file, lowlatency=args.lowlatency)
-        if args.auth_file is not None:
-            read_auth_file(args.auth_file)
-    except ZenohSetupError as exc:
-        raise ConfigError(str(exc)) from None
+    zopts = zenoh_options(args, default_listen=[DEFAULT_LISTEN])
     key = None
     if args.signing_key is not None:
         from arbiter.io.signing import KeyFileError, key_file_is_private, load_key

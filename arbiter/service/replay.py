@@ -6,39 +6,36 @@ Exit status: 0 identical; 1 a difference (the first one is reported); 2 not a re
 
 from __future__ import annotations
 
-import argparse
 import sys
+
+from ..io.cli import OneLineParser, run_command
 
 PROG = "flipteam replay"
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise SystemExit(_fail(message))
-
-
-def _fail(message: str) -> int:
-    print(f"{PROG}: error: {message}", file=sys.stderr)
-    return 2
+def build_parser() -> OneLineParser:
+    ap = OneLineParser(prog=PROG, description="Replay a recording (flipteam arbiter --record DIR) through the "
+                                              "arbitration core and compare every action with the recorded one.")
+    ap.add_argument("directory", metavar="DIR")
+    ap.add_argument("--quiet", action="store_true", help="print only a difference or an error")
+    return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     from ..core.arbitration import ConfigurationError
     from ..flipteam.model import ModelError
-    from ..io.recording import RecordingError, replay
+    from ..io.recording import RecordingError
 
-    ap = _Parser(prog=PROG, description="Replay a recording (flipteam arbiter --record DIR) through the "
-                                        "arbitration core and compare every action with the recorded one.")
-    ap.add_argument("directory", metavar="DIR")
-    ap.add_argument("--quiet", action="store_true", help="print only a difference or an error")
-    try:
-        args = ap.parse_args(sys.argv[1:] if argv is None else argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    try:
-        result = replay(args.directory)
-    except (RecordingError, ModelError, ConfigurationError) as exc:
-        return _fail(str(exc).splitlines()[0])
+    # A recording that is not one (unreadable, bad model, bad config) is exit 2, like a bad flag.
+    return run_command(PROG, build_parser, _main, argv, errors=(RecordingError, ModelError, ConfigurationError),
+                       signals=False)
+
+
+def _main(argv: list[str], stop) -> int:
+    from ..io.recording import replay
+
+    args = build_parser().parse_args(argv)
+    result = replay(args.directory)
     if result.cut and not args.quiet:
         print(f"{PROG}: note: {result.cut}", file=sys.stderr)
     if result.difference is not None:

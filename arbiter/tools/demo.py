@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.cli import ConfigError, OneLineParser
+from ..io.cli import ConfigError, OneLineParser, non_negative_int, run_command
 from .processes import Child, free_endpoint, free_port
 
 PROG = "flipteam demo"
@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--policy", type=_policies, default=POLICIES, metavar="P[,P...]",
                     help="policies to run, a subset of theorem,state,optimal (default all)")
     ap.add_argument("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file")
-    ap.add_argument("--seed", type=int, default=0, help="x_1 draws and the operator's draws (default 0)")
+    ap.add_argument("--seed", type=non_negative_int, default=0, help="x_1 draws and the operator's draws (default 0)")
     ap.add_argument("--realtime", action="store_true", help="the vehicle runs on the wall clock (50 Hz telemetry)")
     ap.add_argument("--record", metavar="DIR", help="keep the recordings: DIR/<policy>/ (a new directory)")
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
@@ -206,31 +206,28 @@ def _interrupt(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in argv):
-        build_parser().print_help()
-        return 0
-    try:
-        args = build_parser().parse_args(argv)
-        if args.episodes is not None and args.episodes < 2:
-            raise ConfigError("--episodes: must be >= 2 (a confidence interval needs two)")
-        from ..flipteam.model import ModelError
-        from ..flipteam.scenario import load
+    # signals=False: the demo turns SIGTERM into KeyboardInterrupt itself, to stop its children.
+    return run_command(PROG, build_parser, _main, argv, signals=False)
 
-        try:
-            scenario = load(args.scenario)
-        except ModelError as exc:
-            raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
-        if scenario.x1_mean is None:
-            raise ConfigError(f"--scenario: {scenario.name} has no [task] x1_mean to reset the vehicle to")
-        root = None
-        if args.record:
-            root = Path(args.record)
-            if root.exists() and any(root.iterdir()):
-                raise ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
-    except ConfigError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+
+def _main(argv: list[str], stop) -> int:
+    from ..flipteam.model import ModelError
+    from ..flipteam.scenario import load
+
+    args = build_parser().parse_args(argv)
+    if args.episodes is not None and args.episodes < 2:
+        raise ConfigError("--episodes: must be >= 2 (a confidence interval needs two)")
+    try:
+        scenario = load(args.scenario)
+    except ModelError as exc:
+        raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
+    if scenario.x1_mean is None:
+        raise ConfigError(f"--scenario: {scenario.name} has no [task] x1_mean to reset the vehicle to")
+    root = None
+    if args.record:
+        root = Path(args.record)
+        if root.exists() and any(root.iterdir()):
+            raise ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
     episodes = args.episodes or (5 if args.realtime else 200)
     previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the demo as Ctrl-C does
 

@@ -17,7 +17,7 @@ import queue
 import sys
 import time
 
-from ..io.cli import ConfigError, OneLineParser
+from ..io.cli import OneLineParser, add_zenoh_flags, positive, run_command
 
 PROG = "flipteam health"
 
@@ -25,23 +25,22 @@ PROG = "flipteam health"
 def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog=PROG, description="Exit 0 if a Zenoh router admits a session and the named "
                                         "liveliness tokens and samples are there.")
-    ap.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
-                    help="router endpoint(s) to open a client session to")
-    ap.add_argument("--auth-file", metavar="FILE", help="user:password file, when the router checks credentials")
+    add_zenoh_flags(ap, modes=None, lease=False, lowlatency=False, connect_required=True,
+                    connect="router endpoint to open a client session to")
     ap.add_argument("--alive", action="append", default=[], metavar="KEY",
                     help="a liveliness token that must exist, e.g. flipteam/v1/arbiter/alive (repeatable)")
     ap.add_argument("--sample", action="append", default=[], metavar="KEY",
                     help="a key expression that must receive a put within --within s (repeatable)")
-    ap.add_argument("--within", type=float, default=3.0, metavar="S",
+    ap.add_argument("--within", type=positive, default=3.0, metavar="S",
                     help="how long to wait for each token or sample (default 3 s)")
     return ap
 
 
 def probe(connect, *, alive=(), sample=(), within=3.0, auth_file=None) -> str | None:
     """``None`` if healthy, else a one-line reason. Raises ZenohSetupError for a bad configuration."""
-    from ..io.zenoh_session import ZenohOptions, ZenohSetupError, session
+    from ..io.zenoh_session import ZenohOptions, ZenohSetupError, session, split_endpoints
 
-    opts = ZenohOptions(mode="client", connect=tuple(connect), auth_file=auth_file)
+    opts = ZenohOptions(mode="client", connect=tuple(split_endpoints(connect)), auth_file=auth_file)
     try:
         with session(opts) as s:
             for key in alive:
@@ -67,20 +66,14 @@ def main(argv: list[str] | None = None) -> int:
     """Run the probe; returns the exit status (0 healthy, 1 unhealthy, 2 bad flags)."""
     from ..io.zenoh_session import ZenohSetupError
 
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in argv):
-        build_parser().print_help()
-        return 0
+    # No signal handling: a probe is over in --within seconds, and its caller may kill it.
+    return run_command(PROG, build_parser, _main, argv, errors=(ZenohSetupError,), signals=False)
+
+
+def _main(argv: list[str], stop) -> int:
     t0 = time.monotonic()
-    try:
-        args = build_parser().parse_args(argv)
-        if not args.within > 0:
-            raise ConfigError("--within: must be > 0")
-        reason = probe(args.connect, alive=args.alive, sample=args.sample, within=args.within,
-                       auth_file=args.auth_file)
-    except (ConfigError, ZenohSetupError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    args = build_parser().parse_args(argv)
+    reason = probe(args.connect, alive=args.alive, sample=args.sample, within=args.within, auth_file=args.auth_file)
     if reason is not None:
         print(f"{PROG}: unhealthy: {reason}", file=sys.stderr)
         return 1

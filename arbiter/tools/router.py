@@ -25,15 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import sys
 import threading
 import time
 
-from ..io.cli import ConfigError, OneLineParser, add_transport_flag, run_command
-from ..io.zenoh_session import split_endpoints
+from ..io.cli import ConfigError, OneLineParser, add_zenoh_flags, non_negative, run_command, zenoh_options
 
 PROG = "flipteam router"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -42,12 +40,11 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog=PROG, description="A Zenoh router: the meeting point of arbiters, operators and "
                                         "other routers.")
-    ap.add_argument("--listen", action="append", metavar="ENDPOINT",
-                    help=f"endpoint to listen on, repeatable or comma-separated (default {DEFAULT_LISTEN}; "
-                         f"tcp/0.0.0.0:7447 in a container)")
-    ap.add_argument("--connect", action="append", metavar="ENDPOINT",
-                    help="router on another machine to connect to, repeatable or comma-separated; "
-                         "retried in the background until it comes up")
+    # No --mode (always a router) and no --auth-file: it checks credentials (--users), it presents none.
+    add_zenoh_flags(ap, modes=None, auth_file=False,
+                    listen=f"endpoint to listen on (default {DEFAULT_LISTEN}; tcp/0.0.0.0:7447 in a container)",
+                    connect="router on another machine to connect to, retried in the background until it "
+                            "comes up")
     ap.add_argument("--users", metavar="FILE",
                     help="zenoh dictionary file (user:password lines): only sessions presenting one of "
                          "these credentials are admitted")
@@ -57,9 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-acl-count", action="store_true",
                     help="do not count ACL denials (counting turns on zenoh's TRACE log of its interceptors, "
                          "which costs router CPU on every message; docs/security.md)")
-    ap.add_argument("--lease-ms", type=int, metavar="MS", help="Zenoh transport lease (default 10000)")
-    add_transport_flag(ap)
-    ap.add_argument("--duration", type=float, metavar="S", help="exit 0 after S seconds (default: run until signalled)")
+    ap.add_argument("--duration", type=non_negative, metavar="S", help="exit 0 after S seconds (default: run until signalled)")
     ap.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return ap
 
@@ -81,18 +76,11 @@ def _read_acl(path: str) -> dict:
 def _options(argv):
     """Parse and validate; return ``(ZenohOptions, duration, quiet, count ACL denials)`` or raise
     ConfigError."""
-    from ..io.zenoh_session import ZenohOptions, ZenohSetupError
-
     args = build_parser().parse_args(argv)
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration >= 0):
-        raise ConfigError("--duration: must be a finite number >= 0")
     extra = {"access_control": _read_acl(args.acl)} if args.acl is not None else {}
-    try:
-        opts = ZenohOptions(mode="router", listen=tuple(split_endpoints(args.listen) or [DEFAULT_LISTEN]),
-                            connect=tuple(split_endpoints(args.connect)), lease_ms=args.lease_ms,
-                            auth_dictionary_file=args.users, lowlatency=args.lowlatency, extra=extra)
-    except ZenohSetupError as exc:
-        raise ConfigError(str(exc)) from None
+    if not args.listen:  # a router listens: --connect alone still listens on the default
+        args.listen = [DEFAULT_LISTEN]
+    opts = zenoh_options(args, mode="router", auth_dictionary_file=args.users, extra=extra)
     return opts, args.duration, args.quiet, args.acl is not None and not args.no_acl_count
 
 

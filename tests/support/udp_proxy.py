@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arbiter.io.cli import ConfigError, OneLineParser
+from arbiter.io.cli import ConfigError, OneLineParser, port, positive, run_command
 from arbiter.io.signals import StopRequest
 
 PROG = "udp_proxy"
@@ -288,31 +288,11 @@ class UdpProxy:
 # ---------------------------------------------------------------------- command line
 
 
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= v < 65536:
-        raise argparse.ArgumentTypeError(f"port out of range: {text!r}")
-    return v
-
-
 def _faults(text: str) -> Faults:
     try:
         return Faults.parse(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -321,8 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
         "(udpin on --ground-port) that drops, duplicates, reorders and delays datagrams, per "
         "direction, reproducibly (--seed). Counters are printed as one JSON line on stderr at exit."))
     a = p.add_argument
-    a("--vehicle-port", type=_port, required=True, help="port the vehicle sends to (0: pick one, printed)")
-    a("--ground-port", type=_port, required=True, help="the ground endpoint's udpin port")
+    a("--vehicle-port", type=port, required=True, help="port the vehicle sends to (0: pick one, printed)")
+    a("--ground-port", type=port, required=True, help="the ground endpoint's udpin port")
     a("--host", default="127.0.0.1", help="address of both sides (default %(default)s)")
     spec = "SPEC: comma-separated KEY=VALUE of drop, duplicate, reorder (probabilities), depth, hold, delay, jitter (ms)"
     a("--to-ground", type=_faults, metavar="SPEC", default=Faults(),
@@ -330,27 +310,24 @@ def build_parser() -> argparse.ArgumentParser:
     a("--to-vehicle", type=_faults, metavar="SPEC", default=Faults(),
       help="faults on ground -> vehicle datagrams; same SPEC")
     a("--seed", type=int, default=0, help="seed of the fault streams (default %(default)s)")
-    a("--duration", type=_seconds, metavar="S", default=None,
+    a("--duration", type=positive, metavar="S", default=None,
       help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the proxy in the foreground; 0 after SIGINT/SIGTERM/--duration, 2 on a bad configuration."""
-    try:
-        args = build_parser().parse_args(argv)
-    except ConfigError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
-    except SystemExit as e:  # --help
-        return e.code if isinstance(e.code, int) else 0
+    # signals=False: the proxy's own handlers stop it (request_stop wakes its select).
+    return run_command(PROG, build_parser, _main, argv, signals=False)
+
+
+def _main(argv: list[str], _) -> int:
+    args = build_parser().parse_args(argv)
     try:
         proxy = UdpProxy(args.vehicle_port, args.ground_port, to_ground=args.to_ground,
                          to_vehicle=args.to_vehicle, seed=args.seed, host=args.host)
     except OSError as e:
-        print(f"{PROG}: error: cannot listen on {args.host}:{args.vehicle_port}: {e.strerror or e}",
-              file=sys.stderr)
-        return 2
+        raise ConfigError(f"cannot listen on {args.host}:{args.vehicle_port}: {e.strerror or e}") from None
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: proxy.request_stop())
     if args.duration is not None:

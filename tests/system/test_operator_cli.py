@@ -65,7 +65,7 @@ BAD = [
     (["--spontaneous-rate", "1.5"], "spontaneous"),
     (["--response-delay", "-1"], "--response-delay"),
     (["--auth-file", "/nonexistent/auth"], "auth file"),
-    (["--lease-ms", "0"], "lease_ms"),
+    (["--lease-ms", "0"], "--lease-ms"),
     (["--frobnicate"], "unrecognized"),
 ]
 

@@ -149,8 +149,8 @@ BAD = [
     (["--acl", "/nonexistent/acl.json"], "cannot read"),
     (["--acl", "{tmp}/notjson"], "not JSON"),
     (["--acl", "{tmp}/list.json"], "expected a JSON object"),
-    (["--lease-ms", "0"], "lease_ms"),
-    (["--lease-ms", "soon"], "invalid int value"),
+    (["--lease-ms", "0"], "--lease-ms"),
+    (["--lease-ms", "soon"], "not an integer"),
     (["--duration", "-1"], "--duration"),
     (["--duration", "nan"], "--duration"),
 ]
