@@ -16,7 +16,7 @@ Three processes, whatever N:
 For each N the run lasts ``--seconds`` after a warm-up; the table gives the CPU of each process
 (share of one core), the latency p50/p99, drops, and the arbiter's own counts.
 
-    .venv/bin/python bench/fleet.py [--vehicles 1,10,50,100,200] [--seconds 20]
+    .venv/bin/python -m bench.fleet [--vehicles 1,10,50,100,200] [--seconds 20]
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import argparse
 import heapq
 import json
 import os
-import platform
 import selectors
 import signal
 import socket
@@ -34,15 +33,11 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
-_REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(_REPO))
-
-from arbiter.tools.demo import cpu_seconds, free_ports  # noqa: E402
-from bench.host import HostLoad  # noqa: E402
+from arbiter.tools.processes import cpu_seconds, free_ports
+from bench.common import HostLoad, bench_command, conditions, percentile, spawn
 
 RATE_HZ = 50.0
 DT_MS = 100  # the scenario's control step
@@ -165,9 +160,9 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
                             seen.append(t_read - sent[0])
     lat, saw = np.array(latencies) * 1e3, np.array(seen) * 1e3
     return {"steps": steps, "drops": drops, "answered": int(lat.size),
-            "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
-            "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
-            "p99_seen_ms": float(np.percentile(saw, 99)) if saw.size else None}
+            "p50_ms": percentile(lat, 50) if lat.size else None,
+            "p99_ms": percentile(lat, 99) if lat.size else None,
+            "p99_seen_ms": percentile(saw, 99) if saw.size else None}
 
 
 # ---------------------------------------------------------------------- operators mode
@@ -197,8 +192,7 @@ def run_operators(n: int, endpoint: str, stop: threading.Event) -> None:
 
 
 def _spawn(argv: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=_REPO, start_new_session=True)
+    return spawn(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 class _Lines:
@@ -224,7 +218,7 @@ class _Lines:
 def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry",
             aligned: bool = False) -> dict:
     base = free_ports(n)
-    me = [sys.executable, str(Path(__file__).resolve())]
+    me = bench_command("fleet")
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
     starts = [1 + sum(share[:j]) for j in range(arbiters)]
     endpoints = [f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM) + j}" for j in range(arbiters)]
@@ -282,7 +276,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
     return res
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mode", choices=("bench", "vehicles", "operators"), default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -308,8 +302,7 @@ def main(argv=None) -> int:
         run_operators(args.n, args.endpoint, stop)
         return 0
     sizes = [int(v) for v in args.vehicles.split(",")]
-    print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
-          f"{platform.python_version()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
+    print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
           f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them); latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles process read it; steal: the host's CPU time taken by the hypervisor")
     print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
@@ -327,4 +320,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -21,14 +21,13 @@ port the vehicle should send to. All systems run for the whole bench and are mea
 alternating blocks of samples, so a drift in the machine's background load affects each alike.
 
     .venv/bin/pip install -e '.[bench]'          # MAVProxy
-    .venv/bin/python bench/latency.py [--samples 2000] [--rate 200] [--systems direct,mavproxy,arbiter,arbiter+operator]
+    .venv/bin/python -m bench.latency [--samples 2000] [--rate 200] [--systems direct,mavproxy,arbiter,arbiter+operator]
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import dataclasses
 import importlib.metadata
 import json
@@ -45,26 +44,17 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from arbiter.io.cli import ConfigError, OneLineParser, non_negative, non_negative_int, positive, positive_int, run_command
+from arbiter.tools.processes import free_endpoint, free_port
+from bench.common import HostLoad, bench_command, percentile, spawn, stop
+from tests.support.harness import GroundLink, mavlink  # MAVLink 2, as the vehicle speaks
 
-from bench.host import HostLoad  # noqa: E402
-from tests.support.harness import GroundLink, free_udp_port, mavlink  # noqa: E402  (MAVLink 2, as the vehicle speaks)
-
-PROG = "latency"
+PROG = "bench.latency"
 K = (-1.63558709, -2.43850759)  # the paper's human LQR gain: what the responder computes
-
-
-_REPO = Path(__file__).resolve().parent.parent
 
 
 class BenchError(Exception):
     """A failure reported as one line."""
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: SIGKILL it if the bench dies, even by SIGKILL (Linux prctl)."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
 @dataclasses.dataclass
@@ -73,7 +63,7 @@ class Result:
     lost: int  # samples with no setpoint within the timeout
 
     def percentile(self, q: float) -> float:
-        return float(np.percentile(self.latencies_us, q))
+        return percentile(self.latencies_us, q)
 
 
 class Harness:
@@ -103,19 +93,18 @@ class Harness:
     # ------------------------------------------------------------------ processes
 
     def spawn(self, name: str, argv: list[str], **kwargs) -> subprocess.Popen:
-        """Start a process in its own session (so its whole group can be ended), output to a log."""
+        """Start a process in its own session (so its whole group can be ended), output to a log;
+        from the repository root unless ``cwd`` is given."""
         log = self.tmp / f"{name}.log"
         with open(log, "wb") as out:
-            p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                 start_new_session=True, preexec_fn=_die_with_parent,
-                                 cwd=kwargs.pop("cwd", self.tmp), **kwargs)
+            p = spawn(argv, stdout=out, stderr=subprocess.STDOUT, **kwargs)
         self._procs.append((name, p, log))
         return p
 
     def start_responder(self) -> int:
         """The pymavlink responder on a fresh udpin port; returns the port."""
-        port = free_udp_port()
-        self.spawn("responder", [sys.executable, str(Path(__file__).resolve()), "--respond", str(port)])
+        port = free_port()
+        self.spawn("responder", bench_command("latency", "--respond", str(port)))
         return port
 
     def check_alive(self) -> None:
@@ -129,15 +118,9 @@ class Harness:
         for _, p, _ in reversed(self._procs):
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGTERM)
-        end = time.monotonic() + 3.0
+                    os.killpg(p.pid, signal.SIGTERM)  # all at once: they stop in parallel
         for _, p, _ in reversed(self._procs):
-            try:
-                p.wait(max(0.0, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+            stop(p)
         self._procs.clear()
         self._sock.close()
         self._tmp.cleanup()
@@ -230,19 +213,18 @@ def mavproxy(h: Harness) -> int:
     disk, no stream-rate requests and no GCS heartbeats, no shell: it only forwards.
     """
     responder = h.start_responder()
-    vehicle_side = free_udp_port()
+    vehicle_side = free_port()
     h.spawn("mavproxy", [sys.executable, _mavproxy_script(), f"--master=udpin:127.0.0.1:{vehicle_side}",
                          f"--out=udpout:127.0.0.1:{responder}", "--daemon", "--non-interactive",
                          "--default-modules=", "--no-state", "--nowait", "--streamrate=-1",
-                         "--heartbeat-rate=0"])
+                         "--heartbeat-rate=0"], cwd=h.tmp)  # whatever it writes goes with the logs
     return vehicle_side
 
 
 def _arbiter(h: Harness, *extra: str) -> tuple[int, str]:
-    vehicle_side, zenoh = free_udp_port(), _free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{zenoh}"
+    vehicle_side, endpoint = free_port(), free_endpoint()
     h.spawn("arbiter", [sys.executable, "-m", "arbiter", "arbiter", "--mavlink", f"udpin:127.0.0.1:{vehicle_side}",
-                        "--listen", endpoint, "--quiet", *extra], cwd=_REPO)
+                        "--listen", endpoint, "--quiet", *extra])
     return vehicle_side, endpoint
 
 
@@ -257,14 +239,8 @@ def arbiter_operator(h: Harness) -> int:
     """(c') The arbiter with the simulated operator connected over Zenoh: every step also waits
     for the operator's answer to the decision (a Zenoh round trip to another process)."""
     port, endpoint = _arbiter(h, "--await-operator", "30")
-    h.spawn("operator", [sys.executable, "-m", "arbiter", "operator", "--connect", endpoint, "--quiet"], cwd=_REPO)
+    h.spawn("operator", [sys.executable, "-m", "arbiter", "operator", "--connect", endpoint, "--quiet"])
     return port
-
-
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 SYSTEMS = {"direct": direct, "mavproxy": mavproxy, "arbiter": arbiter, "arbiter+operator": arbiter_operator}
@@ -334,39 +310,20 @@ def table(results: dict[str, Result]) -> str:
     return "\n".join(lines)
 
 
-def _number(kind, low: float, strict: bool):
-    """An argparse type: a finite ``kind`` above ``low`` (or at least ``low`` if not strict)."""
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if not ((v > low if strict else v >= low) and v < float("inf")):
-            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low}, got {text!r}")
-        return v
-    return parse
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, not usage + error
-        print(f"{PROG}: error: {message}", file=sys.stderr)
-        sys.exit(2)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="bench/latency.py", description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     a = p.add_argument
-    a("--samples", type=_number(int, 0, True), default=2000, help="timed samples per system (default %(default)s)")
-    a("--rate", type=_number(float, 0, False), default=200.0,
+    a("--samples", type=positive_int, default=2000, help="timed samples per system (default %(default)s)")
+    a("--rate", type=non_negative, default=200.0,
       help="samples per second; 0: back to back, each sent as soon as the last is answered "
            "(default %(default)s)")
-    a("--block", type=_number(int, 0, True), default=200,
+    a("--block", type=positive_int, default=200,
       help="samples per system before switching to the next one (default %(default)s)")
-    a("--warmup", type=_number(int, 0, False), default=200, help="untimed samples first (default %(default)s)")
-    a("--timeout", type=_number(float, 0, True), default=0.5, help="s to wait for a setpoint (default %(default)s)")
-    a("--startup", type=_number(float, 0, True), default=30.0,
+    a("--warmup", type=non_negative_int, default=200, help="untimed samples first (default %(default)s)")
+    a("--timeout", type=positive, default=0.5, help="s to wait for a setpoint (default %(default)s)")
+    a("--startup", type=positive, default=30.0,
       help="s a system may take to answer its first sample (default %(default)s)")
-    a("--step-ms", type=_number(int, 0, True), default=100,
+    a("--step-ms", type=positive_int, default=100,
       help="time_boot_ms between samples: the scenario's dt, for a lockstep peer (default %(default)s)")
     a("--systems", default=",".join(SYSTEMS), help="comma-separated, from: " + ", ".join(SYSTEMS))
     a("--json", action="store_true", help="also print the figures as one JSON line")
@@ -375,15 +332,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # signals=False: SIGTERM/SIGHUP unwind as Ctrl-C does (below), so that every Harness closes.
+    return run_command(PROG, build_parser, _main, argv, signals=False)
+
+
+def _main(argv: list[str], _) -> int:
     args = build_parser().parse_args(argv)
     if args.respond is not None:
         return respond(args.respond)
     names = [s.strip() for s in args.systems.split(",") if s.strip()]
     unknown = [n for n in names if n not in SYSTEMS]
     if unknown or not names:
-        print(f"{PROG}: error: unknown system {', '.join(unknown) or '(none)'}; choose from {', '.join(SYSTEMS)}",
-              file=sys.stderr)
-        return 2
+        raise ConfigError(f"unknown system {', '.join(unknown) or '(none)'}; choose from {', '.join(SYSTEMS)}")
     # SIGTERM and SIGHUP unwind like Ctrl-C (SIGINT too, even where a shell started us ignoring
     # it), so every Harness closes and no process is left behind.
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
@@ -422,4 +382,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -2,29 +2,23 @@
 strategy, in the same run, on the paper scenario; the time of all strategies on 1000
 trajectories; peak memory for 10^6 trajectories.
 
-    .venv/bin/python bench/montecarlo.py [--loop-trajectories 50] [--big 1000000]
+    .venv/bin/python -m bench.montecarlo [--loop-trajectories 50] [--big 1000000]
 """
 
+from __future__ import annotations
+
 import argparse
-import os
-import platform
 import resource
-import statistics
 import subprocess
-import sys
 import time
 
 from arbiter.evaluation import montecarlo, strategies
 from arbiter.flipteam.scenario import load
+from bench.common import ROOT, bench_command, conditions, median_time
 
 
-def med(fn, repeat=5):
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+def med(fn, repeat=5) -> float:
+    return median_time(fn, repeat)[0]
 
 
 def big_run(N):
@@ -38,15 +32,16 @@ def big_run(N):
     print(f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} {dt:.2f} {r.cost.mean():.3f}")
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--loop-trajectories", type=int, default=50)
-    ap.add_argument("--trajectories", type=int, default=1000)
-    ap.add_argument("--big", type=int, default=1_000_000)
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--loop-trajectories", type=int, default=50, help="trajectories of the Python loop (default %(default)s)")
+    ap.add_argument("--trajectories", type=int, default=1000, help="trajectories vectorised (default %(default)s)")
+    ap.add_argument("--big", type=int, default=1_000_000, help="trajectories of the memory run (default %(default)s)")
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.child:
-        return big_run(args.child)
+        big_run(args.child)
+        return 0
     sc = load("quadrotor-altitude")
     L = sc.model.L
     t = time.perf_counter()
@@ -54,8 +49,7 @@ def main():
     t_solve = time.perf_counter() - t
     d = montecarlo.draw(args.trajectories, L, sc.x1_mean, sc.x1_cov, 0)
     dl = montecarlo.draw(args.loop_trajectories, L, sc.x1_mean, sc.x1_cov, 0)
-    print(f"Monte Carlo on quadrotor-altitude (L = {L}); {platform.machine()}, {os.cpu_count()} cores, "
-          f"python {platform.python_version()}; medians of 5 runs")
+    print(f"Monte Carlo on quadrotor-altitude (L = {L}); {conditions()}; medians of 5 runs")
     print(f"{'strategy':<22} {'vectorised steps/s':>19} {'loop steps/s':>13} {'ratio':>7}")
     for name in strategies.STRATEGIES:
         if name == "flipteam-adaptive":
@@ -69,10 +63,12 @@ def main():
     t_all = med(lambda: strategies.run_all(sc.model, d, solved=strategies.Solved(sc.model)), repeat=3)
     print(f"all {len(strategies.STRATEGIES)} strategies on {args.trajectories} trajectories, solves included: "
           f"{t_all:.3f} s (solve alone {t_solve:.3f} s); goal < 1 s")
-    out = subprocess.run([sys.executable, __file__, "--child", str(args.big)], capture_output=True, text=True,
-                         check=True).stdout.split()
+    # a child of its own, so that its peak RSS is the big run's alone
+    out = subprocess.run(bench_command("montecarlo", "--child", str(args.big)), cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout.split()
     print(f"flipteam-optimal on {args.big:.0e} trajectories: peak RSS {out[0]} MiB, {out[1]} s, mean J {out[2]}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

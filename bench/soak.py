@@ -1,6 +1,6 @@
 """Soak: the live loop (vehicle, arbiter, operator as processes on loopback) for a long time.
 
-    .venv/bin/python bench/soak.py [--minutes 10] [--clock lockstep|realtime] [--policy optimal]
+    .venv/bin/python -m bench.soak [--minutes 10] [--clock lockstep|realtime] [--policy optimal]
                                    [--warmup 30] [--record DIR]
 
 Prints, with the conditions: the RSS of each process after the warm-up and at the end (and its
@@ -15,19 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
 import statistics
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from arbiter.core import protocol as P  # noqa: E402
-from arbiter.core.arbitration import RECENT_EPISODES  # noqa: E402
-from arbiter.tools.demo import Child, free_port  # noqa: E402
-from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session  # noqa: E402
+from arbiter.core import protocol as P
+from arbiter.core.arbitration import RECENT_EPISODES
+from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
+from arbiter.tools.processes import Child, free_endpoint, free_port
+from bench.common import conditions, percentile
 
 
 def rss_kib(pid: int) -> int | None:
@@ -58,11 +54,6 @@ def _session(endpoint: str, timeout: float = 30.0):
             time.sleep(0.2)
 
 
-def _pct(values, q):
-    v = sorted(values)
-    return v[min(len(v) - 1, int(q * len(v)))] if v else float("nan")
-
-
 def step_latencies(record: Path) -> list[float]:
     """Seconds from each step's telemetry sample to its forwarded setpoint (first copy)."""
     from arbiter.core.arbitration import Forward, Publish, Telemetry
@@ -81,7 +72,7 @@ def step_latencies(record: Path) -> list[float]:
     return out
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the run (default 10)")
     ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
@@ -90,8 +81,7 @@ def main(argv=None) -> int:
     ap.add_argument("--record", metavar="DIR", help="record the arbiter (grows ~1.5 kB per step on disk)")
     args = ap.parse_args(argv)
 
-    udp, tcp = free_port(), free_port(socket.SOCK_STREAM)
-    endpoint = f"tcp/127.0.0.1:{tcp}"
+    udp, endpoint = free_port(), free_endpoint()
     record = Path(args.record) if args.record else None
     arbiter_argv = ["arbiter", "--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint, "--policy", args.policy,
                     "--reset-vehicle", "--await-operator", "10", "--quiet"]
@@ -132,7 +122,7 @@ def main(argv=None) -> int:
     a, p = stats_of(procs["arbiter"], "arbiter"), stats_of(procs["plant"], "plant")
     c = a.get("counters", {})
     print(f"soak: {args.clock}, {args.policy} policy, {seconds / 60:.1f} min ({seconds:.0f} s), warm-up {args.warmup:g} s, "
-          f"{os.cpu_count()} cores; record {'on' if record else 'off'}")
+          f"{conditions()}; record {'on' if record else 'off'}")
     print(f"{'process':<10}{'RSS warm MiB':>14}{'RSS end MiB':>13}{'growth':>9}{'min..max MiB':>18}")
     for n in procs:
         w, f = warm.get(n), final.get(n)
@@ -166,7 +156,7 @@ def main(argv=None) -> int:
         lat = step_latencies(record)
         if lat:
             print(f"step latency (telemetry in -> setpoint out, incl. the operator's answer over Zenoh), "
-                  f"{len(lat)} steps: p50 {1e3 * _pct(lat, 0.5):.2f} ms, p99 {1e3 * _pct(lat, 0.99):.2f} ms, "
+                  f"{len(lat)} steps: p50 {1e3 * percentile(lat, 50):.2f} ms, p99 {1e3 * percentile(lat, 99):.2f} ms, "
                   f"max {1e3 * max(lat):.2f} ms")
     if warm_diag is not None and last_diag is not None:
         print(f"episodes done after warm-up: {last_diag['episodes_done'] - warm_diag['episodes_done']} "
@@ -175,4 +165,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

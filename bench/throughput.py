@@ -10,7 +10,7 @@ start-up excluded), and each step is split into its two round trips:
   decision -> answer   telemetry received ... the operator's intent received (Zenoh, both ways)
   answer -> sample     intent received ... the vehicle's next sample received (MAVLink, both ways)
 
-    .venv/bin/python bench/throughput.py [--episodes 100] [--policy optimal] [--repeat 3] [--transport-ab]
+    .venv/bin/python -m bench.throughput [--episodes 100] [--policy optimal] [--repeat 3] [--transport-ab]
 
 With ``--transport-ab`` the runs alternate between Zenoh's low-latency transport (what flipteam
 uses) and its default batched transport (``--no-lowlatency``), and both are reported.
@@ -19,20 +19,15 @@ uses) and its default batched transport (``--no-lowlatency``), and both are repo
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from arbiter.core.arbitration import Forward, Sample, Telemetry  # noqa: E402
-from arbiter.tools.demo import run_live  # noqa: E402
-from arbiter.io.recording import read  # noqa: E402
-from bench.host import HostLoad  # noqa: E402
+from arbiter.core.arbitration import Forward, Sample, Telemetry
+from arbiter.io.recording import read
+from arbiter.tools.demo import run_live
+from bench.common import HostLoad, conditions
 
 
 def measure(record: Path) -> dict:
@@ -82,7 +77,7 @@ def report(rows: list[dict], label: str = "") -> dict:
     return med
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--policy", default="optimal", choices=("theorem", "state", "optimal"))
@@ -91,8 +86,7 @@ def main(argv=None) -> int:
                     help="alternate runs on Zenoh's low-latency transport (the default) and on its "
                          "default batched one (--no-lowlatency), and compare")
     args = ap.parse_args(argv)
-    print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
-          f"{platform.python_version()}; lockstep, loopback; {args.episodes} episodes x 30 steps of "
+    print(f"conditions: {conditions()}; lockstep, loopback; {args.episodes} episodes x 30 steps of "
           f"quadrotor-altitude, {args.policy} policy, recording on; {args.repeat} runs"
           + (" per transport, alternated" if args.transport_ab else ""))
     settings = [(True, "lowlatency"), (False, "batched")] if args.transport_ab else [(True, "")]
@@ -111,4 +105,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -1,32 +1,27 @@
 """Process CPU per Zenoh sample received, for the three ways of running a subscriber callback
-(see bench/zenoh_pingpong.py): two sessions in this process, connected over loopback TCP, so the
+(see bench.zenoh_pingpong): two sessions in this process, connected over loopback TCP, so the
 callback runs on the receiving session's threads; 5000 express puts of 200 B in bursts of 50.
 
-    .venv/bin/python bench/zenoh_callback_cpu.py [--n 5000] [--repeat 2]
+    .venv/bin/python -m bench.zenoh_callback_cpu [--n 5000] [--repeat 2]
 """
 
 from __future__ import annotations
 
 import argparse
-import platform
-import socket
-import sys
 import threading
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from arbiter.tools.demo import free_port  # noqa: E402
-from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
-from bench.zenoh_pingpong import MODES, _callback  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
+from arbiter.tools.processes import free_endpoint
+from bench.common import conditions
+from bench.zenoh_pingpong import MODES, _callback
 
 
 def one(mode: str, n: int) -> tuple[float, int]:
     """(CPU us per sample, samples received)."""
     import zenoh
 
-    ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    ep = free_endpoint()
     a = open_session(ZenohOptions(mode="peer", listen=(ep,)))
     b = open_session(ZenohOptions(mode="peer", connect=(ep,)))
     got = [0]
@@ -53,13 +48,12 @@ def one(mode: str, n: int) -> tuple[float, int]:
     return 1e6 * cpu / max(got[0], 1), got[0]
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=5000)
     ap.add_argument("--repeat", type=int, default=2)
     args = ap.parse_args(argv)
-    print(f"conditions: {platform.system()} {platform.machine()}, Python {platform.python_version()}; "
-          f"{args.n} samples per run, {args.repeat} runs per setting, alternated; CPU of both sessions")
+    print(f"conditions: {conditions()}; {args.n} samples per run, {args.repeat} runs per setting, alternated; CPU of both sessions")
     for i in range(args.repeat):
         print("  run %d: " % i + "; ".join(
             "%s %.1f us (%d received)" % ((m,) + one(m, args.n)) for m in MODES))
@@ -67,4 +61,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -10,26 +10,20 @@ One process echoes every ``ping`` sample on ``pong`` from its callback (as opera
 decision); the other times put -> echo received. Each setting is run ``--repeat`` times,
 alternated, and the medians are printed side by side.
 
-    .venv/bin/python bench/zenoh_pingpong.py [--n 2000] [--repeat 3] [--transport-ab]
+    .venv/bin/python -m bench.zenoh_pingpong [--n 2000] [--repeat 3] [--transport-ab]
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-import socket
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
+from arbiter.tools.processes import free_endpoint
+from bench.common import bench_command, conditions, percentile, spawn, stop
 
 MODES = ("default", "direct", "kept")
 
@@ -72,21 +66,17 @@ def ping(endpoint: str, mode: str, n: int, lowlatency: bool) -> np.ndarray:
 
 
 def one(mode: str, n: int, lowlatency: bool = True) -> np.ndarray:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, __file__, "--echo", endpoint, "--cb", mode,
-                             "--seconds", str(30 + n / 500), *(() if lowlatency else ("--no-lowlatency",))])
+    endpoint = free_endpoint()
+    proc = spawn(bench_command("zenoh_pingpong", "--echo", endpoint, "--cb", mode, "--seconds", str(30 + n / 500),
+                               *(() if lowlatency else ("--no-lowlatency",))))
     try:
         time.sleep(1.0)
         return ping(endpoint, mode, n, lowlatency)
     finally:
-        proc.terminate()
-        proc.wait(10)
+        stop(proc, timeout=10.0)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=2000, help="round trips per run (default %(default)s)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per setting, alternated (default %(default)s)")
@@ -102,8 +92,7 @@ def main(argv=None) -> int:
         return 0
     settings = ({"kept/lowlatency": ("kept", True), "kept/batched": ("kept", False)} if args.transport_ab
                 else {m: (m, True) for m in MODES})
-    print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
-          f"{platform.python_version()}; two processes on loopback, peer to peer over TCP, express puts of "
+    print(f"conditions: {conditions()}; two processes on loopback, peer to peer over TCP, express puts of "
           f"200 B; {'both transports' if args.transport_ab else 'low-latency transport'}; {args.n} round trips per run, {args.repeat} runs per setting, alternated")
     p50: dict = {m: [] for m in settings}
     p99: dict = {m: [] for m in settings}
@@ -111,7 +100,7 @@ def main(argv=None) -> int:
         for mode, (cb, lowlatency) in settings.items():
             rt = one(cb, args.n, lowlatency) * 1e6
             p50[mode].append(float(np.median(rt)))
-            p99[mode].append(float(np.percentile(rt, 99)))
+            p99[mode].append(percentile(rt, 99))
             print(f"  run {i} {mode:16}: p50 {p50[mode][-1]:6.0f} us, p99 {p99[mode][-1]:6.0f} us")
     print("median of runs: " + "; ".join(
         f"{m} p50 {np.median(p50[m]):.0f} us, p99 {np.median(p99[m]):.0f} us" for m in settings)
@@ -121,4 +110,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

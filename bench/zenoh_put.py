@@ -1,21 +1,20 @@
 """CPU cost of one Zenoh put from Python, by publisher option (express, congestion control), with
 a subscriber in another process on loopback; 5000 puts of a 300-byte payload (a decision's size).
 
-    .venv/bin/python bench/zenoh_put.py
+    .venv/bin/python -m bench.zenoh_put
 """
 
-import socket
-import subprocess
+from __future__ import annotations
+
+import argparse
 import sys
 import time
-from pathlib import Path
 
 import zenoh
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from arbiter.tools.demo import free_port  # noqa: E402
-from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
+from arbiter.tools.processes import free_endpoint
+from bench.common import spawn, stop
 
 SUBSCRIBER = """
 import sys, time
@@ -26,10 +25,11 @@ time.sleep(float(sys.argv[2]))
 """
 
 
-def main() -> int:
-    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+def main(argv: list[str] | None = None) -> int:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)  # --help
+    endpoint = free_endpoint()
     s = open_session(ZenohOptions(mode="peer", listen=(endpoint,)))
-    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, "10"], cwd=Path(__file__).resolve().parent.parent)
+    sub = spawn([sys.executable, "-c", SUBSCRIBER, endpoint, "600"])
     time.sleep(3)  # the subscriber is connected and declared
     payload, n = b"x" * 300, 5000
     print(f"{n} puts of {len(payload)} B to a subscriber in another process, loopback")
@@ -44,10 +44,12 @@ def main() -> int:
             print(f"{str(express):>8} {cc.name if hasattr(cc, 'name') else str(cc).split('.')[-1]:>11} "
                   f"{1e6 * (c1 - c0) / n:>11.1f} {1e6 * (w1 - w0) / n:>12.1f}")
             pub.undeclare()
-    sub.wait()
+    # Ended, not waited for: the subscriber's interpreter did not always exit after its sleep
+    # (a hang in zenoh's shutdown), which left this bench waiting for ever.
+    stop(sub)
     close_session(s)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

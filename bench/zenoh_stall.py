@@ -6,24 +6,18 @@ a second (a fleet's worth). The longest put and the puts made are printed for th
 transport (flipteam's default) and the default batched one. What it shows: whether a hung
 operator can freeze the arbiter's loop, which is the thread that puts.
 
-    .venv/bin/python bench/zenoh_stall.py [--seconds 20]
+    .venv/bin/python -m bench.zenoh_stall [--seconds 20]
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import signal
-import socket
-import subprocess
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session  # noqa: E402
+from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
+from arbiter.tools.processes import free_endpoint
+from bench.common import bench_command, conditions, spawn, stop
 
 
 def subscriber(endpoint: str, lowlatency: bool) -> None:
@@ -35,12 +29,9 @@ def subscriber(endpoint: str, lowlatency: bool) -> None:
 def publisher(lowlatency: bool, seconds: float) -> tuple[int, float]:
     import zenoh
 
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+    endpoint = free_endpoint()
     s = open_session(ZenohOptions(mode="peer", listen=(endpoint,), lowlatency=lowlatency))
-    proc = subprocess.Popen([sys.executable, __file__, "--subscriber", endpoint,
-                             *(() if lowlatency else ("--no-lowlatency",))])
+    proc = spawn(bench_command("zenoh_stall", "--subscriber", endpoint, *(() if lowlatency else ("--no-lowlatency",))))
     try:
         time.sleep(2.0)  # connected, subscription propagated
         pub = s.declare_publisher("bench/stall", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
@@ -56,12 +47,11 @@ def publisher(lowlatency: bool, seconds: float) -> tuple[int, float]:
         return puts, worst
     finally:
         proc.send_signal(signal.SIGCONT)
-        proc.kill()
-        proc.wait()
+        stop(proc, sig=signal.SIGKILL)
         close_session(s)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="seconds of puts per transport (default %(default)s)")
     ap.add_argument("--subscriber", help=argparse.SUPPRESS)
@@ -70,8 +60,7 @@ def main(argv=None) -> int:
     if args.subscriber:
         subscriber(args.subscriber, args.lowlatency)
         return 0
-    print(f"conditions: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python "
-          f"{platform.python_version()}; loopback TCP, peer to peer, default lease (10 s); the subscriber "
+    print(f"conditions: {conditions()}; loopback TCP, peer to peer, default lease (10 s); the subscriber "
           f"stopped (SIGSTOP) for {args.seconds:g} s of 250 B puts with BLOCK congestion control")
     for lowlatency, name in ((True, "lowlatency"), (False, "batched")):
         puts, worst = publisher(lowlatency, args.seconds)
@@ -80,4 +69,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -1,0 +1,121 @@
+"""What the benchmarks share: the repository root, statistics and their formatting, the
+conditions line, the host's steal, and child processes that never outlive the bench."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import platform
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from arbiter.tools.processes import die_with_parent
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# ---------------------------------------------------------------------- statistics
+
+
+def percentile(values, q: float) -> float:
+    """The ``q``-th percentile (0-100, numpy's linear interpolation) of ``values``; NaN if empty."""
+    import numpy as np
+
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def median_time(fn, repeat: int = 5):
+    """``(median seconds of repeat calls of fn(), the last call's result)``."""
+    times, out = [], None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), out
+
+
+def spread(values, fmt: str = "{:.0f}", unit: str = "") -> str:
+    """``median M (min..max over N runs)``: a figure of several runs with how much the runs differed
+    (on a shared host one run says little)."""
+    v = sorted(values)
+    if not v:
+        return "-"
+    f = fmt.format
+    return f"median {f(statistics.median(v))}{unit} ({f(v[0])}..{f(v[-1])}{unit} over {len(v)} runs)"
+
+
+def conditions() -> str:
+    """The machine a figure was taken on: ``Linux x86_64, 2 cores, Python 3.12.3``."""
+    return f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+# ---------------------------------------------------------------------- the host's steal
+
+
+def _cpu_times() -> list[int]:
+    with open("/proc/stat") as f:
+        return [int(v) for v in f.readline().split()[1:]]  # user nice system idle iowait irq softirq steal ...
+
+
+class HostLoad:
+    """How busy the host was during a measurement: these machines are virtual and shared, and the
+    same bench can run 2-3x slower when the hypervisor takes CPU time away (steal). Linux /proc/stat.
+
+    ``with HostLoad() as h: ...`` then ``h.steal`` and ``h.busy``: the share of all CPU time,
+    across all cores, that was stolen by the hypervisor and that was used (user + system + irq)."""
+
+    steal = busy = float("nan")
+
+    def __enter__(self) -> "HostLoad":
+        try:
+            self._t0 = _cpu_times()
+        except OSError:
+            self._t0 = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._t0 is None:
+            return
+        d = [b - a for a, b in zip(self._t0, _cpu_times())]
+        total = sum(d[:8]) or 1
+        self.steal = d[7] / total
+        self.busy = (d[0] + d[1] + d[2] + d[5] + d[6]) / total
+
+    def __str__(self) -> str:
+        return f"host steal {100 * self.steal:.0f} %, busy {100 * self.busy:.0f} %"
+
+
+# ---------------------------------------------------------------------- child processes
+
+
+def bench_command(name: str, *args: str) -> list[str]:
+    """The command line of bench ``name`` (this file's siblings) as a child: ``python -m bench.NAME``
+    (run from :data:`ROOT`, see :func:`spawn`), which is how a bench re-executes itself in another role."""
+    return [sys.executable, "-m", f"bench.{name}", *args]
+
+
+def spawn(argv: list[str], **kwargs) -> subprocess.Popen:
+    """Start a child in its own session (so :func:`stop` ends its whole group), from the repository
+    root (so ``-m bench.X`` and ``-m arbiter`` resolve), killed if the bench dies (SIGKILL included).
+    ``kwargs`` go to Popen (stdout, stderr, cwd, ...); stdin is /dev/null."""
+    kwargs.setdefault("cwd", ROOT)
+    return subprocess.Popen(argv, stdin=subprocess.DEVNULL, start_new_session=True,
+                            preexec_fn=die_with_parent(signal.SIGKILL), **kwargs)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 3.0, sig: int = signal.SIGTERM) -> int:
+    """``sig`` to the child's process group, SIGKILL after ``timeout`` s; the exit status."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, sig)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.returncode
