@@ -23,7 +23,7 @@ import numpy as np
 
 from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 from arbiter.tools.processes import free_endpoint
-from bench.common import bench_command, conditions, percentile, spawn, stop
+from bench.common import bench_command, conditions, percentile, spawn, spread, stop
 
 MODES = ("default", "direct", "kept")
 
@@ -102,8 +102,8 @@ def main(argv: list[str] | None = None) -> int:
             p50[mode].append(float(np.median(rt)))
             p99[mode].append(percentile(rt, 99))
             print(f"  run {i} {mode:16}: p50 {p50[mode][-1]:6.0f} us, p99 {p99[mode][-1]:6.0f} us")
-    print("median of runs: " + "; ".join(
-        f"{m} p50 {np.median(p50[m]):.0f} us, p99 {np.median(p99[m]):.0f} us" for m in settings)
+    print("over the runs: " + "; ".join(
+        f"{m} p50 {spread(p50[m], unit=' us')}, p99 {spread(p99[m], unit=' us')}" for m in settings)
         + " (default: the subscriber's own Python thread; direct: Zenoh's thread; kept: Zenoh's "
           "thread with its Python thread state kept)")
     return 0
