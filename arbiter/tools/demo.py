@@ -11,21 +11,17 @@ uniforms: the live run's "seed") and on 10^4 fresh trajectories.
 from __future__ import annotations
 
 import argparse
-import ctypes
-import os
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..io.cli import ConfigError, OneLineParser
+from ..io.cli import ConfigError, OneLineParser, non_negative_int, run_command
+from .processes import Child, free_endpoint, free_port
 
 PROG = "flipteam demo"
 POLICIES = ("theorem", "state", "optimal")
@@ -46,94 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--policy", type=_policies, default=POLICIES, metavar="P[,P...]",
                     help="policies to run, a subset of theorem,state,optimal (default all)")
     ap.add_argument("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file")
-    ap.add_argument("--seed", type=int, default=0, help="x_1 draws and the operator's draws (default 0)")
+    ap.add_argument("--seed", type=non_negative_int, default=0, help="x_1 draws and the operator's draws (default 0)")
     ap.add_argument("--realtime", action="store_true", help="the vehicle runs on the wall clock (50 Hz telemetry)")
     ap.add_argument("--record", metavar="DIR", help="keep the recordings: DIR/<policy>/ (a new directory)")
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
     return ap
-
-
-# ---------------------------------------------------------------------------------------------
-# processes
-
-
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_ports(n: int, kind=socket.SOCK_DGRAM) -> int:
-    """A base port with ``n`` consecutive free ports (probed): a fleet's vehicle i is on base + i - 1."""
-    for base in range(20000, 60000, 997):
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, kind)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no {n} consecutive free ports")
-
-
-def _die_with_parent() -> None:  # runs in the child between fork and exec (Linux)
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """CPU time (user + system) process ``pid`` has used so far (Linux /proc), None once it has gone."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
-
-
-class Child:
-    """A ``flipteam`` subcommand as a process; stderr read line by line on a thread."""
-
-    def __init__(self, name: str, argv: list[str], on_line=None):
-        self.name = name
-        self.lines: list[str] = []
-        self.on_line = on_line
-        self.proc = subprocess.Popen([sys.executable, "-m", "arbiter", *argv], stdin=subprocess.DEVNULL,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                     preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            line = line.rstrip("\n")
-            self.lines.append(line)
-            if self.on_line is not None:
-                self.on_line(line)
-
-    def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._reader.join(2.0)
-        return self.proc.returncode
-
-    def cpu_seconds(self) -> float | None:
-        return cpu_seconds(self.proc.pid)
-
-    def tail(self, n: int = 3) -> str:
-        return " | ".join(self.lines[-n:])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,8 +65,7 @@ class Run:
 
 def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: bool, record: Path,
              progress=None, lowlatency: bool = True) -> Run:
-    udp, tcp = free_port(), free_port(socket.SOCK_STREAM)
-    endpoint = f"tcp/127.0.0.1:{tcp}"
+    udp, endpoint = free_port(), free_endpoint()
     transport = () if lowlatency else ("--no-lowlatency",)
     done = [0]
 
@@ -294,31 +206,28 @@ def _interrupt(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in argv):
-        build_parser().print_help()
-        return 0
-    try:
-        args = build_parser().parse_args(argv)
-        if args.episodes is not None and args.episodes < 2:
-            raise ConfigError("--episodes: must be >= 2 (a confidence interval needs two)")
-        from ..flipteam.model import ModelError
-        from ..flipteam.scenario import load
+    # signals=False: the demo turns SIGTERM into KeyboardInterrupt itself, to stop its children.
+    return run_command(PROG, build_parser, _main, argv, signals=False)
 
-        try:
-            scenario = load(args.scenario)
-        except ModelError as exc:
-            raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
-        if scenario.x1_mean is None:
-            raise ConfigError(f"--scenario: {scenario.name} has no [task] x1_mean to reset the vehicle to")
-        root = None
-        if args.record:
-            root = Path(args.record)
-            if root.exists() and any(root.iterdir()):
-                raise ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
-    except ConfigError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+
+def _main(argv: list[str], stop) -> int:
+    from ..flipteam.model import ModelError
+    from ..flipteam.scenario import load
+
+    args = build_parser().parse_args(argv)
+    if args.episodes is not None and args.episodes < 2:
+        raise ConfigError("--episodes: must be >= 2 (a confidence interval needs two)")
+    try:
+        scenario = load(args.scenario)
+    except ModelError as exc:
+        raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
+    if scenario.x1_mean is None:
+        raise ConfigError(f"--scenario: {scenario.name} has no [task] x1_mean to reset the vehicle to")
+    root = None
+    if args.record:
+        root = Path(args.record)
+        if root.exists() and any(root.iterdir()):
+            raise ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
     episodes = args.episodes or (5 if args.realtime else 200)
     previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the demo as Ctrl-C does
 
