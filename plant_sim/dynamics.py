@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from arbiter.flipteam.quadrotor import HOLD_KD, HOLD_KP, double_integrator, hold_acceleration, process_noise
+
 __all__ = [
     "transition_matrices",
     "process_noise_covariance",
@@ -46,12 +48,11 @@ __all__ = [
 
 
 def transition_matrices(dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """E (2x2) and B (2x1) of the exact zero-order-hold discretisation, the paper's eq. (26)."""
+    """E (2x2) and B (2x1) of the exact zero-order-hold discretisation, the paper's eq. (26)
+    (``arbiter.flipteam.quadrotor.double_integrator``, checked: dt must be positive)."""
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
-    E = np.array([[1.0, dt], [0.0, 1.0]])
-    B = np.array([[dt * dt / 2.0], [dt]])
-    return E, B
+    return double_integrator(dt)
 
 
 def process_noise_covariance(dt: float, q: float) -> np.ndarray:
@@ -61,7 +62,7 @@ def process_noise_covariance(dt: float, q: float) -> np.ndarray:
     """
     if not (math.isfinite(q) and q >= 0.0):
         raise ValueError(f"process noise spectral density must be >= 0, got {q!r}")
-    return q * np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
+    return process_noise(dt, q)
 
 
 def check_acceleration(u: float, limit: float) -> str | None:
@@ -176,13 +177,14 @@ class AltitudeDynamics:
 class HoldController:
     """The vehicle's own altitude hold, used by the failsafe: PD to (h_ref, 0), saturated.
 
-    u = -kp (h - h_ref) - kd v, clipped to [-limit, limit]. The defaults kp = 1 s^-2,
-    kd = 2 s^-1 place both continuous-time poles at -1 rad/s (critically damped, no overshoot
-    from rest); the discrete closed loop E + B K is stable for every dt < 1 s with these gains (checked numerically).
+    u = -kp (h - h_ref) - kd v, clipped to [-limit, limit]. The default gains are the project's
+    one hold (``arbiter.flipteam.quadrotor.HOLD_KP``, ``HOLD_KD``: kp = 1 s^-2, kd = 2 s^-1, both
+    continuous-time poles at -1 rad/s, critically damped, no overshoot from rest); the discrete
+    closed loop E + B K is stable for every dt < 1 s with these gains (checked numerically).
     """
 
-    kp: float = 1.0
-    kd: float = 2.0
+    kp: float = HOLD_KP
+    kd: float = HOLD_KD
     limit: float = 20.0
 
     def __post_init__(self) -> None:
@@ -193,5 +195,5 @@ class HoldController:
     def __call__(self, x, h_ref: float) -> float:
         """Acceleration command [m/s^2, up] holding altitude h_ref [m] at zero velocity."""
         h, v = float(x[0]), float(x[1])
-        u = -self.kp * (h - h_ref) - self.kd * v
+        u = hold_acceleration(h - h_ref, v, self.kp, self.kd)
         return min(self.limit, max(-self.limit, u))

@@ -8,31 +8,33 @@ estimate is the x_hat the policy decides on.
 Each telemetry sample is one ``step(tau, u, altitude, velocity)``: predict over the sample gap
 tau with the exactly discretised model F(tau), B(tau) and the input the vehicle flew (the last
 forwarded setpoint), then update with the measured (h, v). Process noise is continuous white
-acceleration noise of spectral density q (filterpy's ``Q_continuous_white_noise``, the model of
-plant_sim's process noise), so the filter is right for any sample rate. Pure: no I/O, no clock.
+acceleration noise of spectral density q, so the filter is right for any sample rate. F, B and Q
+are :mod:`arbiter.flipteam.quadrotor`'s, the same definitions plant_sim's vehicle flies. Pure: no
+I/O, no clock.
 
 The covariance of a linear filter does not depend on the measurements: from P = R after a
 restart, the gaps tau alone fix every later P and gain K. So each (covariance, tau) transition is
 computed once, by filterpy's ``predict``/``update`` (Joseph form), and kept in a
 :class:`CovarianceChain` shared by every estimator of the same noise model (a fleet's vehicles,
-every episode); a sample then costs only the mean update x = F x + B u, x += K (z - x) in floats.
-The chain reaches filterpy's own fixed point bit for bit (after ~830 samples at 50 Hz), so the
-cache stays small; it is bounded anyway (cleared when full, which only costs recomputing). Same numbers as a KalmanFilter stepped in full, to
-rounding (tests/test_estimation.py).
+every episode): :func:`covariance_chain`, a process-wide memo (``functools.lru_cache``) of the
+noise model, the one cache of this module. A sample then costs only the mean update
+x = F x + B u, x += K (z - x) in floats. The chain reaches filterpy's own fixed point bit for bit
+(after ~830 samples at 50 Hz), so the cache stays small; it is bounded anyway (cleared when full,
+which only costs recomputing). Same numbers as a KalmanFilter stepped in full, to rounding
+(tests/unit/test_estimation.py).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
-from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
+from ..flipteam.quadrotor import double_integrator, process_noise
 
-def double_integrator(tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """F and B of eq. 26 for a step of tau seconds (zero-order hold)."""
-    return np.array([[1.0, tau], [0.0, 1.0]]), np.array([[tau * tau / 2.0], [tau]])
+__all__ = ["AltitudeEstimator", "CovarianceChain", "covariance_chain", "double_integrator"]
 
 
 def _inv2(S: np.ndarray) -> np.ndarray:
@@ -73,7 +75,7 @@ class CovarianceChain:
             kf.x, kf.P = np.zeros((2, 1)), self.matrix(P)
             F, B = double_integrator(tau)
             if tau > 0:
-                Q = Q_continuous_white_noise(2, tau, self.q) if self.q > 0 else np.zeros((2, 2))
+                Q = process_noise(tau, self.q) if self.q > 0 else np.zeros((2, 2))
                 kf.predict(u=np.zeros((1, 1)), B=B, F=F, Q=Q)
             kf.update(np.zeros(2))
             step = self._next[(P, tau)] = (kf.P.tobytes(), F.tolist(), B[:, 0].tolist(), kf.K.tolist())
@@ -84,15 +86,14 @@ class CovarianceChain:
         return len(self._next)
 
 
-_chains: dict[tuple, CovarianceChain] = {}
+@functools.lru_cache(maxsize=None)
+def _chain_of(sigma: tuple[float, ...], q: float) -> CovarianceChain:
+    return CovarianceChain(np.diag(np.square(np.asarray(sigma))), q)
 
 
-def _chain(sigma: tuple, q: float) -> CovarianceChain:
-    key = (tuple(float(s) for s in sigma), float(q))
-    chain = _chains.get(key)
-    if chain is None:
-        chain = _chains[key] = CovarianceChain(np.diag(np.square(np.asarray(key[0]))), key[1])
-    return chain
+def covariance_chain(sigma, q: float) -> CovarianceChain:
+    """The chain of the noise model (measurement sigmas, q), one per model for the process."""
+    return _chain_of(tuple(float(s) for s in sigma), float(q))
 
 
 class AltitudeEstimator:
@@ -108,8 +109,9 @@ class AltitudeEstimator:
         if not (math.isfinite(q) and q >= 0):
             raise ValueError(f"process noise q must be >= 0, got {q!r}")
         self.target = float(target_altitude)
-        self.chain = _chain(sigma, q)
+        self.chain = covariance_chain(sigma, q)
         self.initialised = False
+        self.last_ms: int | None = None  # time_boot_ms of the last sample taken (see take)
         self._x = (0.0, 0.0)
         self._P = self.chain.start  # the covariance, named by its bytes
 
@@ -133,6 +135,13 @@ class AltitudeEstimator:
         y0, y1 = z0 - x0, z1 - x1  # innovation (H = I)
         self._x = (x0 + K[0][0] * y0 + K[0][1] * y1, x1 + K[1][0] * y0 + K[1][1] * y1)
         return self.x_hat
+
+    def take(self, ms: int, u: float, altitude: float, velocity: float) -> np.ndarray:
+        """:meth:`step` on a sample stamped ``ms`` (the vehicle's boot time): tau is the gap to the
+        last sample taken (kept across :meth:`restart`, where the first sample ignores it)."""
+        tau = 0.0 if self.last_ms is None else (ms - self.last_ms) / 1000.0
+        self.last_ms = ms
+        return self.step(tau, u, altitude, velocity)
 
     @property
     def x_hat(self) -> np.ndarray:

@@ -26,7 +26,8 @@ receiver tracks seq per (sender, key channel): a restarted sender has a new id a
 fresh; a message whose seq was already seen is a duplicate, one below the highest seen (and not
 seen) is out of order. Only accepted messages update the tracking.
 
-Everything here is pure: no clock (``now`` is passed in), no I/O, no globals.
+Everything here is pure: no clock (``now`` is passed in), no I/O, no mutable globals (the
+channel of a message type is memoised, :func:`_kind_channel`).
 """
 
 from __future__ import annotations
@@ -249,8 +250,6 @@ class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
 
 
 Message = Union[State, Decision, Intent, Setpoint, Alert, Diagnostics, Episode]
-KINDS: dict[str, type] = {"state": State, "decision": Decision, "intent": Intent, "setpoint": Setpoint,
-                          "alert": Alert, "diagnostics": Diagnostics, "episode": Episode}
 CHANNEL_KIND: dict[str, type] = {
     "state": State, "decision": Decision, "alert": Alert, "diagnostics": Diagnostics,
     "episode": Episode, "operator/intent": Intent, "operator/setpoint": Setpoint,
@@ -262,14 +261,14 @@ def channel_of(msg: Message) -> str:
     """The channel a message is published on."""
     if isinstance(msg, Setpoint):
         return f"{msg.source}/setpoint"
-    kind = type(msg)
-    channel = _CHANNEL.get(kind)
-    if channel is None:  # msgspec builds a new StructConfig at every access: look it up once
-        channel = _CHANNEL[kind] = "operator/intent" if issubclass(kind, Intent) else msg.__struct_config__.tag
-    return channel
+    return _kind_channel(type(msg))
 
 
-_CHANNEL: dict[type, str] = {}
+@functools.lru_cache(maxsize=None)
+def _kind_channel(kind: type) -> str:
+    """The channel of a message type: a pure function, memoised because msgspec builds a new
+    StructConfig at every access (one entry per message type)."""
+    return "operator/intent" if issubclass(kind, Intent) else kind.__struct_config__.tag
 
 
 def _enc_hook(obj):
@@ -470,7 +469,3 @@ class Inbox:
         self.accepted += 1
         return msg
 
-    def forget(self, sender: str) -> None:
-        """Drop the seq tracking of one sender (e.g. when its liveliness token goes away)."""
-        for tk in [tk for tk in self._senders if tk[0] == sender]:
-            del self._senders[tk]

@@ -15,7 +15,8 @@ import numpy as np
 
 from ..flipteam.authority import next_authority
 from ..flipteam.model import ModelError, TeamModel
-from ..flipteam.policy import OVERRIDE, PI_A, PI_H, Policy
+from ..flipteam.policy import Policy
+from ..flipteam.regime import PI_A, PI_H, Regime
 from ..flipteam.value import outer_flat, quad
 
 MAX_EXHAUSTIVE_HORIZON = 22  # 2^22 leaves: a few hundred MB, seconds
@@ -42,7 +43,7 @@ def exhaustive_cost(model: TeamModel, policy: Policy, x1, start_H: bool) -> floa
         total += float(prob @ (g + pi_H * quad(model.H[i], XX) + pi_A * quad(model.A[i], XX)))
         # Children: the "exercised" branch for every node, the "not exercised" one only where an
         # override was attempted under A (elsewhere the outcome does not matter).
-        branching = ~is_H & (code == OVERRIDE)
+        branching = ~is_H & (code == Regime.OVERRIDE)
         p = model.p[i]
         H_yes = next_authority(is_H, pi_H, pi_A, True)
         H_no = next_authority(is_H[branching], pi_H[branching], pi_A[branching], False)

@@ -19,7 +19,9 @@ import numpy as np
 from ..flipteam.authority import next_authority
 from ..flipteam.cost import stage_cost, terminal_cost
 from ..flipteam.model import TeamModel
-from ..flipteam.policy import OVERRIDE, PI_A, PI_H, Policy
+from ..flipteam.policy import Policy
+from ..flipteam.regime import PI_A, PI_H, Regime
+from ..flipteam.scenario import episode_x1  # noqa: F401  (x_1 of a live episode; the demo imports it here)
 from ..flipteam.value import outer_flat, quad
 
 
@@ -30,13 +32,6 @@ class Draws:
 
     x1: np.ndarray
     U: np.ndarray
-
-
-def episode_x1(mean: np.ndarray, cov: np.ndarray, seed: int, episode: int) -> np.ndarray:
-    """x_1 of one live episode (the arbiter resets the simulated vehicle to it): drawn from
-    ``default_rng([seed, episode])`` so that it does not depend on how many episodes run."""
-    rng = np.random.default_rng([int(seed), int(episode)])
-    return rng.multivariate_normal(np.asarray(mean, float), np.asarray(cov, float), method="cholesky")
 
 
 def draw(N: int, L: int, mean: np.ndarray, cov: np.ndarray, seed: int) -> Draws:
@@ -110,7 +105,7 @@ def simulate(model: TeamModel, policy: Policy, draws: Draws, start_H: bool,
     auth[:, L] = is_H
     XX = outer_flat(X)
     stage[:, L] = np.where(is_H, quad(model.G_H_terminal, XX), quad(model.G_A_terminal, XX))
-    opportunities = ~auth[:, :L] & (codes == OVERRIDE)
+    opportunities = ~auth[:, :L] & (codes == Regime.OVERRIDE)
     return Trajectories(stage, auth, codes, opportunities, exercised & opportunities)
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..flipteam.policy import REGIME_NAMES
+from ..flipteam.regime import Regime
 from ..flipteam.recursion import Schedule
 from .montecarlo import Trajectories
 
@@ -31,17 +31,17 @@ def policy_timeline(schedule: Schedule, optimal: Trajectories | None, path: Path
     k = np.arange(1, L + 1)
     fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     for ax, alpha, regimes in ((axes[0], "H", schedule.regime_H), (axes[1], "A", schedule.regime_A)):
-        for name in REGIME_NAMES:
-            sel = np.array([r == name for r in regimes])
-            ax.scatter(k[sel], np.full(sel.sum(), 1.08), marker="s", s=40, color=COLOURS[name],
-                       label=f"Theorem 1: {name}")
+        for regime in Regime:
+            sel = np.array([r == regime for r in regimes])
+            ax.scatter(k[sel], np.full(sel.sum(), 1.08), marker="s", s=40, color=COLOURS[regime.label],
+                       label=f"Theorem 1: {regime}")
         if optimal is not None:
             in_alpha = optimal.is_H[:, :L] == (alpha == "H")
             bottom = np.zeros(L)
-            for code, name in enumerate(REGIME_NAMES):
-                share = ((optimal.codes == code) & in_alpha).sum(0) / np.maximum(in_alpha.sum(0), 1)
-                ax.bar(k, share, bottom=bottom, color=COLOURS[name], alpha=0.45, width=0.8,
-                       label=f"exact optimum: {name}")
+            for regime in Regime:
+                share = ((optimal.codes == regime) & in_alpha).sum(0) / np.maximum(in_alpha.sum(0), 1)
+                ax.bar(k, share, bottom=bottom, color=COLOURS[regime.label], alpha=0.45, width=0.8,
+                       label=f"exact optimum: {regime}")
                 bottom += share
         ax.set_ylim(0, 1.15)
         ax.set_ylabel(f"alpha_k = {alpha}\nshare of trajectories")

@@ -24,8 +24,3 @@ def next_authority(is_H, pi_H, pi_A, exercised):
     handoff = pi_H & pi_A
     return np.where(is_H, ~handoff, handoff | (pi_H & ~pi_A & exercised))
 
-
-def switching_cost(h, a, pi_H, pi_A):
-    """``pi_H h(x) + pi_A a(x)``, the switching part of eq. 5's stage cost: paid whenever an agent
-    acts, whether or not authority changes."""
-    return np.asarray(pi_H) * h + np.asarray(pi_A) * a

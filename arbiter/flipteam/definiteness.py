@@ -34,8 +34,3 @@ def is_psd(M: np.ndarray) -> bool:
     lam, tol = _eig(M)
     return bool(lam[0] >= -tol)
 
-
-def is_indefinite(M: np.ndarray) -> bool:
-    """Neither ``M >= 0`` nor ``M <= 0`` (beyond the tolerance): the case Theorem 1 misprices."""
-    lam, tol = _eig(M)
-    return bool(lam[0] < -tol and lam[-1] > tol)

@@ -25,8 +25,11 @@ direction. Guarantees (docs/mathematics.md):
 * n = 1 is exact (one direction is all); for n = 2, D is an even grid of the half circle, so a
   dropped piece can only be the minimum on an arc narrower than the grid step.
 
-Measured on the paper scenario (bench/solve.py, tests/test_optimum.py): with the default 2048
-directions the value is within 5e-6 (relative) of the exhaustive optimum.
+Measured on the paper scenario (bench/solve.py): with the default 2048 directions the value is
+within 5e-6 (relative) of the exhaustive optimum. The tests hold it to 1e-5 of the exhaustive
+oracle: tests/unit/test_flipteam_core.py (``test_optimal_equals_the_oracle_and_beats_every_strategy``,
+random small models) and tests/system/test_evaluation.py (``test_cli_exact``, the paper scenario
+cut to L = 12).
 """
 
 from __future__ import annotations

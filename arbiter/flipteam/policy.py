@@ -9,8 +9,10 @@ all call :meth:`Policy.decide_batch` (``decide`` is the one-state wrapper).
 * :class:`OptimalPolicy`: the same tables with the exact value functions of :mod:`.optimum`.
 * :class:`AlwaysPolicy`, :class:`PerformanceThresholdPolicy`: the paper's baselines (Sec. V).
 
-Regimes are coded RETAIN = 0, OVERRIDE = 1, HANDOFF = 2; :data:`PI_H`, :data:`PI_A` map a code to
-the action pair. Ties go to the lower code: no switch when nothing is gained.
+A decision is a :class:`Choice` (not the wire message :class:`arbiter.core.protocol.Decision`):
+a :class:`.regime.Regime` and its action pair. Regimes are coded RETAIN = 0, OVERRIDE = 1,
+HANDOFF = 2; :data:`PI_H`, :data:`PI_A` map a code to the action pair. Ties go to the lower code:
+no switch when nothing is gained.
 """
 
 from __future__ import annotations
@@ -22,21 +24,26 @@ import numpy as np
 from .model import TeamModel
 from .optimum import Optimum
 from .recursion import Schedule
+from .regime import PI_A, PI_H, Regime
 from .value import MinQuadratic, outer_flat
 
-RETAIN, OVERRIDE, HANDOFF = 0, 1, 2
-REGIME_NAMES = ("retain", "override", "handoff")
-PI_H = np.array([0, 1, 1], dtype=np.int8)
-PI_A = np.array([0, 0, 1], dtype=np.int8)
+RETAIN, OVERRIDE, HANDOFF = Regime.RETAIN, Regime.OVERRIDE, Regime.HANDOFF
 
 
 @dataclass(frozen=True)
-class Decision:
-    """One decision: the regime and its action pair (pi_H, pi_A)."""
+class Choice:
+    """The policy's choice at one state: the regime and its action pair (pi_H, pi_A)."""
 
-    regime: str
+    regime: Regime
     pi_H: int
     pi_A: int
+
+    @staticmethod
+    def of(code: int) -> "Choice":
+        return _CHOICES[code]
+
+
+_CHOICES = tuple(Choice(r, int(PI_H[r]), int(PI_A[r])) for r in Regime)  # immutable: one of each
 
 
 class Policy:
@@ -48,11 +55,11 @@ class Policy:
         """Regime codes (N,) at step k (1-based) for states ``X (N, n)`` under authority ``is_H``."""
         raise NotImplementedError
 
-    def decide(self, k: int, x, authority: str) -> Decision:
-        """The decision for one state; ``authority`` is "H" or "A"."""
+    def decide(self, k: int, x, authority: str) -> Choice:
+        """The choice for one state; ``authority`` is "H" or "A"."""
         code = int(self.decide_batch(k, np.atleast_2d(np.asarray(x, dtype=float)),
                                      np.array([authority == "H"]))[0])
-        return Decision(REGIME_NAMES[code], int(PI_H[code]), int(PI_A[code]))
+        return Choice.of(code)
 
 
 class TheoremPolicy(Policy):
@@ -61,10 +68,9 @@ class TheoremPolicy(Policy):
     name = "flipteam-theorem"
 
     def __init__(self, schedule: Schedule):
-        code = {name: i for i, name in enumerate(REGIME_NAMES)}
         self.schedule = schedule
-        self._H = np.array([code[r] for r in schedule.regime_H], dtype=np.int8)
-        self._A = np.array([code[r] for r in schedule.regime_A], dtype=np.int8)
+        self._H = np.array(schedule.regime_H, dtype=np.int8)
+        self._A = np.array(schedule.regime_A, dtype=np.int8)
 
     def decide_batch(self, k, X, is_H):
         return np.where(is_H, self._H[k - 1], self._A[k - 1]).astype(np.int8)
@@ -110,7 +116,7 @@ class TablePolicy(Policy):
         code_H = np.where(table_H[:, 1] < table_H[:, 0], HANDOFF, RETAIN)  # ties: no switch
         return np.where(is_H, code_H, table_A.argmin(axis=1)).astype(np.int8)
 
-    def decide(self, k: int, x, authority: str) -> Decision:
+    def decide(self, k: int, x, authority: str) -> Choice:
         """One state: the same :meth:`entries` on Python floats, without a batch's numpy overhead
         (the live service's per-step call; the tests check it equals :meth:`decide_batch`)."""
         i = k - 1
@@ -122,7 +128,7 @@ class TablePolicy(Policy):
             code = HANDOFF if table_H[1] < table_H[0] else RETAIN
         else:
             code = min(range(3), key=table_A.__getitem__)  # the first minimum: ties go to the lower code
-        return Decision(REGIME_NAMES[code], int(PI_H[code]), int(PI_A[code]))
+        return Choice.of(code)
 
 
 class StatePolicy(TablePolicy):

@@ -12,7 +12,12 @@ opportunities; the live service counts them apart.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
+
+from .model import TeamModel
+from .policy import Policy
 
 
 class EpisodeCounts:
@@ -43,6 +48,49 @@ class EpisodeCounts:
         with np.errstate(invalid="ignore", divide="ignore"):
             est = (self.M + w * self.prior) / (self.N + w)
         return np.where(self.N + w > 0, est, self.prior)
+
+
+def pooled(N, M, prior: float | None = None, prior_weight: float = 0.0) -> float | None:
+    """Eq. 24 pooled over a set of steps: ``(sum M_k + w prior) / (sum N_k + w)``, in [0, 1];
+    ``prior`` where there is nothing to pool (no opportunity and w = 0). The arbiter starts each
+    episode's eq. 25 estimate from it; the demo reports it for each level of the true p."""
+    w = float(prior_weight)
+    n = np.sum(N) + w
+    if not n > 0:
+        return prior
+    return float(np.clip((np.sum(M) + w * (prior or 0.0)) / n, 0, 1))
+
+
+class AdaptiveProfile:
+    """The adaptive strategy: decide on the learnt profile p_hat (eq. 24) instead of the model's
+    p, re-solving the policy after every ``every`` episodes; outcomes follow the true p.
+
+    One implementation for the offline ``flipteam-adaptive`` (a batch of episodes at a time) and
+    the live ``--adaptive`` (episode by episode): ``counts`` are the eq. 24 counts, ``believed``
+    the model with p = p_hat clipped to [clip, 1 - clip] (the model needs p in (0, 1)), ``policy``
+    ``solve(believed)``, solved at the start and after each ``every`` episodes."""
+
+    def __init__(self, model: TeamModel, solve: Callable[[TeamModel], Policy], every: int,
+                 counts: EpisodeCounts, clip: float = 0.01):
+        if every < 1:
+            raise ValueError(f"episodes between re-solves: must be >= 1, got {every}")
+        self.model, self.solve, self.every, self.counts, self.clip = model, solve, int(every), counts, clip
+        self.episodes = 0
+        self.believed = self.learnt()
+        self.policy = solve(self.believed)
+
+    def learnt(self) -> TeamModel:
+        """The model with the learnt profile: p = p_hat (eq. 24), clipped."""
+        return self.model.with_p(np.clip(self.counts.p_hat, self.clip, 1 - self.clip))
+
+    def episodes_ended(self, n: int = 1) -> bool:
+        """``n`` more episodes are counted; re-solve if a batch is complete (True if so)."""
+        self.episodes += n
+        if self.episodes % self.every:
+            return False
+        self.believed = self.learnt()
+        self.policy = self.solve(self.believed)
+        return True
 
 
 class SmoothedPropensity:

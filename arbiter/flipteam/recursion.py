@@ -21,10 +21,9 @@ import numpy as np
 
 from .definiteness import is_pd, is_psd
 from .model import TeamModel
+from .regime import Regime
 
-RETAIN, OVERRIDE, HANDOFF = "retain", "override", "handoff"
-#: Action pair (pi_H, pi_A) of each regime (rows of the 2x2 tables: human; columns: autonomy).
-ACTIONS = {RETAIN: (0, 0), OVERRIDE: (1, 0), HANDOFF: (1, 1)}
+RETAIN, OVERRIDE, HANDOFF = Regime.RETAIN, Regime.OVERRIDE, Regime.HANDOFF
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,12 +33,12 @@ class Schedule:
 
     P_H: np.ndarray  # (L+1, n, n)
     P_A: np.ndarray  # (L+1, n, n)
-    regime_H: tuple[str, ...]
-    regime_A: tuple[str, ...]
+    regime_H: tuple[Regime, ...]
+    regime_A: tuple[Regime, ...]
 
     def to_json(self) -> dict:
         return {"P_H": self.P_H.tolist(), "P_A": self.P_A.tolist(),
-                "regime_H": list(self.regime_H), "regime_A": list(self.regime_A)}
+                "regime_H": [r.label for r in self.regime_H], "regime_A": [r.label for r in self.regime_A]}
 
 
 def theorem1(model: TeamModel) -> Schedule:
@@ -48,8 +47,8 @@ def theorem1(model: TeamModel) -> Schedule:
     P_H = np.empty((L + 1, n, n))
     P_A = np.empty((L + 1, n, n))
     P_H[L], P_A[L] = model.G_H_terminal, model.G_A_terminal
-    regime_H: list[str] = [""] * L
-    regime_A: list[str] = [""] * L
+    regime_H: list[Regime] = [RETAIN] * L
+    regime_A: list[Regime] = [RETAIN] * L
     for i in range(L - 1, -1, -1):  # i = k - 1
         Bt, Ct, H, A, p = model.Bt[i], model.Ct[i], model.H[i], model.A[i], model.p[i]
         via_H = Bt.T @ P_H[i + 1] @ Bt  # Bt' P^H_{k+1} Bt

@@ -44,6 +44,14 @@ class Scenario:
     source: str = ""
 
 
+def episode_x1(mean: np.ndarray, cov: np.ndarray, seed: int, episode: int) -> np.ndarray:
+    """x_1 of one live episode, from the task's N(x1_mean, x1_cov) (the arbiter resets the
+    simulated vehicle to it; the demo's offline column replays the same draws): drawn from
+    ``default_rng([seed, episode])`` so that it does not depend on how many episodes run."""
+    rng = np.random.default_rng([int(seed), int(episode)])
+    return rng.multivariate_normal(np.asarray(mean, float), np.asarray(cov, float), method="cholesky")
+
+
 def packaged() -> list[str]:
     """Names of the scenarios shipped with the package."""
     files = resources.files("arbiter.scenarios")

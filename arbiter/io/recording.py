@@ -22,6 +22,7 @@ from pathlib import Path
 import msgspec
 
 from ..core.arbitration import Action, Arbiter, ArbiterConfig, Event
+from ..core.config import RETIRED_FIELDS
 from ..flipteam.scenario import loads
 
 FORMAT = "flipteam-recording"
@@ -94,6 +95,20 @@ class EventLog:
             self._f.close()
 
 
+def _decode_header(line: bytes) -> Header:
+    """The header, strict; a configuration field an older version wrote and this one retired
+    (:data:`arbiter.core.config.RETIRED_FIELDS`) is dropped, so that old recordings replay."""
+    try:
+        return _header_decoder.decode(line)
+    except msgspec.ValidationError:
+        doc = msgspec.json.decode(line)
+        config = doc.get("config") if isinstance(doc, dict) else None
+        if not (isinstance(config, dict) and RETIRED_FIELDS & config.keys()):
+            raise
+        doc["config"] = {name: value for name, value in config.items() if name not in RETIRED_FIELDS}
+        return msgspec.convert(doc, Header)
+
+
 def read(directory: str | Path) -> tuple[Header, list[Record], str | None]:
     """The header, the records, and a note if the last line was cut short (a crash)."""
     path = Path(directory) / EVENTS
@@ -108,7 +123,7 @@ def read(directory: str | Path) -> tuple[Header, list[Record], str | None]:
     if not lines[0]:
         raise RecordingError(f"{path}: empty")
     try:
-        header = _header_decoder.decode(lines[0])
+        header = _decode_header(lines[0])
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
         raise RecordingError(f"{path}:1: not a recording header: {exc}") from None
     if header.format != FORMAT or header.version != VERSION:

@@ -12,6 +12,7 @@ from arbiter.flipteam.optimum import solve_optimum
 from arbiter.flipteam.policy import (AlwaysPolicy, OptimalPolicy, PerformanceThresholdPolicy, StatePolicy,
                                      TheoremPolicy)
 from arbiter.flipteam.recursion import theorem1
+from arbiter.flipteam.regime import Regime
 
 
 def _x(model, seed):
@@ -67,8 +68,8 @@ def test_defect_b_retain_where_handoff_is_cheaper():
     # Scalar: H = 0.3, A = 0.2, p = 0.3, P~ = 0.75 (Bt = 0 so Bt'P^H Bt = 0; Ct = 1, P^A_2 = 0.75).
     model = _scalar(Bt=0.0, Ct=1.0, H=0.3, A=0.2, p=0.3, GH_T=1.0, GA_T=0.75)
     sched, pols = _policies(model)
-    assert sched.regime_A[0] == "retain"  # P~ = 0.75 < H/p = 1
-    assert pols["optimal"].decide(1, [1.0], "A").regime == "handoff"
+    assert sched.regime_A[0] == Regime.RETAIN  # P~ = 0.75 < H/p = 1
+    assert pols["optimal"].decide(1, [1.0], "A").regime == Regime.HANDOFF
     assert exhaustive_cost(model, pols["theorem"], [1.0], False) == pytest.approx(0.75)
     assert exhaustive_cost(model, pols["optimal"], [1.0], False) == pytest.approx(0.5)  # h + a
 
@@ -80,34 +81,32 @@ def test_defect_a_indefinite_test_falls_into_handoff():
                                   G_A=0 * I, H=0.01 * I, A=0.01 * I, p=[0.5], G_H_terminal=np.diag([0.0, 2.0]),
                                   G_A_terminal=np.diag([2.0, 0.0]))
     sched, pols = _policies(model)
-    assert sched.regime_H[0] == "handoff"
+    assert sched.regime_H[0] == Regime.HANDOFF
     x = np.array([1.0, 0.0])
     assert x @ sched.P_H[0] @ x == pytest.approx(2.02)
     assert exhaustive_optimum(model, x, True) == pytest.approx(0.0)
-    assert pols["optimal"].decide(1, x, "H").regime == "retain"
-    assert pols["state"].decide(1, x, "H").regime == "retain"
+    assert pols["optimal"].decide(1, x, "H").regime == Regime.RETAIN
+    assert pols["state"].decide(1, x, "H").regime == Regime.RETAIN
 
 
 def test_tie_prefers_no_switch():
     model = _scalar(Bt=1.0, Ct=1.0, H=0.0, A=0.0, p=0.5, GH_T=1.0, GA_T=1.0)
     _, pols = _policies(model)
     for alpha in "HA":
-        assert pols["optimal"].decide(1, [1.0], alpha).regime == "retain"
+        assert pols["optimal"].decide(1, [1.0], alpha).regime == Regime.RETAIN
 
 
 @settings(max_examples=40, deadline=None)
 @given(data=st.data())
 def test_single_state_decide_equals_the_batch_path(data):
     """TablePolicy.decide (the live service's call) gives decide_batch's regime everywhere."""
-    from arbiter.flipteam.policy import REGIME_NAMES
-
     model = random_model(data.draw(st.integers(0, 10**6)), n=data.draw(st.integers(1, 3)), L=4)
     for policy in (StatePolicy(model, theorem1(model)), OptimalPolicy(model, solve_optimum(model, n_directions=64))):
         X = np.random.default_rng(0).normal(size=(50, model.n))
         for k in range(1, model.L + 1):
             for authority in ("H", "A"):
                 batch = policy.decide_batch(k, X, np.full(len(X), authority == "H"))
-                assert [policy.decide(k, x, authority).regime for x in X] == [REGIME_NAMES[c] for c in batch]
+                assert [policy.decide(k, x, authority).regime for x in X] == [Regime(c) for c in batch]
 
 
 @settings(max_examples=30, deadline=None)

@@ -171,13 +171,11 @@ def test_refused_messages_do_not_advance_seq():
     assert isinstance(ib.receive(_decision_bytes(seq=9), key, NOW), P.Decision)
 
 
-def test_kinds_filter_and_forget():
+def test_kinds_filter():
     ib = P.Inbox("v1", kinds=(P.Decision,))
     o = outbox()
     k, raw = o.encode(P.State, k=1, episode=0, stamp=NOW, authority="H", x_hat=[0.0], t=0.0)
     assert ib.receive(raw, k, NOW) is P.Refusal.WRONG_KIND
-    assert isinstance(ib.receive(_decision_bytes(seq=4), "flipteam/v1/decision", NOW), P.Decision)
-    ib.forget("arbiter-test")
     assert isinstance(ib.receive(_decision_bytes(seq=4), "flipteam/v1/decision", NOW), P.Decision)
 
 

@@ -1,0 +1,77 @@
+"""What shapes the core's behaviour: :class:`ArbiterConfig`, recorded in every recording's header,
+and its check against the scenario it is to drive (:func:`check`)."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import msgspec
+
+from ..flipteam.scenario import Scenario
+from ..flipteam.strategies import LivePolicy
+
+#: Fields that older versions wrote in a recording's header and this one no longer has: a reader
+#: of recordings drops them (see :func:`arbiter.io.recording.read`) so that old recordings replay.
+#: ``adapt_directions`` (0.1.0) was never read: the live adaptive re-solves use the optimum's
+#: default direction set.
+RETIRED_FIELDS = frozenset({"adapt_directions"})
+
+
+class ConfigurationError(ValueError):
+    """The configuration cannot drive this scenario; one line."""
+
+
+class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """Everything that shapes the core's behaviour (recorded in the header of every recording)."""
+
+    vehicle: str = "v1"
+    policy: LivePolicy = LivePolicy.OPTIMAL
+    adaptive: bool = False  # decide on the learnt profile (eq. 24) instead of the scenario's p
+    adapt_every: int = 10  # episodes between re-solves of the adaptive policy
+    autonomy: Literal["internal", "external"] = "internal"
+    operator_timeout: float = 0.25  # s for the operator's answer to a decision
+    autonomy_timeout: float = 0.25  # s for an external autonomy setpoint
+    telemetry_timeout: float = 1.5  # s without telemetry (when it is due) = telemetry lost
+    reset_timeout: float = 1.0  # s before a reset command is sent again
+    resend_after: float = 0.2  # s without the next sample after a forward: send it again (lost?)
+    await_operator: float = 0.0  # s to wait for an operator before the first episode
+    episodes: int | None = None  # stop after this many episodes (None: run for ever)
+    reset_vehicle: bool = False  # reset the simulated vehicle to a drawn x_1 at each episode
+    seed: int = 0  # x_1 of episode e is drawn from default_rng([seed, e])
+    target_altitude: float | None = None  # None: the scenario's
+    u_limit: float = 20.0  # |u| beyond this is refused from a source and clipped from autonomy
+    smoothing: float = 0.9  # lambda of eq. 25
+    prior: float = 0.5  # p_hat before any opportunity
+    prior_weight: float = 1.0  # Beta pseudo-count of the prior in eq. 24
+    clip: float = 0.01  # the adaptive profile is kept in [clip, 1 - clip]
+    measurement_sigma: tuple[float, float] = (0.01, 0.01)  # Kalman R: altitude [m], velocity [m/s]
+    # The Kalman filter takes every sample ("telemetry"), or only those of control steps
+    # ("control": exact for the noise-free zero-order hold, a fifth of the cost at 50 Hz / 10 Hz).
+    estimator_rate: Literal["telemetry", "control"] = "telemetry"
+    process_noise: float = 1e-3  # Kalman Q spectral density [m^2/s^3]
+    diagnostics_period: float = 1.0  # s
+    max_age: float = 2.0  # s: older Zenoh messages are stale
+    future_tolerance: float = 0.5  # s
+
+
+def check(config: ArbiterConfig, scenario: Scenario) -> None:
+    """Raise :class:`ConfigurationError` if ``config`` cannot drive ``scenario`` live."""
+    model = scenario.model
+    if model.n != 2 or model.B.shape[2] != 1:
+        raise ConfigurationError(f"scenario {scenario.name!r}: the live vehicle needs n = 2, m = 1 "
+                                 f"(altitude error, vertical velocity; acceleration), got n = "
+                                 f"{model.n}, m = {model.B.shape[2]}")
+    if scenario.dt is None or abs(scenario.dt * 1000 - round(scenario.dt * 1000)) > 1e-9:
+        raise ConfigurationError(f"scenario {scenario.name!r}: dt must be a whole number of ms")
+    if config.reset_vehicle and scenario.x1_mean is None:
+        raise ConfigurationError(f"scenario {scenario.name!r}: reset_vehicle needs [task] x1_mean")
+    for name in ("operator_timeout", "autonomy_timeout", "telemetry_timeout", "reset_timeout", "resend_after",
+                 "diagnostics_period", "u_limit"):
+        v = getattr(config, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigurationError(f"{name.replace('_', '-')}: must be a positive number, got {v!r}")
+    if config.episodes is not None and config.episodes < 1:
+        raise ConfigurationError("episodes: must be >= 1")
+    if config.adaptive and config.adapt_every < 1:
+        raise ConfigurationError("adapt-every: must be >= 1")

@@ -1,0 +1,96 @@
+"""The core's interface: the events the shells feed in and the actions the core asks of them.
+
+msgspec structs, tagged by ``type``: a recording (:mod:`arbiter.io.recording`) stores each event
+with the actions it caused, and replay compares them byte for byte.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Union
+
+import msgspec
+
+
+class _Event(msgspec.Struct, kw_only=True, frozen=True, tag_field="type"):
+    now: float  # unix time [s] at which the shell received it
+
+
+class Telemetry(_Event, kw_only=True, frozen=True, tag="telemetry"):
+    """One vehicle sample (LOCAL_POSITION_NED, converted to up): its boot time and (h, v)."""
+
+    time_boot_ms: int
+    altitude: float
+    velocity: float
+
+
+class VehicleHeartbeat(_Event, kw_only=True, frozen=True, tag="heartbeat"):
+    mode: int  # plant_sim custom_mode: 0 hold, 1 offboard, 2 failsafe
+
+
+class ResetAck(_Event, kw_only=True, frozen=True, tag="reset-ack"):
+    accepted: bool
+
+
+class MavlinkRefused(_Event, kw_only=True, frozen=True, tag="mavlink-refused"):
+    """A MAVLink input the shell refused (bad CRC, foreign system, non-finite field ...)."""
+
+    reason: str
+
+
+class Sample(_Event, kw_only=True, frozen=True, tag="sample"):
+    """A Zenoh data sample, raw: validation is the core's (so replay reproduces refusals)."""
+
+    key: str
+    payload: bytes
+
+
+class Liveliness(_Event, kw_only=True, frozen=True, tag="liveliness"):
+    key: str
+    alive: bool
+
+
+class Tick(_Event, kw_only=True, frozen=True, tag="tick"):
+    """Time passes; ``stats``: the shell's own figures (loop time ...) for the diagnostics."""
+
+    stats: dict[str, Any] = {}
+
+
+Event = Union[Telemetry, VehicleHeartbeat, ResetAck, MavlinkRefused, Sample, Liveliness, Tick]
+
+
+# ---------------------------------------------------------------------------------------------
+# Actions
+
+
+class _Action(msgspec.Struct, kw_only=True, frozen=True, tag_field="type"):
+    pass
+
+
+class Forward(_Action, kw_only=True, frozen=True, tag="forward"):
+    """Send u as the setpoint of the vehicle's step ``time_boot_ms`` (step k of ``episode``)."""
+
+    episode: int
+    k: int
+    time_boot_ms: int
+    u: list[float]
+    source: Literal["operator", "autonomy", "hold"]
+    resend: bool = False
+
+
+class Publish(_Action, kw_only=True, frozen=True, tag="publish"):
+    key: str
+    payload: bytes
+
+
+class ResetVehicle(_Action, kw_only=True, frozen=True, tag="reset"):
+    altitude: float
+    velocity: float
+
+
+class Note(_Action, kw_only=True, frozen=True, tag="note"):
+    """A line for the log: something an operator of the service wants to know."""
+
+    text: str
+
+
+Action = Union[Forward, Publish, ResetVehicle, Note]

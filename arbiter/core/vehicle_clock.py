@@ -1,0 +1,47 @@
+"""The vehicle's telemetry clock: is a sample new, a repeat, stale, or from a restarted vehicle?
+
+The vehicle stamps each sample with its boot time (``time_boot_ms``). In lockstep it repeats its
+last sample while it waits for the setpoint of that step; a reordering link can deliver a late
+copy of an earlier sample; a restarted vehicle's clock starts again near 0. One sample on an
+earlier clock cannot tell the last two apart: the next one does (a second sample at or after the
+first earlier one means the vehicle restarted). Pure: boot times in, a verdict out.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+
+class Sample(Enum):
+    NEW = "new"  # later than every sample so far: act on it
+    REPEAT = "repeat"  # the last sample again (lockstep: the vehicle waits for our answer)
+    STALE = "stale"  # earlier than the last: a late copy, or the first of a restarted vehicle
+    RESTARTED = "restarted"  # a second sample on an earlier clock: the vehicle restarted
+
+
+class VehicleClock:
+    """``last_ms``: the boot time of the last new sample (None: none since :meth:`restart`)."""
+
+    def __init__(self) -> None:
+        self.last_ms: int | None = None
+        self.went_back: int | None = None  # an earlier time_boot_ms than last_ms, not yet confirmed
+        self.t_heard: float | None = None  # unix time of the last sample, whatever its verdict
+
+    def observe(self, ms: int) -> Sample:
+        """The verdict on a sample stamped ``ms``. NEW makes it the last sample; after RESTARTED
+        the clock is restarted: observe the sample again to take it."""
+        last = self.last_ms
+        if last is not None and ms == last:
+            return Sample.REPEAT
+        if last is not None and ms < last:
+            if self.went_back is None or ms < self.went_back:
+                self.went_back = ms  # not acted on until the next sample tells
+                return Sample.STALE
+            self.restart()
+            return Sample.RESTARTED
+        self.last_ms, self.went_back = ms, None
+        return Sample.NEW
+
+    def restart(self) -> None:
+        """Forget the vehicle's clock (it restarts at 0: a reset, lost telemetry, a restart)."""
+        self.last_ms = self.went_back = None
