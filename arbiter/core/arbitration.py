@@ -29,7 +29,8 @@ the next one starts at once, or after a reset of the simulated vehicle (``reset_
 
 What is here: the dispatch of events, the :class:`Phase` of the arbiter and its deadlines. The
 rest has a module each: the configuration (:mod:`.config`), events and actions (:mod:`.events`),
-the setpoint sources and their selection (:mod:`.sources`), the telemetry clock
+the control step k from decision to setpoint (:mod:`.step`), the setpoint sources and their
+selection (:mod:`.sources`), the telemetry clock
 (:mod:`.vehicle_clock`), the state estimate (:mod:`.estimation`), the episodes' account
 (:mod:`.episode`), the operator's propensity (:mod:`.propensity`). The core imports only
 :mod:`arbiter.flipteam` beside itself.
@@ -44,16 +45,15 @@ import msgspec
 
 from . import protocol as P
 from .config import ArbiterConfig, ConfigurationError, check
-from .episode import RECENT_EPISODES, EpisodeAccount, Ledger
+from .episode import RECENT_EPISODES, Ledger
 from .estimation import AltitudeEstimator
-from .events import (Action, Event, Forward, Liveliness, MavlinkRefused, Note, Publish, ResetAck, ResetVehicle,
-                     Sample, Telemetry, Tick, VehicleHeartbeat)
+from .events import (Action, Event, Forward, Liveliness, MavlinkRefused, Note, Outputs, Publish, ResetAck,
+                     ResetVehicle, Sample, Telemetry, Tick, VehicleHeartbeat)
 from .propensity import OperatorPropensity
-from .sources import PendingStep, Sources, freshness as sources_freshness
+from .sources import Sources, freshness
+from .step import StepCycle
 from .vehicle_clock import Sample as Clock, VehicleClock
-from ..flipteam.authority import next_authority
 from ..flipteam.policy import Policy
-from ..flipteam.regime import Regime
 from ..flipteam.scenario import Scenario, episode_x1
 from ..flipteam.strategies import make_policy
 
@@ -83,11 +83,11 @@ class Arbiter:
         check(config, scenario)
         self.scenario, self.model, self.config = scenario, scenario.model, config
         self.L = self.model.L
-        self.dt_ms = int(round(scenario.dt * 1000))
         self.keys = P.VehicleKeys(config.vehicle)
         self.inbox = P.Inbox(config.vehicle, max_age=config.max_age,
                              future_tolerance=config.future_tolerance, kinds=(P.Intent, P.Setpoint))
         self.outbox = P.Outbox(config.vehicle, sender)
+        self.out = Outputs(self.outbox)
         self.target = scenario.target_altitude if config.target_altitude is None else config.target_altitude
         self.estimator = AltitudeEstimator(self.target, config.measurement_sigma, config.process_noise)
         self.clock = VehicleClock()
@@ -95,50 +95,40 @@ class Arbiter:
                                self.model)
         self.propensity = OperatorPropensity(self.model, config, policy)
         self.ledger = Ledger()
-        self.account = EpisodeAccount(self.model)
-        self.phase = Phase.WAITING
-        self.episode = 0  # episodes started (1-based number of the current one)
-        self.k = 0
-        self.is_H = False
-        self.t0_ms = 0  # time_boot_ms of x_1
-        self.u_applied = 0.0  # the input the vehicle flies until the next setpoint (the filter's u)
-        self.pending: PendingStep | None = None
-        self.last_forward: Forward | None = None
-        self.selected = "none"
-        self.vehicle_mode: int | None = None
-        self.shell_stats: dict[str, Any] = {}
-        self.refused: dict[str, int] = {}
         self.counters = {"telemetry": 0, "telemetry_repeats": 0, "steps": 0, "forwarded": 0,
                          "resent": 0, "held": 0, "clipped": 0, "decisions": 0, "alerts": 0,
                          "resets": 0, "episodes_aborted": 0}
-        # Deadlines: the unix times they run from.
+        self.steps = StepCycle(self.model, config, self.sources, self.propensity, self.out, self.counters,
+                               int(round(scenario.dt * 1000)))
+        self.phase = Phase.WAITING
+        self.vehicle_mode: int | None = None
+        self.shell_stats: dict[str, Any] = {}
+        self.refused: dict[str, int] = {}
+        # Deadlines run from these unix times (and from the steps' t_forward, t_resent).
         self.t_first: float | None = None  # the first event (await_operator)
-        self.t_forward: float | None = None  # the last setpoint forwarded (telemetry due, resend)
-        self.t_resent: float | None = None  # its last copy
         self.t_reset: float | None = None  # the last reset command
         self.next_diagnostics: float | None = None
-        self._out: list[Action] = []
 
-    # -------------------------------------------------------------- what the shells and tests read
-
+    # What the shells, the tools and the tests read.
+    episode = property(lambda self: self.steps.episode)
+    k = property(lambda self: self.steps.k)
+    is_H = property(lambda self: self.steps.is_H)
+    pending = property(lambda self: self.steps.pending)
+    failsafes = property(lambda self: self.steps.failsafes)
     policy = property(lambda self: self.propensity.policy)
     believed = property(lambda self: self.propensity.believed)
     counts = property(lambda self: self.propensity.counts)
     results = property(lambda self: self.ledger.results)
     episodes_done = property(lambda self: self.ledger.episodes_done)
     totals = property(lambda self: self.ledger.totals)
-    failsafes = property(lambda self: self.ledger.failsafes)
     operator_alive = property(lambda self: self.sources.operator.alive)
-
-    @property
-    def done(self) -> bool:
-        return self.phase is Phase.DONE
+    done = property(lambda self: self.phase is Phase.DONE)
 
     # -------------------------------------------------------------- dispatch
 
     def handle(self, ev: Event) -> list[Action]:
         """Consume one event; return the actions it causes, in order."""
-        self._out = []
+        self.out.actions = []
         now = ev.now
         if self.t_first is None:
             self.t_first = now
@@ -158,12 +148,12 @@ class Arbiter:
         elif isinstance(ev, Tick):
             self.shell_stats = dict(ev.stats)
         self._on_time(now)
-        return self._out
+        return self.out.actions
 
     # -------------------------------------------------------------- deadlines
 
     def next_deadline(self) -> float | None:
-        """The earliest time at which the core wants a :class:`Tick` (each checked in :meth:`_on_time`)."""
+        """The earliest time at which the core wants a :class:`Tick` (each is checked in :meth:`_on_time`)."""
         c = self.config
         times = [self.next_diagnostics, self._resend_due()]
         if self.pending is not None:
@@ -184,7 +174,7 @@ class Arbiter:
             if self.operator_alive or c.await_operator <= 0 or now >= self.t_first + c.await_operator:
                 self._start_episode(now)
         elif self.phase is Phase.RESETTING and now >= self.t_reset + c.reset_timeout:
-            self._note("vehicle did not acknowledge the reset: sending it again")
+            self.out.note("vehicle did not acknowledge the reset: sending it again")
             self._send_reset(now, again=True)
         if self.pending is not None and now >= self.pending.t_decided + self.sources.wait_limit():
             self._resolve(now)
@@ -193,37 +183,34 @@ class Arbiter:
             self._resend(now)
         due = self._telemetry_due_since()
         if due is not None and now - due > c.telemetry_timeout:
-            self._telemetry_lost(now)
+            self.out.note(f"telemetry lost: no sample for {c.telemetry_timeout:g} s; forwarding "
+                          f"stopped (the vehicle's failsafe holds)")
+            self._abort_episode("telemetry lost")
+            self.phase = Phase.LOST
+            self.steps.alert(now, "telemetry-lost")
         if self.next_diagnostics is not None and now >= self.next_diagnostics:
-            self._publish(P.Diagnostics, now, fields=self.diagnostics(now))
+            self.out.publish(P.Diagnostics, now, self.k, self.episode, fields=self.diagnostics(now))
             self.next_diagnostics = max(self.next_diagnostics + c.diagnostics_period, now)
 
     def _telemetry_due_since(self) -> float | None:
         """Since when a telemetry sample has been due (None: none is due now)."""
         if self.phase not in (Phase.IDLE, Phase.STARTING) or self.clock.t_heard is None:
             return None
-        return max(t for t in (self.clock.t_heard, self.t_forward, self.t_reset) if t is not None)
+        return max(t for t in (self.clock.t_heard, self.steps.t_forward, self.t_reset) if t is not None)
 
     def _resend_due(self) -> float | None:
         """When the last setpoint is to be sent again: the vehicle has not moved on since."""
-        lf = self.last_forward
-        if self.phase is not Phase.IDLE or lf is None or lf.time_boot_ms != self.clock.last_ms or self.t_forward is None:
+        s = self.steps
+        if self.phase is not Phase.IDLE or s.last_forward is None or s.last_forward.time_boot_ms != self.clock.last_ms:
             return None
-        return (self.t_resent or self.t_forward) + self.config.resend_after
+        return (s.t_resent or s.t_forward) + self.config.resend_after
 
     def _resend(self, now: float) -> None:
         # Lockstep: a lost setpoint stalls the vehicle until its 1 Hz repeat, as long as its own
         # setpoint timeout; the vehicle takes the copy only if it still waits at that step.
-        self._emit(msgspec.structs.replace(self.last_forward, resend=True))
+        self.out.emit(msgspec.structs.replace(self.steps.last_forward, resend=True))
         self.counters["resent"] += 1
-        self.t_resent = now  # not t_forward: a resend does not make telemetry less overdue
-
-    def _telemetry_lost(self, now: float) -> None:
-        self._note(f"telemetry lost: no sample for {self.config.telemetry_timeout:g} s; forwarding "
-                   f"stopped (the vehicle's failsafe holds)")
-        self._abort_episode("telemetry lost")
-        self.phase = Phase.LOST
-        self._alert(now, "telemetry-lost")
+        self.steps.t_resent = now  # not t_forward: a resend does not make telemetry less overdue
 
     # -------------------------------------------------------------- episodes
 
@@ -238,7 +225,7 @@ class Arbiter:
     def _send_reset(self, now: float, again: bool = False) -> None:
         episode = self.episode + (0 if again else 1)
         x1 = episode_x1(self.scenario.x1_mean, self.scenario.x1_cov, self.config.seed, episode)
-        self._emit(ResetVehicle(altitude=float(self.target + x1[0]), velocity=float(x1[1])))
+        self.out.emit(ResetVehicle(altitude=float(self.target + x1[0]), velocity=float(x1[1])))
         self.counters["resets"] += 1
         self.phase = Phase.RESETTING
         self.t_reset = now
@@ -247,46 +234,31 @@ class Arbiter:
         if self.phase is not Phase.RESETTING:
             self._refuse("mavlink/unexpected-reset-ack")
         elif not ev.accepted:
-            self._note("vehicle denied the reset: stopping")
+            self.out.note("vehicle denied the reset: stopping")
             self.phase = Phase.DONE
         else:
             self.phase = Phase.STARTING
             self.clock.restart()  # the vehicle's clock restarts at 0
 
     def _begin_episode(self, ms: int) -> None:
-        self.episode += 1
+        self.steps.begin(ms)
         self.phase = Phase.IDLE
-        self.k = 1
-        self.is_H = False
-        self.t0_ms = ms
-        self.account = EpisodeAccount(self.model)
-        self.propensity.begin_episode()
         if self.config.reset_vehicle:
             self.estimator.restart()
-
-    def _finish_episode(self, now: float, x) -> None:
-        summary = self.outbox.make(P.Episode, k=self.L + 1, episode=self.episode, stamp=now,
-                                   policy=self.config.policy, p_hat=self.propensity.p_hat,
-                                   **self.account.close(x, self.is_H))
-        self._emit(Publish(key=self.keys.episode, payload=P.encode(summary)))
-        self.ledger.record(summary)
-        if self.propensity.episode_ended():
-            self._note(f"adaptive: re-solved on p_hat after {self.episodes_done} episodes")
 
     def _abort_episode(self, why: str) -> None:
         if self.phase in (Phase.IDLE, Phase.AWAITING) and self.k >= 1:
             self.counters["episodes_aborted"] += 1
-            self._note(f"episode {self.episode} aborted at step {self.k}: {why}")
-        self.pending = None
-        self.selected = "none"
+            self.out.note(f"episode {self.episode} aborted at step {self.k}: {why}")
+        self.steps.abort()
 
-    # -------------------------------------------------------------- telemetry and steps
+    # -------------------------------------------------------------- input
 
     def _on_telemetry(self, ev: Telemetry) -> None:
         self.counters["telemetry"] += 1
         now, ms = ev.now, ev.time_boot_ms
         if self.phase is Phase.LOST:
-            self._note("telemetry restored")
+            self.out.note("telemetry restored")
             self.phase = Phase.WAITING
             self.clock.restart()
             self.estimator.restart()
@@ -297,9 +269,9 @@ class Arbiter:
         verdict = self.clock.observe(ms)
         if verdict is Clock.REPEAT:
             self.counters["telemetry_repeats"] += 1
-            lf = self.last_forward
-            if (self.phase is Phase.IDLE and lf is not None and lf.time_boot_ms == ms
-                    and now - (self.t_resent or self.t_forward) >= self.config.resend_after):
+            s = self.steps
+            if (self.phase is Phase.IDLE and s.last_forward is not None and s.last_forward.time_boot_ms == ms
+                    and now - (s.t_resent or s.t_forward) >= self.config.resend_after):
                 # The vehicle still waits at the step we answered. Not sooner than resend_after
                 # after the last copy: the vehicle answers a copy with a repeat, and a repeat
                 # answered at once with a copy would ping-pong on a duplicating link.
@@ -310,47 +282,44 @@ class Arbiter:
             return
         if verdict is Clock.RESTARTED:
             self._refuse("telemetry/time-went-back")
-            self._note(f"vehicle clock went back ({last_ms} -> {ms} ms): vehicle restarted?")
+            self.out.note(f"vehicle clock went back ({last_ms} -> {ms} ms): vehicle restarted?")
             self._abort_episode("vehicle restarted")
             self.estimator.restart()
             self.phase = Phase.WAITING
             self._on_time(now)
             if self.phase is Phase.RESETTING:
                 return
-            self.clock.observe(ms)
+            self.clock.observe(ms)  # the first sample of the restarted vehicle's clock
         if self.phase is Phase.WAITING:
             self._on_time(now)
         if self.phase is Phase.STARTING:
             self._begin_episode(ms)
-        elif self.phase is Phase.AWAITING and ms >= self.t0_ms + self.k * self.dt_ms:
+        elif self.phase is Phase.AWAITING and self.steps.due(ms, ahead=1):
             self._resolve(now, force=True)  # realtime: the next step is due, decide without them
-        control = self.phase is Phase.IDLE and ms >= self.t0_ms + (self.k - 1) * self.dt_ms
+        control = self.phase is Phase.IDLE and self.steps.due(ms)
         if control or self.config.estimator_rate == "telemetry" or not self.estimator.initialised:
-            x = self.estimator.take(ms, self.u_applied, ev.altitude, ev.velocity)
+            x = self.estimator.take(ms, self.steps.u_applied, ev.altitude, ev.velocity)
             if control:
                 self._step(now, ms, x)
 
     def _step(self, now: float, ms: int, x) -> None:
-        if self.k == self.L + 1:
-            self._finish_episode(now, x)
-            self._start_episode(now)
-            if self.phase is Phase.STARTING:  # no reset: this sample is x_1 of the next episode too
-                self._begin_episode(ms)
-                self._step(now, ms, x)
+        """Step k at x_hat_k; after step L, x_{L+1} closes the episode (and may open the next)."""
+        if self.k <= self.L:
+            self.steps.decide(now, ms, x)
+            self.phase = Phase.AWAITING
+            self._resolve(now)
             return
-        authority = "H" if self.is_H else "A"
-        choice = self.policy.decide(self.k, x, authority)
-        self.counters["decisions"] += 1
-        xs = [float(v) for v in x]
-        # The decision first: the operator answers it, the state is for whoever watches.
-        self._publish(P.Decision, now, pi_H=choice.pi_H, pi_A=choice.pi_A, regime=choice.regime.label,
-                      authority=authority, x_hat=xs, p_hat=self.propensity.p_hat, policy=self.config.policy)
-        self._publish(P.State, now, authority=authority, x_hat=xs, t=(ms - self.t0_ms) / 1000.0)
-        self.pending = PendingStep(self.k, x, choice, now, ms)
-        self.phase = Phase.AWAITING
-        self._resolve(now)
-
-    # -------------------------------------------------------------- Zenoh input
+        summary = self.outbox.make(P.Episode, k=self.L + 1, episode=self.episode, stamp=now,
+                                   policy=self.config.policy, p_hat=self.propensity.p_hat,
+                                   **self.steps.account.close(x, self.is_H))
+        self.out.emit(Publish(key=self.keys.episode, payload=P.encode(summary)))
+        self.ledger.record(summary)
+        if self.propensity.episode_ended():
+            self.out.note(f"adaptive: re-solved on p_hat after {self.episodes_done} episodes")
+        self._start_episode(now)
+        if self.phase is Phase.STARTING:  # no reset: this sample is x_1 of the next episode too
+            self._begin_episode(ms)
+            self._step(now, ms, x)
 
     def _on_liveliness(self, ev: Liveliness) -> None:
         operator = self.sources.operator
@@ -358,94 +327,30 @@ class Arbiter:
             self._refuse("liveliness/unexpected-key")
         elif ev.alive:
             if not operator.alive:
-                self._note("operator alive")
+                self.out.note("operator alive")
             operator.tokens.add(ev.key)
         else:
             operator.tokens.discard(ev.key)
-            self._note("operator lost (liveliness token gone)" + (" while holding authority" if self.is_H else ""))
+            self.out.note("operator lost (liveliness token gone)" + (" while holding authority" if self.is_H else ""))
             if self.pending is not None:
                 self._resolve(ev.now)
 
     def _on_sample(self, ev: Sample) -> None:
         msg = self.inbox.receive(ev.payload, ev.key, ev.now)
         if isinstance(msg, P.Refusal):
-            return
-        p = self.pending
-        if p is None or msg.episode != self.episode or msg.k != p.k:
-            self._refuse("step/not-awaited")  # late (after a timeout), early, or unasked for
-            return
-        if isinstance(msg, P.Intent):
-            self.sources.operator.t_heard = ev.now
-            if p.intent is not None:
-                self._refuse("step/second-answer")
-                return
-            p.intent = msg
+            return  # counted by the inbox
+        refusal = self.steps.answer(msg, ev.now)
+        if refusal is not None:
+            self._refuse(refusal)
         else:
-            refusal = self.sources.accept(msg, p, ev.now)
-            if refusal is not None:
-                self._refuse(refusal)
-                return
-        self._resolve(ev.now)
-
-    # -------------------------------------------------------------- resolution of a step
+            self._resolve(ev.now)
 
     def _resolve(self, now: float, force: bool = False) -> None:
-        """Finish the pending step if its answers are in, or can no longer come (timeouts,
-        operator gone, or ``force``: the next step is due): alpha_{k+1} (eqs. 3-4), the setpoint."""
-        p, c = self.pending, self.config
-        op_gone = not self.operator_alive
-        op_expired = force or op_gone or now >= p.t_decided + c.operator_timeout
-        if p.intent is None and not op_expired:
-            return
-        choice = p.choice
-        pi_H = p.intent.pi_H if p.intent is not None else 0
-        # A human override is always honoured (the higher authority); one called for but not
-        # exercised keeps A.
-        next_H = bool(next_authority(self.is_H, pi_H, choice.pi_A, bool(pi_H)))
-        failsafe = None
-        if p.intent is None and self.is_H:
-            failsafe = "operator lost" if op_gone else "operator timeout"
-        elif next_H and "operator" not in p.setpoints:
-            if not op_expired:
-                return
-            failsafe = "operator setpoint missing"
-        if failsafe is not None:
-            next_H = False
-        sel = self.sources.select(p, next_H, now, force or now >= p.t_decided + c.autonomy_timeout)
-        if sel is None:
-            return  # external autonomy may still answer
-        self.counters["held"] += sel.source == "hold"
-        self.counters["clipped"] += sel.clipped
-        self._account(now, p, pi_H, next_H, failsafe)
-        fwd = Forward(episode=self.episode, k=p.k, time_boot_ms=p.time_boot_ms, u=sel.u, source=sel.source)
-        self._emit(fwd)
-        self.counters["forwarded"] += 1
-        self.counters["steps"] += 1
-        self.last_forward, self.t_forward, self.t_resent = fwd, now, None
-        self.u_applied = sel.u[0]
-        self.selected = sel.source
-        self.is_H = next_H
-        self.k += 1
-        self.pending = None
-        self.phase = Phase.IDLE
+        if self.steps.resolve(now, force):
+            self.phase = Phase.IDLE
 
-    def _account(self, now: float, p: PendingStep, pi_H: int, next_H: bool, failsafe: str | None) -> None:
-        """Cost (eq. 5), metrics, propensity estimates (eqs. 24-25) and alerts of step k."""
-        a, choice, k = self.account, p.choice, p.k
-        # h is paid when the team policy calls for the human (pi_H = 1, attempted or not, as
-        # offline) and when the human acts uncalled for (a spontaneous override).
-        a.step(k, p.x, self.is_H, max(choice.pi_H, pi_H), choice.pi_A, next_H)
-        if failsafe is not None:
-            a.failsafes += 1
-            self.ledger.failsafes += 1
-            self._note(f"FAILSAFE episode {self.episode} step {k}: {failsafe}: authority to autonomy")
-            self._alert(now, f"failsafe: {failsafe}")
-        if not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is not None:
-            a.opportunity(k, bool(pi_H))
-            if self.propensity.observe(k, bool(pi_H)):
-                self._alert(now, "p_hat below p_lower: do not rely on the operator's overrides")
-        elif not self.is_H and choice.pi_H == 0 and pi_H == 1:
-            a.spontaneous += 1
+    def _refuse(self, reason: str) -> None:
+        self.refused[reason] = self.refused.get(reason, 0) + 1
 
     # -------------------------------------------------------------- output
 
@@ -454,10 +359,10 @@ class Arbiter:
         c = self.config
         k = min(max(self.k, 1), self.L)
         p_lower, p_upper = self.propensity.bounds(k)
-        telemetry = "lost" if self.phase is Phase.LOST else sources_freshness(self.clock.t_heard, c.telemetry_timeout, now)
+        telemetry = "lost" if self.phase is Phase.LOST else freshness(self.clock.t_heard, c.telemetry_timeout, now)
         return {
             "phase": self.phase, "episode": self.episode, "k": self.k,
-            "authority": "H" if self.is_H else "A", "selected": self.selected,
+            "authority": "H" if self.is_H else "A", "selected": self.steps.selected,
             "sources": {"operator": self.sources.operator.status(now), "autonomy": self.sources.autonomy.status(now),
                         "telemetry": telemetry},
             "vehicle_mode": self.vehicle_mode,
@@ -467,21 +372,3 @@ class Arbiter:
             "accepted": self.inbox.accepted, "counters": dict(self.counters), "failsafes": self.failsafes,
             "episodes_done": self.episodes_done, "shell": self.shell_stats,
         }
-
-    def _alert(self, now: float, reason: str) -> None:
-        p_lower, p_upper = self.propensity.bounds(min(max(self.k, 1), self.L))
-        self.counters["alerts"] += 1
-        self._publish(P.Alert, now, reason=reason, p_hat=self.propensity.p_hat, p_lower=p_lower, p_upper=p_upper)
-
-    def _emit(self, action: Action) -> None:
-        self._out.append(action)
-
-    def _note(self, text: str) -> None:
-        self._emit(Note(text=text))
-
-    def _publish(self, kind: type, now: float, **fields) -> None:
-        key_expr, payload = self.outbox.encode(kind, k=max(self.k, 0), episode=self.episode, stamp=now, **fields)
-        self._emit(Publish(key=key_expr, payload=payload))
-
-    def _refuse(self, reason: str) -> None:
-        self.refused[reason] = self.refused.get(reason, 0) + 1

@@ -48,13 +48,12 @@ class EpisodeAccount:
 
 class Ledger:
     """Every episode of the run: the most recent summaries (a long-running service must not grow
-    without bound: the recording keeps them all), running totals, and the failsafes."""
+    without bound: the recording keeps them all) and running totals."""
 
     def __init__(self) -> None:
         self.results: deque[P.Episode] = deque(maxlen=RECENT_EPISODES)
         self.episodes_done = 0
         self.totals = {"J": 0.0, "switches": 0, "human_fraction": 0.0}
-        self.failsafes = 0  # over the run, aborted episodes included
 
     def record(self, summary: P.Episode) -> None:
         self.results.append(summary)

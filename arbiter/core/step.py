@@ -1,0 +1,154 @@
+"""Control step k of the current episode, from the decision to the setpoint forwarded.
+
+1. :meth:`StepCycle.decide`: the policy's choice (pi_H, pi_A) at (k, x_hat_k, alpha_k), published
+   as the ``decision`` (and the ``state``);
+2. :meth:`StepCycle.answer`: the operator's intent and the setpoints for (episode, k), in either
+   order (Zenoh does not order samples across keys);
+3. :meth:`StepCycle.resolve`: once the answers are in or can no longer come, alpha_{k+1} =
+   next_authority(alpha_k, pi_H', pi_A, exercised) with pi_H' the operator's answer (eqs. 3-4):
+   a human override is always honoured (the human has the higher authority), an override called
+   for but not exercised keeps A; an operator lost while holding authority loses it to autonomy
+   (a failsafe). The setpoint is :meth:`.sources.Sources.select`'s; the step is accounted for
+   (eq. 5, eqs. 24-25, alerts) and forwarded.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from . import protocol as P
+from .config import ArbiterConfig
+from .episode import EpisodeAccount
+from .events import Forward, Outputs
+from .propensity import OperatorPropensity
+from .sources import PendingStep, Sources
+from ..flipteam.authority import next_authority
+from ..flipteam.model import TeamModel
+from ..flipteam.regime import Regime
+
+
+class StepCycle:
+    """The steps of the current episode: ``episode`` (1-based, 0 before the first), ``k``,
+    alpha_k (``is_H``), the ``pending`` step, and the last setpoint forwarded."""
+
+    def __init__(self, model: TeamModel, config: ArbiterConfig, sources: Sources, propensity: OperatorPropensity,
+                 out: Outputs, counters: dict[str, Any], dt_ms: int):
+        self.model, self.config, self.sources, self.propensity = model, config, sources, propensity
+        self.out, self.counters, self.dt_ms = out, counters, dt_ms
+        self.episode = 0  # episodes started
+        self.k = 0
+        self.is_H = False
+        self.t0_ms = 0  # time_boot_ms of x_1
+        self.pending: PendingStep | None = None
+        self.account = EpisodeAccount(model)
+        self.selected = "none"  # the source of the last setpoint
+        self.last_forward: Forward | None = None
+        self.t_forward: float | None = None  # when it was forwarded
+        self.t_resent: float | None = None  # its last copy
+        self.u_applied = 0.0  # the input the vehicle flies until the next setpoint (the filter's u)
+        self.failsafes = 0  # over the run
+
+    def begin(self, ms: int) -> None:
+        """A new episode whose x_1 is the sample stamped ``ms``."""
+        self.episode += 1
+        self.k = 1
+        self.is_H = False
+        self.t0_ms = ms
+        self.account = EpisodeAccount(self.model)
+        self.propensity.begin_episode()
+
+    def abort(self) -> None:
+        self.pending = None
+        self.selected = "none"
+
+    def due(self, ms: int, ahead: int = 0) -> bool:
+        """The sample stamped ``ms`` is that of step k + ``ahead`` or later."""
+        return ms >= self.t0_ms + (self.k - 1 + ahead) * self.dt_ms
+
+    def publish(self, kind: type, now: float, **fields) -> None:
+        self.out.publish(kind, now, self.k, self.episode, **fields)
+
+    def alert(self, now: float, reason: str) -> None:
+        p_lower, p_upper = self.propensity.bounds(min(max(self.k, 1), self.model.L))
+        self.counters["alerts"] += 1
+        self.publish(P.Alert, now, reason=reason, p_hat=self.propensity.p_hat, p_lower=p_lower, p_upper=p_upper)
+
+    def decide(self, now: float, ms: int, x) -> None:
+        """Step k's decision at x_hat_k, published; its answers are then awaited."""
+        authority = "H" if self.is_H else "A"
+        choice = self.propensity.policy.decide(self.k, x, authority)
+        self.counters["decisions"] += 1
+        xs = [float(v) for v in x]
+        # The decision first: the operator answers it, the state is for whoever watches.
+        self.publish(P.Decision, now, pi_H=choice.pi_H, pi_A=choice.pi_A, regime=choice.regime.label,
+                     authority=authority, x_hat=xs, p_hat=self.propensity.p_hat, policy=self.config.policy)
+        self.publish(P.State, now, authority=authority, x_hat=xs, t=(ms - self.t0_ms) / 1000.0)
+        self.pending = PendingStep(self.k, x, choice, now, ms)
+
+    def answer(self, msg: P.Intent | P.Setpoint, now: float) -> str | None:
+        """File an answer to the pending step; the refusal reason if it is not one."""
+        p = self.pending
+        if p is None or msg.episode != self.episode or msg.k != p.k:
+            return "step/not-awaited"  # late (after a timeout), early, or unasked for
+        if isinstance(msg, P.Setpoint):
+            return self.sources.accept(msg, p, now)
+        self.sources.operator.t_heard = now
+        if p.intent is not None:
+            return "step/second-answer"
+        p.intent = msg
+        return None
+
+    def resolve(self, now: float, force: bool = False) -> bool:
+        """Finish the pending step if its answers are in, or can no longer come (timeouts,
+        operator gone, or ``force``: the next step is due). True if it was finished."""
+        p, c = self.pending, self.config
+        op_gone = not self.sources.operator.alive
+        op_expired = force or op_gone or now >= p.t_decided + c.operator_timeout
+        if p.intent is None and not op_expired:
+            return False
+        pi_H = p.intent.pi_H if p.intent is not None else 0
+        next_H = bool(next_authority(self.is_H, pi_H, p.choice.pi_A, bool(pi_H)))
+        failsafe = None
+        if p.intent is None and self.is_H:
+            failsafe = "operator lost" if op_gone else "operator timeout"
+        elif next_H and "operator" not in p.setpoints:
+            if not op_expired:
+                return False
+            failsafe = "operator setpoint missing"
+        if failsafe is not None:
+            next_H = False
+        sel = self.sources.select(p, next_H, now, force or now >= p.t_decided + c.autonomy_timeout)
+        if sel is None:
+            return False  # external autonomy may still answer
+        self.counters["held"] += sel.source == "hold"
+        self.counters["clipped"] += sel.clipped
+        self._account(now, p, pi_H, next_H, failsafe)
+        fwd = Forward(episode=self.episode, k=p.k, time_boot_ms=p.time_boot_ms, u=sel.u, source=sel.source)
+        self.out.emit(fwd)
+        self.counters["forwarded"] += 1
+        self.counters["steps"] += 1
+        self.last_forward, self.t_forward, self.t_resent = fwd, now, None
+        self.u_applied = sel.u[0]
+        self.selected = sel.source
+        self.is_H = next_H
+        self.k += 1
+        self.pending = None
+        return True
+
+    def _account(self, now: float, p: PendingStep, pi_H: int, next_H: bool, failsafe: str | None) -> None:
+        """Cost (eq. 5), metrics, propensity estimates (eqs. 24-25) and alerts of step k."""
+        a, choice, k = self.account, p.choice, p.k
+        # h is paid when the team policy calls for the human (pi_H = 1, attempted or not, as
+        # offline) and when the human acts uncalled for (a spontaneous override).
+        a.step(k, p.x, self.is_H, max(choice.pi_H, pi_H), choice.pi_A, next_H)
+        if failsafe is not None:
+            a.failsafes += 1
+            self.failsafes += 1
+            self.out.note(f"FAILSAFE episode {self.episode} step {k}: {failsafe}: authority to autonomy")
+            self.alert(now, f"failsafe: {failsafe}")
+        if not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is not None:
+            a.opportunity(k, bool(pi_H))
+            if self.propensity.observe(k, bool(pi_H)):
+                self.alert(now, "p_hat below p_lower: do not rely on the operator's overrides")
+        elif not self.is_H and choice.pi_H == 0 and pi_H == 1:
+            a.spontaneous += 1
