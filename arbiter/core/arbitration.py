@@ -41,16 +41,15 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Any
 
-import msgspec
-
 from . import protocol as P
 from .config import ArbiterConfig, ConfigurationError, check
+from .diagnostics import diagnostics
 from .episode import RECENT_EPISODES, Ledger
 from .estimation import AltitudeEstimator
 from .events import (Action, Event, Forward, Liveliness, MavlinkRefused, Note, Outputs, Publish, ResetAck,
                      ResetVehicle, Sample, Telemetry, Tick, VehicleHeartbeat)
 from .propensity import OperatorPropensity
-from .sources import Sources, freshness
+from .sources import Sources
 from .step import StepCycle
 from .vehicle_clock import Sample as Clock, VehicleClock
 from ..flipteam.policy import Policy
@@ -98,33 +97,29 @@ class Arbiter:
         self.counters = {"telemetry": 0, "telemetry_repeats": 0, "steps": 0, "forwarded": 0,
                          "resent": 0, "held": 0, "clipped": 0, "decisions": 0, "alerts": 0,
                          "resets": 0, "episodes_aborted": 0}
-        self.steps = StepCycle(self.model, config, self.sources, self.propensity, self.out, self.counters,
+        self.cycle = StepCycle(self.model, config, self.sources, self.propensity, self.out, self.counters,
                                int(round(scenario.dt * 1000)))
         self.phase = Phase.WAITING
         self.vehicle_mode: int | None = None
         self.shell_stats: dict[str, Any] = {}
         self.refused: dict[str, int] = {}
-        # Deadlines run from these unix times (and from the steps' t_forward, t_resent).
+        # Deadlines run from these unix times (and from the cycle's t_forward, t_resent).
         self.t_first: float | None = None  # the first event (await_operator)
         self.t_reset: float | None = None  # the last reset command
         self.next_diagnostics: float | None = None
 
     # What the shells, the tools and the tests read.
-    episode = property(lambda self: self.steps.episode)
-    k = property(lambda self: self.steps.k)
-    is_H = property(lambda self: self.steps.is_H)
-    pending = property(lambda self: self.steps.pending)
-    failsafes = property(lambda self: self.steps.failsafes)
-    policy = property(lambda self: self.propensity.policy)
+    episode = property(lambda self: self.cycle.episode)
+    k = property(lambda self: self.cycle.k)
+    is_H = property(lambda self: self.cycle.is_H)
+    pending = property(lambda self: self.cycle.pending)
+    failsafes = property(lambda self: self.cycle.failsafes)
     believed = property(lambda self: self.propensity.believed)
     counts = property(lambda self: self.propensity.counts)
     results = property(lambda self: self.ledger.results)
     episodes_done = property(lambda self: self.ledger.episodes_done)
     totals = property(lambda self: self.ledger.totals)
-    operator_alive = property(lambda self: self.sources.operator.alive)
     done = property(lambda self: self.phase is Phase.DONE)
-
-    # -------------------------------------------------------------- dispatch
 
     def handle(self, ev: Event) -> list[Action]:
         """Consume one event; return the actions it causes, in order."""
@@ -150,8 +145,6 @@ class Arbiter:
         self._on_time(now)
         return self.out.actions
 
-    # -------------------------------------------------------------- deadlines
-
     def next_deadline(self) -> float | None:
         """The earliest time at which the core wants a :class:`Tick` (each is checked in :meth:`_on_time`)."""
         c = self.config
@@ -171,7 +164,7 @@ class Arbiter:
         """Whatever is due at ``now``, in this order (each sees what the previous did)."""
         c = self.config
         if self.phase is Phase.WAITING and self.clock.t_heard is not None:
-            if self.operator_alive or c.await_operator <= 0 or now >= self.t_first + c.await_operator:
+            if self.sources.operator.alive or c.await_operator <= 0 or now >= self.t_first + c.await_operator:
                 self._start_episode(now)
         elif self.phase is Phase.RESETTING and now >= self.t_reset + c.reset_timeout:
             self.out.note("vehicle did not acknowledge the reset: sending it again")
@@ -180,14 +173,14 @@ class Arbiter:
             self._resolve(now)
         resend = self._resend_due()
         if resend is not None and now >= resend:
-            self._resend(now)
+            self.cycle.resend(now)
         due = self._telemetry_due_since()
         if due is not None and now - due > c.telemetry_timeout:
             self.out.note(f"telemetry lost: no sample for {c.telemetry_timeout:g} s; forwarding "
                           f"stopped (the vehicle's failsafe holds)")
             self._abort_episode("telemetry lost")
             self.phase = Phase.LOST
-            self.steps.alert(now, "telemetry-lost")
+            self.cycle.alert(now, "telemetry-lost")
         if self.next_diagnostics is not None and now >= self.next_diagnostics:
             self.out.publish(P.Diagnostics, now, self.k, self.episode, fields=self.diagnostics(now))
             self.next_diagnostics = max(self.next_diagnostics + c.diagnostics_period, now)
@@ -196,23 +189,11 @@ class Arbiter:
         """Since when a telemetry sample has been due (None: none is due now)."""
         if self.phase not in (Phase.IDLE, Phase.STARTING) or self.clock.t_heard is None:
             return None
-        return max(t for t in (self.clock.t_heard, self.steps.t_forward, self.t_reset) if t is not None)
+        return max(t for t in (self.clock.t_heard, self.cycle.t_forward, self.t_reset) if t is not None)
 
     def _resend_due(self) -> float | None:
-        """When the last setpoint is to be sent again: the vehicle has not moved on since."""
-        s = self.steps
-        if self.phase is not Phase.IDLE or s.last_forward is None or s.last_forward.time_boot_ms != self.clock.last_ms:
-            return None
-        return (s.t_resent or s.t_forward) + self.config.resend_after
-
-    def _resend(self, now: float) -> None:
-        # Lockstep: a lost setpoint stalls the vehicle until its 1 Hz repeat, as long as its own
-        # setpoint timeout; the vehicle takes the copy only if it still waits at that step.
-        self.out.emit(msgspec.structs.replace(self.steps.last_forward, resend=True))
-        self.counters["resent"] += 1
-        self.steps.t_resent = now  # not t_forward: a resend does not make telemetry less overdue
-
-    # -------------------------------------------------------------- episodes
+        """When the last setpoint is to be sent again (the vehicle has not moved on since)."""
+        return self.cycle.resend_due(self.clock.last_ms) if self.phase is Phase.IDLE else None
 
     def _start_episode(self, now: float) -> None:
         if self.config.episodes is not None and self.episodes_done >= self.config.episodes:
@@ -241,7 +222,7 @@ class Arbiter:
             self.clock.restart()  # the vehicle's clock restarts at 0
 
     def _begin_episode(self, ms: int) -> None:
-        self.steps.begin(ms)
+        self.cycle.begin(ms)
         self.phase = Phase.IDLE
         if self.config.reset_vehicle:
             self.estimator.restart()
@@ -250,9 +231,7 @@ class Arbiter:
         if self.phase in (Phase.IDLE, Phase.AWAITING) and self.k >= 1:
             self.counters["episodes_aborted"] += 1
             self.out.note(f"episode {self.episode} aborted at step {self.k}: {why}")
-        self.steps.abort()
-
-    # -------------------------------------------------------------- input
+        self.cycle.abort()
 
     def _on_telemetry(self, ev: Telemetry) -> None:
         self.counters["telemetry"] += 1
@@ -269,13 +248,8 @@ class Arbiter:
         verdict = self.clock.observe(ms)
         if verdict is Clock.REPEAT:
             self.counters["telemetry_repeats"] += 1
-            s = self.steps
-            if (self.phase is Phase.IDLE and s.last_forward is not None and s.last_forward.time_boot_ms == ms
-                    and now - (s.t_resent or s.t_forward) >= self.config.resend_after):
-                # The vehicle still waits at the step we answered. Not sooner than resend_after
-                # after the last copy: the vehicle answers a copy with a repeat, and a repeat
-                # answered at once with a copy would ping-pong on a duplicating link.
-                self._resend(now)
+            if self.phase is Phase.IDLE and self.cycle.repeat_unanswered(ms, now):
+                self.cycle.resend(now)  # the vehicle still waits at the step we answered
             return
         if verdict is Clock.STALE:  # a late copy (a reordering link) or a restarted vehicle: the next tells
             self._refuse("telemetry/stale")
@@ -294,26 +268,22 @@ class Arbiter:
             self._on_time(now)
         if self.phase is Phase.STARTING:
             self._begin_episode(ms)
-        elif self.phase is Phase.AWAITING and self.steps.due(ms, ahead=1):
+        elif self.phase is Phase.AWAITING and self.cycle.due(ms, ahead=1):
             self._resolve(now, force=True)  # realtime: the next step is due, decide without them
-        control = self.phase is Phase.IDLE and self.steps.due(ms)
+        control = self.phase is Phase.IDLE and self.cycle.due(ms)
         if control or self.config.estimator_rate == "telemetry" or not self.estimator.initialised:
-            x = self.estimator.take(ms, self.steps.u_applied, ev.altitude, ev.velocity)
+            x = self.estimator.take(ms, self.cycle.u_applied, ev.altitude, ev.velocity)
             if control:
                 self._step(now, ms, x)
 
     def _step(self, now: float, ms: int, x) -> None:
         """Step k at x_hat_k; after step L, x_{L+1} closes the episode (and may open the next)."""
         if self.k <= self.L:
-            self.steps.decide(now, ms, x)
+            self.cycle.decide(now, ms, x)
             self.phase = Phase.AWAITING
             self._resolve(now)
             return
-        summary = self.outbox.make(P.Episode, k=self.L + 1, episode=self.episode, stamp=now,
-                                   policy=self.config.policy, p_hat=self.propensity.p_hat,
-                                   **self.steps.account.close(x, self.is_H))
-        self.out.emit(Publish(key=self.keys.episode, payload=P.encode(summary)))
-        self.ledger.record(summary)
+        self.ledger.record(self.cycle.finish(now, x, self.keys.episode))
         if self.propensity.episode_ended():
             self.out.note(f"adaptive: re-solved on p_hat after {self.episodes_done} episodes")
         self._start_episode(now)
@@ -322,53 +292,32 @@ class Arbiter:
             self._step(now, ms, x)
 
     def _on_liveliness(self, ev: Liveliness) -> None:
-        operator = self.sources.operator
         if ev.key != self.keys.operator_alive:
             self._refuse("liveliness/unexpected-key")
-        elif ev.alive:
-            if not operator.alive:
-                self.out.note("operator alive")
-            operator.tokens.add(ev.key)
-        else:
-            operator.tokens.discard(ev.key)
-            self.out.note("operator lost (liveliness token gone)" + (" while holding authority" if self.is_H else ""))
-            if self.pending is not None:
-                self._resolve(ev.now)
+            return
+        note = self.sources.operator.token(ev.key, ev.alive, self.is_H)
+        if note is not None:
+            self.out.note(note)
+        if not ev.alive and self.pending is not None:
+            self._resolve(ev.now)
 
     def _on_sample(self, ev: Sample) -> None:
         msg = self.inbox.receive(ev.payload, ev.key, ev.now)
         if isinstance(msg, P.Refusal):
             return  # counted by the inbox
-        refusal = self.steps.answer(msg, ev.now)
+        refusal = self.cycle.answer(msg, ev.now)
         if refusal is not None:
             self._refuse(refusal)
         else:
             self._resolve(ev.now)
 
     def _resolve(self, now: float, force: bool = False) -> None:
-        if self.steps.resolve(now, force):
+        if self.cycle.resolve(now, force):
             self.phase = Phase.IDLE
 
     def _refuse(self, reason: str) -> None:
         self.refused[reason] = self.refused.get(reason, 0) + 1
 
-    # -------------------------------------------------------------- output
-
     def diagnostics(self, now: float) -> dict[str, Any]:
-        """What the 1 Hz diagnostics carry: sources fresh or stale, selection, refusals, p_hat."""
-        c = self.config
-        k = min(max(self.k, 1), self.L)
-        p_lower, p_upper = self.propensity.bounds(k)
-        telemetry = "lost" if self.phase is Phase.LOST else freshness(self.clock.t_heard, c.telemetry_timeout, now)
-        return {
-            "phase": self.phase, "episode": self.episode, "k": self.k,
-            "authority": "H" if self.is_H else "A", "selected": self.steps.selected,
-            "sources": {"operator": self.sources.operator.status(now), "autonomy": self.sources.autonomy.status(now),
-                        "telemetry": telemetry},
-            "vehicle_mode": self.vehicle_mode,
-            "policy": c.policy + (" (adaptive)" if c.adaptive else ""),
-            "p_hat": self.propensity.p_hat, "p_lower": p_lower, "p_upper": p_upper, "rule": self.propensity.rule(k),
-            "refused": {**{f"zenoh/{r}": n for r, n in self.inbox.refusals.items() if n}, **self.refused},
-            "accepted": self.inbox.accepted, "counters": dict(self.counters), "failsafes": self.failsafes,
-            "episodes_done": self.episodes_done, "shell": self.shell_stats,
-        }
+        """What the 1 Hz diagnostics carry (see :func:`.diagnostics.diagnostics`)."""
+        return diagnostics(self, now)

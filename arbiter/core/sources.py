@@ -61,6 +61,15 @@ class OperatorSource:
     def alive(self) -> bool:
         return bool(self.tokens)
 
+    def token(self, key: str, alive: bool, holding: bool) -> str | None:
+        """Its liveliness token came (``alive``) or went; what to note in the log."""
+        if alive:
+            note = None if self.tokens else "operator alive"
+            self.tokens.add(key)
+            return note
+        self.tokens.discard(key)
+        return "operator lost (liveliness token gone)" + (" while holding authority" if holding else "")
+
     def offer(self, step: PendingStep, now: float, expired: bool):
         return list(step.setpoints["operator"].u) if "operator" in step.setpoints else None
 

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 from typing import Any
 
+import msgspec
+
 from . import protocol as P
 from .config import ArbiterConfig
 from .episode import EpisodeAccount
-from .events import Forward, Outputs
+from .events import Forward, Outputs, Publish
 from .propensity import OperatorPropensity
 from .sources import PendingStep, Sources
 from ..flipteam.authority import next_authority
@@ -72,6 +74,37 @@ class StepCycle:
         p_lower, p_upper = self.propensity.bounds(min(max(self.k, 1), self.model.L))
         self.counters["alerts"] += 1
         self.publish(P.Alert, now, reason=reason, p_hat=self.propensity.p_hat, p_lower=p_lower, p_upper=p_upper)
+
+    def finish(self, now: float, x, key: str) -> P.Episode:
+        """The episode closed at x_{L+1} (the terminal cost): its summary, published on ``key``."""
+        summary = self.out.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now,
+                                       policy=self.config.policy, p_hat=self.propensity.p_hat,
+                                       **self.account.close(x, self.is_H))
+        self.out.emit(Publish(key=key, payload=P.encode(summary)))
+        return summary
+
+    def resend_due(self, last_ms: int | None) -> float | None:
+        """When the last setpoint is to be sent again if the vehicle's last sample (``last_ms``) is
+        still that of the step it answered: ``resend_after`` after it, or after its last copy."""
+        lf = self.last_forward
+        if lf is None or lf.time_boot_ms != last_ms or self.t_forward is None:
+            return None
+        return (self.t_resent or self.t_forward) + self.config.resend_after
+
+    def repeat_unanswered(self, ms: int, now: float) -> bool:
+        """A repeat of the sample stamped ``ms`` asks for the setpoint again: it is the step we
+        answered, and not sooner than resend_after after the last copy (the vehicle answers a copy
+        with a repeat, and a repeat answered at once with a copy would ping-pong on a duplicating
+        link)."""
+        lf = self.last_forward
+        return lf is not None and lf.time_boot_ms == ms and now - (self.t_resent or self.t_forward) >= self.config.resend_after
+
+    def resend(self, now: float) -> None:
+        # Lockstep: a lost setpoint stalls the vehicle until its 1 Hz repeat, as long as its own
+        # setpoint timeout; the vehicle takes the copy only if it still waits at that step.
+        self.out.emit(msgspec.structs.replace(self.last_forward, resend=True))
+        self.counters["resent"] += 1
+        self.t_resent = now  # not t_forward: a resend does not make telemetry less overdue
 
     def decide(self, now: float, ms: int, x) -> None:
         """Step k's decision at x_hat_k, published; its answers are then awaited."""
