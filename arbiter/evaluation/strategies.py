@@ -19,9 +19,10 @@ from ..flipteam.propensity import AdaptiveProfile, EpisodeCounts
 from ..flipteam.strategies import Solved, Strategy, policy_for
 from .montecarlo import Draws, Trajectories, simulate
 
-__all__ = ["STRATEGIES", "Solved", "Strategy", "policy_for", "AdaptiveSettings", "simulate_adaptive", "run_all"]
+__all__ = ["STRATEGIES", "START_H", "Solved", "Strategy", "policy_for", "AdaptiveSettings", "simulate_adaptive", "run_all"]
 
 STRATEGIES = tuple(Strategy)  # every strategy, in the evaluation's order (members are their names)
+START_H = {s.value: True for s in Strategy if s.start_H}  # alpha_1 = H; the others start under A
 
 
 @dataclass(frozen=True)

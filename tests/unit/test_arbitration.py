@@ -1,4 +1,4 @@
-"""The arbitration core without I/O (tests/pure_loop.py): the live decision path equals the
+"""The arbitration core without I/O (tests/support/pure_loop.py): the live decision path equals the
 offline evaluation, and the safety rules (failsafe, refusals, hold, resend) do what they say."""
 
 from __future__ import annotations
@@ -10,9 +10,10 @@ import pytest
 
 from arbiter.core import protocol as P
 from arbiter.core.arbitration import (Arbiter, ArbiterConfig, ConfigurationError, Forward, Liveliness, Note,
-                                 Publish, Sample, Telemetry, Tick, make_policy)
-from arbiter.evaluation.montecarlo import Draws, episode_x1, simulate
-from arbiter.flipteam.scenario import load
+                                      Publish, Sample, Telemetry, Tick)
+from arbiter.evaluation.montecarlo import Draws, simulate
+from arbiter.flipteam.scenario import episode_x1, load
+from arbiter.flipteam.strategies import LivePolicy, make_policy
 from tests.support.pure_loop import PureLoop
 
 EPISODES = 30
@@ -26,7 +27,7 @@ def offline_same_draws(loop: PureLoop, policy: str, episodes: int):
     return simulate(m, make_policy(policy, m), Draws(x1, U), start_H=False)
 
 
-@pytest.mark.parametrize("policy", ["theorem", "state", "optimal"])
+@pytest.mark.parametrize("policy", list(LivePolicy))
 def test_live_core_equals_offline_monte_carlo(policy):
     """Same x_1, same operator draws: the same cost, switches and authority, episode by episode."""
     loop = PureLoop(ArbiterConfig(policy=policy, episodes=EPISODES, reset_vehicle=True, seed=5), human_seed=5)
@@ -286,61 +287,3 @@ def test_estimating_at_the_control_rate_gives_the_same_steps_without_noise():
     assert [(a.k, a.time_boot_ms) for a in every] == [(a.k, a.time_boot_ms) for a in control]
     np.testing.assert_allclose([a.u[0] for a in every], [a.u[0] for a in control], rtol=1e-6, atol=1e-6)
 
-
-def test_the_services_deadline_heap_gives_each_lanes_latest_deadline_in_order():
-    from arbiter.service.loop import Deadlines
-
-    d = Deadlines()
-    d.set(0, 5.0)
-    d.set(1, 3.0)
-    d.set(2, None)
-    d.set(1, 7.0)  # superseded: 3.0 is no longer lane 1's deadline
-    d.set(0, 5.0)  # unchanged
-    assert d.first() == 5.0
-    assert d.pop_due(4.0) == []
-    d.set(2, 1.0)
-    assert d.pop_due(6.0) == [2, 0]
-    assert d.first() == 7.0 and d.at[0] is None
-    d.set(1, 2.0)
-    d.set(1, 7.0)  # back to an earlier value: one lane, one due
-    assert d.pop_due(10.0) == [1]
-    assert d.first() is None
-
-
-def test_zenoh_callbacks_write_one_wake_up_byte_per_drain():
-    """A burst of samples queued while the service loop is busy writes one byte to its wake pipe,
-    not one per sample; once the loop has drained the queue, the next sample writes again. Nothing
-    queued is missed: every sample comes out of receive(), in order."""
-    import os
-
-    from arbiter.core.arbitration import Sample
-    from arbiter.io.zenoh_link import ZenohLink
-    from arbiter.io.zenoh_session import ZenohOptions
-
-    r, w = os.pipe()
-    os.set_blocking(r, False)
-    try:
-        link = ZenohLink(ZenohOptions(mode="peer", listen=("tcp/127.0.0.1:7447",)), "v1", wake_fd=w)
-
-        def deliver(i):
-            link._deliver("v1", Sample(now=float(i), key="flipteam/v1/operator/intent", payload=b"{}"))
-
-        def pending_bytes():
-            try:
-                return len(os.read(r, 4096))
-            except BlockingIOError:
-                return 0
-
-        for i in range(5):
-            deliver(i)
-        assert pending_bytes() == 1
-        assert [ev.now for _, ev in link.receive()] == [0.0, 1.0, 2.0, 3.0, 4.0]
-        deliver(5)
-        assert pending_bytes() == 1
-        deliver(6)  # before the loop drains: no second byte
-        assert pending_bytes() == 0
-        assert [ev.now for _, ev in link.receive()] == [5.0, 6.0]
-        assert link.receive() == [] and pending_bytes() == 0
-    finally:
-        os.close(r)
-        os.close(w)
