@@ -19,6 +19,7 @@ import statistics
 import time
 from pathlib import Path
 
+from arbiter.flipteam.names import LivePolicy
 from arbiter.core import protocol as P
 from arbiter.core.arbitration import RECENT_EPISODES
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the run (default 10)")
     ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    ap.add_argument("--policy", choices=("theorem", "state", "optimal"), default="optimal")
+    ap.add_argument("--policy", choices=[p.value for p in LivePolicy], default=LivePolicy.OPTIMAL.value)
     ap.add_argument("--warmup", type=float, default=30.0, help="seconds before the first RSS figure (default 30)")
     ap.add_argument("--record", metavar="DIR", help="record the arbiter (grows ~1.5 kB per step on disk)")
     args = ap.parse_args(argv)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from arbiter.flipteam.names import LivePolicy
 from arbiter.core.arbitration import Forward, Sample, Telemetry
 from arbiter.io.recording import read
 from arbiter.tools.demo import run_live
@@ -80,7 +81,7 @@ def report(rows: list[dict], label: str = "") -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=100)
-    ap.add_argument("--policy", default="optimal", choices=("theorem", "state", "optimal"))
+    ap.add_argument("--policy", choices=[p.value for p in LivePolicy], default=LivePolicy.OPTIMAL.value)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--transport-ab", action="store_true",
                     help="alternate runs on Zenoh's low-latency transport (the default) and on its "

@@ -12,7 +12,6 @@ import json
 import signal
 import sys
 
-from arbiter.io.cli import ConfigError as UsageError
 from arbiter.io.cli import OneLineParser, finite, non_negative, non_negative_int, positive, run_command
 
 PROG = "flipteam plant"
@@ -161,8 +160,7 @@ def _serve(args, stop: _Stop) -> int:
     except (ConfigError, ScenarioError, KeyFileError) as e:
         if vehicle is not None:
             vehicle.close()
-        # plant_sim's own errors (imported late, after the signal handlers): reported as the toolkit's
-        raise UsageError(str(e)) from None
+        raise ConfigError(str(e).splitlines()[0]) from None  # one line, whichever of the three
     stop.vehicle = vehicle
     try:
         log(f"system 1/1 on {cfg.mavlink}, clock {cfg.clock}"

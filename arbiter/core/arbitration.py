@@ -54,12 +54,11 @@ from .step import StepCycle
 from .vehicle_clock import Sample as Clock, VehicleClock
 from ..flipteam.policy import Policy
 from ..flipteam.scenario import Scenario, episode_x1
-from ..flipteam.strategies import make_policy
 
 # Names of the core's interface, imported from here by the shells, the tools and the tests.
 __all__ = ["Action", "Arbiter", "ArbiterConfig", "ConfigurationError", "Event", "Forward", "Liveliness",
            "MavlinkRefused", "Note", "Phase", "Publish", "RECENT_EPISODES", "ResetAck", "ResetVehicle", "Sample",
-           "Telemetry", "Tick", "VehicleHeartbeat", "make_policy"]
+           "Telemetry", "Tick", "VehicleHeartbeat"]
 
 
 class Phase(StrEnum):

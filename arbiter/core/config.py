@@ -9,7 +9,7 @@ from typing import Literal
 import msgspec
 
 from ..flipteam.scenario import Scenario
-from ..flipteam.strategies import LivePolicy
+from ..flipteam.names import LivePolicy
 
 #: Fields that older versions wrote in a recording's header and this one no longer has: a reader
 #: of recordings drops them (see :func:`arbiter.io.recording.read`) so that old recordings replay.

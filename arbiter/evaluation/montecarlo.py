@@ -21,7 +21,6 @@ from ..flipteam.cost import stage_cost, terminal_cost
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import Policy
 from ..flipteam.regime import PI_A, PI_H, Regime
-from ..flipteam.scenario import episode_x1  # noqa: F401  (x_1 of a live episode; the demo imports it here)
 from ..flipteam.value import outer_flat, quad
 
 

@@ -16,7 +16,8 @@ from ..flipteam.model import TeamModel
 from ..flipteam.optimum import solve_optimum
 from ..flipteam.policy import OptimalPolicy
 from ..flipteam.propensity import AdaptiveProfile, EpisodeCounts
-from ..flipteam.strategies import Solved, Strategy, policy_for
+from ..flipteam.names import Strategy
+from ..flipteam.strategies import Solved, policy_for
 from .montecarlo import Draws, Trajectories, simulate
 
 __all__ = ["STRATEGIES", "START_H", "Solved", "Strategy", "policy_for", "AdaptiveSettings", "simulate_adaptive", "run_all"]

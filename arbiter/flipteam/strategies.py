@@ -2,7 +2,8 @@
 
 The evaluation compares all of them (paper Sec. V, plus the exact optimum and the adaptive one);
 the live arbiter runs the three Flip-Team policies, named without the prefix (``--policy
-optimal``): :data:`LivePolicy`, derived from :class:`Strategy` so that the names are written once.
+optimal``): :data:`LivePolicy`. Both enums are in :mod:`.names` (no numpy, no scipy: a command
+line can offer the names without importing the solvers).
 
 =====================  =====  ===================================================================
 name                   start  policy
@@ -21,47 +22,13 @@ flipteam-adaptive      A      flipteam-optimal on a learnt profile p_hat (eq. 24
 
 from __future__ import annotations
 
-from enum import StrEnum
 from functools import cached_property
 
 from .model import TeamModel
+from .names import LivePolicy, Strategy
 from .optimum import Optimum, solve_optimum
 from .policy import AlwaysPolicy, OptimalPolicy, PerformanceThresholdPolicy, Policy, StatePolicy, TheoremPolicy
 from .recursion import Schedule, theorem1
-
-_LIVE_PREFIX = "flipteam-"
-
-
-class Strategy(StrEnum):
-    ALWAYS_AUTONOMOUS = "always-autonomous"
-    ALWAYS_HUMAN = "always-human"
-    PERFORMANCE_THRESHOLD = "performance-threshold"
-    FLIPTEAM_THEOREM = "flipteam-theorem"
-    FLIPTEAM_STATE = "flipteam-state"
-    FLIPTEAM_OPTIMAL = "flipteam-optimal"
-    FLIPTEAM_ADAPTIVE = "flipteam-adaptive"
-
-    @property
-    def start_H(self) -> bool:
-        """alpha_1 = H (only always-human starts with the human)."""
-        return self is Strategy.ALWAYS_HUMAN
-
-    @property
-    def live(self) -> str | None:
-        """The live arbiter's name of a Flip-Team policy (``optimal`` ...); None for the others
-        (the baselines, and flipteam-adaptive: live, adaptation is a switch on any policy)."""
-        if self.startswith(_LIVE_PREFIX) and self is not Strategy.FLIPTEAM_ADAPTIVE:
-            return self.value.removeprefix(_LIVE_PREFIX)
-        return None
-
-
-#: The policies the live arbiter runs, ``theorem``, ``state``, ``optimal`` (its ``--policy``, the
-#: ``policy`` of :class:`arbiter.core.arbitration.ArbiterConfig`, the demo's list).
-LivePolicy = StrEnum("LivePolicy", [(s.live.upper(), s.live) for s in Strategy if s.live is not None])
-LivePolicy.__doc__ = "A live Flip-Team policy: a :class:`Strategy` of the arbiter, by its short name."
-LivePolicy.strategy = property(lambda self: Strategy(_LIVE_PREFIX + self.value))  # type: ignore[attr-defined]
-LivePolicy.__module__ = __name__
-
 
 class Solved:
     """Theorem 1's schedule and the exact optimum of one model, each solved once, when first used."""

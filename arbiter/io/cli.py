@@ -15,13 +15,14 @@ import math
 import sys
 
 
-class ConfigError(Exception):
+class ConfigError(ValueError):
     """THE usage or configuration error: a bad flag, file or combination, reported as one line
     ``<prog>: error: <message>`` with exit status 2 by :func:`run_command`.
 
     ``prog``, when set (a subcommand's parser sets it), replaces the command's name in that line.
-    Layers that cannot import this module (or that predate it) keep their own error class; the
-    command passes those in ``run_command(errors=...)``."""
+    A ValueError, for the callers that catch bad values as one. The core cannot import this
+    module (it imports only flipteam): its :class:`~arbiter.core.config.ConfigurationError` is
+    passed to ``run_command(errors=...)`` by the commands that build a core."""
 
     def __init__(self, message: str, prog: str | None = None):
         super().__init__(message)

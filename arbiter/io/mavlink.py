@@ -19,7 +19,7 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someon
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
-from .cli import ConfigError as _UsageError  # noqa: E402
+from .cli import ConfigError  # noqa: E402  (a bad URL or key is a configuration error)
 
 PARSE_ERRORS = (mavlink.MAVError, struct.error, ValueError, IndexError, KeyError, TypeError)
 
@@ -37,12 +37,6 @@ MAV_CMD_SIM_RESET = mavlink.MAV_CMD_USER_1  # 31010
 MAX_ABS_ALTITUDE = 1.0e5  # m
 MAX_ABS_VELOCITY = 1.0e3  # m/s
 
-
-class ConfigError(_UsageError, ValueError):
-    """A configuration problem; the message is one line naming it.
-
-    The commands' one configuration error (:class:`arbiter.io.cli.ConfigError`), and still a
-    ValueError for the callers that catch it as one."""
 
 
 def parse_udp_url(url: str) -> tuple[bool, str, int]:

@@ -24,6 +24,7 @@ import time
 
 from ..core import protocol as P
 from ..core.arbitration import Note, Publish, Tick
+from ..flipteam.names import LivePolicy
 from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, non_negative, non_negative_int, positive,
                       positive_int, run_command, zenoh_options)
 
@@ -43,7 +44,7 @@ def build_parser() -> OneLineParser:
     a("--fleet-start", type=positive_int, default=1, metavar="S",
       help="with --fleet: the vehicles are vS..vS+N-1 (several processes share a fleet; default 1)")
     a("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file (default quadrotor-altitude)")
-    a("--policy", choices=("theorem", "state", "optimal"), default="optimal",
+    a("--policy", choices=[p.value for p in LivePolicy], default=LivePolicy.OPTIMAL.value,
       help="switching policy: Theorem 1's regimes, its tables at x, or the exact optimum (default optimal)")
     a("--adaptive", action="store_true", help="decide on the learnt propensity profile (eq. 24) instead of the scenario's p")
     a("--adapt-every", type=positive_int, default=10, metavar="N", help="episodes between re-solves with --adaptive (default 10)")
@@ -77,7 +78,8 @@ def build_parser() -> OneLineParser:
 
 def _configure(argv):
     from ..core import protocol as P
-    from ..core.arbitration import Arbiter, ArbiterConfig, ConfigurationError, make_policy
+    from ..core.arbitration import Arbiter, ArbiterConfig, ConfigurationError
+    from ..flipteam.strategies import make_policy
     from ..flipteam.model import ModelError
     from ..flipteam.scenario import loads, read_text
 
@@ -321,7 +323,6 @@ def _main(argv, stop) -> int:
     import json
 
     from ..io import recording
-    from ..io.mavlink import ConfigError as LinkConfigError
     from ..io.mavlink_link import MavlinkLink
     from ..io.zenoh_link import ZenohLink
     from ..io.zenoh_session import ZenohSetupError
@@ -348,7 +349,7 @@ def _main(argv, stop) -> int:
                 format=recording.FORMAT, version=recording.VERSION, config=core.config, scenario_label=label,
                 scenario_text=text, sender=core.outbox.sender, started=time.time(), argv=list(argv)))
             lanes.append(Lane(core, mav, recorder))
-    except (LinkConfigError, recording.RecordingError, ValueError) as exc:
+    except (recording.RecordingError, ValueError) as exc:  # ConfigError is a ValueError
         for lane in lanes:
             lane.mav.close()
         raise ConfigError(str(exc).splitlines()[0]) from None

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..flipteam.names import LivePolicy
 from ..io.cli import ConfigError, OneLineParser, non_negative_int, run_command
 from .processes import Child, free_endpoint, free_port
 
 PROG = "flipteam demo"
-POLICIES = ("theorem", "state", "optimal")
+POLICIES = tuple(p.value for p in LivePolicy)
 
 
 def _policies(text: str) -> tuple[str, ...]:
@@ -40,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                                         "compare the live results with the offline Monte Carlo.")
     ap.add_argument("--episodes", type=int, help="episodes per policy (default 200 in lockstep, 5 with --realtime)")
     ap.add_argument("--policy", type=_policies, default=POLICIES, metavar="P[,P...]",
-                    help="policies to run, a subset of theorem,state,optimal (default all)")
+                    help=f"policies to run, a subset of {','.join(POLICIES)} (default all)")
     ap.add_argument("--scenario", default="quadrotor-altitude", help="packaged scenario or TOML file")
     ap.add_argument("--seed", type=non_negative_int, default=0, help="x_1 draws and the operator's draws (default 0)")
     ap.add_argument("--realtime", action="store_true", help="the vehicle runs on the wall clock (50 Hz telemetry)")
@@ -132,8 +133,9 @@ def offline(policy: str, scenario, seed: int, episodes: int):
     """The same policy offline: on the live run's random inputs, and on 10^4 fresh draws."""
     from operator_sim.human import HumanModel
 
-    from ..core.arbitration import make_policy
-    from ..evaluation.montecarlo import Draws, draw, episode_x1, simulate
+    from ..evaluation.montecarlo import Draws, draw, simulate
+    from ..flipteam.scenario import episode_x1
+    from ..flipteam.strategies import make_policy
 
     m = scenario.model
     human = HumanModel(m.p, m.K, seed=seed)
@@ -147,6 +149,8 @@ def offline(policy: str, scenario, seed: int, episodes: int):
 
 def p_hat_by_level(run: Run, p: np.ndarray) -> list[tuple[float, float | None, int]]:
     """Pooled p_hat (eq. 24) over the steps of each distinct true propensity: (p, p_hat, N)."""
+    from ..flipteam.propensity import pooled
+
     N = np.zeros(len(p), int)
     M = np.zeros(len(p), int)
     for e in run.episodes:
@@ -157,8 +161,7 @@ def p_hat_by_level(run: Run, p: np.ndarray) -> list[tuple[float, float | None, i
     out = []
     for level in sorted(set(np.round(p, 12))):
         sel = np.isclose(p, level)
-        n = int(N[sel].sum())
-        out.append((float(level), float(M[sel].sum()) / n if n else None, n))
+        out.append((float(level), pooled(N[sel], M[sel]), int(N[sel].sum())))
     return out
 
 

@@ -13,7 +13,8 @@ from arbiter.core.arbitration import (Arbiter, ArbiterConfig, ConfigurationError
                                       Publish, Sample, Telemetry, Tick)
 from arbiter.evaluation.montecarlo import Draws, simulate
 from arbiter.flipteam.scenario import episode_x1, load
-from arbiter.flipteam.strategies import LivePolicy, make_policy
+from arbiter.flipteam.names import LivePolicy
+from arbiter.flipteam.strategies import make_policy
 from tests.support.pure_loop import PureLoop
 
 EPISODES = 30

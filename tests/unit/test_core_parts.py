@@ -17,7 +17,8 @@ from arbiter.flipteam.quadrotor import double_integrator, hold_acceleration
 from arbiter.flipteam.recursion import theorem1
 from arbiter.flipteam.regime import Regime
 from arbiter.flipteam.scenario import load
-from arbiter.flipteam.strategies import LivePolicy, Strategy, make_policy
+from arbiter.flipteam.names import LivePolicy, Strategy
+from arbiter.flipteam.strategies import make_policy
 from plant_sim.dynamics import HoldController, transition_matrices
 
 
