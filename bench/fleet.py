@@ -65,7 +65,7 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
     this process's own delay in getting to it (its other vehicles' work: N real vehicles would
     each have their own CPU) is not counted against the arbiter; the latency as this process saw
     it is kept too (``p99_seen_ms``). The telemetry frames are packed with
-    :class:`arbiter.mavlink_common.FrameCodec`, the setpoints read with it (pymavlink's own
+    :class:`arbiter.io.mavlink.FrameCodec`, the setpoints read with it (pymavlink's own
     packing made this load generator take 0.38 cores at 100 vehicles)."""
     from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,
                                         SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram, split_frames)

@@ -1,7 +1,7 @@
 """Zenoh round trip between two Python processes, with subscriber callbacks run three ways: on a
 Python thread of the subscriber's own (``indirect=True``, eclipse-zenoh's default), directly on
 the Zenoh thread that received the sample (``indirect=False``), and so with that thread's Python
-thread state kept between calls (:func:`arbiter.zenoh_session.on_zenoh_thread`, what flipteam uses).
+thread state kept between calls (:func:`arbiter.io.zenoh_session.on_zenoh_thread`, what flipteam uses).
 
 Both sessions use Zenoh's low-latency transport, as flipteam's do; ``--transport-ab`` runs the
 kept setting on both transports instead (low-latency, and the default batched one).

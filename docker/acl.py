@@ -22,7 +22,7 @@ dictionary must hold, and one monitor identity for every vehicle:
 Every identity also learns where the subscribers of its vehicle's subtree are (egress
 ``declare_subscriber``): a zenoh client only sends a put for which it knows a subscriber, so a put
 that its ACL forbids still reaches the router, which drops and counts it. docs/security.md has the
-reasoning; tests/test_security.py runs the v1 file.
+reasoning; tests/system/test_security.py runs the v1 file.
 """
 
 from __future__ import annotations

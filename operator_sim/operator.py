@@ -1,7 +1,7 @@
 """The Zenoh shell around :class:`operator_sim.human.HumanModel`.
 
 Subscribes to ``flipteam/<vehicle>/decision`` and ``.../state``; validates every sample with an
-:class:`arbiter.protocol.Inbox` (refusals are counted, never acted on); answers EVERY accepted
+:class:`arbiter.core.protocol.Inbox` (refusals are counted, never acted on); answers EVERY accepted
 decision with an Intent for that step (``idle`` too, so a lockstep arbiter never waits for a
 timeout) and, when the human holds authority for the step, a Setpoint u = K_k x_hat on
 ``.../operator/setpoint``. The setpoint is put before the intent, but Zenoh does not order samples
@@ -100,7 +100,7 @@ class OperatorNode:
     def run(self, stop: threading.Event, duration: float | None = None,
             ready: threading.Event | None = None) -> Stats:
         """Open the session, serve until ``stop`` or ``duration`` s, close. Raises
-        :class:`arbiter.zenoh_session.ZenohSetupError` if the session cannot be opened."""
+        :class:`arbiter.io.zenoh_session.ZenohSetupError` if the session cannot be opened."""
         s = open_session(self.options)
         try:
             self.attach(s)

@@ -158,7 +158,7 @@ class FrameCodec:
     For the few messages sent or read at every control step (the setpoint, the telemetry
     triple, the echo): pymavlink builds a message object and a header object for every frame,
     ~8 us to pack one and 10-13 us to parse one; this takes 2-3 us. Unsigned frames only, and
-    messages of scalar fields only: everything else goes to pymavlink. tests/test_fuzz.py holds
+    messages of scalar fields only: everything else goes to pymavlink. tests/system/test_fuzz.py holds
     both directions to pymavlink, byte for byte and field for field.
     """
 

@@ -176,7 +176,7 @@ class MavlinkLink:
 
     def execute(self, action) -> None:
         mav = self.conn.mav
-        if isinstance(action, Forward):  # directly into its frame (mavlink_common.FrameCodec)
+        if isinstance(action, Forward):  # directly into its frame (mavlink.FrameCodec)
             SET_POSITION_TARGET_LOCAL_NED.send(
                 mav, action.time_boot_ms & 0xFFFFFFFF, self.system_id, VEHICLE_COMPONENT, mavlink.MAV_FRAME_LOCAL_NED,
                 TYPE_MASK_ACCELERATION, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -action.u[0], 0.0, 0.0)

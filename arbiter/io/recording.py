@@ -6,7 +6,7 @@ A recording is a directory:
   sender id), then one :class:`Record` per event the core consumed: the event and the actions it
   caused, as JSON (msgspec: floats round-trip exactly, bytes as base64). Each line is flushed, so
   a crash or kill -9 loses at most the line being written;
-- ``mavlink.tlog``: every MAVLink frame sent and received (see :mod:`arbiter.tlog`).
+- ``mavlink.tlog``: every MAVLink frame sent and received (see :mod:`arbiter.io.tlog`).
 
 :func:`replay` rebuilds the core from the header, feeds it the recorded events and compares what
 it emits with the recorded actions, byte for byte: the same decisions, the same setpoints, the

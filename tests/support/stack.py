@@ -1,6 +1,6 @@
 """The live system on loopback for the integration and fault tests: plant_sim, the arbiter and
 operator_sim as real processes (``flipteam`` subcommands), real UDP MAVLink, real Zenoh sessions.
-What the tests read back is the arbiter's own recording (:mod:`arbiter.recording`) and the
+What the tests read back is the arbiter's own recording (:mod:`arbiter.io.recording`) and the
 processes' ``stats`` lines."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The live state estimate: the cached-gain filter of arbiter.estimation against a filterpy
+"""The live state estimate: the cached-gain filter of arbiter.core.estimation against a filterpy
 KalmanFilter stepped in full on the same samples."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""arbiter.protocol: key expressions, payload round trips, every refusal reason, garbage never raises."""
+"""arbiter.core.protocol: key expressions, payload round trips, every refusal reason, garbage never raises."""
 
 import json
 import math
