@@ -47,3 +47,16 @@ def test_a_wrong_import_breaks_its_contract(tmp_path, module, line, contract):
     assert r.returncode == 1, r.stdout + r.stderr
     broken = r.stdout.split("Broken contracts")[-1]
     assert contract in broken and module.replace("/", ".").removesuffix(".py") in broken, r.stdout
+
+
+def test_no_class_is_over_250_lines_without_a_reason():
+    """Issue 12's rule: a class over ~250 lines says why in its docstring ("Long because ...")."""
+    import ast
+
+    long = []
+    for path in sorted(p for pkg in PACKAGES[:3] for p in (ROOT / pkg).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and node.end_lineno - node.lineno + 1 > 250:
+                if "Long because" not in (ast.get_docstring(node) or ""):
+                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
+    assert not long, long
