@@ -5,9 +5,11 @@ followed by exactly one raw MAVLink frame (header, payload, CRC and, if signed, 
 pymavlink's ``mavlogdump.py`` and ``mavutil.mavlink_connection("file.tlog")`` read it.
 
 pymavlink's own ``setup_logfile()`` writes nothing on UDP links, so the vehicle and the arbiter
-record frames themselves: outgoing frames by wrapping the connection's ``write`` (one call per frame), incoming
-frames from ``msg.get_msgbuf()`` after decoding. Bytes that do not decode as a frame (bad CRC,
-garbage, truncated) are counted, not recorded: a reader could not resynchronise on them.
+record frames themselves: outgoing frames by wrapping the connection's ``write`` (one call per
+frame); incoming frames as they were received, cut from the datagram at their frame boundaries
+(``mavlink.split_frames``), most of them never decoded (the arbiter decodes only what it reads;
+frames pymavlink parsed are written from ``msg.get_msgbuf()``). Bytes that are not a frame (bad
+CRC, garbage, truncated) are counted, not recorded: a reader could not resynchronise on them.
 Each record is flushed so that a crash or kill loses at most the record being written; a receiver
 may flush the frames of one datagram together (``flush=False``, then :meth:`TlogWriter.flush`).
 """
