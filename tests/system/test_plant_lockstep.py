@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from plant_sim.dynamics import AltitudeDynamics, transition_matrices
+from tests.support.telemetry import assert_units_and_signs
 from tests.support.harness import GroundLink, PlantProcess, free_port, mavlink
 
 K = np.array([-1.63558709, -2.43850759])  # the paper's human LQR gain, u = K x
@@ -69,12 +70,7 @@ def test_telemetry_units_and_signs_follow_the_spec():
         alt = next(m for m in reversed(link.received) if m.get_type() == "ALTITUDE")
         gpi = next(m for m in reversed(link.received) if m.get_type() == "GLOBAL_POSITION_INT")
         lpn = next(m for m in reversed(link.received) if m.get_type() == "LOCAL_POSITION_NED")
-        assert alt.time_usec == 0 and gpi.time_boot_ms == 0 and lpn.time_boot_ms == 0
-        assert (alt.altitude_local, alt.altitude_relative, alt.altitude_amsl) == (12.5, 12.5, 412.5)
-        assert gpi.relative_alt == 12500 and gpi.alt == 412500  # mm; alt is AMSL
-        assert gpi.vz == 200  # cm/s, down positive: climbing at -2 m/s up is descending
-        assert gpi.hdg == 65535  # unknown
-        assert (lpn.z, lpn.vz) == (-12.5, 2.0)  # NED
+        assert_units_and_signs(alt, gpi, lpn, altitude=12.5, velocity=-2.0, home_amsl=400.0)
         hb = link.wait_type("HEARTBEAT", 3)
         assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
         assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1

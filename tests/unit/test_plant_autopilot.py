@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from arbiter.io.mavlink import MAV_CMD_SIM_RESET, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink
+from tests.support.telemetry import assert_units_and_signs
 from plant_sim.autopilot import (COPY_ANSWER_INTERVAL, MODE_FAILSAFE, MODE_HOLD, MODE_OFFBOARD, Ack, Autopilot, Echo,
                                  Heartbeat, Log, StatusText, Telemetry, check_reset, check_setpoint)
 from plant_sim.config import ConfigError, VehicleConfig
@@ -319,9 +320,4 @@ def test_telemetry_units_and_signs_follow_the_spec():
                     Telemetry(0, 0, 12.5, -2.0))
     alt, gpi, lpn = mavlink.MAVLink(None).parse_buffer(wire.data)
     assert [m.get_type() for m in (alt, gpi, lpn)] == ["ALTITUDE", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"]
-    assert alt.time_usec == 0 and gpi.time_boot_ms == 0 and lpn.time_boot_ms == 0
-    assert (alt.altitude_local, alt.altitude_relative, alt.altitude_amsl) == (12.5, 12.5, 412.5)
-    assert gpi.relative_alt == 12500 and gpi.alt == 412500  # mm; alt is AMSL
-    assert gpi.vz == 200  # cm/s, down positive: climbing at -2 m/s up is descending
-    assert gpi.hdg == 65535  # unknown
-    assert (lpn.z, lpn.vz) == (-12.5, 2.0)  # NED
+    assert_units_and_signs(alt, gpi, lpn, altitude=12.5, velocity=-2.0, home_amsl=400.0)
