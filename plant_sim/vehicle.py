@@ -21,8 +21,8 @@ import time
 
 from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, PARSE_ERRORS,
                                 POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION,
-                                guard_stream_timestamps, mavlink, mavutil, parse_datagram, parse_udp_url, probe_bind,
-                                split_frames)
+                                guard_stream_timestamps, mavlink, mavutil, parse_datagram, parse_udp_url, peer_for,
+                                probe_bind, split_frames, udp_sender)
 from arbiter.io.signals import StopRequest
 from arbiter.io.tlog import TlogWriter
 
@@ -36,6 +36,9 @@ SYSTEM_ID = 1
 COMPONENT_ID = 1
 MAX_DATAGRAM = 1200  # bytes: batched frames are flushed before a datagram grows past this
 _DRAIN_LIMIT = 256  # datagrams per poll, so timers are never starved by a flood
+#: udpin: the arbiter's address may change (a restarted arbiter) after this long without a valid
+#: frame from it: three of its 1 Hz heartbeats
+PEER_SILENCE = 3.0  # s
 _HEARTBEAT_BASE_MODE = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
                         | mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 _I32 = (-(2**31), 2**31 - 1)
@@ -65,7 +68,9 @@ class Vehicle:
         self._counters = dict.fromkeys((
             "frames_sent", "frames_received", "bad_frames", "parse_errors", "truncated_datagrams",
             "socket_errors", "unknown_messages", "ignored_messages", "not_for_us", "unsigned_dropped",
-            "bad_signature_dropped"), 0)
+            "bad_signature_dropped", "foreign_source"), 0)
+        self._peer = None  # the arbiter's address (mavlink.Peer): the only one answered and heard
+        self._valid = False  # the datagram being handled held a valid (authentic) frame
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -86,7 +91,10 @@ class Vehicle:
         except (OSError, ValueError) as e:
             self.close()
             raise ConfigError(f"--mavlink {cfg.mavlink!r}: {getattr(e, 'strerror', None) or e}") from None
-        self._inner_write = conn.write
+        # Answer the arbiter only (issue 14): udpout's destination, or in udpin the source of the
+        # first valid frame, never pymavlink's udpin list of every address ever heard from.
+        self._peer = peer_for(cfg.mavlink, PEER_SILENCE)
+        self._inner_write = udp_sender(conn.port, self._peer)
 
         def write(buf):  # pymavlink writes exactly one frame per call: count and record it here
             self._counters["frames_sent"] += 1
@@ -187,16 +195,26 @@ class Vehicle:
     # ------------------------------------------------------------------ receive
 
     def _drain(self) -> None:
-        conn = self._conn
+        recvfrom, peer = self._conn.port.recvfrom, self._peer
         for _ in range(_DRAIN_LIMIT):
             try:
-                data = conn.recv()
+                data, addr = recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionRefusedError:  # an ICMP error of an earlier send: not a datagram
+                continue
             except OSError:
                 self._counters["socket_errors"] += 1
                 return
-            if not data:
-                return
+            now = time.monotonic()
+            if addr != peer.address and not peer.candidate(now):
+                self._counters["foreign_source"] += 1  # not parsed: O(1), nothing kept of it
+                continue
+            self._valid = False
             self._handle_datagram(data)
+            if self._valid:
+                if peer.heard_from(addr, now) != addr:
+                    self._log(f"MAVLink arbiter at {addr[0]}:{addr[1]}")
 
     def _handle_datagram(self, data: bytes) -> None:
         # Unsigned: the setpoint frames straight from their bytes (FrameCodec), the rest through
@@ -211,6 +229,7 @@ class Vehicle:
                 self._parse(frame)
                 continue
             self._counters["frames_received"] += 1
+            self._valid = True  # its CRC checked, and the link is unsigned
             if self._tlog is not None:
                 self._tlog.write(frame)
             try:
@@ -236,6 +255,8 @@ class Vehicle:
             self._counters["bad_frames"] += 1
             return
         self._counters["frames_received"] += 1
+        if self.cfg.signing_key is None or m.get_signed():
+            self._valid = True
         if self._tlog is not None:
             self._tlog.write(m.get_msgbuf())
         if mtype.startswith("UNKNOWN_"):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import errno
+import math
 import operator
 import os
 import socket
@@ -58,6 +59,64 @@ def parse_udp_url(url: str) -> tuple[bool, str, int]:
     except socket.gaierror as e:
         raise ConfigError(f"--mavlink {url!r}: cannot resolve host {host!r}: {e.strerror}") from None
     return scheme != "udpout", host, port
+
+
+class Peer:
+    """The one UDP address an endpoint answers to (issue 14; docs/security.md, "UDP endpoints").
+
+    A listening endpoint (udpin) starts with no peer and adopts the source of the first datagram
+    holding a *valid* frame (the shell judges: decoded, from the expected system, authentic with
+    signing); a sending endpoint (udpout) has its destination as a fixed peer. A datagram from any
+    other address is foreign: refused before parsing, O(1), and no state is kept of it. The peer
+    moves only when it has been silent (no valid frame) for ``silence`` seconds and a valid frame
+    comes from a new address: a vehicle restarted on a new port is found again, a stranger
+    replaying captured frames while the vehicle talks takes nothing over.
+
+    pymavlink's udpin instead adds every source to a client list that never expires and sends
+    every frame to all of it: one stray datagram leaked the vehicle's setpoints to its sender.
+    """
+
+    __slots__ = ("address", "fixed", "heard", "silence")
+
+    def __init__(self, silence: float, fixed: tuple | None = None):
+        self.address = fixed  # (host, port), or None before the first valid frame
+        self.fixed = fixed is not None
+        self.heard = -math.inf  # when the peer's last valid frame came
+        self.silence = silence
+
+    def candidate(self, now: float) -> bool:
+        """May a datagram from an address other than the peer's be parsed (and its address
+        adopted if it holds a valid frame)? Only while there is no peer or it is silent."""
+        return not self.fixed and now - self.heard >= self.silence
+
+    def heard_from(self, addr: tuple, now: float) -> tuple | None:
+        """A valid frame came from ``addr`` (the peer or an admitted candidate): the previous
+        address if the peer moved (None for the first peer), else ``addr`` itself."""
+        old, self.address, self.heard = self.address, addr, now
+        return old
+
+
+def peer_for(url: str, silence: float) -> Peer:
+    """The :class:`Peer` of a pymavlink UDP URL: udpout's destination is fixed; udpin learns it."""
+    server, host, port = parse_udp_url(url)
+    return Peer(silence, None if server else (socket.gethostbyname(host), port))
+
+
+def udp_sender(sock: socket.socket, peer: Peer):
+    """A ``write(buf)`` for a pymavlink connection that sends to the peer only (nothing before
+    there is one); a send error (an ICMP error reported late) loses that frame, as pymavlink's
+    own write does."""
+    sendto = sock.sendto
+
+    def write(buf) -> None:
+        addr = peer.address
+        if addr is not None:
+            try:
+                sendto(buf, addr)
+            except OSError:
+                pass
+
+    return write
 
 
 def probe_bind(host: str, port: int, url: str) -> None:

@@ -18,7 +18,8 @@ import time
 from ..core.arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
 from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, PARSE_ERRORS,
                       SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, ConfigError, guard_stream_timestamps,
-                      mavlink, mavutil, parse_datagram, parse_udp_url, probe_bind, split_frames)
+                      mavlink, mavutil, parse_datagram, parse_udp_url, peer_for, probe_bind, split_frames,
+                      udp_sender)
 from .tlog import TlogWriter
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -36,7 +37,7 @@ class MavlinkLink:
     carries out Forward and ResetVehicle actions; ``heartbeat()`` is due at 1 Hz."""
 
     def __init__(self, url: str, system_id: int = 1, signing_key: bytes | None = None,
-                 tlog_path: str | None = None, clock=time.time, log=None):
+                 tlog_path: str | None = None, clock=time.time, log=None, silence: float = 1.5):
         server, host, port = parse_udp_url(url)
         if not 1 <= system_id <= 255:
             raise ConfigError(f"--system-id: must be 1..255, got {system_id}")
@@ -49,7 +50,12 @@ class MavlinkLink:
             conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=COMPONENT_ID)
         except (OSError, ValueError) as e:
             raise ConfigError(f"--mavlink {url!r}: {getattr(e, 'strerror', None) or e}") from None
-        inner_write = conn.write
+        # The vehicle: the only address sent to and listened to (mavlink.Peer, issue 14), silent
+        # for ``silence`` s (the telemetry timeout) before another may take its place. The socket
+        # is read here and written to the peer only, never through pymavlink's udpin client list.
+        self.peer = peer_for(url, silence)
+        self.sock = conn.port
+        inner_write = udp_sender(self.sock, self.peer)
 
         def write(buf):  # one frame per call: record it
             if self.tlog is not None:
@@ -65,9 +71,11 @@ class MavlinkLink:
         self.frames_in = 0
         self.frames_out = 0
         self.frames_passed = 0  # not decoded: messages the arbiter does not use
+        self.frames_foreign = 0  # datagrams refused unread: not from the vehicle's address
+        self._valid = False  # the datagram being read held a valid frame of the vehicle
 
     def fileno(self) -> int:
-        return self.conn.port.fileno()
+        return self.sock.fileno()
 
     def close(self) -> None:
         try:
@@ -82,35 +90,58 @@ class MavlinkLink:
     def receive(self, limit: int = _DRAIN_LIMIT) -> list:
         """Events of the datagrams waiting on the socket, at most ``limit`` of them (non-blocking)."""
         events = []
+        recvfrom, peer = self.sock.recvfrom, self.peer
         for _ in range(limit):
             try:
-                data = self.conn.recv()
+                data, addr = recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:  # an ICMP error of an earlier send: not a datagram
+                continue
             except OSError:
                 events.append(MavlinkRefused(now=self.clock(), reason="socket-error"))
                 break
-            if not data:
-                break
             now = self.clock()
-            frames = split_frames(data)
-            if frames is None:  # not whole frames: pymavlink sorts the bytes out
-                events += self._decode(data, now)
-                frames = ()
-            for msgid, frame in frames:  # in order: a reset's ACK comes before the next sample
-                if msgid not in DECODED:
-                    self._pass_over(frame, now)
-                elif msgid == LPN and self.signing_key is None and (lpn := LOCAL_POSITION_NED.read(frame)):
-                    self.frames_in += 1
-                    if self.tlog is not None:
-                        self.tlog.write(frame, now, flush=False)
-                    system, component, f = lpn
-                    ev = self._telemetry(now, system, component, f.time_boot_ms, f.z, f.vz)
-                    if ev is not None:
-                        events.append(ev)
-                else:
-                    events += self._decode(frame, now)
-            if self.tlog is not None:
-                self.tlog.flush()  # the datagram's frames in one write
+            if addr == peer.address:
+                self._valid = False
+                self._datagram(data, now, events)
+                if self._valid:
+                    peer.heard = now
+            elif peer.candidate(now):  # no vehicle yet, or it has been silent: adopt a valid sender
+                self._valid = False
+                self._datagram(data, now, events)
+                if self._valid:
+                    old = peer.heard_from(addr, now)
+                    if self.log is not None:
+                        self.log(f"MAVLink {self.url}: vehicle at {addr[0]}:{addr[1]}"
+                                 + ("" if old is None else f" (was {old[0]}:{old[1]}, silent)"))
+            else:  # a stranger: not parsed, nothing kept but the count
+                self.frames_foreign += 1
+                events.append(MavlinkRefused(now=now, reason="foreign-source"))
         return events
+
+    def _datagram(self, data: bytes, now: float, events: list) -> None:
+        """The events of one datagram's frames onto ``events``; ``self._valid`` set if one of
+        them was a valid frame of the vehicle (a Telemetry, VehicleHeartbeat or ResetAck)."""
+        frames = split_frames(data)
+        if frames is None:  # not whole frames: pymavlink sorts the bytes out
+            events += self._decode(data, now)
+            frames = ()
+        for msgid, frame in frames:  # in order: a reset's ACK comes before the next sample
+            if msgid not in DECODED:
+                self._pass_over(frame, now)
+            elif msgid == LPN and self.signing_key is None and (lpn := LOCAL_POSITION_NED.read(frame)):
+                self.frames_in += 1
+                if self.tlog is not None:
+                    self.tlog.write(frame, now, flush=False)
+                system, component, f = lpn
+                ev = self._telemetry(now, system, component, f.time_boot_ms, f.z, f.vz)
+                if ev is not None:
+                    events.append(ev)
+            else:
+                events += self._decode(frame, now)
+        if self.tlog is not None:
+            self.tlog.flush()  # the datagram's frames in one write
 
     def _decode(self, data: bytes, now: float) -> list:
         """Events of the frames in ``data``, decoded by pymavlink."""
@@ -151,8 +182,10 @@ class MavlinkLink:
             signed = m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED
             return MavlinkRefused(now=now, reason="bad-signature" if signed else "unsigned")
         if mtype == "HEARTBEAT":
+            self._valid = True
             return VehicleHeartbeat(now=now, mode=int(m.custom_mode))
         if mtype == "COMMAND_ACK" and m.command == MAV_CMD_SIM_RESET:
+            self._valid = True
             return ResetAck(now=now, accepted=m.result == mavlink.MAV_RESULT_ACCEPTED)
         if mtype == "STATUSTEXT" and self.log is not None and m.severity <= mavlink.MAV_SEVERITY_WARNING:
             self.log(f"vehicle: {m.text}")
@@ -170,6 +203,7 @@ class MavlinkLink:
             return MavlinkRefused(now=now, reason="non-finite")
         if abs(z) > MAX_ABS_ALTITUDE or abs(vz) > MAX_ABS_VELOCITY:
             return MavlinkRefused(now=now, reason="absurd")
+        self._valid = True
         return Telemetry(now=now, time_boot_ms=int(time_boot_ms), altitude=-z, velocity=-vz)
 
     # ------------------------------------------------------------------ out

@@ -344,7 +344,7 @@ def _main(argv, stop) -> int:
             url = args.mavlink if not fleet else f"{scheme}:{host}:{int(port) + i}"
             d = None if root is None else (recording.prepare(root / core.keys.vehicle) if fleet else root)
             mav = MavlinkLink(url, args.system_id, key, None if d is None else str(d / recording.TLOG),
-                              log=None if args.quiet else log)
+                              log=None if args.quiet else log, silence=args.telemetry_timeout)
             recorder = None if d is None else recording.EventLog(d, recording.Header(
                 format=recording.FORMAT, version=recording.VERSION, config=core.config, scenario_label=label,
                 scenario_text=text, sender=core.outbox.sender, started=time.time(), argv=list(argv)))

@@ -1,0 +1,188 @@
+"""Issue 14: the arbiter's MAVLink link answers its vehicle only (arbiter.io.mavlink.Peer).
+
+Real processes (plant, arbiter, operator via tests.support.stack), real loopback sockets. A
+stranger sends garbage, well-formed frames of the vehicle's system (unsigned, or signed with a
+wrong key), and the vehicle's own frames captured from its .tlog, from its own port while the
+vehicle keeps talking: the stranger's socket receives nothing, the vehicle every setpoint, and
+each stranger's datagram is one ``mavlink/foreign-source`` refusal in the diagnostics and the
+recording. A vehicle restarted on a new port is found again after the telemetry timeout. In a
+fleet, a vehicle sending to another vehicle's link receives nothing from it.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import select
+import signal
+import socket
+import time
+
+import pytest
+
+from arbiter.core.arbitration import MavlinkRefused
+from arbiter.io.mavlink import mavlink, split_frames
+from arbiter.tools.processes import Child, free_port, free_ports
+from tests.support.stack import Stack, forwards, stats_line, wait_until
+
+SLOW = ("--response-delay", "0.02")  # ~50 steps/s in lockstep: the run lasts seconds, not one
+
+
+def _stranger() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.setblocking(False)
+    return s
+
+
+def _drain(sock: socket.socket, timeout: float) -> int:
+    """Datagrams that arrived on ``sock`` within ``timeout`` s (waits for the first one only)."""
+    n = 0
+    if select.select([sock], [], [], timeout)[0]:
+        while True:
+            try:
+                sock.recv(65536)
+            except BlockingIOError:
+                return n
+            n += 1
+    return n
+
+
+def _captured(tlog) -> list[bytes]:
+    """The plant's own frames (system 1, component 1) from its .tlog: 8-byte stamp, then a frame."""
+    data, i, out = tlog.read_bytes(), 0, []
+    while i + 8 + 10 <= len(data):
+        j = i + 8
+        length = 12 + data[j + 1] + (13 if data[j + 2] & 0x01 else 0)
+        frames = split_frames(data[j:j + length])
+        if not frames:
+            break
+        if data[j + 5] == 1 and data[j + 6] == 1:
+            out.append(frames[0][1])
+        i = j + length
+    return out
+
+
+def _encoder(key: bytes | None):
+    """Someone else's encoder, as the vehicle (system 1, component 1), signing with ``key``."""
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    if key is not None:
+        enc.signing.secret_key = key
+        enc.signing.sign_outgoing = True
+        enc.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+    return enc
+
+
+def _foreign_refusals(records) -> int:
+    return sum(isinstance(r.event, MavlinkRefused) and r.event.reason == "foreign-source" for r in records)
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+def test_a_stranger_receives_nothing_and_takes_nothing_over(tmp_path, signed):
+    key_args = []
+    if signed:
+        key_file = tmp_path / "mavlink.key"
+        key_file.write_text(secrets.token_hex(32) + "\n")
+        os.chmod(key_file, 0o600)
+        key_args = ["--signing-key", str(key_file)]
+    tlog = tmp_path / "plant.tlog"
+    st = Stack(tmp_path, "--policy", "state", "--episodes", "6", *key_args, operator_args=SLOW,
+               plant_args=["--tlog", str(tlog), *key_args])
+    stranger = _stranger()
+    sent = received = 0
+    try:
+        st.wait_line(st.arbiter, "vehicle at 127.0.0.1:", 60)
+        captured = wait_until(lambda: len(f := _captured(tlog)) >= 20 and f, 30, "20 frames of the vehicle")
+        enc = _encoder(secrets.token_bytes(32) if signed else None)
+        well_formed = [enc.local_position_ned_encode(0, 0, 0, -10.0, 0, 0, 0).pack(enc),
+                       enc.heartbeat_encode(2, 0, 0, 0, 4).pack(enc)]
+        t0, n0 = time.time(), len(forwards(st.records()))
+        # While the vehicle keeps talking: garbage, frames as the vehicle, its own frames again.
+        for i in range(300):
+            datagram = (b"\x00garbage", *well_formed, captured[i % len(captured)])[i % 4]
+            stranger.sendto(datagram, ("127.0.0.1", st.udp))
+            sent += 1
+            received += _drain(stranger, 0.005)
+        # ... and listen on long after: the arbiter sends many setpoints meanwhile.
+        wait_until(lambda: len(forwards(st.records())) >= n0 + 100, 60, "100 more setpoints")
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            received += _drain(stranger, 0.1)
+        assert st.wait_arbiter(120) == 0, st.arbiter.tail()
+        received += _drain(stranger, 0.5)
+    finally:
+        stranger.close()
+        st.stop()
+    records = st.records()
+    assert len([f for t, f in forwards(records) if t > t0]) >= 100
+    assert received == 0  # not one frame of the arbiter's reached the stranger
+    arbiter, plant = st.stats(), stats_line(st.plant, "plant")
+    assert plant["setpoints_accepted"] == arbiter["counters"]["steps"], (plant, arbiter)  # no step lost
+    mavlink_refused = {k: v for k, v in arbiter["refused"].items() if k.startswith("mavlink/")}
+    assert mavlink_refused == {"mavlink/foreign-source": sent}, mavlink_refused  # each counted, unparsed
+    assert _foreign_refusals(records) == sent  # in the recording too
+
+
+def test_a_vehicle_restarted_on_a_new_port_is_found_again(tmp_path):
+    st = Stack(tmp_path, "--policy", "optimal", "--episodes", "6", operator_args=SLOW)
+    try:
+        i = st.wait_line(st.arbiter, "vehicle at 127.0.0.1:", 60)
+        old = st.arbiter.lines[i].rsplit(":", 1)[1].strip()
+        wait_until(lambda: len(forwards(st.records())) >= 10, 30, "10 setpoints")
+        st.plant.proc.send_signal(signal.SIGKILL)
+        st.plant.proc.wait(10)
+        t_kill = time.time()
+        st.start_plant()
+        j = st.wait_line(st.arbiter, "(was 127.0.0.1:", 60, after=i + 1)
+        assert f"(was 127.0.0.1:{old}, silent)" in st.arbiter.lines[j]
+        assert st.wait_arbiter(timeout=90) == 0, st.arbiter.tail()
+    finally:
+        st.stop()
+    new_port = st.arbiter.lines[j].split("vehicle at 127.0.0.1:", 1)[1].split()[0]
+    assert new_port != old
+    new = stats_line(st.plants[-1], "plant")
+    assert st.stats()["episodes"] == 6 and new["steps"] >= 30 and new["resets_accepted"] >= 1, new
+    assert any(t > t_kill for t, _ in forwards(st.records()))
+
+
+def test_a_fleet_keeps_each_vehicles_address_apart(tmp_path):
+    """Three vehicles of system 1: v1 and v2 on their own links, a third one (misconfigured)
+    sending to v1's link once v1 is flying. It receives nothing; v1 and v2 receive exactly their
+    own cores' setpoints."""
+    n, episodes = 2, 8
+    base = free_ports(n)
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    rec = tmp_path / "fleet"
+    arbiter = Child("arbiter", ["arbiter", "--fleet", str(n), "--mavlink", f"udpin:127.0.0.1:{base}",
+                                "--listen", endpoint, "--reset-vehicle", "--await-operator", "10",
+                                "--episodes", str(episodes), "--operator-timeout", "2", "--record", str(rec)])
+    procs = [arbiter]
+    try:
+        plants = []
+        for i in range(1, n + 1):
+            procs.append(Child(f"operator{i}", ["operator", "--vehicle", f"v{i}", "--connect", endpoint,
+                                                 "--seed", str(i), "--quiet", *SLOW]))
+            plants.append(Child(f"plant{i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i - 1}",
+                                              "--clock", "lockstep", "--setpoint-timeout", "5"]))
+        procs += plants
+        wait_until(lambda: sum("vehicle at" in ln for ln in arbiter.lines) == n, 60, "both vehicles found")
+        stray = Child("plant3", ["plant", "--mavlink", f"udpout:127.0.0.1:{base}", "--clock", "lockstep"])
+        procs.append(stray)
+        wait_until(lambda: any("system 1/1 on" in ln for ln in stray.lines), 30, "the stray vehicle up")
+        assert arbiter.proc.wait(120) == 0, arbiter.tail(5)
+    finally:
+        for c in reversed(procs):
+            c.stop()
+    stats = {s["vehicle"]: s for s in (stats_line_all(arbiter))}
+    assert stats_line(stray, "plant")["frames_received"] == 0  # nothing of v1's (nor v2's) reached it
+    assert stats["v1"]["refused"].get("mavlink/foreign-source", 0) >= 1, stats["v1"]  # it was heard, refused
+    for i, plant in enumerate(plants, start=1):
+        p = stats_line(plant, "plant")
+        assert p["setpoints_accepted"] == stats[f"v{i}"]["counters"]["steps"], (i, p, stats[f"v{i}"])
+
+
+def stats_line_all(child: Child) -> list[dict]:
+    import json
+
+    head = "flipteam arbiter: stats "
+    return [json.loads(ln[len(head):]) for ln in child.lines if ln.startswith(head)]
