@@ -34,6 +34,7 @@ from arbiter.io.mavlink import TYPE_MASK_ACCELERATION, mavlink
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
 from tests.support.processes import ROOT, free_endpoint, free_port, start, stop
 from tests.support.stack import Stack, published, stats_line, wait_until
+from tests.support.spoof import spoofed
 
 SCENARIO = str(ROOT / "tests" / "scenarios" / "override-prone.toml")
 SEED = "2"
@@ -128,12 +129,14 @@ def test_signed_link_runs_and_forgeries_are_dropped_and_counted(tmp_path):
             *[(_encoder(191, wrong), TYPE_MASK_ACCELERATION)] * 2,
             (_encoder(191, key), 0)]  # the control: signed with the key, so it is checked (and rejected: type_mask)
         for enc, mask in to_plant:
-            forged.sendto(enc.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 0, 0, 0, 0, 0, 0, 0, 0, -5.0, 0, 0)
-                          .pack(enc), ("127.0.0.1", plant_port))
+            # as the arbiter (issue 14: anyone else is refused unread, tests/system/test_foreign_source.py)
+            spoofed(enc.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 0, 0, 0, 0, 0, 0, 0, 0, -5.0, 0, 0)
+                    .pack(enc), ("127.0.0.1", st.udp), ("127.0.0.1", plant_port))
         to_arbiter = [*[(_encoder(1, None), -50.0)] * 3, (_encoder(1, wrong, 2**46), -50.0), *[(_encoder(1, wrong), -50.0)] * 2,
                       (_encoder(1, key), float("nan"))]  # the control: signed, so checked (non-finite)
         for enc, z in to_arbiter:
-            forged.sendto(enc.local_position_ned_encode(0, 0, 0, z, 0, 0, 0).pack(enc), ("127.0.0.1", st.udp))
+            spoofed(enc.local_position_ned_encode(0, 0, 0, z, 0, 0, 0).pack(enc), ("127.0.0.1", plant_port),
+                    ("127.0.0.1", st.udp))  # as the vehicle
         s, sub, refused = _diagnostics(st.endpoint)
         try:
             wait_until(lambda: refused.get("mavlink/non-finite") == 1 and refused.get("mavlink/unsigned") == 3
