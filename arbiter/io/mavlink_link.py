@@ -91,7 +91,8 @@ class MavlinkLink:
         """Events of the datagrams waiting on the socket, at most ``limit`` of them (non-blocking)."""
         events = []
         recvfrom, peer = self.sock.recvfrom, self.peer
-        for _ in range(limit):
+        foreign = 0  # strangers' datagrams do not count against ``limit``: drained in one call, not
+        while limit > 0:  # one loop wake-up each (a flood's cost), at most _DRAIN_LIMIT of them
             try:
                 data, addr = recvfrom(65536)
             except (BlockingIOError, InterruptedError):
@@ -103,11 +104,13 @@ class MavlinkLink:
                 break
             now = self.clock()
             if addr == peer.address:
+                limit -= 1
                 self._valid = False
                 self._datagram(data, now, events)
                 if self._valid:
                     peer.heard = now
             elif peer.candidate(now):  # no vehicle yet, or it has been silent: adopt a valid sender
+                limit -= 1
                 self._valid = False
                 self._datagram(data, now, events)
                 if self._valid:
@@ -118,6 +121,9 @@ class MavlinkLink:
             else:  # a stranger: not parsed, nothing kept but the count
                 self.frames_foreign += 1
                 events.append(MavlinkRefused(now=now, reason="foreign-source"))
+                foreign += 1
+                if foreign >= _DRAIN_LIMIT:
+                    break
         return events
 
     def _datagram(self, data: bytes, now: float, events: list) -> None:

@@ -9,7 +9,11 @@ sockets exercise the real parsers, timers and repeat logic; nothing is mocked::
 The proxy listens on ``vehicle_port``; the vehicle is started with ``--mavlink
 udpout:127.0.0.1:<vehicle_port>``. What it receives there goes "to_ground", to
 ``127.0.0.1:<ground_port>``, from one ephemeral socket, so the ground sees one peer. What comes
-back on that socket goes "to_vehicle", to the last vehicle address seen.
+back on that socket goes "to_vehicle", to the vehicle's address: the first that sent to
+``vehicle_port``, replaced only after it has been silent for ``silence`` s (a restarted vehicle;
+arbiter.io.mavlink.Peer, issue 14). A datagram from any other address (to ``vehicle_port`` while
+the vehicle talks, or to the ephemeral socket from anyone but the ground) is counted as
+``foreign`` and dropped, before the faults' draws: nothing of the ground's reaches a stranger.
 
 Each direction has its own ``Faults``, applied per datagram in this order: drop (probability),
 duplicate (probability: a second copy goes out right behind the first), reorder (probability:
@@ -43,13 +47,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from arbiter.io.mavlink import Peer
 from arbiter.io.cli import ConfigError, OneLineParser, port, positive, run_command
 from arbiter.io.signals import StopRequest
 
 PROG = "udp_proxy"
 DIRECTIONS = ("to_ground", "to_vehicle")
 COUNTERS = ("received", "forwarded", "dropped", "duplicated", "reordered", "delayed",
-            "unroutable", "send_errors")
+            "unroutable", "send_errors", "foreign")
 _MAX_DATAGRAM = 65535
 _RCVBUF = 1 << 20  # bytes asked for (the kernel caps it at net.core.rmem_max)
 
@@ -113,12 +118,13 @@ class UdpProxy:
     """
 
     def __init__(self, vehicle_port: int, ground_port: int, *, to_ground: Faults = Faults(),
-                 to_vehicle: Faults = Faults(), seed: int = 0, host: str = "127.0.0.1") -> None:
+                 to_vehicle: Faults = Faults(), seed: int = 0, host: str = "127.0.0.1",
+                 silence: float = 1.5) -> None:
         streams = np.random.SeedSequence(seed).spawn(2)
         self._dirs = {name: _Direction(f, np.random.default_rng(s))
                       for name, f, s in zip(DIRECTIONS, (to_ground, to_vehicle), streams)}
-        self.ground = (host, ground_port)
-        self.vehicle: tuple | None = None  # the last address the vehicle sent from
+        self.ground = (socket.gethostbyname(host), ground_port)  # as recvfrom names it
+        self._peer = Peer(silence)  # the vehicle's address
         self._vsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._gsock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -169,7 +175,7 @@ class UdpProxy:
         """Counters per direction, plus ``pending`` (delayed or held, not yet out).
 
         For each direction: received + duplicated = forwarded + dropped + unroutable
-        + send_errors + pending.
+        + send_errors + pending (``foreign`` datagrams are not received: dropped on arrival).
         """
         with self._lock:
             out = {name: dict(d.counts, pending=len(d.held)) for name, d in self._dirs.items()}
@@ -206,7 +212,15 @@ class UdpProxy:
             except OSError:  # e.g. ECONNREFUSED reported by an ICMP error: not a datagram
                 continue
             if name == "to_ground":
-                self.vehicle = addr
+                peer, now = self._peer, time.monotonic()
+                if addr == peer.address or peer.candidate(now):
+                    peer.heard_from(addr, now)
+                else:
+                    self._dirs[name].counts["foreign"] += 1
+                    continue
+            elif addr != self.ground:
+                self._dirs[name].counts["foreign"] += 1
+                continue
             self._on_datagram(name, data)
 
     def _on_datagram(self, name: str, data: bytes) -> None:
@@ -252,7 +266,7 @@ class UdpProxy:
 
     def _send(self, name: str, data: bytes) -> None:
         d = self._dirs[name]
-        dest = self.ground if name == "to_ground" else self.vehicle
+        dest = self.ground if name == "to_ground" else self._peer.address
         if dest is None:
             d.counts["unroutable"] += 1
             return

@@ -186,3 +186,61 @@ def stats_line_all(child: Child) -> list[dict]:
 
     head = "flipteam arbiter: stats "
     return [json.loads(ln[len(head):]) for ln in child.lines if ln.startswith(head)]
+
+
+# ---------------------------------------------------------------------------------------------
+# the other UDP endpoints: the simulated vehicle (udpin) and the fault proxy
+
+
+def test_the_vehicle_in_udpin_answers_its_arbiter_only():
+    from tests.support.harness import PlantProcess
+
+    port = free_port()
+    plant = PlantProcess(None, "--clock", "realtime", url=f"udpin:127.0.0.1:{port}").start()
+    arbiter = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the vehicle's arbiter: it sends first
+    arbiter.bind(("127.0.0.1", 0))
+    arbiter.setblocking(False)
+    stranger = _stranger()
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    hb = enc.heartbeat_encode(18, 8, 0, 0, 4).pack(enc)
+    try:
+        wait_until(lambda: arbiter.sendto(hb, ("127.0.0.1", port)) and _drain(arbiter, 0.2), 30, "the vehicle")
+        sent = received = heard = 0
+        for i in range(100):  # garbage and heartbeats as the arbiter, from the stranger
+            stranger.sendto((b"\x00garbage", hb)[i % 2], ("127.0.0.1", port))
+            sent += 1
+            received += _drain(stranger, 0.02)
+            heard += _drain(arbiter, 0)
+        received += _drain(stranger, 1.0)
+        heard += _drain(arbiter, 1.0)
+    finally:
+        plant.stop()
+        arbiter.close()
+        stranger.close()
+    assert received == 0 and heard > 10  # the vehicle's telemetry went to its arbiter only
+    assert plant.stats["foreign_source"] == sent and plant.stats["bad_frames"] == 0, plant.stats
+
+
+def test_the_fault_proxy_answers_the_vehicle_and_the_ground_only():
+    from tests.support.harness import GroundLink, PlantProcess
+    from tests.support.udp_proxy import UdpProxy
+
+    ground_port = free_port()
+    stranger = _stranger()
+    with GroundLink(ground_port) as link, UdpProxy(0, ground_port) as proxy, \
+            PlantProcess(proxy.vehicle_port, "--clock", "lockstep") as plant:
+        assert link.wait_heartbeat(15) is not None
+        ground_side = proxy._gsock.getsockname()  # the proxy's socket facing the ground
+        state = link.reset(11.0, 1.0)
+        received = 0
+        for i in range(20):
+            stranger.sendto(b"\x00garbage", ("127.0.0.1", proxy.vehicle_port))  # as a vehicle
+            stranger.sendto(b"\x00garbage", ground_side)  # as the ground
+            state = link.step(state.time_boot_ms, 0.0)
+            assert state is not None
+            received += _drain(stranger, 0.01)
+        received += _drain(stranger, 1.0)
+        stats = proxy.stats()
+    assert received == 0
+    assert stats["to_ground"]["foreign"] == 20 and stats["to_vehicle"]["foreign"] == 20, stats
+    assert plant.stats["bad_frames"] == 0 and plant.stats["setpoints_accepted"] == 20, plant.stats
