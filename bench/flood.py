@@ -97,6 +97,16 @@ def _setpoint_times(tlog: Path) -> list[float]:
     return out
 
 
+def _rcvbuf_errors() -> int | None:
+    """The host's UDP datagrams dropped for a full receive buffer so far (Linux /proc/net/snmp)."""
+    try:
+        with open("/proc/net/snmp") as f:
+            rows = [ln.split() for ln in f if ln.startswith("Udp:")]
+        return int(rows[1][rows[0].index("RcvbufErrors")])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench.flood", description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3, help="rounds of each kind (default 3)")
@@ -112,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     flood = Flood(("127.0.0.1", port), args.rate)
     flood.start()
     rows = {"quiet": [], "flood": []}
+    drops0 = _rcvbuf_errors()
     try:
         end = time.monotonic() + 30
         while not any("vehicle at" in ln for ln in arbiter.lines):
@@ -143,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         flood.join()
         plant.stop()
         arbiter.stop()
+    drops = None if drops0 is None else _rcvbuf_errors() - drops0
     head = "flipteam arbiter: stats "
     stats = next((json.loads(ln[len(head):]) for ln in reversed(arbiter.lines) if ln.startswith(head)), {})
     refused = stats.get("refused", {})
@@ -157,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"flood: {flood.sent} datagrams from {min(flood.next, SOURCES)} distinct addresses; arbiter refused "
           f"{refused.get('mavlink/foreign-source', 0)} as mavlink/foreign-source, other MAVLink refusals "
           f"{ {k: n for k, n in refused.items() if k.startswith('mavlink/') and k != 'mavlink/foreign-source'} }; "
-          f"frames received by the {len(flood.watch)} watched strangers: {stray}")
+          f"frames received by the {len(flood.watch)} watched strangers: {stray}; UDP receive-buffer drops "
+          f"on the host meanwhile (all sockets): {drops}")
     return 0
 
 
