@@ -8,6 +8,12 @@ Identity: the companion computer, the vehicle's system id, component 191
 LOCAL_POSITION_NED (the last of each telemetry triple, see docs/wire.md), HEARTBEAT and COMMAND_ACK
 of the vehicle (component 1), and sends SET_POSITION_TARGET_LOCAL_NED (acceleration only,
 type_mask 3135, afz = -u: NED z is down) and the simulator's reset (COMMAND_LONG 31010).
+
+Its vehicle (issue 14): one address, :class:`~.mavlink.Peer` -- the source of the first valid
+frame, moved only after the telemetry timeout's silence. Everything is sent there and only there;
+a datagram from any other address is one ``foreign-source`` refusal, not parsed. The socket is
+read here (``recvfrom``) and written with ``sendto``: pymavlink's ``udpin`` client list, which
+kept every source ever heard and sent every frame to all of them, is not used.
 """
 
 from __future__ import annotations
