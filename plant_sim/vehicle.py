@@ -81,16 +81,12 @@ class Vehicle:
         if server:
             probe_bind(host, port, cfg.mavlink)
         if cfg.tlog is not None:
-            try:
-                self._tlog = TlogWriter(cfg.tlog)
-            except OSError as e:
-                raise ConfigError(f"--tlog {cfg.tlog!r}: cannot write: {e.strerror or e}") from None
+            self._tlog = _open_tlog(cfg.tlog)
         try:
-            conn = mavutil.mavlink_connection(cfg.mavlink, source_system=SYSTEM_ID,
-                                              source_component=COMPONENT_ID)
-        except (OSError, ValueError) as e:
+            conn = _connect(cfg)
+        except ConfigError:
             self.close()
-            raise ConfigError(f"--mavlink {cfg.mavlink!r}: {getattr(e, 'strerror', None) or e}") from None
+            raise
         # Answer the arbiter only (issue 14): udpout's destination, or in udpin the source of the
         # first valid frame, never pymavlink's udpin list of every address ever heard from.
         self._peer = peer_for(cfg.mavlink, PEER_SILENCE)
@@ -107,21 +103,12 @@ class Vehicle:
                 self._flush_batch()
 
         conn.write = write
-        if cfg.signing_key is not None:
-            # Accept everything at the parser, then refuse unsigned/badly signed frames ourselves:
-            # pymavlink would otherwise turn them into anonymous BAD_DATA and we could not tell a
-            # forged setpoint from line noise, nor count by reason.
-            conn.setup_signing(cfg.signing_key, sign_outgoing=True,
-                               allow_unsigned_callback=lambda mav, msg_id: True)
-            guard_stream_timestamps(conn.mav)
         self._conn = conn
 
     def close(self) -> None:
         if self._conn is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self._conn.close()
-            except OSError:
-                pass
             self._conn = None
         if self._tlog is not None:
             self._tlog.close()
@@ -340,3 +327,25 @@ def _pack_telemetry(mav, cfg: VehicleConfig, t: Telemetry) -> None:
         _clamp_int((cfg.home_amsl + h) * 1000.0, *_I32), _clamp_int(h * 1000.0, *_I32),
         0, 0, _clamp_int(-v * 100.0, -32768, 32767), 65535)
     LOCAL_POSITION_NED.send(mav, ms, 0.0, 0.0, -h, 0.0, 0.0, -v)
+
+
+def _open_tlog(path: str) -> TlogWriter:
+    try:
+        return TlogWriter(path)
+    except OSError as e:
+        raise ConfigError(f"--tlog {path!r}: cannot write: {e.strerror or e}") from None
+
+
+def _connect(cfg: VehicleConfig):
+    """pymavlink's connection for ``cfg.mavlink``, signing set up; ConfigError with one line."""
+    try:
+        conn = mavutil.mavlink_connection(cfg.mavlink, source_system=SYSTEM_ID, source_component=COMPONENT_ID)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"--mavlink {cfg.mavlink!r}: {getattr(e, 'strerror', None) or e}") from None
+    if cfg.signing_key is not None:
+        # Accept everything at the parser, then refuse unsigned/badly signed frames ourselves:
+        # pymavlink would otherwise turn them into anonymous BAD_DATA and we could not tell a
+        # forged setpoint from line noise, nor count by reason.
+        conn.setup_signing(cfg.signing_key, sign_outgoing=True, allow_unsigned_callback=lambda mav, msg_id: True)
+        guard_stream_timestamps(conn.mav)
+    return conn
