@@ -20,6 +20,7 @@ from .io.cli import ConfigError, OneLineParser, floats, non_negative_int, positi
 DELEGATED = {
     "arbiter": ("arbiter.service.loop", "the arbitration service for one vehicle or a fleet"),
     "demo": ("arbiter.tools.demo", "vehicle, operator and arbiter on loopback, live beside offline"),
+    "learn": ("arbiter.tools.learn", "the learning arbiter offline against the oracle and the fixed belief"),
     "replay": ("arbiter.service.replay", "replay a recording through the core, bit for bit"),
     "plant": ("plant_sim.cli", "the simulated MAVLink vehicle"),
     "operator": ("operator_sim.cli", "the simulated operator"),

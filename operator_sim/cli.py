@@ -30,9 +30,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=non_negative_int, default=0, help="seed of the human's draws (default 0)")
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--profile", type=floats, metavar="P1,P2,...",
-                   help="true override propensity per step, L values in (0, 1) (default: the scenario's p)")
+                   help="true override propensity per step, L values in (0, 1) (default: the scenario's "
+                        "[operator] p, else its p)")
     # float, not finite: validate_profile names a NaN "outside (0, 1)", as for a profile's values
     g.add_argument("--propensity", type=float, metavar="P", help="constant true propensity in (0, 1)")
+    ap.add_argument("--drift", metavar="SPEC",
+                    help="the true propensity drifts across episodes: linear:END:EPISODE, exp:END:TAU or "
+                         "step:END:EPISODE (default: the scenario's [operator] drift, else none)")
     ap.add_argument("--spontaneous-rate", type=probability, default=0.0, metavar="R",
                     help="per-step probability of an uncalled-for override under A, below 1 (default 0)")
     ap.add_argument("--response-delay", type=non_negative, default=0.0, metavar="S",
@@ -72,13 +76,21 @@ def _configure(argv):
             p = validate_profile(args.profile, model.L)
         elif args.propensity is not None:
             p = validate_profile(np.full(model.L, args.propensity), model.L)
+        elif scenario.operator is not None:  # the scenario's [operator]: the true p apart from the belief
+            p = scenario.operator.p
         else:
             p = validate_profile(model.p, model.L)
     except ValueError as exc:
         opt = "--profile" if args.profile is not None else "--propensity" if args.propensity is not None else "--scenario p"
         raise ConfigError(f"{opt}: {exc}") from None
+    from arbiter.flipteam.scenario import drift_of
+
     try:
-        human = HumanModel(p, model.K, seed=args.seed, spontaneous_rate=args.spontaneous_rate)
+        drift = drift_of(scenario, args.drift)
+    except ValueError as exc:
+        raise ConfigError(f"--drift: {exc}") from None
+    try:
+        human = HumanModel(p, model.K, seed=args.seed, spontaneous_rate=args.spontaneous_rate, drift=drift)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -3,7 +3,8 @@
 Given the team decision (pi_H, pi_A) for step k under authority alpha_k (eqs. 3-4 of the paper):
 
 - under A, regime ``override`` (1, 0): the human exercises the called-for override with its own
-  TRUE propensity p_k (a Bernoulli(p_k) draw): intent ``override`` (pi_H = 1) and authority
+  TRUE propensity p_k of this episode (a Bernoulli(p_k) draw; p drifts across episodes if a drift
+  is given, :class:`arbiter.flipteam.propensity.OperatorTruth`): intent ``override`` (pi_H = 1) and authority
   passes to H for step k, or ``idle`` (pi_H = 0) and A keeps it;
 - under A, ``handoff`` (1, 1): the human accepts deterministically: ``override``, holds authority;
 - under A, ``retain`` ((0, 0) or (0, 1)): ``idle``, unless a spontaneous override fires
@@ -30,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from arbiter.flipteam.authority import next_authority
+from arbiter.flipteam.propensity import OperatorTruth, override_uniform
 
 
 @dataclass(frozen=True)
@@ -59,9 +61,10 @@ def validate_profile(p, L: int | None = None) -> np.ndarray:
 class HumanModel:
     """The simulated operator. ``p``: true propensity profile, shape (L,); ``K``: human gains,
     shape (L, m, n), u_k = K[k-1] x; ``seed``: int >= 0; ``spontaneous_rate``: per-step
-    probability of an override the decision did not call for (under A, regime retain)."""
+    probability of an override the decision did not call for (under A, regime retain); ``drift``:
+    a drift of p across episodes (``OperatorTruth.parse_drift``), None for a constant p."""
 
-    def __init__(self, p, K, *, seed: int = 0, spontaneous_rate: float = 0.0):
+    def __init__(self, p, K, *, seed: int = 0, spontaneous_rate: float = 0.0, drift=None):
         K = np.asarray(K, dtype=float)
         if K.ndim != 3:
             raise ValueError(f"K must have shape (L, m, n), got {K.shape}")
@@ -75,6 +78,11 @@ class HumanModel:
         if not (np.isfinite(rate) and 0.0 <= rate < 1.0):
             raise ValueError(f"spontaneous rate {spontaneous_rate!r} outside [0, 1)")
         self.spontaneous_rate = rate
+        self.truth = OperatorTruth(self.p, drift)
+
+    def p_at(self, episode: int) -> np.ndarray:
+        """The true profile of ``episode``."""
+        return self.truth.at(episode)
 
     @property
     def m(self) -> int:
@@ -86,7 +94,7 @@ class HumanModel:
 
     def uniform(self, episode: int, k: int) -> float:
         """The one U(0, 1) draw of step k in ``episode`` (see the module docstring)."""
-        return float(np.random.default_rng([self.seed, int(episode), int(k)]).random())
+        return override_uniform(self.seed, episode, k)
 
     def respond(self, *, k: int, episode: int, authority: str, pi_H: int, pi_A: int,
                 x_hat) -> Response:
@@ -104,7 +112,7 @@ class HumanModel:
             if pi_H and pi_A:
                 human = 1
             elif pi_H:
-                human = int(self.uniform(episode, k) < self.p[k - 1])
+                human = int(self.uniform(episode, k) < self.p_at(episode)[k - 1])
             else:
                 human = int(self.spontaneous_rate > 0 and self.uniform(episode, k) < self.spontaneous_rate)
                 spontaneous = bool(human)

@@ -53,6 +53,7 @@ from .sources import Sources
 from .step import StepCycle
 from .vehicle_clock import Sample as Clock, VehicleClock
 from ..flipteam.policy import Policy
+from ..flipteam.propensity import PolicyGrid
 from ..flipteam.scenario import Scenario, episode_x1
 
 # Names of the core's interface, imported from here by the shells, the tools and the tests.
@@ -75,9 +76,11 @@ class Arbiter:
     """The arbitration core of one vehicle. ``handle(event)`` returns the actions to carry out;
     ``next_deadline()`` is when a :class:`Tick` is next needed; ``done`` once ``episodes`` ran."""
 
-    def __init__(self, scenario: Scenario, config: ArbiterConfig, sender: str, policy: Policy | None = None):
+    def __init__(self, scenario: Scenario, config: ArbiterConfig, sender: str, policy: Policy | None = None,
+                 grid: PolicyGrid | None = None):
         """``policy``: the policy ``config.policy`` of ``scenario.model`` if already solved (the
-        vehicles of a fleet share one; policies are immutable); solved here otherwise."""
+        vehicles of a fleet share one; policies are immutable); solved here otherwise. ``grid``:
+        likewise the learner's policy grid with ``config.learn`` (:func:`.propensity.learning_grid`)."""
         check(config, scenario)
         self.scenario, self.model, self.config = scenario, scenario.model, config
         self.L = self.model.L
@@ -91,7 +94,7 @@ class Arbiter:
         self.clock = VehicleClock()
         self.sources = Sources(config.operator_timeout, config.autonomy, config.autonomy_timeout, config.u_limit,
                                self.model)
-        self.propensity = OperatorPropensity(self.model, config, policy)
+        self.propensity = OperatorPropensity(self.model, config, policy, grid)
         self.ledger = Ledger()
         self.counters = {"telemetry": 0, "telemetry_repeats": 0, "steps": 0, "forwarded": 0,
                          "resent": 0, "held": 0, "clipped": 0, "decisions": 0, "alerts": 0,
@@ -222,6 +225,10 @@ class Arbiter:
 
     def _begin_episode(self, ms: int) -> None:
         self.cycle.begin(ms)
+        if self.propensity.learning:  # what the learner knows and acts on in this episode
+            ad = self.propensity.adaptive
+            self.out.note(f"learn: episode {self.episode}: p_hat {ad.p_hat:.6f}, acting on {ad.acted_on:.6f} "
+                          f"(theta {ad.grid.thetas[ad.index]:+.2f})")
         self.phase = Phase.IDLE
         if self.config.reset_vehicle:
             self.estimator.restart()

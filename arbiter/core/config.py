@@ -29,6 +29,13 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     policy: LivePolicy = LivePolicy.OPTIMAL
     adaptive: bool = False  # decide on the learnt profile (eq. 24) instead of the scenario's p
     adapt_every: int = 10  # episodes between re-solves of the adaptive policy
+    # Learn the operator (docs/mathematics.md, "Learning the operator"): discounted counts, an
+    # exploration rule, a grid of policies solved before the first event. Off: today's behaviour
+    # (recordings made before these fields existed replay with it).
+    learn: bool = False
+    explore: Literal["thompson", "ucb", "greedy"] = "thompson"
+    forgetting: float = 0.98  # gamma of the discounted counts, per opportunity (learn)
+    learn_directions: int = 512  # direction set of the grid's optima (learn, policy optimal)
     autonomy: Literal["internal", "external"] = "internal"
     operator_timeout: float = 0.25  # s for the operator's answer to a decision
     autonomy_timeout: float = 0.25  # s for an external autonomy setpoint
@@ -75,3 +82,9 @@ def check(config: ArbiterConfig, scenario: Scenario) -> None:
         raise ConfigurationError("episodes: must be >= 1")
     if config.adaptive and config.adapt_every < 1:
         raise ConfigurationError("adapt-every: must be >= 1")
+    if config.adaptive and config.learn:
+        raise ConfigurationError("adaptive and learn: give one (learn replaces the re-solving adaptive policy)")
+    if config.learn and not (0.0 < config.forgetting <= 1.0):
+        raise ConfigurationError(f"forgetting: must lie in (0, 1], got {config.forgetting!r}")
+    if config.learn and config.learn_directions < 2:
+        raise ConfigurationError("learn-directions: must be >= 2")

@@ -1,7 +1,9 @@
 """The live operator's override propensity (paper Sec. IV-B): p_hat across episodes (eq. 24) and
 within one (eq. 25), the alert of the decision rule (p_hat below Theorem 2's p_lower_k), and the
 adaptive policy, solved on the learnt profile: :class:`arbiter.flipteam.propensity.AdaptiveProfile`,
-the offline ``flipteam-adaptive``'s own implementation."""
+the offline ``flipteam-adaptive``'s own implementation; or, with ``learn``, the same class in its
+learning mode (``flipteam learn``'s learner): discounted counts, exploration, and a grid of
+policies solved before the first event, so that the event handler never solves."""
 
 from __future__ import annotations
 
@@ -9,7 +11,8 @@ from functools import partial
 
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import Policy
-from ..flipteam.propensity import AdaptiveProfile, EpisodeCounts, SmoothedPropensity, decision_rule, pooled
+from ..flipteam.propensity import (AdaptiveProfile, EpisodeCounts, PolicyGrid, SmoothedPropensity, decision_rule,
+                                   pooled, solver)
 from ..flipteam.strategies import make_policy
 from ..flipteam.threshold import thresholds
 from .config import ArbiterConfig
@@ -18,15 +21,25 @@ from .config import ArbiterConfig
 class OperatorPropensity:
     """``counts`` (eq. 24), ``smoothed`` (eq. 25), ``policy`` (the adaptive one's when adaptive)."""
 
-    def __init__(self, model: TeamModel, config: ArbiterConfig, policy: Policy | None = None):
+    def __init__(self, model: TeamModel, config: ArbiterConfig, policy: Policy | None = None,
+                 grid: PolicyGrid | None = None):
+        """``grid``: with ``config.learn``, the policy grid if already solved (a fleet shares
+        one: :func:`learning_grid`); solved here otherwise, before any event."""
         self.model = model
         self.prior, self.prior_weight = config.prior, config.prior_weight
-        self.counts = EpisodeCounts(model.L, config.prior, config.prior_weight)
-        self.smoothed = SmoothedPropensity(config.smoothing, config.prior)
         self.p_lower, self.p_upper = thresholds(model)
         self.alerting = False  # p_hat is below p_lower (alerted once when it fell)
-        self.adaptive = AdaptiveProfile(model, partial(make_policy, config.policy), config.adapt_every,
-                                        self.counts, config.clip) if config.adaptive else None
+        self.learning = config.learn
+        if config.learn:  # the believed profile is the Beta prior; counts discounted across episodes
+            self.counts = EpisodeCounts(model.L, model.p, config.prior_weight, config.forgetting)
+            grid = grid if grid is not None else learning_grid(model, config)
+            self.adaptive = AdaptiveProfile(model, grid.solve, 1, self.counts, config.clip, grid=grid,
+                                            explore=config.explore, seed=config.seed)
+        else:
+            self.counts = EpisodeCounts(model.L, config.prior, config.prior_weight)
+            self.adaptive = AdaptiveProfile(model, partial(make_policy, config.policy), config.adapt_every,
+                                            self.counts, config.clip) if config.adaptive else None
+        self.smoothed = SmoothedPropensity(config.smoothing, config.prior)
         if self.adaptive is None:
             self._policy = policy if policy is not None else make_policy(config.policy, model)
 
@@ -43,9 +56,14 @@ class OperatorPropensity:
     def p_hat(self) -> float:
         return self.smoothed.p_hat
 
-    def begin_episode(self) -> None:
-        """Eq. 25 starts each episode from the pooled eq. 24 estimate of all episodes so far."""
-        self.smoothed.p_hat = pooled(self.counts.N, self.counts.M, self.prior, self.prior_weight)
+    def begin_episode(self, episode: int) -> None:
+        """Eq. 25 starts each episode from the pooled eq. 24 estimate of all episodes so far (with
+        ``learn``: the discounted posterior mean, and the learner picks this episode's policy)."""
+        if self.learning:
+            self.adaptive.begin_episode(episode)  # type: ignore[union-attr]
+            self.smoothed.p_hat = self.adaptive.p_hat  # type: ignore[union-attr]
+        else:
+            self.smoothed.p_hat = pooled(self.counts.N, self.counts.M, self.prior, self.prior_weight)
         self.alerting = False
 
     def observe(self, k: int, exercised: bool) -> bool:
@@ -64,5 +82,12 @@ class OperatorPropensity:
         return decision_rule(self.smoothed.p_hat, self.p_lower[k - 1], self.p_upper[k - 1])
 
     def episode_ended(self) -> bool:
-        """One more episode for the adaptive policy; True if it was re-solved."""
+        """One more episode for the adaptive policy; True if it was re-solved (never when learning:
+        the counts are discounted, the next episode picks from the grid)."""
         return self.adaptive is not None and self.adaptive.episodes_ended()
+
+
+def learning_grid(model: TeamModel, config: ArbiterConfig) -> PolicyGrid:
+    """The learner's policy grid for ``config``, every point solved: built once per scenario
+    before the service starts (the vehicles of a fleet share it; policies are immutable)."""
+    return PolicyGrid(model, solver(config.policy, config.learn_directions), clip=config.clip).solve_all()

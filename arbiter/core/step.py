@@ -57,7 +57,7 @@ class StepCycle:
         self.is_H = False
         self.t0_ms = ms
         self.account = EpisodeAccount(self.model)
-        self.propensity.begin_episode()
+        self.propensity.begin_episode(self.episode)
 
     def abort(self) -> None:
         self.pending = None

@@ -3,7 +3,10 @@
 A scenario file is a model file (keys ``E B C K W G_H G_A G_H_terminal G_A_terminal H A p``, or
 ``Q_H R_H Q_A R_A`` in place of ``K W``; ``p`` a list of length L or a number with ``horizon``)
 plus optional metadata (``name``, ``dt``, ``description``) and a ``[task]`` table for the
-evaluation and the live vehicle (``x1_mean``, ``x1_cov``, ``target_altitude``). A square cost
+evaluation and the live vehicle (``x1_mean``, ``x1_cov``, ``target_altitude``), and an optional
+``[operator]`` table, the simulated operator's TRUE propensity where it differs from the belief
+``p`` (``p``: a number or L values; ``drift``: a SPEC of :class:`.propensity.OperatorTruth`),
+read by ``flipteam operator`` and the offline evaluation, never by the arbiter. A square cost
 matrix may be given as a number s, meaning s I. Unknown keys are errors: a typo must not silently
 fall back to a default.
 
@@ -22,11 +25,13 @@ import numpy as np
 
 from . import lqr
 from .model import ModelError, TeamModel, _as_steps, _check_cost
+from .propensity import OperatorTruth
 
 MODEL_KEYS = {"E", "B", "C", "K", "W", "G_H", "G_A", "G_H_terminal", "G_A_terminal", "H", "A", "p",
               "horizon", "Q_H", "R_H", "Q_A", "R_A"}
-META_KEYS = {"name", "dt", "description", "task"}
+META_KEYS = {"name", "dt", "description", "task", "operator"}
 TASK_KEYS = {"x1_mean", "x1_cov", "target_altitude"}
+OPERATOR_KEYS = {"p", "drift"}
 _SQUARE_N = {"G_H", "G_A", "G_H_terminal", "G_A_terminal", "H", "A", "Q_H", "Q_A"}
 
 
@@ -42,6 +47,39 @@ class Scenario:
     x1_cov: np.ndarray = field(default=None)  # type: ignore[assignment]
     target_altitude: float = 0.0
     source: str = ""
+    operator: OperatorTruth | None = None  # the [operator] table: the simulated operator's true p
+
+
+def drift_of(scenario: Scenario, spec: str | None):
+    """The true operator's drift: ``spec`` (a command line's) parsed if given, else the scenario's
+    ``[operator] drift`` (None: no drift). ValueError with one line for a bad spec."""
+    if spec is not None:
+        return OperatorTruth.parse_drift(spec)
+    return scenario.operator.drift if scenario.operator is not None else None
+
+
+def operator_truth(p, drift, L: int, where: str = "operator") -> OperatorTruth:
+    """An :class:`OperatorTruth` from a number or L values and an optional drift SPEC; raises
+    :class:`ModelError` naming ``where`` (``operator.p`` in a file, a flag on a command line)."""
+    if isinstance(p, bool) or not isinstance(p, (int, float, list, tuple, np.ndarray)):
+        raise ModelError(f"{where}.p: must be a number or a list of {L} numbers")
+    try:
+        arr = np.broadcast_to(np.asarray(p, dtype=float), (L,)) if np.ndim(p) == 0 else np.asarray(p, dtype=float)
+    except (TypeError, ValueError):
+        raise ModelError(f"{where}.p: must be a number or a list of {L} numbers") from None
+    if arr.shape != (L,):
+        raise ModelError(f"{where}.p: {arr.size} values, the horizon L is {L}")
+    bad = [v for v in arr if not (np.isfinite(v) and 0.0 < v < 1.0)]
+    if bad:
+        raise ModelError(f"{where}.p: {bad[0]:g} outside the open interval (0, 1)")
+    if drift is None:
+        return OperatorTruth(arr.copy())
+    if not isinstance(drift, str):
+        raise ModelError(f"{where}.drift: must be a string such as \"linear:0.3:500\"")
+    try:
+        return OperatorTruth(arr.copy(), OperatorTruth.parse_drift(drift))
+    except ValueError as exc:
+        raise ModelError(f"{where}.drift: {exc}") from None
 
 
 def episode_x1(mean: np.ndarray, cov: np.ndarray, seed: int, episode: int) -> np.ndarray:
@@ -167,9 +205,19 @@ def from_dict(doc: dict, label: str = "<dict>") -> Scenario:
     if dt is not None and (isinstance(dt, bool) or not isinstance(dt, (int, float)) or not dt > 0
                            or not np.isfinite(dt)):
         raise ModelError(f"dt: must be a positive number, got {dt!r}")
+    operator = doc.get("operator")
+    if operator is not None:
+        if not isinstance(operator, dict):
+            raise ModelError("operator: must be a table")
+        unknown = sorted(set(operator) - OPERATOR_KEYS)
+        if unknown:
+            raise ModelError(f"operator: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(sorted(OPERATOR_KEYS))})")
+        if "p" not in operator:
+            raise ModelError("operator.p: missing (the operator's true propensity)")
+        operator = operator_truth(operator["p"], operator.get("drift"), model.L)
     name = doc.get("name", Path(label).stem)
     if not isinstance(name, str):
         raise ModelError("name: must be a string")
     return Scenario(name=name, model=model, dt=None if dt is None else float(dt),
                     description=str(doc.get("description", "")), x1_mean=x1_mean, x1_cov=x1_cov,
-                    target_altitude=float(target), source=label)
+                    target_altitude=float(target), source=label, operator=operator)

@@ -48,6 +48,13 @@ def build_parser() -> OneLineParser:
       help="switching policy: Theorem 1's regimes, its tables at x, or the exact optimum (default optimal)")
     a("--adaptive", action="store_true", help="decide on the learnt propensity profile (eq. 24) instead of the scenario's p")
     a("--adapt-every", type=positive_int, default=10, metavar="N", help="episodes between re-solves with --adaptive (default 10)")
+    a("--learn", action="store_true",
+      help="learn the operator: discounted counts, exploration, a grid of policies solved before the start "
+           "(docs/mathematics.md, \"Learning the operator\")")
+    a("--explore", choices=("thompson", "ucb", "greedy"), default="thompson",
+      help="with --learn: the exploration rule (default thompson)")
+    a("--forgetting", type=positive, default=0.98, metavar="G",
+      help="with --learn: the counts of an opportunity i opportunities ago weigh G^i, G in (0, 1] (default 0.98)")
     a("--autonomy", choices=("internal", "external"), default="internal",
       help="internal: w = W x_hat in the arbiter; external: setpoints on flipteam/<vehicle>/autonomy/setpoint")
     a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
@@ -79,6 +86,8 @@ def build_parser() -> OneLineParser:
 def _configure(argv):
     from ..core import protocol as P
     from ..core.arbitration import Arbiter, ArbiterConfig, ConfigurationError
+    from ..core.config import check
+    from ..core.propensity import learning_grid
     from ..flipteam.strategies import make_policy
     from ..flipteam.model import ModelError
     from ..flipteam.scenario import loads, read_text
@@ -99,15 +108,19 @@ def _configure(argv):
         raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
     cfg = dict(
         policy=args.policy, adaptive=args.adaptive, adapt_every=args.adapt_every,
+        learn=args.learn, explore=args.explore, forgetting=args.forgetting,
         autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,
         estimator_rate=args.estimator_rate)
     try:
-        policy = None if args.adaptive else make_policy(args.policy, scenario.model)  # solved once for all
+        check(ArbiterConfig(**cfg), scenario)
+        policy = None if args.adaptive or args.learn else make_policy(args.policy, scenario.model)  # solved once for all
+        # --learn: the policy grid, solved here, before the first event, and shared by the fleet
+        grid = learning_grid(scenario.model, ArbiterConfig(**cfg)) if args.learn else None
         # In a fleet, vehicle i draws its x_1 from seed + i - 1: the vehicles are not clones.
         cores = [Arbiter(scenario, ArbiterConfig(vehicle=v, **{**cfg, "seed": args.seed + i}), P.new_sender_id("arbiter"),
-                         policy) for i, v in enumerate(vehicles)]
+                         policy, grid) for i, v in enumerate(vehicles)]
     except ConfigurationError as exc:
         raise ConfigError(str(exc)) from None
     zopts = zenoh_options(args, default_listen=[DEFAULT_LISTEN])
@@ -358,7 +371,7 @@ def _main(argv, stop) -> int:
     if not args.quiet:
         who = f"vehicle {cores[0].keys.vehicle}" if not fleet else \
             f"{len(cores)} vehicles {cores[0].keys.vehicle}..{cores[-1].keys.vehicle}"
-        log(f"{who}: {args.policy} policy{' (adaptive)' if args.adaptive else ''}, "
+        log(f"{who}: {args.policy} policy{' (adaptive)' if args.adaptive else ''}{f' (learning, {args.explore})' if args.learn else ''}, "
             f"MAVLink {args.mavlink}{' + i - 1' if fleet else ''} (system {args.system_id}, component 191), "
             f"Zenoh {zopts.mode} listen {list(zopts.listen)} connect {list(zopts.connect)}")
     try:
