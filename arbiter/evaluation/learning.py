@@ -56,6 +56,7 @@ class LearnRun:
     p_hat: np.ndarray  # (E, L)
     acted_on: np.ndarray  # (E,)
     opportunities: np.ndarray  # (E,)
+    learnt: AdaptiveProfile | None = None  # the learner after the last episode (its counts, its grid)
 
     def regret(self) -> tuple[np.ndarray, np.ndarray]:
         """Cumulative regret against the oracle, of the learner and of the fixed belief."""
@@ -145,7 +146,7 @@ def run_learning(model: TeamModel, truth: OperatorTruth, draws: Draws, seed: int
         fixed_cost = _grouped(model, lambda p: fixed_policy, truths, draws)
     else:
         oracle_cost = fixed_cost = np.full(E, np.nan)
-    return LearnRun(cost, oracle_cost, fixed_cost, truths, p_hat, acted, opp)
+    return LearnRun(cost, oracle_cost, fixed_cost, truths, p_hat, acted, opp, ad)
 
 
 def learning_figures(run: LearnRun, p_lower: np.ndarray, p_upper: np.ndarray, out) -> None:
