@@ -30,6 +30,7 @@ class LearnSettings:
     prior_weight: float = 1.0  # Beta pseudo-count of the believed profile
     forgetting: float = 0.98  # gamma: the counts of an opportunity i opportunities ago weigh gamma^i
     explore: str = THOMPSON
+    policy: str = "optimal"  # the live policy the grid is solved for (theorem, state, optimal)
     n_directions: int = 512  # direction set of the grid's and the oracle's optima
     clip: float = 0.01
 
@@ -47,7 +48,7 @@ def episode_draws(x1_mean, x1_cov, L: int, seed: int, episodes: int, first: int 
 class LearnRun:
     """Per episode (rows from episode 1): costs of the learner, the oracle and the fixed belief,
     the true profile, the learner's estimated profile after the episode, the propensity it acted
-    on, its opportunities; ``p_lower``, ``p_upper`` are Theorem 2's bounds of the believed model."""
+    on and its pooled p_hat at the episode's start, its opportunities; ``p_lower``, ``p_upper`` are Theorem 2's bounds of the believed model."""
 
     learner: np.ndarray
     oracle: np.ndarray
@@ -55,6 +56,7 @@ class LearnRun:
     true_p: np.ndarray  # (E, L)
     p_hat: np.ndarray  # (E, L)
     acted_on: np.ndarray  # (E,)
+    p_start: np.ndarray  # (E,) the pooled posterior mean at each episode's start (what the live core notes)
     opportunities: np.ndarray  # (E,)
     learnt: AdaptiveProfile | None = None  # the learner after the last episode (its counts, its grid)
 
@@ -110,7 +112,7 @@ def _grouped(model: TeamModel, policy_of, truths: np.ndarray, draws: Draws) -> n
 def learner(model: TeamModel, settings: LearnSettings, seed: int, grid: PolicyGrid | None = None) -> AdaptiveProfile:
     """The learner of the believed ``model`` (its profile is the Beta prior's), on ``grid``
     (default: a new one, solved on demand)."""
-    grid = grid or PolicyGrid(model, solver("optimal", settings.n_directions), clip=settings.clip)
+    grid = grid or PolicyGrid(model, solver(settings.policy, settings.n_directions), clip=settings.clip)
     counts = EpisodeCounts(model.L, model.p, settings.prior_weight, settings.forgetting)
     return AdaptiveProfile(model, grid.solve, 1, counts, settings.clip, grid=grid, explore=settings.explore,
                            seed=seed)
@@ -128,8 +130,10 @@ def run_learning(model: TeamModel, truth: OperatorTruth, draws: Draws, seed: int
     cost = np.empty(E)
     p_hat = np.empty((E, L))
     acted = np.empty(E)
+    p_start = np.empty(E)
     opp = np.empty(E, dtype=np.int64)
     for i in range(E):
+        p_start[i] = ad.p_hat
         ad.begin_episode(i + 1)
         acted[i] = ad.acted_on
         t = simulate(ad.believed, ad.policy, Draws(draws.x1[i:i + 1], draws.U[i:i + 1]), start_H=False,
@@ -146,7 +150,7 @@ def run_learning(model: TeamModel, truth: OperatorTruth, draws: Draws, seed: int
         fixed_cost = _grouped(model, lambda p: fixed_policy, truths, draws)
     else:
         oracle_cost = fixed_cost = np.full(E, np.nan)
-    return LearnRun(cost, oracle_cost, fixed_cost, truths, p_hat, acted, opp, ad)
+    return LearnRun(cost, oracle_cost, fixed_cost, truths, p_hat, acted, p_start, opp, ad)
 
 
 def learning_figures(run: LearnRun, p_lower: np.ndarray, p_upper: np.ndarray, out) -> None:

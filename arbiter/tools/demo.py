@@ -6,11 +6,18 @@ runs ``--episodes`` of the scenario, stops everything (no orphan: children also 
 the demo dies) and reads the arbiter's recording. The offline columns are the vectorised Monte
 Carlo of the same policy on the same random inputs (x_1 of each episode and the operator's
 uniforms: the live run's "seed") and on 10^4 fresh trajectories.
+
+With ``--learn`` (implied by ``--operator-p`` / ``--operator-drift``: a true operator apart from the
+belief) the arbiter learns the operator (``flipteam arbiter --learn``) and the offline column is
+the offline learner of ``flipteam learn`` on the same draws: the demo shows the live p_hat
+converging beside the offline one, episode windows side by side, and the alerts when p_hat falls
+below p_lower.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import tempfile
@@ -46,6 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=non_negative_int, default=0, help="x_1 draws and the operator's draws (default 0)")
     ap.add_argument("--realtime", action="store_true", help="the vehicle runs on the wall clock (50 Hz telemetry)")
     ap.add_argument("--record", metavar="DIR", help="keep the recordings: DIR/<policy>/ (a new directory)")
+    ap.add_argument("--learn", action="store_true", help="the arbiter learns the operator (flipteam arbiter --learn)")
+    ap.add_argument("--operator-p", type=float, metavar="P",
+                    help="the simulated operator's true propensity, apart from the scenario's belief (implies --learn)")
+    ap.add_argument("--operator-drift", metavar="SPEC",
+                    help="the true propensity drifts: linear:END:EPISODE, exp:END:TAU, step:END:EPISODE (implies --learn)")
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
     return ap
 
@@ -62,10 +74,12 @@ class Run:
     steps: int
     record: Path
     cpu: dict = field(default_factory=dict)  # process -> CPU s from the end of episode 1 to the last sample
+    learnt: list = field(default_factory=list)  # --learn: (p_hat, acted on) at each episode's start
+    low_alerts: int = 0  # alerts "p_hat below p_lower"
 
 
 def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: bool, record: Path,
-             progress=None, lowlatency: bool = True) -> Run:
+             progress=None, lowlatency: bool = True, arbiter_args: tuple = (), operator_args: tuple = ()) -> Run:
     udp, endpoint = free_port(), free_endpoint()
     transport = () if lowlatency else ("--no-lowlatency",)
     done = [0]
@@ -90,10 +104,10 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
                                     "--await-operator", "10", "--record", str(record), *transport,
                                     # Lockstep is simulated time: waiting longer costs nothing, and a
                                     # loaded machine must not turn a slow answer into a failsafe.
-                                    *(() if realtime else ("--operator-timeout", "2"))], on_arbiter_line)
+                                    *(() if realtime else ("--operator-timeout", "2")), *arbiter_args], on_arbiter_line)
         children.append(arbiter)
         children.append(Child("operator", ["operator", "--scenario", scenario, "--connect", endpoint,
-                                           "--seed", str(seed), "--quiet", *transport]))
+                                           "--seed", str(seed), "--quiet", *transport, *operator_args]))
         children.append(Child("plant", ["plant", "--scenario", scenario, "--mavlink", f"udpout:127.0.0.1:{udp}",
                                         "--clock", "realtime" if realtime else "lockstep", "--quiet",
                                         *(() if realtime else ("--setpoint-timeout", "5"))]))
@@ -121,12 +135,18 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
     from ..io.recording import read
 
     _, records, _ = read(record)
-    eps = [P.decode(a.payload) for r in records for a in r.actions
-           if isinstance(a, Publish) and a.key.endswith("/episode")]
-    steps = sum(1 for r in records for a in r.actions if type(a).__name__ == "Forward" and not a.resend)
+    actions = [a for r in records for a in r.actions]
+    eps = [P.decode(a.payload) for a in actions if isinstance(a, Publish) and a.key.endswith("/episode")]
+    steps = sum(1 for a in actions if type(a).__name__ == "Forward" and not a.resend)
     cpu = {name: cpu_last[name] - cpu_first[name] for name in cpu_last
            if cpu_first.get(name) is not None}
-    return Run(policy, eps, seconds, steps, record, cpu)
+    # --learn: what the learner knew and acted on at each episode's start (the core's notes), and
+    # the alerts of p_hat falling below p_lower
+    learnt = [tuple(float(v) for v in re.search(r"p_hat ([0-9.]+), acting on ([0-9.]+)", a.text).groups())
+              for a in actions if type(a).__name__ == "Note" and a.text.startswith("learn: episode")]
+    alerts = [P.decode(a.payload) for a in actions if isinstance(a, Publish) and a.key.endswith("/alert")]
+    return Run(policy, eps, seconds, steps, record, cpu, learnt,
+               sum(1 for al in alerts if al.reason.startswith("p_hat below")))
 
 
 def offline(policy: str, scenario, seed: int, episodes: int):
@@ -186,6 +206,51 @@ def compare(run: Run, scenario, seed: int) -> dict:
     }
 
 
+def compare_learning(run: Run, scenario, seed: int, truth, window: int = 25) -> dict:
+    """The live learning run beside the offline learner of ``flipteam learn`` on the same draws."""
+    from ..evaluation.learning import LearnSettings, episode_draws, run_learning
+
+    n = len(run.episodes)
+    m = scenario.model
+    off = run_learning(m, truth, episode_draws(scenario.x1_mean, scenario.x1_cov, m.L, seed, n), seed,
+                       LearnSettings(policy=run.policy))
+    J = np.array([e.J for e in run.episodes])
+    live_p = np.array([p for p, _ in run.learnt[:n]])
+    windows = []
+    for s0 in range(0, n, window):
+        sl = slice(s0, s0 + window)
+        windows.append({"start": s0 + 1, "end": min(s0 + window, n), "live_J": float(J[sl].mean()),
+                        "offline_J": float(off.learner[sl].mean()), "oracle_J": float(off.oracle[sl].mean()),
+                        "true_p": float(off.true_p[sl].mean()), "live_p_hat": float(live_p[sl].mean())})
+    return {"policy": run.policy, "episodes": n, "steps": run.steps, "seconds": run.seconds,
+            "steps_per_s": run.steps / run.seconds, "max_abs_dJ": float(np.max(np.abs(J - off.learner))),
+            "max_abs_d_acted_on": float(np.max(np.abs(np.array([a for _, a in run.learnt[:n]]) - off.acted_on))),
+            "max_abs_d_p_hat": float(np.max(np.abs(live_p - off.p_start))),
+            "prior_p_hat": float(off.p_start[0]), "live_p_hat_last": float(live_p[-1]),
+            "offline_p_hat_last": float(off.p_start[-1]), "windows": windows,
+            "low_alerts": run.low_alerts, "failsafes": int(sum(e.failsafes for e in run.episodes)),
+            "regret": {"live": float(np.sum(J - off.oracle)), "fixed": float(np.sum(off.fixed - off.oracle))}}
+
+
+def learning_table(rows: list[dict]) -> str:
+    lines = ["live: the learning arbiter (--learn) and the operator's true propensity apart from the belief; "
+             "offline: flipteam learn's learner on the same x_1 and operator draws; p_hat at each episode's start"]
+    for r in rows:
+        lines.append(f"{r['policy']}: {r['episodes']} episodes, max |live J - offline J| {r['max_abs_dJ']:.1e}, "
+                     f"max |live - offline p_hat| {r['max_abs_d_p_hat']:.1e}, acted-on p {r['max_abs_d_acted_on']:.1e}; "
+                     f"p_hat {r['prior_p_hat']:.3f} (prior) -> {r['live_p_hat_last']:.3f} live / "
+                     f"{r['offline_p_hat_last']:.3f} offline (at the last episode's start), "
+                     f"{r['low_alerts']} alerts p_hat < p_lower, {r['failsafes']} failsafes")
+        head = f"  {'episodes':>9} {'live J':>8} {'offline J':>9} {'oracle J':>9} {'true p':>7} {'live p_hat':>10}"
+        lines += [head, "  " + "-" * (len(head) - 2)]
+        for w in r["windows"]:
+            lines.append(f"  {w['start']:>4}-{w['end']:<4} {w['live_J']:>8.2f} {w['offline_J']:>9.2f} {w['oracle_J']:>9.2f} "
+                         f"{w['true_p']:>7.3f} {w['live_p_hat']:>10.3f}")
+        lines.append(f"  regret against the oracle: live learner {r['regret']['live']:.1f}, fixed belief "
+                     f"{r['regret']['fixed']:.1f}; {r['steps']} control steps in {r['seconds']:.1f} s")
+    return "\n".join(lines)
+
+
 def table(rows: list[dict]) -> str:
     head = (f"{'policy':<8} {'episodes':>8} {'live J (95% CI)':>17} {'offline J':>10} {'max|dJ|':>8} "
             f"{'offline 1e4':>13} {'switches':>11} {'% human':>11}  p_hat (true p, opportunities)")
@@ -232,6 +297,24 @@ def _main(argv: list[str], stop) -> int:
         if root.exists() and any(root.iterdir()):
             raise ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
     episodes = args.episodes or (5 if args.realtime else 200)
+    if args.operator_p is not None and not 0.0 < args.operator_p < 1.0:
+        raise ConfigError(f"--operator-p: {args.operator_p:g} outside the open interval (0, 1)")
+    learn = args.learn or args.operator_p is not None or args.operator_drift is not None
+    arbiter_args, operator_args, truth = (), (), None
+    if learn:
+        from ..flipteam.propensity import OperatorTruth
+        from ..flipteam.scenario import drift_of
+
+        try:
+            drift = drift_of(scenario, args.operator_drift)
+        except ValueError as exc:
+            raise ConfigError(f"--operator-drift: {exc}") from None
+        p0 = (np.full(scenario.model.L, args.operator_p) if args.operator_p is not None
+              else scenario.operator.p if scenario.operator is not None else scenario.model.p)
+        truth = OperatorTruth(p0, drift)
+        arbiter_args = ("--learn",)
+        operator_args = (("--propensity", repr(args.operator_p)) if args.operator_p is not None else ()) + \
+            (("--drift", args.operator_drift) if args.operator_drift is not None else ())
     previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the demo as Ctrl-C does
 
     def progress(policy, n, total):
@@ -245,8 +328,9 @@ def _main(argv: list[str], stop) -> int:
             for policy in args.policy:
                 print(f"{PROG}: {policy}: {episodes} episodes of {scenario.name}, "
                       f"{'realtime' if args.realtime else 'lockstep'}, seed {args.seed}", file=sys.stderr, flush=True)
-                run = run_live(policy, episodes, args.scenario, args.seed, args.realtime, base / policy, progress)
-                rows.append(compare(run, scenario, args.seed))
+                run = run_live(policy, episodes, args.scenario, args.seed, args.realtime, base / policy, progress,
+                               arbiter_args=arbiter_args, operator_args=operator_args)
+                rows.append(compare_learning(run, scenario, args.seed, truth) if learn else compare(run, scenario, args.seed))
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; all processes stopped", file=sys.stderr)
         return 130
@@ -260,7 +344,7 @@ def _main(argv: list[str], stop) -> int:
 
         print(json.dumps(rows, indent=1))
     else:
-        print(table(rows))
+        print(learning_table(rows) if learn else table(rows))
         if root is not None:
             print(f"recordings: {root}/<policy>/ (flipteam replay {root}/{args.policy[0]})")
     return 0
