@@ -215,7 +215,7 @@ class _Lines:
 
 
 def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry",
-            aligned: bool = False) -> dict:
+            aligned: bool = False, learn: bool = False) -> dict:
     base = free_ports(n)
     me = bench_command("fleet")
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
@@ -227,7 +227,8 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
         for j in range(arbiters):
             arbs.append(_spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(share[j]),
                                 "--fleet-start", str(starts[j]), "--mavlink", f"udpin:127.0.0.1:{base + starts[j] - 1}",
-                                "--listen", endpoints[j], "--estimator-rate", estimator_rate]))
+                                "--listen", endpoints[j], "--estimator-rate", estimator_rate,
+                                *(("--learn",) if learn else ())]))
             logs.append(_Lines(arbs[-1]))
         for j, log in enumerate(logs):
             log.wait_for(f"{share[j]} vehicles v{starts[j]}..v{starts[j] + share[j] - 1}:", 1, 120)
@@ -291,6 +292,8 @@ def main(argv: list[str] | None = None) -> int:
                          "control period; default: phases spread over the control period)")
     ap.add_argument("--arbiters", type=int, default=1,
                     help="arbiter processes sharing the fleet (vehicles partitioned; default %(default)s)")
+    ap.add_argument("--learn", action="store_true",
+                    help="the arbiters learn the operator (--learn: a policy per episode from the grid solved at start)")
     args = ap.parse_args(argv)
     if args.mode == "vehicles":
         print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup, args.aligned)))
@@ -303,11 +306,11 @@ def main(argv: list[str] | None = None) -> int:
     sizes = [int(v) for v in args.vehicles.split(",")]
     print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es), Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them); latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles process read it; steal: the host's CPU time taken by the hypervisor")
+          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them); latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles process read it; steal: the host's CPU time taken by the hypervisor")
     print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
           f"{'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'refused':>8} {'failsafes':>9} {'steal':>6}")
     for n in sizes:
-        r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned)
+        r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned, args.learn)
         c = r["cpu"]
         print(f"{n:>4} {c.get('arbiter', float('nan')):>8.2f} {c.get('vehicles', float('nan')):>9.2f} "
               f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "

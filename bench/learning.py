@@ -7,9 +7,15 @@
 2. a drifting operator on override-prone (believed 0.7): 0.9 down to 0.3 over 500 episodes, and a
    step from 0.9 to 0.2 at episode 250: the worst 50-episode window cost / the oracle's from 50
    episodes after the change (episode 51 for the linear drift, 300 for the step);
-3. the paper scenario with the paper's p: the learner's mean cost against flipteam-optimal's.
+3. the paper scenario with the paper's p: the learner's mean cost against flipteam-optimal's;
+4. (``--only handle``) the core's ``Arbiter.handle`` times in a closed loop without I/O
+   (tests/support/pure_loop.py), learning off, learning on and the re-solving ``adaptive``
+   (re-solve after every episode): p50 / p99 / max over all events and the max of the events that
+   end an episode (where a re-solve would run). The grid's solve before the first event is
+   timed apart.
 
     .venv/bin/python -m bench.learning [--explore thompson,ucb,greedy] [--forgetting 0.99] [--seeds 0,1,2]
+    .venv/bin/python -m bench.learning --only handle
 """
 
 from __future__ import annotations
@@ -96,15 +102,52 @@ def paper(settings, seeds, episodes=500) -> tuple[list[str], bool]:
             f"{'' if good else '  MISSED'}"], good
 
 
+def handle_times(episodes: int = 20) -> list[str]:
+    from arbiter.core.arbitration import ArbiterConfig, Publish
+    from tests.support.pure_loop import PureLoop
+
+    lines = [f"Arbiter.handle on {PRONE.rsplit('/', 1)[1]}, {episodes} episodes, optimal policy, operator p 0.9 "
+             "(belief 0.7), pure loop (no I/O): per-event times in microseconds"]
+    for label, extra in (("learning off", {}), ("learning on", {"learn": True}),
+                         ("adaptive (re-solve every episode)", {"adaptive": True, "adapt_every": 1})):
+        t = time.perf_counter()
+        loop = PureLoop(ArbiterConfig(policy="optimal", episodes=episodes, reset_vehicle=True, seed=1, **extra),
+                        scenario=PRONE, human_seed=1, p_true=np.full(30, 0.9))
+        built = time.perf_counter() - t
+        times, ends = [], []
+        handle = loop.core.handle
+
+        def timed(ev):
+            t0 = time.perf_counter()
+            out = handle(ev)
+            dt = time.perf_counter() - t0
+            times.append(dt)
+            if any(isinstance(a, Publish) and a.key.endswith("/episode") for a in out):
+                ends.append(dt)
+            return out
+
+        loop.core.handle = timed
+        loop.run()
+        us = np.array(times) * 1e6
+        lines.append(f"  {label:<34} core built (grid solved) in {built:6.2f} s; {len(us)} events: p50 "
+                     f"{np.percentile(us, 50):7.1f}  p99 {np.percentile(us, 99):7.1f}  max {us.max():9.1f}; "
+                     f"episode-ending events max {1e6 * max(ends):9.1f}")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--explore", default=",".join(EXPLORATIONS[:2]), help="rules to compare (default %(default)s)")
     ap.add_argument("--forgetting", type=float, default=LearnSettings().forgetting, help="gamma (default %(default)s)")
     ap.add_argument("--prior-weight", type=float, default=LearnSettings().prior_weight, help="w (default %(default)s)")
     ap.add_argument("--seeds", default="0,1,2", help="seeds, the figures their mean (default %(default)s)")
-    ap.add_argument("--only", choices=("matrix", "drift", "paper"), help="one part only")
+    ap.add_argument("--only", choices=("matrix", "drift", "paper", "handle"), help="one part only")
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.only == "handle":
+        print(f"bench.learning: {conditions()}", flush=True)
+        print("\n".join(handle_times()))
+        return 0
     print(f"bench.learning: {conditions()}; grid optima on {LearnSettings().n_directions} directions, "
           f"prior weight {args.prior_weight}, forgetting {args.forgetting} per opportunity", flush=True)
     for rule in args.explore.split(","):
