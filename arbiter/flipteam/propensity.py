@@ -114,8 +114,8 @@ def pooled(N, M, prior: float | None = None, prior_weight: float = 0.0) -> float
 THETAS = np.round(np.arange(-24, 25) * 0.25, 2)
 
 #: The exploration rules of the learning arbiter (docs/mathematics.md, "Learning the operator").
-THOMPSON, UCB, GREEDY = "thompson", "ucb", "greedy"
-EXPLORATIONS = (THOMPSON, UCB, GREEDY)
+THOMPSON, OPTIMISTIC, UCB, GREEDY = "thompson", "optimistic", "ucb", "greedy"
+EXPLORATIONS = (THOMPSON, OPTIMISTIC, UCB, GREEDY)
 #: The credible level of the upper credible bound rule.
 UCB_LEVEL = 0.9
 
@@ -189,11 +189,13 @@ class PolicyGrid:
 def exploration_draw(rule: str, a: float, b: float, seed: int, episode: int) -> float:
     """The propensity the learner acts on in ``episode``, from the pooled posterior Beta(a, b):
     Thompson sampling (a draw), the upper credible bound (the UCB_LEVEL quantile) or greedy (the
-    posterior mean). The Thompson draw comes from ``default_rng([seed, episode, 0])``: a function
+    posterior mean); ``optimistic`` is Thompson's draw where it lies above the mean, the mean
+    otherwise (optimistic Bayesian sampling, May et al. 2012). The Thompson draw comes from ``default_rng([seed, episode, 0])``: a function
     of the seed and the episode only, so the live arbiter, replay and the offline learner draw
     alike (the simulated operator's draws are ``[seed, episode, k]`` with k >= 1: another stream)."""
-    if rule == THOMPSON:
-        return float(np.random.default_rng([int(seed), int(episode), 0]).beta(a, b))
+    if rule in (THOMPSON, OPTIMISTIC):
+        draw = float(np.random.default_rng([int(seed), int(episode), 0]).beta(a, b))
+        return draw if rule == THOMPSON else max(draw, a / (a + b))
     if rule == UCB:
         from scipy.stats import beta
 

@@ -108,6 +108,8 @@ def test_exploration_rules():
     assert exploration_draw("greedy", a, b, 0, 1) == pytest.approx(0.3)
     assert exploration_draw("ucb", a, b, 0, 1) == pytest.approx(beta_dist.ppf(0.9, a, b))
     draws = [exploration_draw("thompson", a, b, 4, e) for e in range(1, 4001)]
+    assert [exploration_draw("optimistic", a, b, 4, e) for e in range(1, 50)] == \
+        [max(d, 0.3) for d in draws[:49]]
     assert draws == [exploration_draw("thompson", a, b, 4, e) for e in range(1, 4001)]  # seeded by episode
     # The draws are Beta(a, b): mean a/(a+b) within 5 standard errors.
     assert abs(np.mean(draws) - 0.3) < 5 * math.sqrt(a * b / ((a + b) ** 2 * (a + b + 1)) / 4000)
