@@ -33,7 +33,7 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # exploration rule, a grid of policies solved before the first event. Off: today's behaviour
     # (recordings made before these fields existed replay with it).
     learn: bool = False
-    explore: Literal["thompson", "optimistic", "ucb", "greedy"] = "thompson"
+    explore: Literal["thompson-first", "thompson", "optimistic", "ucb", "greedy"] = "thompson-first"
     forgetting: float = 0.98  # gamma of the discounted counts, per opportunity (learn)
     learn_directions: int = 512  # direction set of the grid's optima (learn, policy optimal)
     autonomy: Literal["internal", "external"] = "internal"

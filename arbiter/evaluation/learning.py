@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..flipteam.model import TeamModel
-from ..flipteam.propensity import (THOMPSON, AdaptiveProfile, EpisodeCounts, OperatorTruth, PolicyGrid,
+from ..flipteam.propensity import (THOMPSON_FIRST, AdaptiveProfile, EpisodeCounts, OperatorTruth, PolicyGrid,
                                    override_uniform, solver)
 from ..flipteam.scenario import episode_x1
 from .montecarlo import Draws, simulate
@@ -29,7 +29,7 @@ class LearnSettings:
 
     prior_weight: float = 1.0  # Beta pseudo-count of the believed profile
     forgetting: float = 0.98  # gamma: the counts of an opportunity i opportunities ago weigh gamma^i
-    explore: str = THOMPSON
+    explore: str = THOMPSON_FIRST
     policy: str = "optimal"  # the live policy the grid is solved for (theorem, state, optimal)
     n_directions: int = 512  # direction set of the grid's and the oracle's optima
     clip: float = 0.01

@@ -114,10 +114,13 @@ def pooled(N, M, prior: float | None = None, prior_weight: float = 0.0) -> float
 THETAS = np.round(np.arange(-24, 25) * 0.25, 2)
 
 #: The exploration rules of the learning arbiter (docs/mathematics.md, "Learning the operator").
-THOMPSON, OPTIMISTIC, UCB, GREEDY = "thompson", "optimistic", "ucb", "greedy"
-EXPLORATIONS = (THOMPSON, OPTIMISTIC, UCB, GREEDY)
+THOMPSON_FIRST, THOMPSON, OPTIMISTIC, UCB, GREEDY = "thompson-first", "thompson", "optimistic", "ucb", "greedy"
+EXPLORATIONS = (THOMPSON_FIRST, THOMPSON, OPTIMISTIC, UCB, GREEDY)
 #: The credible level of the upper credible bound rule.
 UCB_LEVEL = 0.9
+#: thompson-first: Thompson sampling until the discounted opportunities (sum N_k) reach this, then
+#: the posterior mean.
+EVIDENCE = 10.0
 
 
 def _logit(p):
@@ -186,13 +189,18 @@ class PolicyGrid:
         return sum(p is not None for p in self._policies)
 
 
-def exploration_draw(rule: str, a: float, b: float, seed: int, episode: int) -> float:
+def exploration_draw(rule: str, a: float, b: float, seed: int, episode: int, evidence: float = 0.0) -> float:
     """The propensity the learner acts on in ``episode``, from the pooled posterior Beta(a, b):
     Thompson sampling (a draw), the upper credible bound (the UCB_LEVEL quantile) or greedy (the
-    posterior mean); ``optimistic`` is Thompson's draw where it lies above the mean, the mean
+    posterior mean); ``thompson-first`` is Thompson while ``evidence`` (the discounted number of
+    opportunities, sum N_k) is below EVIDENCE, the posterior mean from then on (with the discount
+    per opportunity the evidence never falls back below it: each opportunity adds 1, and
+    gamma EVIDENCE + 1 >= EVIDENCE for gamma >= 0.9); ``optimistic`` is Thompson's draw where it lies above the mean, the mean
     otherwise (optimistic Bayesian sampling, May et al. 2012). The Thompson draw comes from ``default_rng([seed, episode, 0])``: a function
     of the seed and the episode only, so the live arbiter, replay and the offline learner draw
     alike (the simulated operator's draws are ``[seed, episode, k]`` with k >= 1: another stream)."""
+    if rule == THOMPSON_FIRST:
+        rule = THOMPSON if evidence < EVIDENCE else GREEDY
     if rule in (THOMPSON, OPTIMISTIC):
         draw = float(np.random.default_rng([int(seed), int(episode), 0]).beta(a, b))
         return draw if rule == THOMPSON else max(draw, a / (a + b))
@@ -223,7 +231,7 @@ class AdaptiveProfile:
 
     def __init__(self, model: TeamModel, solve: Callable[[TeamModel], Policy], every: int,
                  counts: EpisodeCounts, clip: float = 0.01, grid: PolicyGrid | None = None,
-                 explore: str = THOMPSON, seed: int = 0):
+                 explore: str = THOMPSON_FIRST, seed: int = 0):
         if every < 1:
             raise ValueError(f"episodes between re-solves: must be >= 1, got {every}")
         if explore not in EXPLORATIONS:
@@ -271,7 +279,7 @@ class AdaptiveProfile:
         if self.grid is None:
             return
         a, b = self.counts.beta()
-        self.acted_on = exploration_draw(self.explore, a, b, self.seed, episode)
+        self.acted_on = exploration_draw(self.explore, a, b, self.seed, episode, float(self.counts.N.sum()))
         self._choose(self.theta_of(self.acted_on))
 
     # -- both ---------------------------------------------------------------------------------

@@ -51,8 +51,8 @@ def build_parser() -> OneLineParser:
     a("--learn", action="store_true",
       help="learn the operator: discounted counts, exploration, a grid of policies solved before the start "
            "(docs/mathematics.md, \"Learning the operator\")")
-    a("--explore", choices=("thompson", "optimistic", "ucb", "greedy"), default="thompson",
-      help="with --learn: the exploration rule (default thompson)")
+    a("--explore", choices=("thompson-first", "thompson", "optimistic", "ucb", "greedy"), default="thompson-first",
+      help="with --learn: the exploration rule (default thompson-first)")
     a("--forgetting", type=positive, default=0.98, metavar="G",
       help="with --learn: the counts of an opportunity i opportunities ago weigh G^i, G in (0, 1] (default 0.98)")
     a("--autonomy", choices=("internal", "external"), default="internal",

@@ -33,8 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", type=positive_int, default=500, help="episodes in sequence (default 500)")
     ap.add_argument("--seed", type=non_negative_int, default=0, help="x_1, the operator's and the learner's draws (default 0)")
     ap.add_argument("--window", type=positive_int, default=50, metavar="W", help="episodes per row (default 50)")
-    ap.add_argument("--explore", choices=("thompson", "optimistic", "ucb", "greedy"), default="thompson",
-                    help="the exploration rule (default thompson)")
+    ap.add_argument("--explore", choices=("thompson-first", "thompson", "optimistic", "ucb", "greedy"), default="thompson-first",
+                    help="the exploration rule (default thompson-first)")
     ap.add_argument("--forgetting", type=float, default=0.98, metavar="G",
                     help="discount of the counts per opportunity, in (0, 1] (default 0.98)")
     ap.add_argument("--prior-weight", type=float, default=1.0, metavar="W0",

@@ -110,6 +110,9 @@ def test_exploration_rules():
     draws = [exploration_draw("thompson", a, b, 4, e) for e in range(1, 4001)]
     assert [exploration_draw("optimistic", a, b, 4, e) for e in range(1, 50)] == \
         [max(d, 0.3) for d in draws[:49]]
+    # thompson-first: Thompson's draw below 10 discounted opportunities, the mean from 10 on
+    assert exploration_draw("thompson-first", a, b, 4, 1, evidence=9.99) == draws[0]
+    assert exploration_draw("thompson-first", a, b, 4, 1, evidence=10.0) == pytest.approx(0.3)
     assert draws == [exploration_draw("thompson", a, b, 4, e) for e in range(1, 4001)]  # seeded by episode
     # The draws are Beta(a, b): mean a/(a+b) within 5 standard errors.
     assert abs(np.mean(draws) - 0.3) < 5 * math.sqrt(a * b / ((a + b) ** 2 * (a + b + 1)) / 4000)
@@ -198,7 +201,7 @@ def test_exploration_reaches_the_true_p_from_a_pessimistic_prior():
 # ---------------------------------------------------------------- live = offline, replay
 
 
-def _learning_loop(episodes=40, seed=7, p_true=0.9, scenario=PRONE, explore="thompson"):
+def _learning_loop(episodes=40, seed=7, p_true=0.9, scenario=PRONE, explore="thompson-first"):
     config = ArbiterConfig(policy="optimal", episodes=episodes, reset_vehicle=True, seed=seed, learn=True,
                            explore=explore)
     loop = PureLoop(config, scenario=scenario, human_seed=seed, p_true=np.full(30, p_true))
@@ -218,7 +221,7 @@ def test_live_learning_core_equals_the_offline_learner():
     notes = [a.text for a in loop.actions if isinstance(a, Note) and a.text.startswith("learn: episode")]
     acted = [float(re.search(r"acting on ([0-9.]+)", t).group(1)) for t in notes]
     np.testing.assert_allclose(acted, off.acted_on, atol=1e-6)  # the notes print 6 decimals
-    assert len(set(np.round(acted, 3))) > 1  # Thompson: a new draw each episode
+    assert len(set(np.round(acted, 3))) > 1  # Thompson draws, then the moving posterior mean
 
 
 def test_learning_replays_bit_for_bit():
