@@ -191,6 +191,9 @@ def test_exploration_reaches_the_true_p_from_a_pessimistic_prior():
     ad = run.learnt
     c = ad.counts
     assert c.effective >= 20, "exploration never left the trap"
+    # thompson-first: a Thompson draw in episode 1 (no evidence), the posterior mean once ten
+    # discounted opportunities are in
+    assert run.acted_on[0] != run.p_start[0] and run.acted_on[-1] == run.p_start[-1]
     delta = 1e-6
     t_dev = math.sqrt(math.log(2 / delta) / (2 * c.effective))
     n = float(c.N.sum())
