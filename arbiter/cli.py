@@ -209,15 +209,20 @@ def main(argv: list[str] | None = None) -> int:
         import importlib
 
         return importlib.import_module(DELEGATED[argv[0]][0]).main(argv[1:])
-    from .flipteam.model import ModelError
-
     # build_parser=None: "flipteam solve --help" is the subcommand's help, printed by its parser.
-    return run_command("flipteam", None, _main, argv, errors=(ModelError,), signals=False)
+    return run_command("flipteam", None, _main, argv, signals=False)
 
 
 def _main(argv: list[str], stop) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    # Imported after parsing: flipteam.model imports numpy, which `flipteam --help` does not need
+    # (bench/startup.py). A ModelError is reported as the one-line ConfigError it would have been.
+    from .flipteam.model import ModelError
+
+    try:
+        return args.func(args)
+    except ModelError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 if __name__ == "__main__":

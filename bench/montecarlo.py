@@ -44,9 +44,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     sc = load("quadrotor-altitude")
     L = sc.model.L
+
+    def solve() -> strategies.Solved:  # Solved is lazy: ask for what the strategies use
+        s = strategies.Solved(sc.model)
+        s.schedule, s.optimum
+        return s
+
+    # The first solve of the process (cold: first use of BLAS, caches) is reported apart; the figure
+    # beside "all strategies" is timed as that one is: warm, median of the same number of runs.
     t = time.perf_counter()
-    solved = strategies.Solved(sc.model)
-    t_solve = time.perf_counter() - t
+    solved = solve()
+    t_cold = time.perf_counter() - t
     d = montecarlo.draw(args.trajectories, L, sc.x1_mean, sc.x1_cov, 0)
     dl = montecarlo.draw(args.loop_trajectories, L, sc.x1_mean, sc.x1_cov, 0)
     print(f"Monte Carlo on quadrotor-altitude (L = {L}); {conditions()}; medians of 5 runs")
@@ -61,8 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         v, lo = args.trajectories * L / tv, args.loop_trajectories * L / tl
         print(f"{name:<22} {v:19.3g} {lo:13.3g} {v / lo:6.0f}x", flush=True)
     t_all = med(lambda: strategies.run_all(sc.model, d, solved=strategies.Solved(sc.model)), repeat=3)
+    t_solve = med(solve, repeat=3)
     print(f"all {len(strategies.STRATEGIES)} strategies on {args.trajectories} trajectories, solves included: "
-          f"{t_all:.3f} s (solve alone {t_solve:.3f} s); goal < 1 s")
+          f"{t_all:.3f} s, of which the solves (Theorem 1 and the optimum) {t_solve:.3f} s (both warm, "
+          f"medians of 3); goal < 1 s. First solve of the process (cold): {t_cold:.3f} s")
     # a child of its own, so that its peak RSS is the big run's alone
     out = subprocess.run(bench_command("montecarlo", "--child", str(args.big)), cwd=ROOT, capture_output=True,
                          text=True, check=True).stdout.split()

@@ -37,7 +37,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import norm, qmc
 
 from .model import TeamModel
 from .value import MinQuadratic, outer_flat
@@ -55,6 +54,10 @@ def directions(n: int, count: int | None = None, seed: int = 0) -> np.ndarray:
         count = count or DEFAULT_DIRECTIONS_2D
         theta = np.pi * np.arange(count) / count  # x and -x give the same quadratic form
         return np.column_stack([np.cos(theta), np.sin(theta)])
+    # Imported here, not at the top: scipy.stats costs ~0.5 s of start-up and only n >= 3 needs it
+    # (the paper scenario is n = 2; bench/startup.py).
+    from scipy.stats import norm, qmc
+
     count = count or DEFAULT_DIRECTIONS_PER_DIM * n
     m = int(np.ceil(np.log2(max(count, 2))))
     u = qmc.Sobol(d=n, scramble=True, seed=seed).random_base2(m)[:count]
@@ -65,8 +68,16 @@ def directions(n: int, count: int | None = None, seed: int = 0) -> np.ndarray:
 
 def _prune(vals: np.ndarray) -> np.ndarray:
     """Indices of the candidate pieces that are the minimum at some direction (``vals (c, s)``:
-    candidate values at the s directions; ties go to the lower index, so duplicates drop out)."""
-    return np.unique(np.argmin(vals, axis=0))
+    candidate values at the s directions; ties go to the lower index, so duplicates drop out).
+    ``np.unique`` of the argmins, by counting rather than sorting (the same sorted indices)."""
+    return np.flatnonzero(np.bincount(np.argmin(vals, axis=0), minlength=len(vals)))
+
+
+def _pairs(iX: np.ndarray, iY: np.ndarray, nY: int) -> np.ndarray:
+    """The distinct columns of ``[iX; iY]`` in lexicographic order, as ``np.unique(axis=1)`` gives
+    them: (i, j) is coded i * nY + j, whose order is the lexicographic one."""
+    code = np.flatnonzero(np.bincount(iX * nY + iY))
+    return np.stack([code // nY, code % nY])
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,7 +119,7 @@ def solve_optimum(model: TeamModel, *, n_directions: int | None = None) -> Optim
         V_H[i] = MinQuadratic(model.G_H[i] + cand_H[_prune(vals_H)])
 
         # alpha = A: retain (Y_j), override (pairs jointly minimal at some direction), handoff.
-        pairs = np.unique(np.stack([np.argmin(vX, axis=0), np.argmin(vY, axis=0)]), axis=1)
+        pairs = _pairs(np.argmin(vX, axis=0), np.argmin(vY, axis=0), len(Y))
         over = p * X[pairs[0]] + (1 - p) * Y[pairs[1]] + model.H[i]
         v_over = p * vX[pairs[0]] + (1 - p) * vY[pairs[1]] + vH
         cand_A = np.concatenate([Y, over, X + HA])

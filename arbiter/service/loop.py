@@ -23,7 +23,7 @@ import threading
 import time
 
 from ..core import protocol as P
-from ..core.arbitration import Note, Publish, Tick
+from ..core.events import Note, Publish, Tick  # not core.arbitration: `--help` must not load filterpy/scipy
 from ..flipteam.names import LivePolicy
 from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, non_negative, non_negative_int, positive,
                       positive_int, run_command, zenoh_options)
