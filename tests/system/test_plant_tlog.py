@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.support.tools import missing
 from tests.support.harness import GroundLink, PlantProcess, free_port, mavlink
 
 KEY = bytes(range(32))
@@ -28,7 +29,7 @@ def mavlogdump() -> Path:
     for c in candidates:
         if c.is_file():
             return c
-    pytest.skip("mavlogdump.py is not installed")
+    missing("mavlogdump.py (it comes with pymavlink, a dependency)", "pip install -e .")
 
 
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
