@@ -57,13 +57,49 @@ def test_episode_counts_single_observations_and_prior():
     assert beta.p_hat[0] == pytest.approx((1 + 1.0) / 3)
 
 
+def smoothed_mean_moments(p: float, lam: float, p0: float, t0: int, n: int) -> tuple[float, float]:
+    """Exact mean and standard deviation of the mean of eq. 25's p_hat after updates t0+1..t0+n,
+    updates fed iid Bernoulli(p) outcomes, from p_hat = p0 (docs/mathematics.md, "The spread of
+    eq. 25's estimate"): p_t = lam^t p0 + (1-lam) sum_{s<=t} lam^(t-s) b_s, so the mean is
+    const + (1/n) sum_s c_s b_s with c_s = lam^(a-s) (1 - lam^(t0+n-a+1)), a = max(s, t0+1)."""
+    t = np.arange(t0 + 1, t0 + n + 1)
+    mean = p + (p0 - p) * np.sum(lam ** t) / n
+    s = np.arange(1, t0 + n + 1)
+    a = np.maximum(s, t0 + 1)
+    c = lam ** (a - s) * (1 - lam ** (t0 + n - a + 1))
+    return float(mean), float(np.sqrt(p * (1 - p) * np.sum(c ** 2)) / n)
+
+
+def smoothed_trace_mean(p: float, lam: float, rng, t0: int, n: int, p0: float = 0.5) -> float:
+    est = propensity.SmoothedPropensity(lam, p0=p0)
+    outcomes = rng.random(t0 + n) < p
+    return float(np.mean([est.update(b) for b in outcomes][t0:]))
+
+
 @given(st.floats(0.05, 0.95), st.sampled_from([0.8, 0.9, 0.95]), st.integers(0, 2**31))
 def test_smoothed_estimate_tracks_p(p, lam, seed):
-    rng = np.random.default_rng(seed)
-    est = propensity.SmoothedPropensity(lam, p0=0.5)
-    trace = np.array([est.update(rng.random() < p) for _ in range(6000)])[500:]
-    # Stationary mean p; the sample mean of the AR(1) has sd ~ sqrt(p(1-p)/N (1+lam)/(1-lam) (1-lam)/(1+lam)).
-    assert abs(trace.mean() - p) <= 5 * np.sqrt(p * (1 - p) / len(trace) * (1 + lam) / (1 - lam)) + 1e-3
+    """The mean of eq. 25's p_hat over a long run is p, within 5 of its exact standard deviations
+    (about sqrt(p(1-p)/n), whatever lam: 0.0067 at p = 0.5; 5, not 4: up to 60 examples a run, so
+    a false alarm about once in 30000 runs). A bias of 0.03 in p_hat fails at every p and lam."""
+    mean, sd = smoothed_mean_moments(p, lam, 0.5, 500, 5500)
+    m = smoothed_trace_mean(p, lam, np.random.default_rng(seed), 500, 5500)
+    assert abs(m - mean) <= 5 * sd
+
+
+@pytest.mark.parametrize("p,lam", [(0.5, 0.95), (0.2, 0.8)])
+def test_smoothed_estimate_spread_matches_its_derivation(p, lam):
+    """The derived standard deviation is the real one: 1000 independent runs of the estimator
+    (SmoothedPropensity itself), short ones so that the start and the edges count, their sample
+    standard deviation within 10 % of the formula (the sample's own relative error is ~2.2 %), and
+    their average within 4 standard errors of the derived mean."""
+    rng = np.random.default_rng(7)
+    t0, n, runs = 20, 200, 1000
+    mean, sd = smoothed_mean_moments(p, lam, 0.5, t0, n)
+    ms = np.array([smoothed_trace_mean(p, lam, rng, t0, n) for _ in range(runs)])
+    assert abs(ms.std(ddof=1) / sd - 1) < 0.10
+    assert abs(ms.mean() - mean) < 4 * sd / np.sqrt(runs)
+    # the old tolerance, sqrt((1+lam)/(1-lam)) times this, was 3-6x too wide for lam in [0.8, 0.95]
+    assert sd < 1.1 * np.sqrt(p * (1 - p) / n)
 
 
 def test_smoothing_rejects_bad_lambda():
