@@ -7,6 +7,8 @@
   complete tree of authority sequences (2^L leaves): the oracle of :mod:`..flipteam.optimum`.
 * :func:`gaussian_quadratic`: E[x'Mx] = m'Mm + tr(M S) for x ~ N(m, S): the exact expected cost of
   a state-independent strategy whose cost-to-go is a quadratic (always-H, always-A, Theorem 1).
+* :func:`gaussian_min_quadratic`: E[min_i x'P_i x] for x ~ N(m, S), n = 2: the exact optimum's
+  value over the scenario's x_1.
 """
 
 from __future__ import annotations
@@ -78,6 +80,33 @@ def exhaustive_optimum(model: TeamModel, x1, start_H: bool) -> float:
 def gaussian_quadratic(M: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:
     """E[x'Mx] for x ~ N(mean, cov): m'Mm + tr(M S)."""
     return float(mean @ M @ mean + np.trace(M @ cov))
+
+
+def gaussian_min_quadratic(pieces: np.ndarray, mean: np.ndarray, cov: np.ndarray, count: int = 1 << 16) -> float:
+    """E[min_i x'P_i x] for x ~ N(mean, cov) in two dimensions (the exact optimum's value over the
+    scenario's x_1, docs/mathematics.md). In polar form x = r u(theta) the value is r^2 v(theta),
+    v = min_i u'P_i u, and the radial integral of r^3 times the density is closed-form (a Gaussian's
+    partial third moment, (t^3 + 3t) Phi(t) + (t^2 + 2) phi(t)); what remains is a 1-D integral over
+    theta on ``count`` even angles. Exact for one piece up to rounding (gaussian_quadratic), and
+    for a minimum of pieces the angular rule's error, 1e-9 relative at 2^16 on the paper scenario."""
+    from scipy.special import ndtr
+
+    theta = 2 * np.pi * np.arange(count) / count
+    U = np.column_stack([np.cos(theta), np.sin(theta)])
+    pieces = np.asarray(pieces, dtype=float)
+    if pieces.shape[1:] != (2, 2):
+        raise ValueError(f"gaussian_min_quadratic is for n = 2, got pieces of shape {pieces.shape[1:]}")
+    v = (outer_flat(U) @ pieces.reshape(len(pieces), 4).T).min(axis=1)
+    Si = np.linalg.inv(cov)
+    a = np.einsum("si,ij,sj->s", U, Si, U)
+    b = U @ Si @ mean
+    c = mean @ Si @ mean
+    s = 1 / np.sqrt(a)
+    t = b * s  # the radial Gaussian's mean b/a over its sd s
+    partial3 = (t ** 3 + 3 * t) * ndtr(t) + (t * t + 2) * np.exp(-t * t / 2) / np.sqrt(2 * np.pi)
+    radial = np.exp(b * b / (2 * a)) * np.sqrt(2 * np.pi) * s ** 4 * partial3  # int_0^inf r^3 e^(-a r^2/2 + b r) dr
+    density = np.exp(-c / 2) / (2 * np.pi * np.sqrt(np.linalg.det(cov)))
+    return float(np.sum(v * radial) * density * 2 * np.pi / count)
 
 
 def fixed_authority_matrix(model: TeamModel, human: bool) -> np.ndarray:

@@ -4,12 +4,16 @@ import json
 import subprocess
 import sys
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+ROOT = Path(__file__).resolve().parents[2]
+
 from arbiter.evaluation import exact, montecarlo, strategies
 from arbiter.flipteam.model import TeamModel
+from arbiter.flipteam.optimum import solve_optimum
 from arbiter.flipteam.scenario import load
 
 
@@ -46,13 +50,32 @@ def test_monte_carlo_agrees_with_exact_expectations(paper):
         assert abs(c.mean() - exact.gaussian_quadratic(M, sc.x1_mean, sc.x1_cov)) < 4 * c.std() / np.sqrt(len(c))
 
 
-def test_optimum_is_about_20_percent_below_the_theorem(paper):
+def test_optimum_is_21_6_percent_below_the_theorem(paper):
+    """docs/mathematics.md: the optimum's value 33.11 against the theorem's 42.25, exact
+    expectations over x_1 ~ N(1, I) (exact.gaussian_min_quadratic, checked here on the theorem's
+    own quadratic against m'Pm + tr(PS)): 21.6 % less."""
     sc, solved = paper
-    rng = np.random.default_rng(0)
-    X = rng.multivariate_normal(sc.x1_mean, sc.x1_cov, size=50000)
-    opt = solved.optimum.value(1, X, "A").mean()
-    thm = exact.gaussian_quadratic(solved.schedule.P_A[0], sc.x1_mean, sc.x1_cov)
-    assert 0.15 < 1 - opt / thm < 0.25
+    P = solved.schedule.P_A[0]
+    thm = exact.gaussian_quadratic(P, sc.x1_mean, sc.x1_cov)
+    assert exact.gaussian_min_quadratic(P[None], sc.x1_mean, sc.x1_cov) == pytest.approx(thm, rel=1e-12)
+    opt = exact.gaussian_min_quadratic(solved.optimum.V_A[0].pieces, sc.x1_mean, sc.x1_cov)
+    # the angular rule has converged: four times the angles moves the value by < 1e-9
+    finer = exact.gaussian_min_quadratic(solved.optimum.V_A[0].pieces, sc.x1_mean, sc.x1_cov, count=1 << 18)
+    assert opt == pytest.approx(finer, rel=1e-9)
+    assert (round(opt, 2), round(thm, 2), round(100 * (1 - opt / thm), 1)) == (33.11, 42.25, 21.6)
+
+
+def test_default_directions_are_within_4e_6_of_8192(paper):
+    """docs/mathematics.md, "The exact optimum", item 4: the default 2048-direction value of the
+    paper scenario within 4e-6 (relative) of an 8192-direction solve at k = 1 (3.5e-6 measured), and
+    within 2e-5 at every k (1.8e-5 at k = 13), at 20000 random states, under both authorities."""
+    sc, solved = paper
+    fine = solve_optimum(sc.model, n_directions=8192)
+    X = np.random.default_rng(0).normal(size=(20000, 2))
+    for k in range(1, sc.model.L + 1):
+        for alpha in "HA":
+            rel = np.abs(solved.optimum.value(k, X, alpha) / fine.value(k, X, alpha) - 1).max()
+            assert rel < (4e-6 if k == 1 else 2e-5), (k, alpha, rel)
 
 
 def test_seeded_runs_are_reproducible(paper):
@@ -95,6 +118,35 @@ def test_cli_evaluate_json_and_plots(tmp_path):
     assert s["flipteam-optimal"]["cost_mean"] < s["flipteam-theorem"]["cost_mean"]
     for png in ("policy_timeline.png", "cost_to_go.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _doc_table(path: Path) -> dict[str, list[str]]:
+    """The rows of the first markdown table of a doc: strategy -> its cells."""
+    rows = {}
+    for line in path.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and cells[0] in strategies.STRATEGIES:
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_cli_evaluate_prints_the_documented_table():
+    """docs/evaluation.md's table (seed 0, 1000 trajectories) is what `flipteam evaluate` prints, to
+    the digits it shows: the Monte Carlo J, the exact E[J], the switches and the human share of
+    every strategy, among them the state policy's 1.80 switches and 55.5 % human, the paper's."""
+    r = run("evaluate", "--scenario", "quadrotor-altitude", "--trajectories", "1000", "--seed", "0", "--json")
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)["strategies"]
+    table = _doc_table(ROOT / "docs" / "evaluation.md")
+    assert set(table) == set(strategies.STRATEGIES)
+    for name, (J, exact_J, switches, human, *_paper) in table.items():
+        m = got[name]
+        assert f"{m['cost_mean']:.2f}" == J, name
+        assert (f"{m['cost_exact']:.2f}" if "cost_exact" in m else "") == exact_J, name
+        assert float(switches) == round(m["switches_mean"], len(switches.partition(".")[2])), name
+        assert float(human.rstrip(" %")) == round(100 * m["human_fraction"], len(human.rstrip(" %").partition(".")[2])), name
+    assert (f"{got['flipteam-state']['switches_mean']:.2f}", f"{100 * got['flipteam-state']['human_fraction']:.1f}") \
+        == ("1.80", "55.5")
 
 
 def test_cli_exact(tmp_path):

@@ -26,11 +26,23 @@ def _policies(model):
                    "always": AlwaysPolicy("always"), "threshold": PerformanceThresholdPolicy(1.0)}
 
 
-@given(small_models)
-def test_theorem_P_are_symmetric(model):
+@given(st.integers(0, 2**31), st.integers(1, 4), st.integers(1, 7))
+def test_theorem_P_are_eqs_15_18_and_symmetric_before_symmetrising(seed, n, L):
+    """Each stored P^alpha_k is eqs. 15-18's product for its regime, from the stored P_{k+1},
+    computed here without the recursion's final symmetrisation; that product is symmetric to
+    rounding, so the symmetrisation only removes rounding (it cannot hide an asymmetric formula)."""
+    model = random_model(seed, n, L)
     sched = theorem1(model)
-    for P in (*sched.P_H, *sched.P_A):
-        assert np.allclose(P, P.T, atol=1e-12)
+    for i in range(model.L):
+        Bt, Ct, H, A, p = model.Bt[i], model.Ct[i], model.H[i], model.A[i], model.p[i]
+        via_H, via_A = Bt.T @ sched.P_H[i + 1] @ Bt, Ct.T @ sched.P_A[i + 1] @ Ct
+        raw_H = {Regime.RETAIN: model.G_H[i] + via_H, Regime.HANDOFF: model.G_H[i] + via_A + H + A}
+        raw_A = {Regime.RETAIN: model.G_A[i] + via_A, Regime.OVERRIDE: model.G_A[i] + p * via_H + H + (1 - p) * via_A,
+                 Regime.HANDOFF: model.G_A[i] + via_H + A + H}
+        for raw, P in ((raw_H[sched.regime_H[i]], sched.P_H[i]), (raw_A[sched.regime_A[i]], sched.P_A[i])):
+            scale = np.abs(raw).max()
+            assert np.abs(raw - raw.T).max() <= 1e-12 * scale
+            assert np.abs(P - raw).max() <= 1e-12 * scale
 
 
 @given(small_models, st.integers(0, 1000), st.booleans())
@@ -57,6 +69,30 @@ def test_optimal_equals_the_oracle_and_beats_every_strategy(model, seed, start_H
     v = float(opt.value(1, x, "H" if start_H else "A")[0])
     assert v >= oracle * (1 - 1e-9) - 1e-12
     assert v == pytest.approx(oracle, rel=1e-5, abs=1e-12)
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_optimal_policy_equals_the_oracle_for_n_3_and_4(n):
+    """The n >= 3 direction set (the axes and 256 n scrambled-Sobol directions): 30 fixed random
+    models of each n, L = 1..5, three starts each (180 cases). The greedy policy's exact cost
+    equals the exhaustive oracle to 1e-5; the pruned value is an upper bound of both (guarantees
+    1 and 3, docs/mathematics.md), within 2 % of the oracle. Unlike n <= 2 it is not always tight:
+    one case (seed 103, n = 4, L = 4) is 1.1 % above, with its policy still exact."""
+    worst = 0.0
+    for seed in range(100, 130):
+        model = random_model(seed, n, 1 + seed % 5)
+        opt = solve_optimum(model)
+        policy = OptimalPolicy(model, opt)
+        rng = np.random.default_rng(seed)
+        for j in range(3):
+            x, start_H = rng.normal(size=n) * 2, bool(j % 2)
+            oracle = exhaustive_optimum(model, x, start_H)
+            cost = exhaustive_cost(model, policy, x, start_H)
+            v = float(opt.value(1, x, "H" if start_H else "A")[0])
+            assert cost == pytest.approx(oracle, rel=1e-5, abs=1e-12), (seed, j)
+            assert v >= cost * (1 - 1e-9) - 1e-12 and v >= oracle * (1 - 1e-9) - 1e-12, (seed, j)
+            worst = max(worst, (v - oracle) / oracle)
+    assert worst < 0.02
 
 
 def _scalar(Bt, Ct, H, A, p, GH_T, GA_T, G=0.0):
@@ -96,17 +132,37 @@ def test_tie_prefers_no_switch():
         assert pols["optimal"].decide(1, [1.0], alpha).regime == Regime.RETAIN
 
 
+def _assert_decide_equals_batch(policy, model, X):
+    for k in range(1, model.L + 1):
+        for authority in ("H", "A"):
+            batch = policy.decide_batch(k, X, np.full(len(X), authority == "H"))
+            single = [policy.decide(k, x, authority).regime for x in X]
+            assert single == [Regime(c) for c in batch], (k, authority)
+
+
 @settings(max_examples=40, deadline=None)
 @given(data=st.data())
 def test_single_state_decide_equals_the_batch_path(data):
-    """TablePolicy.decide (the live service's call) gives decide_batch's regime everywhere."""
-    model = random_model(data.draw(st.integers(0, 10**6)), n=data.draw(st.integers(1, 3)), L=4)
+    """TablePolicy.decide (floats: the live service's per-step call) gives decide_batch's regime
+    (the evaluation's and replay's call) at 400 states of random models of 1-4 states, at every k
+    and under both authorities."""
+    model = random_model(data.draw(st.integers(0, 10**6)), n=data.draw(st.integers(1, 4)), L=data.draw(st.integers(1, 6)))
+    X = np.random.default_rng(data.draw(st.integers(0, 10**6))).normal(0, 2, size=(400, model.n))
     for policy in (StatePolicy(model, theorem1(model)), OptimalPolicy(model, solve_optimum(model, n_directions=64))):
-        X = np.random.default_rng(0).normal(size=(50, model.n))
-        for k in range(1, model.L + 1):
-            for authority in ("H", "A"):
-                batch = policy.decide_batch(k, X, np.full(len(X), authority == "H"))
-                assert [policy.decide(k, x, authority).regime for x in X] == [Regime(c) for c in batch]
+        _assert_decide_equals_batch(policy, model, X)
+
+
+def test_single_state_decide_equals_the_batch_path_on_the_paper_scenario():
+    """The same on the paper scenario, the live service's model: 2000 states drawn from the
+    scenario's x_1 distribution and wider, every k = 1..30, both authorities, for the state and the
+    optimal policies (default directions, as the service solves them)."""
+    from arbiter.flipteam.scenario import load
+
+    sc = load("quadrotor-altitude")
+    rng = np.random.default_rng(0)
+    X = np.vstack([rng.multivariate_normal(sc.x1_mean, sc.x1_cov, size=1000), rng.normal(0, 3, size=(1000, 2))])
+    for policy in (StatePolicy(sc.model, theorem1(sc.model)), OptimalPolicy(sc.model, solve_optimum(sc.model))):
+        _assert_decide_equals_batch(policy, sc.model, X)
 
 
 @settings(max_examples=30, deadline=None)
