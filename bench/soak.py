@@ -5,7 +5,9 @@
 
 Prints, with the conditions: the RSS of each process after the warm-up and at the end (and its
 range over the run, sampled every 5 s), the message counts, the drops (setpoints forwarded by the
-arbiter but not taken by the vehicle, beyond those explained by aborted episodes), the decision
+arbiter but not taken by the vehicle, beyond those explained by aborted episodes; the arbiter is
+stopped first, so no setpoint is in flight when the vehicle stops, and those sent but not received
+are printed), the decision
 latency (the core's handle time per event, p50/p99, from the arbiter's 1 Hz diagnostics; with
 --record also telemetry in -> setpoint out per step, from the recording). Goal: < 5 % RSS growth
 after the warm-up, zero unexplained drops. Not part of the tests.
@@ -25,6 +27,8 @@ from arbiter.core.arbitration import RECENT_EPISODES
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
 from arbiter.tools.processes import Child, free_endpoint, free_port
 from bench.common import conditions, percentile
+
+SETTLE = 1.0  # s between the arbiter's exit and the vehicle's stop (loopback: microseconds needed)
 
 
 def rss_kib(pid: int) -> int | None:
@@ -117,7 +121,13 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         sub.undeclare()
         close_session(session)
-        for c in (procs["plant"], procs["operator"], procs["arbiter"]):
+        # The arbiter first: once its process has exited, every setpoint it forwarded is in the
+        # vehicle's socket (loopback UDP is delivered inside sendto), and the lockstep vehicle,
+        # still running, takes it. So no frame is in flight when the vehicle stops, and a
+        # forwarded step the vehicle did not take is a drop, not the shutdown.
+        procs["arbiter"].stop()
+        time.sleep(SETTLE)  # for the vehicle to read what is queued
+        for c in (procs["plant"], procs["operator"]):
             c.stop()
     seconds = time.monotonic() - t0
     a, p = stats_of(procs["arbiter"], "arbiter"), stats_of(procs["plant"], "plant")
@@ -133,9 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     steps, forwarded, resent = c.get("steps", 0), c.get("forwarded", 0), c.get("resent", 0)
     accepted, received = p.get("setpoints_accepted", 0), p.get("setpoints_received", 0)
     aborted = c.get("episodes_aborted", 0)
-    # Lockstep: each forwarded step is taken exactly once; the setpoint of a step in progress at
-    # the stop may be in flight (1), an aborted episode's last one may be lost (1 each).
-    unexplained = forwarded - accepted - aborted - 1 if forwarded > accepted + aborted + 1 else 0
+    # Lockstep: each forwarded step is taken exactly once; an aborted episode's last one may be
+    # lost (1 each). The frames still in flight at the vehicle's stop (sent, not received) are
+    # counted, not assumed: with the arbiter stopped first there should be none.
+    in_flight = forwarded + resent - received
+    unexplained = max(0, forwarded - accepted - aborted)
     print(f"messages: arbiter telemetry {c.get('telemetry')}, decisions {c.get('decisions')}, steps {steps} "
           f"({steps / seconds:.0f}/s), episodes {a.get('episodes')}, events {last_diag and last_diag['shell'].get('events')}, "
           f"frames in/out {last_diag and last_diag['shell'].get('frames_in')}/{last_diag and last_diag['shell'].get('frames_out')}, "
@@ -143,9 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"setpoints: forwarded {forwarded} + resent {resent} = {forwarded + resent} sent; vehicle received "
           f"{received}, accepted {accepted}, stale {p.get('setpoints_stale')}, rejected "
           f"{sum((p.get('setpoints_rejected') or {}).values())}; vehicle steps {p.get('steps')}, failsafes "
-          f"{p.get('failsafe_engagements')}")
-    print(f"drops: {forwarded + resent - received} setpoint frames not received, {forwarded - accepted} forwarded steps "
-          f"not taken ({aborted} aborted episodes); unexplained {unexplained}; refused {a.get('refused')}; "
+          f"{p.get('failsafe_engagements')} (the arbiter's stop may engage one: no setpoint during the settle)")
+    print(f"drops: {in_flight} setpoint frames sent and not received at the vehicle's stop (the arbiter "
+          f"stopped first, {SETTLE:g} s before it), {forwarded - accepted} forwarded steps not taken ({aborted} "
+          f"aborted episodes); unexplained {unexplained}; refused {a.get('refused')}; "
           f"failsafes {a.get('failsafes')}")
     p50s = [d["shell"]["handle_p50_us"] for d in diags if d.get("shell", {}).get("handle_p50_us") is not None]
     p99s = [d["shell"]["handle_p99_us"] for d in diags if d.get("shell", {}).get("handle_p99_us") is not None]
