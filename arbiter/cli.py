@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -209,6 +210,13 @@ def main(argv: list[str] | None = None) -> int:
         import importlib
 
         return importlib.import_module(DELEGATED[argv[0]][0]).main(argv[1:])
+    # One BLAS thread for solve, threshold and evaluate, unless the user chose (read when numpy is
+    # first imported, which is after this line): their products are small (pieces x directions,
+    # trajectories x n^2), and OpenBLAS's threads cost more than they give there; on this 2-core
+    # host `evaluate --trajectories 1000` took 0.5 s of CPU with one thread against 0.8-1.0 s with
+    # two, and as much wall time or less at 10^5 trajectories, the output byte-identical
+    # (bench/startup.py, docs/measurements.md "Start-up").
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     # build_parser=None: "flipteam solve --help" is the subcommand's help, printed by its parser.
     return run_command("flipteam", None, _main, argv, signals=False)
 
