@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -29,8 +30,14 @@ def free_endpoint() -> str:
 
 
 def free_ports(n: int, kind: int = socket.SOCK_DGRAM) -> int:
-    """A base port with ``n`` consecutive free ports (probed): a fleet's vehicle i is on base + i - 1."""
-    for base in range(20000, 60000, 997):
+    """A base port with ``n`` consecutive free ports (probed): a fleet's vehicle i is on base + i - 1.
+    The candidates start at a random port (not always 20000): several test runs on one host would
+    otherwise probe the same base at the same moment and collide (seen in CI: "address already in use")."""
+    start = random.randrange(20000, 60000)
+    for base in range(start, start + 40000, 997):
+        base = 20000 + (base - 20000) % (60000 - 20000)
+        if base + n > 65536:
+            continue
         socks = []
         try:
             for i in range(n):
