@@ -182,3 +182,26 @@ def test_cli_bad_flags_one_line(args, words):
     r = run(*args)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and words in r.stderr and "Traceback" not in r.stderr
+
+
+def _modules_after(argv: list[str]) -> set[str]:
+    """The top-level packages and the scipy subpackages a `flipteam ARGV` process has imported."""
+    code = ("import contextlib, io, sys\nfrom arbiter.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            "    try:\n        main(sys.argv[1:])\n    except SystemExit:\n        pass\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('numpy', 'scipy', 'filterpy') "
+            "and m.count('.') <= 1)))")
+    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    return set(r.stdout.split())
+
+
+def test_cli_start_up_imports_only_what_the_command_needs():
+    """Start-up (bench/startup.py times it): `flipteam --help` imports no numpy, `flipteam arbiter
+    --help` no numpy, scipy or filterpy, and the paper scenario's evaluation (n = 2) not scipy.stats,
+    which only the Sobol directions of n >= 3 need."""
+    assert not {m for m in _modules_after(["--help"]) if m.startswith(("numpy", "scipy", "filterpy"))}
+    assert not {m for m in _modules_after(["arbiter", "--help"]) if m.startswith(("numpy", "scipy", "filterpy"))}
+    evaluate = _modules_after(["evaluate", "--trajectories", "20", "--json"])
+    assert "numpy" in evaluate and "scipy.linalg" in evaluate  # the probe sees imports
+    assert "scipy.stats" not in evaluate
