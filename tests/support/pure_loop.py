@@ -32,6 +32,7 @@ class PureLoop:
         self.queue: deque = deque()
         self.actions: list = []
         self.events: list = []
+        self.timeline: list = []  # (event.now, the actions it gave), in order
         self.operator_on = operator
         if operator:
             self.push(Liveliness, key=self.keys.operator_alive, alive=True)
@@ -49,6 +50,7 @@ class PureLoop:
         self.events.append(ev)
         out = self.core.handle(ev)
         self.actions.extend(out)
+        self.timeline.append((ev.now, out))
         for a in out:
             self.react(a)
 

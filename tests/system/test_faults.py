@@ -54,6 +54,13 @@ def _decisions(endpoint, until, timeout=30.0):
             sub.undeclare()
 
 
+def _heard_after_return(records, t):
+    """A Sample recorded after the operator's liveliness token came back (after unix time t)."""
+    back = next((r.event.now for r in records if isinstance(r.event, Liveliness) and r.event.alive
+                 and r.event.now > t), None)
+    return back is not None and any(isinstance(r.event, Sample) and r.event.now > back for r in records)
+
+
 def _consecutive(first, n):
     """n (episode, k) pairs of consecutive steps from ``first``."""
     out, (e, k) = [], first
@@ -90,13 +97,12 @@ def test_operator_lost_or_hung(tmp_path, sig, holding):
         _wait_forwards(st, time.time(), 5)  # and steps go on without it
         t_cont = time.time()
         if sig == signal.SIGSTOP:
-            os.kill(st.operator.proc.pid, signal.SIGCONT)  # the hung operator wakes up again
-            try:
-                st.wait_line(st.arbiter, "operator alive", timeout=15, after=i)
-                back = "it reconnected"
-            except AssertionError:
-                back = "it did not reconnect"
-            time.sleep(0.5)
+            os.kill(st.operator.proc.pid, signal.SIGCONT)  # the hung operator wakes up again ...
+            st.wait_line(st.arbiter, "operator alive", timeout=60, after=i)  # ... and reconnects
+            # ... and is heard again: a sample of it recorded after its token came back.
+            wait_until(lambda: _heard_after_return(st.records(), t_cont), 60,
+                       "a sample of the operator after its return", poll=0.05)
+            back = "it reconnected"
     finally:
         st.stop()
     assert st.arbiter.proc.returncode == 0 and st.plant.proc.returncode == 0, st.arbiter.tail()
@@ -171,7 +177,7 @@ def test_arbiter_kill_9_then_restart(tmp_path):
     assert st.plant.proc.returncode == 0 and st.operator.proc.returncode == 0
     # The recording up to the crash: complete (its last event came just before the kill) and readable.
     _, rec1, cut = read(st.tmp_path / "rec")
-    assert rec1 and t_kill - rec1[-1].event.now < 0.5
+    assert rec1 and rec1[-1].event.now < t_kill  # (nothing lost from it: the setpoint count below)
     r = subprocess.run([sys.executable, "-m", "arbiter", "replay", str(st.tmp_path / "rec")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "identical" in r.stdout, r.stdout + r.stderr
@@ -318,41 +324,48 @@ def test_lossy_mavlink_link(tmp_path, name):
     seconds = time.time() - t0
     stats, plant = st.stats(), stats_line(st.plant, "plant")
     c = stats["counters"]
-    assert stats["episodes"] == episodes
-    # Every episode's steps in order, none twice; an aborted one (a sample and its repeat both
-    # lost: telemetry lost after 1.5 s) is cut short, counted and explained in the log.
+    # The proxy did inject every fault asked for, both ways (a proxy that passed everything
+    # through would pass the rest of this test) ...
+    faults_made = {d: {k: v for k, v in link[d].items() if k in ("dropped", "duplicated", "reordered", "delayed") and v}
+                   for d in link}
+    asked = {k: v for k, v in (("dropped", faults.drop), ("duplicated", faults.duplicate),
+                               ("reordered", faults.reorder), ("delayed", faults.delay)) if v}
+    for d in ("to_ground", "to_vehicle"):
+        assert set(faults_made[d]) == set(asked), (d, faults_made)
+    # ... and each was met where it lands: lost datagrams by the arbiter's resends, duplicated
+    # setpoints as stale at the vehicle, duplicated samples as repeats at the arbiter.
+    if faults.drop:
+        assert c["resent"] > 0, c
+    if faults.duplicate:
+        assert plant["setpoints_stale"] > 0 and c["telemetry_repeats"] > 0, (plant, c)
+    # No forwarded step lost: every episode flown in full, each step forwarded once in order and
+    # taken once by the vehicle (duplicated or late setpoints are stale to it), none aborted.
+    assert stats["episodes"] == episodes and c["episodes_aborted"] == 0, c
     records = st.records()
     by_episode: dict[int, list[int]] = {}
     for _, f in forwards(records):
         if not f.resend:
             by_episode.setdefault(f.episode, []).append(f.k)
-    cut = [e for e, ks in by_episode.items() if ks != list(range(1, L + 1))]
-    assert all(by_episode[e] == list(range(1, len(by_episode[e]) + 1)) for e in cut), by_episode
-    assert len(cut) == c["episodes_aborted"] and len(by_episode) == episodes + len(cut)
-    assert sum("aborted" in t for _, t in notes(records)) == len(cut)
-    # The vehicle took every step forwarded once (the last of an aborted episode may be lost), and
-    # beyond them only those its own failsafe hold took (test_a_resent_setpoint_brings_back_a_lost_sample).
+    assert by_episode == {e: list(range(1, L + 1)) for e in range(1, episodes + 1)}, by_episode
+    assert c["steps"] == episodes * L and plant["setpoints_accepted"] == c["steps"], (plant, c)
+    assert plant["failsafe_engagements"] == 0 and plant["steps"] == c["steps"], plant
     assert c["resent"] <= 3 * c["steps"], c  # copies answer losses, not each other (no ping-pong)
-    extra = plant["steps"] - c["steps"]
-    assert -len(cut) <= extra if plant["failsafe_engagements"] else -len(cut) <= extra <= 0, (plant, c)
+    # The plant is noise-free, so each sample is the true state and the estimate must be it, to
+    # the float32 resolution of the wire (MAVLink carries z and vz as float32: 2**-20 ~ 9.5e-7
+    # at 10 m): a lost, duplicated or reordered sample taken into the filter would show here.
     err = [np.subtract(m.x_hat, [r.event.altitude - TARGET, r.event.velocity]) for r in records
            if isinstance(r.event, Telemetry) for m in [m for _, m in published([r], "state")]]
     worst = float(np.max(np.abs(err)))
-    assert len(err) == c["steps"] and worst < 0.05, worst
-    faults_made = {d: {k: v for k, v in link[d].items() if k in ("dropped", "duplicated", "reordered", "delayed") and v}
-                   for d in link}
+    assert len(err) == c["steps"] and worst < 2.0**-20, worst
     print(f"link {name}: {c['steps']} steps in {seconds:.1f} s, resent {c['resent']}, vehicle repeats "
           f"{c['telemetry_repeats']}, refused {stats['refused']}, vehicle stale setpoints "
-          f"{plant['setpoints_stale']}, episodes aborted {len(cut)}, vehicle failsafes {plant['failsafe_engagements']} ({extra} steps on its "
-          f"hold), max |x_hat - x| {worst:.2e}; proxy {faults_made}")
+          f"{plant['setpoints_stale']}, max |x_hat - x| {worst:.2e}; proxy {faults_made}")
     report(f"link-{name}", f"MAVLink link both ways: {', '.join(f'{k} {v:g}' for k, v in vars(faults).items() if v and k not in ('depth', 'hold'))}",
            "lost datagrams recovered by resend / 1 Hz repeat; duplicates and late copies ignored (vehicle: stale; "
            "arbiter: repeats)", f"{seconds:.1f} s for {c['steps']} steps ({c['resent']} resends)",
-           (f"{len(cut)} episode(s) aborted (telemetry lost); " if cut else "")
-           + f"no forwarded step lost ({c['steps']} arbiter steps, {plant['steps']} vehicle steps); "
-           + (f"{plant['failsafe_engagements']} vehicle failsafes ({extra} steps on its hold) from lost samples; "
-              if extra else "") + f"max estimation error {worst:.1e}",
-           failsafes=plant["failsafe_engagements"], extra_steps=extra, aborted=len(cut), steps=c["steps"], resent=c["resent"], repeats=c["telemetry_repeats"], refused=stats["refused"],
+           f"no forwarded step lost ({c['steps']} arbiter steps, {plant['steps']} vehicle steps, no episode aborted); "
+           f"max estimation error {worst:.1e} (float32 on the wire)",
+           steps=c["steps"], resent=c["resent"], repeats=c["telemetry_repeats"], refused=stats["refused"],
            stale=plant["setpoints_stale"], max_error=worst, seconds=round(seconds, 1), proxy=faults_made)
 
 

@@ -95,53 +95,85 @@ def _udp_port(pid: int) -> int | None:
     return None
 
 
-def _encoder(component: int, key: bytes | None, timestamp: int | None = None):
-    """A third party's MAVLink 2 encoder as system 1, signing with ``key`` on its own link id."""
+#: The link id both genuine ends sign with: pymavlink's ``setup_signing`` numbers a process's links
+#: from 0, and each end opens one. The test checks it in the recording's .tlog.
+GENUINE_LINK = 0
+FAR_FUTURE = 2**46  # 10 us units since 2015: ~22 years ahead
+
+
+def _encoder(component: int, key: bytes | None, timestamp: int | None = None, link_id: int = GENUINE_LINK):
+    """A third party's MAVLink 2 encoder as system 1, component ``component``: unsigned, or
+    signing with ``key`` on ``link_id`` (by default the genuine stream's: the forger poses as the
+    genuine sender, so a replay timestamp it plants would shut that sender out)."""
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=component)
     if key is not None:
         enc.signing.secret_key = key
         enc.signing.sign_outgoing = True
-        enc.signing.link_id = 9
+        enc.signing.link_id = link_id
         enc.signing.timestamp = timestamp or int((time.time() - 1420070400) * 1e5)
     return enc
 
 
+def _signed_streams(tlog: Path) -> set[tuple[int, int, int]]:
+    """``(link id, system, component)`` of every signed frame in a .tlog (both directions)."""
+    rx = mavlink.MAVLink(None)
+    rx.robust_parsing = True
+    data, out, i = tlog.read_bytes(), set(), 0
+    while i < len(data):
+        i += 8  # the record's time stamp
+        m = None
+        while m is None and i < len(data):
+            m = rx.parse_char(data[i:i + 1])
+            i += 1
+        if m is not None and m.get_type() != "BAD_DATA" and m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED:
+            out.add((m.get_msgbuf()[-13], m.get_srcSystem(), m.get_srcComponent()))
+    return out
+
+
 def test_signed_link_runs_and_forgeries_are_dropped_and_counted(tmp_path):
+    """Forged frames on both ends' genuine stream (link id 0, the genuine system and component),
+    one of them with a far-future timestamp: without ``guard_stream_timestamps`` it would become
+    the stream's replay floor and every genuine frame after it a "replay", and the run would stall.
+
+    Order, not timing, makes each forgery land before genuine frames it could poison: the
+    arbiter's are in its socket's buffer before the plant starts (a loopback datagram is queued
+    when ``sendto`` returns, and a socket is read in order), the plant's before the operator
+    joins, and the arbiter sends no setpoint before that (``--await-operator``). The counts are
+    read from the processes' exit stats, not from the 1 Hz diagnostics (which a fast host's
+    25-episode run may end before: issue 13, item 12)."""
     key = secrets.token_bytes(32)
     key_file = _secret_file(tmp_path, "mavlink.key", key.hex() + "\n")
-    # Enough episodes that the 1 Hz diagnostics go out several times after the forgeries: in
-    # lockstep a fast host runs 25 episodes in about a second, before the next diagnostics.
-    st = Stack(tmp_path, "--policy", "state", "--episodes", "150", "--seed", SEED, "--scenario", SCENARIO,
+    st = Stack(tmp_path, "--policy", "state", "--episodes", "25", "--seed", SEED, "--scenario", SCENARIO,
                "--signing-key", key_file, operator_args=["--seed", SEED, "--scenario", SCENARIO],
-               plant_args=["--scenario", SCENARIO, "--signing-key", key_file])
+               plant_args=["--scenario", SCENARIO, "--signing-key", key_file], await_operator=600, start=False)
     forged = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    wrong = secrets.token_bytes(32)
     try:
-        st.wait_line(st.arbiter, "episode 1", 60)
+        st.start_arbiter()
+        wait_until(lambda: st.arbiter.proc.poll() is None and _udp_port(st.arbiter.proc.pid) == st.udp, 60,
+                   "the arbiter's UDP port")
+        to_arbiter = [*[(_encoder(1, None), -50.0)] * 3, (_encoder(1, wrong, FAR_FUTURE), -50.0),
+                      *[(_encoder(1, wrong), -50.0)] * 2,
+                      (_encoder(1, key, link_id=9), float("nan"))]  # the control: signed, so checked (non-finite)
+        for enc, z in to_arbiter:
+            forged.sendto(enc.local_position_ned_encode(0, 0, 0, z, 0, 0, 0).pack(enc), ("127.0.0.1", st.udp))
+        st.start_plant()
+        plant_port = wait_until(lambda: st.plant.proc.poll() is None and _udp_port(st.plant.proc.pid), 60,
+                                "the plant's UDP port")
+        to_plant = [  # SET_POSITION_TARGET_LOCAL_NED, acceleration only, afz = -5, as the arbiter (191)
+            *[(_encoder(191, None), TYPE_MASK_ACCELERATION)] * 3, (_encoder(191, wrong, FAR_FUTURE), TYPE_MASK_ACCELERATION),
+            *[(_encoder(191, wrong), TYPE_MASK_ACCELERATION)] * 2,
+            (_encoder(191, key, link_id=9), 0)]  # the control: signed with the key, so checked (rejected: type_mask)
+        for enc, mask in to_plant:
+            forged.sendto(enc.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 0, 0, 0, 0, 0, 0, 0, 0, -5.0, 0, 0)
+                          .pack(enc), ("127.0.0.1", plant_port))
+        st.start_operator()
+        st.wait_line(st.arbiter, "episode 1", 120)
         argv = subprocess.run(["ps", "-eww", "-o", "pid,args"], capture_output=True, text=True, check=True).stdout
         ours = [ln for ln in argv.splitlines() if key_file in ln]
         assert len(ours) == 2, ours  # the plant's and the arbiter's command lines name the file ...
         assert key.hex() not in argv.lower()  # ... never the key
-        plant_port = wait_until(lambda: _udp_port(st.plant.proc.pid), 10, "the plant's UDP port")
-        wrong = secrets.token_bytes(32)
-        to_plant = [  # SET_POSITION_TARGET_LOCAL_NED, acceleration only, afz = -5
-            *[(_encoder(191, None), TYPE_MASK_ACCELERATION)] * 3, (_encoder(191, wrong, 2**46), TYPE_MASK_ACCELERATION),
-            *[(_encoder(191, wrong), TYPE_MASK_ACCELERATION)] * 2,
-            (_encoder(191, key), 0)]  # the control: signed with the key, so it is checked (and rejected: type_mask)
-        for enc, mask in to_plant:
-            forged.sendto(enc.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 0, 0, 0, 0, 0, 0, 0, 0, -5.0, 0, 0)
-                          .pack(enc), ("127.0.0.1", plant_port))
-        to_arbiter = [*[(_encoder(1, None), -50.0)] * 3, (_encoder(1, wrong, 2**46), -50.0), *[(_encoder(1, wrong), -50.0)] * 2,
-                      (_encoder(1, key), float("nan"))]  # the control: signed, so checked (non-finite)
-        for enc, z in to_arbiter:
-            forged.sendto(enc.local_position_ned_encode(0, 0, 0, z, 0, 0, 0).pack(enc), ("127.0.0.1", st.udp))
-        s, sub, refused = _diagnostics(st.endpoint)
-        try:
-            wait_until(lambda: refused.get("mavlink/non-finite") == 1 and refused.get("mavlink/unsigned") == 3
-                       and refused.get("mavlink/bad-signature") == 3, 60, f"the arbiter's refusals ({refused})")
-        finally:
-            sub.undeclare()
-            close_session(s)
-        assert st.wait_arbiter(120) == 0, st.arbiter.tail()
+        assert st.wait_arbiter(300) == 0, st.arbiter.tail()
     finally:
         forged.close()
         st.stop()
@@ -149,9 +181,12 @@ def test_signed_link_runs_and_forgeries_are_dropped_and_counted(tmp_path):
     assert plant["unsigned_dropped"] == 3 and plant["bad_signature_dropped"] == 3, plant
     assert plant["setpoints_rejected"]["type_mask"] == 1, plant
     assert plant["setpoints_accepted"] == arbiter["counters"]["steps"], (plant, arbiter)
-    assert arbiter["refused"]["mavlink/unsigned"] == 3 and arbiter["refused"]["mavlink/bad-signature"] == 3
+    assert arbiter["refused"]["mavlink/unsigned"] == 3 and arbiter["refused"]["mavlink/bad-signature"] == 3, arbiter
     assert arbiter["refused"]["mavlink/non-finite"] == 1, arbiter
-    _offline_check(st, 150)
+    _offline_check(st, 25)
+    # The forgeries were on the genuine streams: both ends signed on link 0 (beside them, only the
+    # arbiter's control frame, decoded and so recorded, on its own link 9).
+    assert _signed_streams(st.record / "mavlink.tlog") == {(GENUINE_LINK, 1, 1), (GENUINE_LINK, 1, 191), (9, 1, 1)}
     # The key is in no log line, not in the recording's events (hex, base64, raw) nor in the tlog.
     logs = "\n".join(st.plant.lines + st.arbiter.lines + st.operator.lines)
     assert "signing on" in logs

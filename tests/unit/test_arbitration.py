@@ -78,24 +78,41 @@ def test_silent_operator_times_out_and_authority_returns_to_autonomy():
     loop = PureLoop(ArbiterConfig(policy="theorem", episodes=1, reset_vehicle=True, seed=1), human_seed=1)
     while not (loop.core.is_H and loop.core.k > 3):
         loop.feed(loop.queue.popleft())
-    loop.operator_on = False  # alive, but answers nothing from now on
-    t_silent = loop.now
+    loop.operator_on = False  # alive, but answers nothing from now on (what is queued still lands)
+    mark = len(loop.timeline)
     loop.run()
-    fwd = [a for a in loop.actions if isinstance(a, Forward)]
-    first_after = next(a for a in loop.actions[::-1] if isinstance(a, Forward))
-    assert first_after.source == "autonomy" and loop.core.failsafes == 1
-    assert loop.now - t_silent >= loop.core.config.operator_timeout
-    assert all(a.source != "operator" for a in fwd[-(loop.scenario.model.L - 4):])
+    after = loop.timeline[mark:]
+    decided = {(d.episode, d.k): t for t, acts in after for d in
+               [P.decode(a.payload) for a in acts if isinstance(a, Publish) and a.key.endswith("/decision")]}
+    fails = [(t, acts) for t, acts in after if any(isinstance(a, Note) and "FAILSAFE" in a.text for a in acts)]
+    assert len(fails) == 1 and loop.core.failsafes == 1, fails
+    t_fail, acts = fails[0]
+    first_after = next(a for a in acts if isinstance(a, Forward))  # the failsafe's own step
+    assert first_after.source == "autonomy" and "operator timeout" in next(a.text for a in acts if isinstance(a, Note))
+    # That step was decided after the silence and given up only once the operator's timeout ran out ...
+    assert t_fail - decided[(first_after.episode, first_after.k)] >= loop.core.config.operator_timeout
+    # ... every step before it was one the operator had answered already, and none after it is his.
+    fwd = [(t, a) for t, acts in after for a in acts if isinstance(a, Forward)]
+    assert all(a.source == "operator" and (a.episode, a.k) not in decided for t, a in fwd if t < t_fail)
+    assert all(a.source == "autonomy" for t, a in fwd if t >= t_fail)
 
 
 def test_spontaneous_override_is_honoured():
-    """The human has the higher authority: an override the policy did not call for is obeyed."""
+    """The human has the higher authority: an override the policy did not call for (decision
+    pi_H = 0 under autonomy) is obeyed at that very step: the operator's setpoint is forwarded."""
     loop = PureLoop(ArbiterConfig(policy="optimal", episodes=5, reset_vehicle=True), spontaneous_rate=0.2)
     res = loop.run()
-    assert sum(e.spontaneous for e in res) > 0
-    assert all(e.human_fraction > 0 for e in res if e.spontaneous)
-
-
+    intents = {(m.episode, m.k): m for m in (P.decode(e.payload) for e in loop.events
+                                             if isinstance(e, Sample) and e.key == loop.keys.operator_intent)}
+    decisions = {(d.episode, d.k): d for d in (P.decode(a.payload) for a in loop.actions
+                                               if isinstance(a, Publish) and a.key == loop.keys.decision)}
+    steps = {(a.episode, a.k): a.source for a in loop.actions if isinstance(a, Forward) and not a.resend}
+    spontaneous = [ek for ek, m in intents.items() if m.spontaneous]
+    assert len(spontaneous) >= 5, len(spontaneous)
+    for ek in spontaneous:
+        assert (decisions[ek].authority, decisions[ek].pi_H) == ("A", 0), decisions[ek]
+        assert steps[ek] == "operator", (ek, steps[ek])
+    assert sum(e.spontaneous for e in res) == len(spontaneous)  # each counted once, and each obeyed
 def _core(**kw) -> tuple[Arbiter, P.Outbox]:
     core = Arbiter(load("quadrotor-altitude"), ArbiterConfig(**kw), "arbiter-test")
     return core, P.Outbox("v1", "operator-test")
@@ -207,7 +224,8 @@ def test_low_propensity_raises_the_alert():
                     p_true=np.full(30, 0.05))
     loop.run()
     alerts = [P.decode(a.payload) for a in loop.actions if isinstance(a, Publish) and a.key.endswith("/alert")]
-    assert alerts and all(a.p_hat < a.p_lower for a in alerts if a.reason.startswith("p_hat"))
+    low = [a for a in alerts if a.reason.startswith("p_hat")]
+    assert low and all(a.p_hat < a.p_lower for a in low), alerts
 
 
 def test_counts_learn_the_true_profile_from_overrides():
