@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, open_session
-from arbiter.tools.processes import free_endpoint, free_port  # noqa: F401  (the tests take them from here)
+from arbiter.tools.processes import die_with_parent, free_endpoint, free_port  # noqa: F401  (the tests take them from here)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -27,10 +27,11 @@ def flipteam_command() -> list[str]:
 
 
 def start(args: list[str]) -> subprocess.Popen:
-    """``flipteam ARGS`` as a child process, stdout/stderr captured."""
+    """``flipteam ARGS`` as a child process, stdout/stderr captured; it gets SIGTERM if the test
+    process dies (so a crashed or killed pytest leaves no router behind)."""
     env = dict(os.environ, PYTHONFAULTHANDLER="1")
     return subprocess.Popen(flipteam_command() + list(args), cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=die_with_parent())
 
 
 def descendants(pid: int) -> set[int]:
@@ -69,12 +70,14 @@ def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int | None, str
     return rc, err
 
 
-def wait_for_router(endpoint: str, proc: subprocess.Popen | None = None, timeout: float = 10.0) -> float:
-    """Seconds until a client session to ``endpoint`` opens (and is closed again)."""
+def wait_for_router(endpoint: str, proc: subprocess.Popen | None = None, timeout: float = 60.0,
+                    auth_file: str | None = None) -> float:
+    """Seconds until a client session to ``endpoint`` (with ``auth_file``'s credentials) opens
+    (and is closed again); AssertionError at once if ``proc`` exits first."""
     t0 = time.monotonic()
     while True:
         try:
-            open_session(ZenohOptions(mode="client", connect=(endpoint,))).close()
+            open_session(ZenohOptions(mode="client", connect=(endpoint,), auth_file=auth_file)).close()
             return time.monotonic() - t0
         except ZenohSetupError:
             if proc is not None and proc.poll() is not None:
@@ -82,6 +85,20 @@ def wait_for_router(endpoint: str, proc: subprocess.Popen | None = None, timeout
             if time.monotonic() - t0 > timeout:
                 raise
             time.sleep(0.05)
+
+
+def start_router(args: list[str], endpoint: str, auth_file: str | None = None, timeout: float = 60.0):
+    """``flipteam router ARGS`` listening on ``endpoint``, once it admits a session; stopped again
+    (never left running) if it does not."""
+    proc = start(["router", *args])
+    try:
+        wait_for_router(endpoint, proc, timeout, auth_file)
+    except BaseException:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+        raise
+    return proc
 
 
 def one_line_error(rc: int, err: str, prog: str) -> str:

@@ -136,6 +136,40 @@ def client(endpoint: str, timeout: float = 30.0):
         close_session(s)
 
 
+class Refusals:
+    """The arbiter's refusal counts as its ``diagnostics`` publications give them (at 1 Hz, so
+    only for a run that goes on until stopped): ``with Refusals(endpoint) as refused: ...``, then
+    ``refused.wait(predicate, what)`` polls the latest ``refused`` map."""
+
+    def __init__(self, endpoint: str, auth_file: str | None = None, vehicle: str = "v1"):
+        self.endpoint, self.auth_file, self.key = endpoint, auth_file, f"flipteam/{vehicle}/diagnostics"
+        self.last: dict = {}
+
+    def __enter__(self) -> "Refusals":
+        opts = ZenohOptions(mode="client", connect=(self.endpoint,), auth_file=self.auth_file)
+        self.session = wait_until(lambda: _try_open(opts), 60, f"a Zenoh session to {self.endpoint}")
+        self._sub = self.session.declare_subscriber(self.key, self._on)
+        return self
+
+    def _on(self, smp) -> None:
+        self.last = dict(P.decode(smp.payload.to_bytes()).fields.get("refused") or {})
+
+    def wait(self, predicate, what: str, timeout: float = 120.0) -> dict:
+        wait_until(lambda: predicate(self.last), timeout, f"{what} (refused so far: {self.last})", poll=0.05)
+        return self.last
+
+    def __exit__(self, *exc) -> None:
+        self._sub.undeclare()
+        close_session(self.session)
+
+
+def _try_open(opts: ZenohOptions):
+    try:
+        return open_session(opts)
+    except ZenohSetupError:
+        return None
+
+
 def published(records, channel):
     """``(now, message)`` of every publication of the core on ``flipteam/<v>/<channel>``."""
     return [(r.event.now, P.decode(a.payload)) for r in records for a in r.actions

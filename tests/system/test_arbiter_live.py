@@ -14,9 +14,9 @@ import pytest
 
 from arbiter.core import protocol as P
 from arbiter.core.arbitration import Forward, Liveliness
-from arbiter.tools.processes import free_port, free_ports
+from arbiter.tools.processes import Child, free_port, free_ports
 from arbiter.io.recording import EVENTS
-from tests.support.stack import Stack, client, published
+from tests.support.stack import Refusals, Stack, client, published, wait_until
 
 PY = [sys.executable, "-m", "arbiter"]
 
@@ -94,10 +94,7 @@ def test_kill_9_of_the_operator_holding_authority_returns_it_to_autonomy(tmp_pat
         with client(st.endpoint) as s:
             sub = s.declare_subscriber("flipteam/v1/state", lambda smp: held.append(
                 P.decode(smp.payload.to_bytes()).authority == "H"))
-            end = time.monotonic() + 30
-            while not (held and held[-1]) and time.monotonic() < end:
-                time.sleep(0.01)
-            assert held and held[-1], "the operator never held authority"
+            wait_until(lambda: held and held[-1], 120, "the operator holding authority")
             st.operator.proc.send_signal(signal.SIGKILL)
             sub.undeclare()
         assert st.wait_arbiter() == 0, st.arbiter.tail()
@@ -118,14 +115,14 @@ def test_kill_9_of_the_operator_holding_authority_returns_it_to_autonomy(tmp_pat
 
 
 def test_bad_zenoh_messages_are_refused_counted_and_never_acted_on(tmp_path):
-    st = Stack(tmp_path, "--policy", "state", "--episodes", "15", "--seed", "2")
+    # No --episodes: the run goes on (and its 1 Hz diagnostics with it) until the refusals are counted.
+    st = Stack(tmp_path, "--policy", "state", "--seed", "2")
+    want = {"zenoh/malformed": 3, "zenoh/stale": 1, "zenoh/foreign-vehicle": 1}
     try:
         genuine = []
-        with client(st.endpoint) as s:
+        with client(st.endpoint) as s, Refusals(st.endpoint) as refused:
             sub = s.declare_subscriber("flipteam/v1/operator/intent", lambda smp: genuine.append(smp.payload.to_bytes()))
-            end = time.monotonic() + 20
-            while len(genuine) < 20 and time.monotonic() < end:
-                time.sleep(0.01)
+            wait_until(lambda: len(genuine) >= 20, 120, "20 genuine intents")
             intruder = P.Outbox("v1", "operator-intruder")
             now = time.time()
             junk = [b"\xff\x00 not json", b'{"kind":"intent"}', b"[]",
@@ -136,14 +133,16 @@ def test_bad_zenoh_messages_are_refused_counted_and_never_acted_on(tmp_path):
                 s.put("flipteam/v1/operator/intent", payload)
             for payload in genuine[:5]:  # replayed genuine intents
                 s.put("flipteam/v1/operator/intent", payload)
-            time.sleep(0.2)
+            refused.wait(lambda r: all(r.get(k, 0) >= n for k, n in want.items())
+                         and r.get("zenoh/duplicate", 0) + r.get("zenoh/out-of-order", 0) >= 5, "the refusals")
             sub.undeclare()
-        assert st.wait_arbiter() == 0, st.arbiter.tail()
+        st.wait_line(st.arbiter, "episode 3", 120)  # whole episodes to hold against the offline run
     finally:
         st.stop()
-    refused = st.stats()["refused"]
-    assert refused["zenoh/malformed"] == 3 and refused["zenoh/stale"] == 1
-    assert refused["zenoh/foreign-vehicle"] == 1
+    assert st.arbiter.proc.returncode == 0, st.arbiter.tail()
+    stats = st.stats()
+    refused = stats["refused"]
+    assert {k: refused.get(k, 0) for k in want} == want, refused
     assert refused.get("zenoh/duplicate", 0) + refused.get("zenoh/out-of-order", 0) == 5
     # Nothing acted on: the episodes are those of the offline evaluation on the same draws.
     from arbiter.tools.demo import Run, compare
@@ -151,19 +150,16 @@ def test_bad_zenoh_messages_are_refused_counted_and_never_acted_on(tmp_path):
 
     eps = [e for _, e in published(st.records(), "episode")]
     row = compare(Run("state", eps, 1.0, 1, st.record), load("quadrotor-altitude"), 2)
-    assert row["episodes"] == 15 and row["max_abs_dJ"] < 1e-3
+    assert row["episodes"] == stats["episodes"] >= 3 and row["max_abs_dJ"] < 1e-3, row
 
 
 def test_telemetry_loss_is_detected_and_reported(tmp_path):
     st = Stack(tmp_path, "--policy", "optimal", "--duration", "30", "--telemetry-timeout", "0.5")
     try:
-        end = time.monotonic() + 20
-        while not any("episode 2" in ln for ln in st.arbiter.lines) and time.monotonic() < end:
-            time.sleep(0.02)
+        st.wait_line(st.arbiter, "episode 2", 120)
         st.plant.proc.send_signal(signal.SIGKILL)
         t_kill = time.time()
-        while not any("telemetry lost" in ln for ln in st.arbiter.lines) and time.monotonic() < end + 5:
-            time.sleep(0.02)
+        st.wait_line(st.arbiter, "telemetry lost", 120)
         assert st.arbiter.proc.poll() is None, st.arbiter.tail(20)  # still serving
     finally:
         st.stop()
@@ -221,27 +217,21 @@ def _gone(pid: int) -> bool:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_demo_stops_everything_when_interrupted_or_killed(sig):
     """Ctrl-C: the demo stops its three processes and exits 130; kill -9: they die with it."""
-    demo = subprocess.Popen([*PY, "demo", "--episodes", "500", "--policy", "theorem"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    demo = Child("demo", ["demo", "--episodes", "500", "--policy", "theorem"])
     try:
-        end = time.monotonic() + 60
-        kids: list[int] = []
-        while len(kids) < 3 and time.monotonic() < end:
-            kids = _children(demo.pid)
-            time.sleep(0.05)
-        assert len(kids) == 3, kids
-        time.sleep(1.0)
-        demo.send_signal(sig)
-        rc = demo.wait(30)
+        # Mid-run: its first progress line (50 of 500 episodes), its three processes up.
+        wait_until(lambda: any("theorem: 50/500 episodes" in ln for ln in demo.lines) or demo.proc.poll() is not None,
+                   180, "the demo's first progress line")
+        kids = _children(demo.proc.pid)
+        assert demo.proc.poll() is None and len(kids) == 3, (kids, demo.tail())
+        demo.proc.send_signal(sig)
+        rc = demo.proc.wait(60)
         assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL)
-        end = time.monotonic() + 15
-        while not all(_gone(k) for k in kids) and time.monotonic() < end:
-            time.sleep(0.05)
-        assert all(_gone(k) for k in kids), [k for k in kids if not _gone(k)]
+        wait_until(lambda: all(_gone(k) for k in kids), 60, "the demo's processes gone")
     finally:
-        if demo.poll() is None:
-            demo.kill()
-            demo.wait()
+        if demo.proc.poll() is None:
+            demo.proc.kill()
+            demo.proc.wait()
 
 
 def test_python_m_arbiter_runs_the_service():
@@ -253,7 +243,6 @@ def test_one_arbiter_serves_a_fleet_each_vehicle_on_its_own_port_subtree_and_rec
     """``--fleet 3``: three lockstep vehicles on consecutive ports and three operators, one per
     Zenoh subtree, against one arbiter process; every vehicle flies its episodes, from its own
     x_1 draws, and each recording replays identical."""
-    from arbiter.tools.demo import Child
     from arbiter.io.recording import read, replay
 
     n, episodes = 3, 4

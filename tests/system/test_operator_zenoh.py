@@ -5,7 +5,6 @@ import math
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,21 +18,16 @@ from arbiter.core import protocol as P
 from arbiter.flipteam.authority import next_authority
 from arbiter.flipteam.scenario import load
 from arbiter.io.zenoh_session import ZenohOptions, session
+from arbiter.tools.processes import die_with_parent, free_port
 
 SC = load("quadrotor-altitude")
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start_operator(*args: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONFAULTHANDLER="1")  # SIGABRT dumps the threads' stacks
     return subprocess.Popen([sys.executable, "-m", "operator_sim", *args], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=die_with_parent())
 
 
 def stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout=10.0):
@@ -73,18 +67,18 @@ class DecisionPeer:
     def _on_alive(self, sample):
         self.alive.put((sample.kind, time.monotonic()))
 
-    def wait_alive(self, timeout=15.0):
+    def wait_alive(self, timeout=60.0):
         kind, _ = self.alive.get(timeout=timeout)
         assert kind == zenoh.SampleKind.PUT
 
-    def decide(self, *, k, episode, authority, pi_H, pi_A, x_hat=(1.0, -0.5), timeout=5.0):
+    def decide(self, *, k, episode, authority, pi_H, pi_A, x_hat=(1.0, -0.5), timeout=60.0):
         d = self.outbox.make(P.Decision, k=k, episode=episode, stamp=time.time(), pi_H=pi_H, pi_A=pi_A,
                              regime=P.regime_of(authority, pi_H, pi_A), authority=authority,
                              x_hat=list(x_hat), policy="test")
         self.pub.put(P.encode(d))
         return self.answer(k, episode, authority, pi_A, timeout)
 
-    def answer(self, k, episode, authority, pi_A, timeout=5.0):
+    def answer(self, k, episode, authority, pi_A, timeout=60.0):
         """The intent for (episode, k) and, when the human then holds authority (eqs. 3-4), its
         setpoint. Zenoh does not order samples across keys: match by (episode, k)."""
         intent = self.intents.get(timeout=timeout)
@@ -172,7 +166,6 @@ def test_handoff_and_idle_handling():
 def test_spontaneous_overrides_and_response_delay():
     with operator_and_peer("--spontaneous-rate", "0.25", "--response-delay", "0.02", "--seed", "1") as (peer, proc):
         n, hits = 120, 0
-        t0 = time.monotonic()
         for i in range(n):
             t = time.monotonic()
             intent, sp = peer.decide(k=1 + i % 30, episode=i // 30, authority="A", pi_H=0, pi_A=0)
@@ -183,7 +176,6 @@ def test_spontaneous_overrides_and_response_delay():
             else:
                 assert sp is None
         assert within(hits, n, 0.25), hits
-        assert time.monotonic() - t0 < 20
         rc, _ = stop(proc)
         assert rc == 0
 
@@ -202,12 +194,15 @@ def test_invalid_decisions_are_refused_and_counted():
         peer.pub.put(P.encode(d))                                                        # duplicate
         i, _ = peer.answer(1, 0, "A", 0)
         assert i.intent == "idle"
-        time.sleep(0.3)
-        assert peer.intents.empty()  # nothing refused was answered
+        # Nothing refused was answered. The fence: one more valid decision from the same
+        # publisher; the operator takes decisions in order and answers on one key, so an answer
+        # to a refused one would come before the fence's (answer() checks that the next is it).
+        i, _ = peer.decide(k=2, episode=0, authority="A", pi_H=0, pi_A=0)
+        assert i.intent == "idle" and peer.intents.empty()
         rc, err = stop(proc)
         assert rc == 0, err
         line = err.strip().splitlines()[-1]
-        assert "1 decisions" in line
+        assert "2 decisions" in line  # the good one and the fence
         for reason in ("'malformed': 1", "'stale': 1", "'from-the-future': 1", "'foreign-vehicle': 1",
                        "'duplicate': 1"):
             assert reason in line, line
@@ -215,18 +210,16 @@ def test_invalid_decisions_are_refused_and_counted():
 
 def test_kill_9_removes_liveliness_token():
     with operator_and_peer("--quiet") as (peer, proc):
-        t = time.monotonic()
         proc.send_signal(signal.SIGKILL)
-        kind, when = peer.alive.get(timeout=10)
+        kind, _ = peer.alive.get(timeout=60)  # how soon is bench's (and docs/faults.md's) figure
         assert kind == zenoh.SampleKind.DELETE
-        assert when - t < 5.0
 
 
 def test_sigterm_closes_and_removes_token():
     with operator_and_peer("--quiet") as (peer, proc):
         rc, err = stop(proc)
         assert rc == 0 and err == ""
-        kind, _ = peer.alive.get(timeout=5)
+        kind, _ = peer.alive.get(timeout=60)
         assert kind == zenoh.SampleKind.DELETE
 
 

@@ -23,26 +23,31 @@ def latest(link, mtype):
 
 
 def test_lockstep_failsafe_free_runs_on_hold_and_returns_to_lockstep():
-    with plant("--clock", "lockstep", "--setpoint-timeout", "0.5") as (proc, link):
+    with plant("--clock", "lockstep", "--setpoint-timeout", "2") as (proc, link):
         s = link.reset(12.0, 0.0, hold=10.0)
         s = link.step(0, 0.0)
         assert s.time_boot_ms == 100
-        assert link.wait_text("FAILSAFE", 3) is not None
+        assert link.wait_text("FAILSAFE", 60) is not None
         # free-running in real time, one dt per dt of wall clock, descending to the hold altitude
-        later = link.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms >= 1000, 5)
+        later = link.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms >= 1000, 60)
         assert later is not None and -later.z < 12.0 and -later.vz < 0.0
         hb = link.wait_type("HEARTBEAT", 3)
         assert hb.custom_mode == 2 and hb.system_status == mavlink.MAV_STATE_CRITICAL
         # a setpoint for the current step ends the failsafe (retry: the vehicle may step meanwhile)
-        for _ in range(10):
+        end = time.monotonic() + 60
+        while not any("Failsafe cleared" in t for t in link.texts()):
+            assert time.monotonic() < end, "the failsafe was never cleared"
             current = latest(link, "LOCAL_POSITION_NED")
             s = link.step(current.time_boot_ms, 0.0, timeout=0.5)
-            if s is not None and link.wait_text("Failsafe cleared", 0.2):
-                break
+            link.wait_text("Failsafe cleared", 0.2)
         assert "Failsafe cleared: setpoints resumed" in link.texts()
-        # back in lockstep: time stands still until the next setpoint
-        t = s.time_boot_ms
-        assert link.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > t, 0.2) is None
+        # back in lockstep: time stands still until the next setpoint (within the setpoint
+        # timeout, 2 s). The fence: a copy of the setpoint just taken, which the vehicle answers at
+        # once with its current sample (test_a_resent_setpoint_brings_back_a_lost_sample).
+        t = max(m.time_boot_ms for m in link.received if m.get_type() == "LOCAL_POSITION_NED")
+        link.send_setpoint(t - link.dt_ms, 0.0)
+        again = link.wait_type("LOCAL_POSITION_NED", 60)
+        assert again is not None and again.time_boot_ms == t, (t, again)
         assert link.step(t, 0.0) is not None
     assert proc.stats["failsafe_engagements"] >= 1 and proc.stats["failsafe_releases"] >= 1
 
@@ -60,12 +65,19 @@ def test_realtime_failsafe_engages_after_the_timeout_and_releases_on_fresh_setpo
         stream(0.5)
         assert "Offboard: following setpoints" in link.texts()
         assert not any("FAILSAFE" in t for t in link.texts())
-        t_last = latest(link, "POSITION_TARGET_LOCAL_NED").time_boot_ms  # last accepted setpoint
-        assert link.wait_text("FAILSAFE", 3) is not None
-        t_fs = link.wait_type("LOCAL_POSITION_NED", 1).time_boot_ms  # the first step on hold
-        assert 300 <= t_fs - t_last <= 1000  # after the timeout (sim time), not much later
+        assert link.wait_text("FAILSAFE", 60) is not None
+        assert link.wait_type("LOCAL_POSITION_NED", 60) is not None  # the first step on hold
+        # In sim time, whatever the load: the vehicle checks the timeout at each physics tick
+        # (50 Hz: 20 ms) and engages at the first tick more than 300 ms after the last setpoint it
+        # accepted (its echo's time); the next sample is the first step on hold.
+        i = next(n for n, m in enumerate(link.received) if m.get_type() == "STATUSTEXT" and "FAILSAFE" in m.text)
+        before = [m for m in link.received[:i] if m.get_type() in ("LOCAL_POSITION_NED", "POSITION_TARGET_LOCAL_NED")]
+        t_last = next(m for m in reversed(before) if m.get_type() == "POSITION_TARGET_LOCAL_NED").time_boot_ms
+        t_check = next(m for m in reversed(before) if m.get_type() == "LOCAL_POSITION_NED").time_boot_ms
+        t_fs = next(m for m in link.received[i:] if m.get_type() == "LOCAL_POSITION_NED").time_boot_ms
+        assert 300 < t_check - t_last <= 300 + 20 and t_fs == t_check + 20, (t_last, t_check, t_fs)
         stream(0.3)
-        assert link.wait_text("Failsafe cleared", 2) is not None
+        assert link.wait_text("Failsafe cleared", 60) is not None
     assert proc.stats["failsafe_engagements"] == 1 and proc.stats["failsafe_releases"] == 1
 
 

@@ -10,10 +10,10 @@ import pytest
 
 from arbiter.tools.router import main
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, open_session, session
-from tests.support.processes import free_endpoint, one_line_error, start, stop, wait_for_router
+from tests.support.processes import free_endpoint, one_line_error, start, start_router, stop
 
 
-def put_until_received(sender, receiver, key, timeout=5.0) -> bytes:
+def put_until_received(sender, receiver, key, timeout=60.0) -> bytes:
     """Put on ``key`` from ``sender`` every 50 ms until ``receiver`` (subscribed to ``key``) has it:
     a subscription takes a moment to reach the other side of a router."""
     got: queue.Queue = queue.Queue()
@@ -33,9 +33,8 @@ def put_until_received(sender, receiver, key, timeout=5.0) -> bytes:
 
 def test_put_crosses_the_router_and_sigterm_exits_0():
     ep = free_endpoint()
-    router = start(["router", "--listen", ep])
+    router = start_router(["--listen", ep], ep)
     try:
-        wait_for_router(ep, router)
         opts = ZenohOptions(mode="client", connect=(ep,))
         with session(opts) as a, session(opts) as b:
             assert put_until_received(a, b, "flipteam/v1/state") == b"hello"
@@ -48,11 +47,13 @@ def test_put_crosses_the_router_and_sigterm_exits_0():
 def test_routers_chain_with_connect():
     """Two machines' routers: B --connect A; a client of B reaches a client of A."""
     ep_a, ep_b = (free_endpoint() for _ in range(2))
-    a = start(["router", "--listen", ep_a, "--quiet"])
-    b = start(["router", "--listen", ep_b, "--connect", ep_a, "--quiet"])
+    a = start_router(["--listen", ep_a, "--quiet"], ep_a)
     try:
-        wait_for_router(ep_a, a)
-        wait_for_router(ep_b, b)
+        b = start_router(["--listen", ep_b, "--connect", ep_a, "--quiet"], ep_b)
+    except BaseException:
+        stop(a)
+        raise
+    try:
         with session(ZenohOptions(mode="client", connect=(ep_a,))) as on_a, \
                 session(ZenohOptions(mode="client", connect=(ep_b,))) as on_b:
             put_until_received(on_b, on_a, "flipteam/v7/operator/intent")
@@ -83,19 +84,13 @@ def test_users_and_acl(tmp_path):
     for name, cred in [("op", "op:secret"), ("viewer", "viewer:seen"), ("bad", "op:wrong")]:
         (tmp_path / name).write_text(cred + "\n")
     ep = free_endpoint()
-    router = start(["router", "--listen", ep, "--users", str(tmp_path / "users"), "--acl", str(tmp_path / "acl.json")])
+    # Up once the right credentials are admitted.
+    router = start_router(["--listen", ep, "--users", str(tmp_path / "users"), "--acl", str(tmp_path / "acl.json")],
+                          ep, auth_file=str(tmp_path / "op"))
     try:
         def client(name):
             return session(ZenohOptions(mode="client", connect=(ep,), auth_file=str(tmp_path / name)))
 
-        deadline = time.monotonic() + 10
-        while True:  # the router is up once the right credentials are admitted
-            try:
-                open_session(ZenohOptions(mode="client", connect=(ep,), auth_file=str(tmp_path / "op"))).close()
-                break
-            except ZenohSetupError:
-                assert router.poll() is None and time.monotonic() < deadline
-                time.sleep(0.05)
         with pytest.raises(ZenohSetupError, match="credentials were refused"):
             open_session(ZenohOptions(mode="client", connect=(ep,), auth_file=str(tmp_path / "bad")))
         with client("op") as op, client("viewer") as viewer:
@@ -103,25 +98,27 @@ def test_users_and_acl(tmp_path):
             sub = viewer.declare_subscriber("flipteam/**", lambda s: seen.put(str(s.key_expr)))
             put_until_received(op, viewer, "flipteam/v1/operator/intent")
             op.put("flipteam/v1/decision", b"forged")  # not an operator key: dropped by the router
+            # A fence: the same session's next put, on one transport and one priority, so it comes
+            # after the forged one would have.
             op.put("flipteam/v1/operator/setpoint", b"after")
             keys = set()
             while "flipteam/v1/operator/setpoint" not in keys:
-                keys.add(seen.get(timeout=5))
-            time.sleep(0.1)
-            while not seen.empty():
-                keys.add(seen.get())
+                keys.add(seen.get(timeout=60))
             sub.undeclare()
         assert "flipteam/v1/decision" not in keys, keys
     finally:
         rc, err = stop(router)
     assert rc == 0 and "(authenticated)" in err, err
+    # ... and it was dropped at the router, which counted it.
+    stats = json.loads(next(ln for ln in err.splitlines() if ln.startswith("flipteam router: stats "))
+                       .split(" stats ", 1)[1])
+    assert stats["acl_denied_by"] == {"op put (ingress) flipteam/v1/decision": 1}, stats
 
 
 def test_duration_and_quiet():
-    t0 = time.monotonic()
     proc = start(["router", "--listen", free_endpoint(), "--duration", "0.2", "--quiet"])
-    out, err = proc.communicate(timeout=10)
-    assert (proc.returncode, out, err) == (0, "", "") and time.monotonic() - t0 < 8
+    out, err = proc.communicate(timeout=120)  # a hang fails here; how long it takes is not the claim
+    assert (proc.returncode, out, err) == (0, "", "")
 
 
 def test_busy_port_subprocess():

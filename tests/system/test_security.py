@@ -32,8 +32,8 @@ from arbiter.tools.health import probe
 from arbiter.flipteam.scenario import load
 from arbiter.io.mavlink import TYPE_MASK_ACCELERATION, mavlink
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
-from tests.support.processes import ROOT, free_endpoint, free_port, start, stop
-from tests.support.stack import Stack, published, stats_line, wait_until
+from tests.support.processes import ROOT, free_endpoint, free_port, start_router, stop
+from tests.support.stack import Refusals, Stack, published, stats_line, wait_until
 
 SCENARIO = str(ROOT / "tests" / "scenarios" / "override-prone.toml")
 SEED = "2"
@@ -55,23 +55,6 @@ def _secret_file(tmp_path: Path, name: str, data: bytes | str, mode: int = 0o600
     path.write_bytes(data if isinstance(data, bytes) else data.encode())
     os.chmod(path, mode)
     return str(path)
-
-
-def _diagnostics(endpoint: str, auth_file: str | None = None):
-    """A client session and a queue that keeps the arbiter's last diagnostics ``refused`` map."""
-    opts = ZenohOptions(mode="client", connect=(endpoint,), auth_file=auth_file)
-    s = wait_until(lambda: _try_open(opts), 30, f"a Zenoh session to {endpoint}")
-    last: dict = {}
-    sub = s.declare_subscriber("flipteam/v1/diagnostics",
-                               lambda smp: last.update(P.decode(smp.payload.to_bytes()).fields.get("refused") or {}))
-    return s, sub, last
-
-
-def _try_open(opts: ZenohOptions):
-    try:
-        return open_session(opts)
-    except ZenohSetupError:
-        return None
 
 
 # ------------------------------------------------------------------------------------- signing
@@ -235,11 +218,8 @@ def _router(tmp_path: Path, acl: dict, users: dict[str, str]):
     acl_file = tmp_path / "acl.json"
     acl_file.write_text(json.dumps(acl))
     creds = {u: _secret_file(tmp_path, f"auth-{u}", f"{u}:{p}\n") for u, p in users.items()}
-    router = start(["router", "--listen", ep, "--users", users_file, "--acl", str(acl_file)])
-    first = next(iter(creds.values()))
-    s = wait_until(lambda: router.poll() is None and _try_open(
-        ZenohOptions(mode="client", connect=(ep,), auth_file=first)), 20, "the router")
-    close_session(s)
+    router = start_router(["--listen", ep, "--users", users_file, "--acl", str(acl_file)], ep,
+                          auth_file=next(iter(creds.values())))
     return router, ep, creds
 
 
@@ -279,11 +259,14 @@ def test_vehicles_are_apart_and_wrong_passwords_refused(tmp_path):
             got = set()
 
             def put_until_seen(user, key, payload):
-                end = time.monotonic() + 10
+                end = time.monotonic() + 60
                 while (key, payload) not in got:
                     assert time.monotonic() < end, f"{user}'s put on {key} never arrived"
                     sessions[user].put(key, payload)
-                    time.sleep(0.05)
+                    try:
+                        got.add(seen.get(timeout=0.05))
+                    except queue.Empty:
+                        pass
                     while not seen.empty():
                         got.add(seen.get())
 
@@ -291,9 +274,9 @@ def test_vehicles_are_apart_and_wrong_passwords_refused(tmp_path):
             sessions["operator-v2"].put("flipteam/v1/operator/intent", b"v1 by operator-v2")  # forbidden
             sessions["operator-v1"].put("flipteam/v1/operator/intent", b"v1 by operator-v1")
             put_until_seen("operator-v1", "flipteam/v1/operator/intent", b"v1 by operator-v1 again")
-            time.sleep(0.2)
-            while not seen.empty():
-                got.add(seen.get())
+            # A fence for the forbidden put: the same session's next put (one transport, one
+            # priority) reaches the monitor after it would have.
+            put_until_seen("operator-v2", "flipteam/v2/operator/intent", b"v2 by operator-v2: fence")
             sub.undeclare()
         finally:
             for s in sessions.values():
@@ -301,6 +284,8 @@ def test_vehicles_are_apart_and_wrong_passwords_refused(tmp_path):
     finally:
         rc, err = stop(router)
     assert rc == 0, err
+    # Dropped at the router, and counted there (not merely late).
+    assert _router_stats(err)["acl_denied_by"] == {"operator-v2 put (ingress) flipteam/v1/operator/intent": 1}, err
     assert ("flipteam/v1/operator/intent", b"v1 by operator-v1") in got
     assert ("flipteam/v1/operator/intent", b"v1 by operator-v2") not in got
 
@@ -310,50 +295,51 @@ def test_only_the_operator_identity_commands_and_replays_are_refused(tmp_path):
     router, ep, creds = _router(tmp_path, json.loads((ROOT / "docker" / "acl.json").read_text()), users)
     st = None
     try:
-        st = Stack(tmp_path, "--policy", "state", "--episodes", "25", "--seed", SEED, "--scenario", SCENARIO,
+        # No --episodes: the run goes on (and the diagnostics with it) until the replays are counted.
+        st = Stack(tmp_path, "--policy", "state", "--seed", SEED, "--scenario", SCENARIO,
                    "--auth-file", creds["arbiter-v1"], router=ep,
                    operator_args=["--seed", SEED, "--scenario", SCENARIO, "--auth-file", creds["operator-v1"]])
-        mon, diag_sub, refused = _diagnostics(ep, creds["monitor"])
         op = open_session(ZenohOptions(mode="client", connect=(ep,), auth_file=creds["operator-v1"]))
         try:
-            genuine: list[bytes] = []
-            decisions: list[bytes] = []
-            subs = [mon.declare_subscriber("flipteam/v1/operator/intent", lambda s: genuine.append(s.payload.to_bytes())),
-                    mon.declare_subscriber("flipteam/v1/decision", lambda s: decisions.append(s.payload.to_bytes()))]
-            wait_until(lambda: len(genuine) >= 10, 60, "10 genuine intents")
-            # The healthchecks' identity sees both tokens and the state (docker/README.md).
-            assert probe([ep], alive=["flipteam/v1/arbiter/alive", "flipteam/v1/operator/alive"],
-                         sample=["flipteam/v1/state"], within=10, auth_file=creds["monitor"]) is None
-            captured = genuine[:3]
-            last = P.decode(genuine[-1])
-            impostor = P.Outbox("v1", "operator-impostor")
-            # The monitor identity (valid credentials, may subscribe only): a fresh override, a setpoint,
-            # and replays of captured genuine intents. Dropped by the router.
-            for _ in range(3):
-                mon.put("flipteam/v1/operator/intent", P.encode(impostor.make(
-                    P.Intent, k=last.k, episode=last.episode, stamp=time.time(), intent="override", pi_H=1)))
-            mon.put("flipteam/v1/operator/setpoint", P.encode(impostor.make(
-                P.Setpoint, k=last.k, episode=last.episode, stamp=time.time(), u=[5.0], source="operator")))
-            for raw in captured:
-                mon.put("flipteam/v1/operator/intent", raw)
-            # The operator identity may not publish what the arbiter publishes ...
-            op.put("flipteam/v1/decision", b"forged decision")
-            # ... and what it may publish, a replay, gets through the router to the Inbox, which refuses it.
-            for raw in captured:
-                op.put("flipteam/v1/operator/intent", raw)
-            wait_until(lambda: refused.get("zenoh/duplicate", 0) + refused.get("zenoh/out-of-order", 0) >= 3, 60,
-                       f"the replays refused by the arbiter ({refused})")
-            assert st.wait_arbiter(120) == 0, st.arbiter.tail()
-            for s in subs:
-                s.undeclare()
+            with Refusals(ep, creds["monitor"]) as refused:
+                mon = refused.session
+                genuine: list[bytes] = []
+                decisions: list[bytes] = []
+                subs = [mon.declare_subscriber("flipteam/v1/operator/intent", lambda s: genuine.append(s.payload.to_bytes())),
+                        mon.declare_subscriber("flipteam/v1/decision", lambda s: decisions.append(s.payload.to_bytes()))]
+                wait_until(lambda: len(genuine) >= 10, 60, "10 genuine intents")
+                # The healthchecks' identity sees both tokens and the state (docker/README.md).
+                assert probe([ep], alive=["flipteam/v1/arbiter/alive", "flipteam/v1/operator/alive"],
+                             sample=["flipteam/v1/state"], within=60, auth_file=creds["monitor"]) is None
+                captured = genuine[:3]
+                last = P.decode(genuine[-1])
+                impostor = P.Outbox("v1", "operator-impostor")
+                # The monitor identity (valid credentials, may subscribe only): a fresh override, a setpoint,
+                # and replays of captured genuine intents. Dropped by the router.
+                for _ in range(3):
+                    mon.put("flipteam/v1/operator/intent", P.encode(impostor.make(
+                        P.Intent, k=last.k, episode=last.episode, stamp=time.time(), intent="override", pi_H=1)))
+                mon.put("flipteam/v1/operator/setpoint", P.encode(impostor.make(
+                    P.Setpoint, k=last.k, episode=last.episode, stamp=time.time(), u=[5.0], source="operator")))
+                for raw in captured:
+                    mon.put("flipteam/v1/operator/intent", raw)
+                # The operator identity may not publish what the arbiter publishes ...
+                op.put("flipteam/v1/decision", b"forged decision")
+                # ... and what it may publish, a replay, gets through the router to the Inbox, which refuses it.
+                for raw in captured:
+                    op.put("flipteam/v1/operator/intent", raw)
+                refused.wait(lambda r: r.get("zenoh/duplicate", 0) + r.get("zenoh/out-of-order", 0) >= 3,
+                             "the replays refused by the arbiter")
+                st.wait_line(st.arbiter, "episode 3", 120)  # a few whole episodes to hold against the offline run
+                for s in subs:
+                    s.undeclare()
         finally:
-            diag_sub.undeclare()
             close_session(op)
-            close_session(mon)
     finally:
         if st is not None:
             st.stop()
         rc, err = stop(router)
+    assert st.arbiter.proc.returncode == 0, st.arbiter.tail()
     assert rc == 0, err
     assert not any(b"forged" in d for d in decisions)
     # Counted at the router: exactly the 7 puts of the monitor and the operator's forged decision;
@@ -371,5 +357,5 @@ def test_only_the_operator_identity_commands_and_replays_are_refused(tmp_path):
     assert [samples.count(raw) for raw in captured] == [2, 2, 2]
     stats = st.stats()["refused"]
     assert stats.get("zenoh/duplicate", 0) + stats.get("zenoh/out-of-order", 0) == 3, stats
-    eps = _offline_check(st, 25)
+    eps = _offline_check(st, st.stats()["episodes"])
     assert sum(len(e.override_steps) for e in eps) > 0  # the operator's overrides went through the router
