@@ -154,8 +154,17 @@ class Refusals:
     def _on(self, smp) -> None:
         self.last = dict(P.decode(smp.payload.to_bytes()).fields.get("refused") or {})
 
-    def wait(self, predicate, what: str, timeout: float = 120.0) -> dict:
-        wait_until(lambda: predicate(self.last), timeout, f"{what} (refused so far: {self.last})", poll=0.05)
+    def wait(self, predicate, what: str, timeout: float = 120.0, arbiter: Child | None = None) -> dict:
+        """Poll until ``predicate(refused)``; AssertionError at once if ``arbiter`` has exited."""
+        def ready():
+            if arbiter is not None and arbiter.proc.poll() is not None:
+                raise AssertionError(f"the arbiter exited {arbiter.proc.returncode} before {what}: {arbiter.tail(5)}")
+            return predicate(self.last)
+
+        try:
+            wait_until(ready, timeout, what, poll=0.05)
+        except AssertionError as e:
+            raise AssertionError(f"{e} (refused at the end: {self.last})") from None
         return self.last
 
     def __exit__(self, *exc) -> None:

@@ -134,7 +134,8 @@ def test_bad_zenoh_messages_are_refused_counted_and_never_acted_on(tmp_path):
             for payload in genuine[:5]:  # replayed genuine intents
                 s.put("flipteam/v1/operator/intent", payload)
             refused.wait(lambda r: all(r.get(k, 0) >= n for k, n in want.items())
-                         and r.get("zenoh/duplicate", 0) + r.get("zenoh/out-of-order", 0) >= 5, "the refusals")
+                         and r.get("zenoh/duplicate", 0) + r.get("zenoh/out-of-order", 0) >= 5, "the refusals",
+                         arbiter=st.arbiter)
             sub.undeclare()
         st.wait_line(st.arbiter, "episode 3", 120)  # whole episodes to hold against the offline run
     finally:

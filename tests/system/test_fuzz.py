@@ -4,7 +4,10 @@ MAVLink: datagrams (random bytes; pymavlink-encoded frames with wrong system ids
 absurd fields; truncated frames; bad CRCs; several in one datagram) are sent over a real loopback
 UDP socket to a real :class:`MavlinkLink`; its events go into an :class:`Arbiter`. Zenoh: payloads
 (random bytes, wrong schema, wrong vehicle, replayed and out-of-order sequence numbers, stale and
-future stamps) as ``Sample`` events into a core that is waiting for the operator's answer.
+future stamps, non-data keys) as ``Sample`` events into a core that is waiting for the operator's
+answer; and the same over a real Zenoh session into a running ``flipteam arbiter`` process beside
+the genuine operator, on every key it subscribes and on other vehicles' keys, with replays of the
+operator's own intents.
 
 Properties: no exception; nothing forwarded from invalid input; every refusal counted in the
 diagnostics by reason, the counts adding up to what was sent.
@@ -17,9 +20,10 @@ import json
 import math
 import socket
 import struct
+import time
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from arbiter.core import protocol as P
@@ -34,21 +38,29 @@ from tests.support.stack import report
 SCENARIO = load("quadrotor-altitude")
 NOW = 1.0e9
 #: What the fuzzing sent and what was refused, over all examples (a row of docs/faults.md).
-TALLY = {"mavlink": {"datagrams": 0, "forwarded": 0, "refused": {}}, "zenoh": {"samples": 0, "forwarded": 0, "refused": {}}}
+TALLY = {"mavlink": {"datagrams": 0, "forwarded": 0, "refused": {}}, "zenoh": {"samples": 0, "forwarded": 0, "refused": {}},
+         "zenoh-live": {"samples": 0, "forwarded": 0, "refused": {}}}
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _report():
     yield
+    what = {"mavlink": "mavlink input fuzzed (hypothesis): random bytes, truncated frames, bad CRC, wrong system id, "
+                       "NaN/Inf and absurd fields",
+            "zenoh": "zenoh input fuzzed (hypothesis) into the core: random bytes, wrong schema, wrong vehicle, "
+                     "replayed and out-of-order seq, stale and future stamps, non-data keys",
+            "zenoh-live": "the same zenoh input over a real Zenoh session into a running `flipteam arbiter` beside the "
+                          "genuine operator, on every key it subscribes and other vehicles' keys, plus replays of the "
+                          "operator's own intents"}
+    lost = {"zenoh-live": "nothing: the episodes are the offline evaluation's on the same draws; no sample of another "
+                          "vehicle's keys reached it"}
     for link, t in TALLY.items():
         n = t["datagrams" if link == "mavlink" else "samples"]
         if n:
-            what = ("random bytes, truncated frames, bad CRC, wrong system id, NaN/Inf and absurd fields"
-                    if link == "mavlink" else
-                    "random bytes, wrong schema, wrong vehicle, replayed and out-of-order seq, stale and future stamps")
-            report(f"fuzz-{link}", f"{link} input fuzzed (hypothesis): {what}",
+            report(f"fuzz-{link}", what[link],
                    f"all refused and counted by reason: {dict(sorted(t['refused'].items()))}",
-                   "none needed (no state changed)", f"nothing; forwarded from invalid input: {t['forwarded']}",
+                   "none needed (no state changed)" if link != "zenoh-live" else "none needed: it flew on",
+                   lost.get(link, f"nothing; forwarded from invalid input: {t['forwarded']}"),
                    **{("datagrams" if link == "mavlink" else "samples"): n})
 
 
@@ -242,6 +254,8 @@ def test_valid_telemetry_after_bad_input_is_still_taken(wire):
 
 
 KEY = "flipteam/v1/operator/intent"
+#: Every data key the arbiter of v1 subscribes (``operator/*``, ``autonomy/*``), with the message each carries.
+DATA_KEYS = {KEY: P.Intent, "flipteam/v1/operator/setpoint": P.Setpoint, "flipteam/v1/autonomy/setpoint": P.Setpoint}
 _SENDERS = itertools.count()
 
 
@@ -254,10 +268,15 @@ def _awaiting_core():
     return core
 
 
-def _intent(outbox, **over):
-    fields = dict(k=1, episode=1, stamp=NOW, intent="override", pi_H=1)
+def _message(outbox, key, stamp, **over):
+    """The message of ``key``'s kind (an intent, or a setpoint of the key's source), encoded."""
+    fields = dict(k=1, episode=1, stamp=stamp)
+    if DATA_KEYS[key] is P.Intent:
+        fields.update(intent="override", pi_H=1)
+    else:
+        fields.update(u=[0.0], source=key.split("/")[2])
     fields.update(over)
-    return P.encode(outbox.make(P.Intent, **fields))
+    return P.encode(outbox.make(DATA_KEYS[key], **fields))
 
 
 def _mutate(raw: bytes, **over) -> bytes:
@@ -266,35 +285,54 @@ def _mutate(raw: bytes, **over) -> bytes:
     return json.dumps(doc).encode()
 
 
+#: The core below is at episode 1; a live arbiter's episodes go on, so there the "valid message of
+#: no pending step" uses episodes it will never reach.
+CORE_EPISODES, LIVE_EPISODES = st.integers(2, 1000), st.integers(10**6, 2**31)
+
+
 @st.composite
-def bad_samples(draw):
+def bad_samples(draw, now=lambda: NOW, episodes=CORE_EPISODES, margin=0.01, live=False):
     """``[(key, payload, reason), ...]``: samples of one kind of bad input; reason is the refusal
-    each must get (zenoh/<reason> or step/<reason>)."""
+    each must get (zenoh/<reason> or step/<reason>), None for one that must never arrive.
+
+    ``now``: the receiver's clock when the sample is made (stamps are relative to it); ``margin``
+    [s] beyond the stale / future bounds (2 s, 0.5 s), for a sample's time in flight; ``live``:
+    for an arbiter process of v1, whose subscriptions (``flipteam/v1/operator/*`` and
+    ``autonomy/*``) never deliver another vehicle's keys, but do deliver v1's non-data keys."""
     kind = draw(st.sampled_from(["random", "schema", "vehicle-key", "vehicle-payload", "future", "stale",
-                                 "replay", "out-of-order", "unawaited"]))
+                                 "replay", "out-of-order", "unawaited", "not-data"]))
+    key = draw(st.sampled_from(sorted(DATA_KEYS)))
     out = P.Outbox("v1", f"operator-{next(_SENDERS)}")  # one sender per batch: batches do not interfere
     out.seq = draw(st.integers(0, 2**31))
-    good = _intent(out)
+    t = now()
+    good = _message(out, key, t)
     if kind == "random":
-        return [(KEY, draw(st.binary(max_size=200)), "zenoh/malformed")]
+        return [(key, draw(st.binary(max_size=200)), "zenoh/malformed")]
     if kind == "schema":
-        return [(KEY, _mutate(good, schema=draw(st.integers(2, 99))), "zenoh/wrong-schema-version")]
+        return [(key, _mutate(good, schema=draw(st.integers(2, 99))), "zenoh/wrong-schema-version")]
     if kind == "vehicle-key":
-        return [("flipteam/v2/operator/intent", good, "zenoh/foreign-vehicle")]
+        return [(key.replace("/v1/", f"/v{draw(st.integers(2, 99))}/"), good,
+                 None if live else "zenoh/foreign-vehicle")]
     if kind == "vehicle-payload":
-        return [(KEY, _mutate(good, vehicle="v2"), "zenoh/foreign-vehicle")]
+        return [(key, _mutate(good, vehicle="v2"), "zenoh/foreign-vehicle")]
     if kind == "future":
-        return [(KEY, _intent(out, stamp=NOW + draw(st.floats(0.51, 1e9))), "zenoh/from-the-future")]
+        return [(key, _message(out, key, t + 0.5 + margin + draw(st.floats(0.01, 1e9))), "zenoh/from-the-future")]
     if kind == "stale":
-        return [(KEY, _intent(out, stamp=NOW - draw(st.floats(2.01, 1e9))), "zenoh/stale")]
+        return [(key, _message(out, key, t - 2.0 - margin - draw(st.floats(0.01, 1e9))), "zenoh/stale")]
+    if kind == "not-data":  # the liveliness key as data, or a channel that does not exist
+        if draw(st.booleans()):
+            return [("flipteam/v1/operator/alive", draw(st.binary(max_size=50)), "zenoh/wrong-kind")]
+        name = draw(st.text("abcdefghijklmnopqrstuvwxyz-", min_size=1, max_size=12).filter(
+            lambda n: n not in ("intent", "setpoint")))
+        return [(f"flipteam/v1/{draw(st.sampled_from(['operator', 'autonomy']))}/{name}", good, "zenoh/malformed")]
     # an accepted message of no pending step (another episode): refused by the core, not the inbox ...
-    first = _intent(out, episode=draw(st.integers(2, 1000)))
+    first = _message(out, key, t, episode=draw(episodes))
     if kind == "unawaited":
-        return [(KEY, first, "step/not-awaited")]
+        return [(key, first, "step/not-awaited")]
     if kind == "replay":  # ... then the same bytes again
-        return [(KEY, first, "step/not-awaited"), (KEY, first, "zenoh/duplicate")]
-    later = _intent(out, episode=2)  # a higher seq, then the lower one
-    return [(KEY, later, "step/not-awaited"), (KEY, first, "zenoh/out-of-order")]
+        return [(key, first, "step/not-awaited"), (key, first, "zenoh/duplicate")]
+    later = _message(out, key, t, episode=draw(episodes))  # a higher seq, then the lower one
+    return [(key, later, "step/not-awaited"), (key, first, "zenoh/out-of-order")]
 
 
 @given(batches=st.lists(bad_samples(), min_size=1, max_size=10))
@@ -315,3 +353,73 @@ def test_bad_zenoh_input_is_refused_counted_and_never_forwarded(batches):
     assert core.pending is not None and core.pending.intent is None  # still waiting
     _tally("zenoh", sum(len(b) for b in batches), refused, forwarded)
 
+
+
+# ---------------------------------------------------------------------------------------------
+# Zenoh, live: a real ``flipteam arbiter`` process and a real Zenoh session publishing to it
+
+
+def test_bad_zenoh_input_to_a_live_arbiter_is_refused_counted_and_never_acted_on(tmp_path):
+    """The same bad samples, on every data key the arbiter subscribes (and other vehicles' keys,
+    and v1's liveliness key as data, and channels that do not exist), published by a Zenoh client
+    session beside the genuine operator, plus replays of the operator's own captured intents.
+
+    The arbiter survives (still stepping afterwards, exit 0 on SIGTERM, no traceback), counts
+    every inbox refusal exactly by reason, records no sample of another vehicle's keys, and forwards
+    nothing it should not: its episodes are the offline evaluation's on the same draws."""
+    from arbiter.tools.demo import Run, compare
+    from tests.support.stack import Refusals, Stack, client, published, wait_until
+
+    # No --episodes: the run (and its 1 Hz diagnostics) goes on until the refusals are counted.
+    stack = Stack(tmp_path, "--policy", "state", "--seed", "2")
+    expected: dict[str, int] = {}
+    n = {"samples": 0, "other-vehicle": 0}
+
+    def put(s, key, payload, reason):
+        s.put(key, payload)
+        n["samples"] += 1
+        if reason is None:
+            n["other-vehicle"] += 1
+        else:
+            expected[reason] = expected.get(reason, 0) + 1
+
+    try:
+        with client(stack.endpoint) as s, Refusals(stack.endpoint) as refused:
+            genuine: list[bytes] = []
+            sub = s.declare_subscriber(KEY, lambda smp: genuine.append(smp.payload.to_bytes()))
+            wait_until(lambda: len(genuine) >= 5, 120, "5 genuine intents")
+            sub.undeclare()
+            for raw in genuine[:5]:  # replays of the operator's own intents (first, while its seqs are tracked)
+                put(s, KEY, raw, "zenoh/duplicate")
+
+            # At most 8 senders per example, 25 examples: below the Inbox's 256 tracked senders.
+            @settings(max_examples=25, deadline=None, database=None, phases=[Phase.generate],
+                      suppress_health_check=list(HealthCheck))
+            @given(batches=st.lists(bad_samples(now=time.time, episodes=LIVE_EPISODES, margin=5.0, live=True),
+                                    min_size=1, max_size=8))
+            def fuzz(batches):
+                for batch in batches:
+                    for key, payload, reason in batch:
+                        put(s, key, payload, reason)
+                assert stack.arbiter.proc.poll() is None, stack.arbiter.tail()
+
+            fuzz()
+            mark = len(stack.arbiter.lines)
+            refused.wait(lambda r: all(r.get(k, 0) >= v for k, v in expected.items()), "every bad sample refused",
+                         arbiter=stack.arbiter)
+        stack.wait_line(stack.arbiter, "episode ", 120, after=mark)  # ... and it goes on flying
+    finally:
+        stack.stop()
+    assert stack.arbiter.proc.returncode == 0 and not any("Traceback" in ln for ln in stack.arbiter.lines), stack.arbiter.tail()
+    stats = stack.stats()
+    got = stats["refused"]
+    zenoh = {k: v for k, v in expected.items() if k.startswith("zenoh/")}
+    assert {k: v for k, v in got.items() if k.startswith("zenoh/")} == zenoh, (got, expected)
+    # step/not-awaited: ours, plus any genuine answer that came after its step's timeout.
+    assert got.get("step/not-awaited", 0) >= expected.get("step/not-awaited", 0), (got, expected)
+    records = stack.records()
+    assert not [r for r in records if isinstance(r.event, Sample) and not r.event.key.startswith("flipteam/v1/")]
+    eps = [e for _, e in published(records, "episode")]
+    row = compare(Run("state", eps, 1.0, 1, stack.record), SCENARIO, 2)
+    assert row["episodes"] == stats["episodes"] >= 1 and row["max_abs_dJ"] < 1e-3, row
+    _tally("zenoh-live", n["samples"], got, 0)

@@ -329,7 +329,7 @@ def test_only_the_operator_identity_commands_and_replays_are_refused(tmp_path):
                 for raw in captured:
                     op.put("flipteam/v1/operator/intent", raw)
                 refused.wait(lambda r: r.get("zenoh/duplicate", 0) + r.get("zenoh/out-of-order", 0) >= 3,
-                             "the replays refused by the arbiter")
+                             "the replays refused by the arbiter", arbiter=st.arbiter)
                 st.wait_line(st.arbiter, "episode 3", 120)  # a few whole episodes to hold against the offline run
                 for s in subs:
                     s.undeclare()
