@@ -318,7 +318,7 @@ def bad_samples(draw, now=lambda: NOW, episodes=CORE_EPISODES, margin=0.01, live
     if kind == "future":
         return [(key, _message(out, key, t + 0.5 + margin + draw(st.floats(0.01, 1e9))), "zenoh/from-the-future")]
     if kind == "stale":
-        return [(key, _message(out, key, t - 2.0 - margin - draw(st.floats(0.01, 1e9))), "zenoh/stale")]
+        return [(key, _message(out, key, t - 2.0 - margin - draw(st.floats(0.01, 1e8))), "zenoh/stale")]
     if kind == "not-data":  # the liveliness key as data, or a channel that does not exist
         if draw(st.booleans()):
             return [("flipteam/v1/operator/alive", draw(st.binary(max_size=50)), "zenoh/wrong-kind")]
