@@ -32,9 +32,9 @@ from arbiter.tools.health import probe
 from arbiter.flipteam.scenario import load
 from arbiter.io.mavlink import TYPE_MASK_ACCELERATION, mavlink
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
-from tests.support.processes import ROOT, free_endpoint, free_port, start, stop
-from tests.support.stack import Stack, published, stats_line, wait_until
+from tests.support.processes import ROOT, free_endpoint, free_port, start_router, stop
 from tests.support.spoof import spoofed
+from tests.support.stack import Refusals, Stack, published, stats_line, wait_until
 
 SCENARIO = str(ROOT / "tests" / "scenarios" / "override-prone.toml")
 SEED = "2"
@@ -58,23 +58,6 @@ def _secret_file(tmp_path: Path, name: str, data: bytes | str, mode: int = 0o600
     return str(path)
 
 
-def _diagnostics(endpoint: str, auth_file: str | None = None):
-    """A client session and a queue that keeps the arbiter's last diagnostics ``refused`` map."""
-    opts = ZenohOptions(mode="client", connect=(endpoint,), auth_file=auth_file)
-    s = wait_until(lambda: _try_open(opts), 30, f"a Zenoh session to {endpoint}")
-    last: dict = {}
-    sub = s.declare_subscriber("flipteam/v1/diagnostics",
-                               lambda smp: last.update(P.decode(smp.payload.to_bytes()).fields.get("refused") or {}))
-    return s, sub, last
-
-
-def _try_open(opts: ZenohOptions):
-    try:
-        return open_session(opts)
-    except ZenohSetupError:
-        return None
-
-
 # ------------------------------------------------------------------------------------- signing
 
 
@@ -96,55 +79,87 @@ def _udp_port(pid: int) -> int | None:
     return None
 
 
-def _encoder(component: int, key: bytes | None, timestamp: int | None = None):
-    """A third party's MAVLink 2 encoder as system 1, signing with ``key`` on its own link id."""
+#: The link id both genuine ends sign with: pymavlink's ``setup_signing`` numbers a process's links
+#: from 0, and each end opens one. The test checks it in the recording's .tlog.
+GENUINE_LINK = 0
+FAR_FUTURE = 2**46  # 10 us units since 2015: ~22 years ahead
+
+
+def _encoder(component: int, key: bytes | None, timestamp: int | None = None, link_id: int = GENUINE_LINK):
+    """A third party's MAVLink 2 encoder as system 1, component ``component``: unsigned, or
+    signing with ``key`` on ``link_id`` (by default the genuine stream's: the forger poses as the
+    genuine sender, so a replay timestamp it plants would shut that sender out)."""
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=component)
     if key is not None:
         enc.signing.secret_key = key
         enc.signing.sign_outgoing = True
-        enc.signing.link_id = 9
+        enc.signing.link_id = link_id
         enc.signing.timestamp = timestamp or int((time.time() - 1420070400) * 1e5)
     return enc
 
 
+def _signed_streams(tlog: Path) -> set[tuple[int, int, int]]:
+    """``(link id, system, component)`` of every signed frame in a .tlog (both directions)."""
+    rx = mavlink.MAVLink(None)
+    rx.robust_parsing = True
+    data, out, i = tlog.read_bytes(), set(), 0
+    while i < len(data):
+        i += 8  # the record's time stamp
+        m = None
+        while m is None and i < len(data):
+            m = rx.parse_char(data[i:i + 1])
+            i += 1
+        if m is not None and m.get_type() != "BAD_DATA" and m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED:
+            out.add((m.get_msgbuf()[-13], m.get_srcSystem(), m.get_srcComponent()))
+    return out
+
+
 def test_signed_link_runs_and_forgeries_are_dropped_and_counted(tmp_path):
+    """Forged frames on both ends' genuine stream (link id 0, the genuine system and component),
+    one of them with a far-future timestamp: without ``guard_stream_timestamps`` it would become
+    the stream's replay floor and every genuine frame after it a "replay", and the run would stall.
+
+    Order, not timing, makes each forgery land before genuine frames it could poison: the
+    arbiter's are in its socket's buffer before the plant starts (a loopback datagram is queued
+    when ``sendto`` returns, and a socket is read in order), the plant's before the operator
+    joins, and the arbiter sends no setpoint before that (``--await-operator``). The counts are
+    read from the processes' exit stats, not from the 1 Hz diagnostics (which a fast host's
+    25-episode run may end before: issue 13, item 12)."""
     key = secrets.token_bytes(32)
     key_file = _secret_file(tmp_path, "mavlink.key", key.hex() + "\n")
-    # Enough episodes that the 1 Hz diagnostics go out several times after the forgeries: in
-    # lockstep a fast host runs 25 episodes in about a second, before the next diagnostics.
-    st = Stack(tmp_path, "--policy", "state", "--episodes", "150", "--seed", SEED, "--scenario", SCENARIO,
+    st = Stack(tmp_path, "--policy", "state", "--episodes", "25", "--seed", SEED, "--scenario", SCENARIO,
                "--signing-key", key_file, operator_args=["--seed", SEED, "--scenario", SCENARIO],
-               plant_args=["--scenario", SCENARIO, "--signing-key", key_file])
+               plant_args=["--scenario", SCENARIO, "--signing-key", key_file], await_operator=600, start=False)
     forged = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    wrong = secrets.token_bytes(32)
     try:
-        st.wait_line(st.arbiter, "episode 1", 60)
+        st.start_arbiter()
+        wait_until(lambda: st.arbiter.proc.poll() is None and _udp_port(st.arbiter.proc.pid) == st.udp, 60,
+                   "the arbiter's UDP port")
+        to_arbiter = [*[(_encoder(1, None), -50.0)] * 3, (_encoder(1, wrong, FAR_FUTURE), -50.0),
+                      *[(_encoder(1, wrong), -50.0)] * 2,
+                      (_encoder(1, key, link_id=9), float("nan"))]  # the control: signed, so checked (non-finite)
+        for enc, z in to_arbiter:
+            forged.sendto(enc.local_position_ned_encode(0, 0, 0, z, 0, 0, 0).pack(enc), ("127.0.0.1", st.udp))
+        st.start_plant()
+        plant_port = wait_until(lambda: st.plant.proc.poll() is None and _udp_port(st.plant.proc.pid), 60,
+                                "the plant's UDP port")
+        to_plant = [  # SET_POSITION_TARGET_LOCAL_NED, acceleration only, afz = -5, as the arbiter (191)
+            *[(_encoder(191, None), TYPE_MASK_ACCELERATION)] * 3, (_encoder(191, wrong, FAR_FUTURE), TYPE_MASK_ACCELERATION),
+            *[(_encoder(191, wrong), TYPE_MASK_ACCELERATION)] * 2,
+            (_encoder(191, key, link_id=9), 0)]  # the control: signed with the key, so checked (rejected: type_mask)
+        for enc, mask in to_plant:
+            # from the arbiter's own address: the plant answers its arbiter only, and refuses anyone
+            # else's datagrams unread (issue 14, tests/system/test_foreign_source.py)
+            spoofed(enc.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 0, 0, 0, 0, 0, 0, 0, 0, -5.0, 0, 0)
+                    .pack(enc), ("127.0.0.1", st.udp), ("127.0.0.1", plant_port))
+        st.start_operator()
+        st.wait_line(st.arbiter, "episode 1", 120)
         argv = subprocess.run(["ps", "-eww", "-o", "pid,args"], capture_output=True, text=True, check=True).stdout
         ours = [ln for ln in argv.splitlines() if key_file in ln]
         assert len(ours) == 2, ours  # the plant's and the arbiter's command lines name the file ...
         assert key.hex() not in argv.lower()  # ... never the key
-        plant_port = wait_until(lambda: _udp_port(st.plant.proc.pid), 10, "the plant's UDP port")
-        wrong = secrets.token_bytes(32)
-        to_plant = [  # SET_POSITION_TARGET_LOCAL_NED, acceleration only, afz = -5
-            *[(_encoder(191, None), TYPE_MASK_ACCELERATION)] * 3, (_encoder(191, wrong, 2**46), TYPE_MASK_ACCELERATION),
-            *[(_encoder(191, wrong), TYPE_MASK_ACCELERATION)] * 2,
-            (_encoder(191, key), 0)]  # the control: signed with the key, so it is checked (and rejected: type_mask)
-        for enc, mask in to_plant:
-            # as the arbiter (issue 14: anyone else is refused unread, tests/system/test_foreign_source.py)
-            spoofed(enc.set_position_target_local_ned_encode(0, 1, 1, 1, mask, 0, 0, 0, 0, 0, 0, 0, 0, -5.0, 0, 0)
-                    .pack(enc), ("127.0.0.1", st.udp), ("127.0.0.1", plant_port))
-        to_arbiter = [*[(_encoder(1, None), -50.0)] * 3, (_encoder(1, wrong, 2**46), -50.0), *[(_encoder(1, wrong), -50.0)] * 2,
-                      (_encoder(1, key), float("nan"))]  # the control: signed, so checked (non-finite)
-        for enc, z in to_arbiter:
-            spoofed(enc.local_position_ned_encode(0, 0, 0, z, 0, 0, 0).pack(enc), ("127.0.0.1", plant_port),
-                    ("127.0.0.1", st.udp))  # as the vehicle
-        s, sub, refused = _diagnostics(st.endpoint)
-        try:
-            wait_until(lambda: refused.get("mavlink/non-finite") == 1 and refused.get("mavlink/unsigned") == 3
-                       and refused.get("mavlink/bad-signature") == 3, 60, f"the arbiter's refusals ({refused})")
-        finally:
-            sub.undeclare()
-            close_session(s)
-        assert st.wait_arbiter(120) == 0, st.arbiter.tail()
+        assert st.wait_arbiter(300) == 0, st.arbiter.tail()
     finally:
         forged.close()
         st.stop()
@@ -152,9 +167,12 @@ def test_signed_link_runs_and_forgeries_are_dropped_and_counted(tmp_path):
     assert plant["unsigned_dropped"] == 3 and plant["bad_signature_dropped"] == 3, plant
     assert plant["setpoints_rejected"]["type_mask"] == 1, plant
     assert plant["setpoints_accepted"] == arbiter["counters"]["steps"], (plant, arbiter)
-    assert arbiter["refused"]["mavlink/unsigned"] == 3 and arbiter["refused"]["mavlink/bad-signature"] == 3
+    assert arbiter["refused"]["mavlink/unsigned"] == 3 and arbiter["refused"]["mavlink/bad-signature"] == 3, arbiter
     assert arbiter["refused"]["mavlink/non-finite"] == 1, arbiter
-    _offline_check(st, 150)
+    _offline_check(st, 25)
+    # The forgeries were on the genuine streams: both ends signed on link 0 (beside them, only the
+    # arbiter's control frame, decoded and so recorded, on its own link 9).
+    assert _signed_streams(st.record / "mavlink.tlog") == {(GENUINE_LINK, 1, 1), (GENUINE_LINK, 1, 191), (9, 1, 1)}
     # The key is in no log line, not in the recording's events (hex, base64, raw) nor in the tlog.
     logs = "\n".join(st.plant.lines + st.arbiter.lines + st.operator.lines)
     assert "signing on" in logs
@@ -203,11 +221,8 @@ def _router(tmp_path: Path, acl: dict, users: dict[str, str]):
     acl_file = tmp_path / "acl.json"
     acl_file.write_text(json.dumps(acl))
     creds = {u: _secret_file(tmp_path, f"auth-{u}", f"{u}:{p}\n") for u, p in users.items()}
-    router = start(["router", "--listen", ep, "--users", users_file, "--acl", str(acl_file)])
-    first = next(iter(creds.values()))
-    s = wait_until(lambda: router.poll() is None and _try_open(
-        ZenohOptions(mode="client", connect=(ep,), auth_file=first)), 20, "the router")
-    close_session(s)
+    router = start_router(["--listen", ep, "--users", users_file, "--acl", str(acl_file)], ep,
+                          auth_file=next(iter(creds.values())))
     return router, ep, creds
 
 
@@ -247,11 +262,14 @@ def test_vehicles_are_apart_and_wrong_passwords_refused(tmp_path):
             got = set()
 
             def put_until_seen(user, key, payload):
-                end = time.monotonic() + 10
+                end = time.monotonic() + 60
                 while (key, payload) not in got:
                     assert time.monotonic() < end, f"{user}'s put on {key} never arrived"
                     sessions[user].put(key, payload)
-                    time.sleep(0.05)
+                    try:
+                        got.add(seen.get(timeout=0.05))
+                    except queue.Empty:
+                        pass
                     while not seen.empty():
                         got.add(seen.get())
 
@@ -259,9 +277,9 @@ def test_vehicles_are_apart_and_wrong_passwords_refused(tmp_path):
             sessions["operator-v2"].put("flipteam/v1/operator/intent", b"v1 by operator-v2")  # forbidden
             sessions["operator-v1"].put("flipteam/v1/operator/intent", b"v1 by operator-v1")
             put_until_seen("operator-v1", "flipteam/v1/operator/intent", b"v1 by operator-v1 again")
-            time.sleep(0.2)
-            while not seen.empty():
-                got.add(seen.get())
+            # A fence for the forbidden put: the same session's next put (one transport, one
+            # priority) reaches the monitor after it would have.
+            put_until_seen("operator-v2", "flipteam/v2/operator/intent", b"v2 by operator-v2: fence")
             sub.undeclare()
         finally:
             for s in sessions.values():
@@ -269,6 +287,8 @@ def test_vehicles_are_apart_and_wrong_passwords_refused(tmp_path):
     finally:
         rc, err = stop(router)
     assert rc == 0, err
+    # Dropped at the router, and counted there (not merely late).
+    assert _router_stats(err)["acl_denied_by"] == {"operator-v2 put (ingress) flipteam/v1/operator/intent": 1}, err
     assert ("flipteam/v1/operator/intent", b"v1 by operator-v1") in got
     assert ("flipteam/v1/operator/intent", b"v1 by operator-v2") not in got
 
@@ -278,50 +298,51 @@ def test_only_the_operator_identity_commands_and_replays_are_refused(tmp_path):
     router, ep, creds = _router(tmp_path, json.loads((ROOT / "docker" / "acl.json").read_text()), users)
     st = None
     try:
-        st = Stack(tmp_path, "--policy", "state", "--episodes", "25", "--seed", SEED, "--scenario", SCENARIO,
+        # No --episodes: the run goes on (and the diagnostics with it) until the replays are counted.
+        st = Stack(tmp_path, "--policy", "state", "--seed", SEED, "--scenario", SCENARIO,
                    "--auth-file", creds["arbiter-v1"], router=ep,
                    operator_args=["--seed", SEED, "--scenario", SCENARIO, "--auth-file", creds["operator-v1"]])
-        mon, diag_sub, refused = _diagnostics(ep, creds["monitor"])
         op = open_session(ZenohOptions(mode="client", connect=(ep,), auth_file=creds["operator-v1"]))
         try:
-            genuine: list[bytes] = []
-            decisions: list[bytes] = []
-            subs = [mon.declare_subscriber("flipteam/v1/operator/intent", lambda s: genuine.append(s.payload.to_bytes())),
-                    mon.declare_subscriber("flipteam/v1/decision", lambda s: decisions.append(s.payload.to_bytes()))]
-            wait_until(lambda: len(genuine) >= 10, 60, "10 genuine intents")
-            # The healthchecks' identity sees both tokens and the state (docker/README.md).
-            assert probe([ep], alive=["flipteam/v1/arbiter/alive", "flipteam/v1/operator/alive"],
-                         sample=["flipteam/v1/state"], within=10, auth_file=creds["monitor"]) is None
-            captured = genuine[:3]
-            last = P.decode(genuine[-1])
-            impostor = P.Outbox("v1", "operator-impostor")
-            # The monitor identity (valid credentials, may subscribe only): a fresh override, a setpoint,
-            # and replays of captured genuine intents. Dropped by the router.
-            for _ in range(3):
-                mon.put("flipteam/v1/operator/intent", P.encode(impostor.make(
-                    P.Intent, k=last.k, episode=last.episode, stamp=time.time(), intent="override", pi_H=1)))
-            mon.put("flipteam/v1/operator/setpoint", P.encode(impostor.make(
-                P.Setpoint, k=last.k, episode=last.episode, stamp=time.time(), u=[5.0], source="operator")))
-            for raw in captured:
-                mon.put("flipteam/v1/operator/intent", raw)
-            # The operator identity may not publish what the arbiter publishes ...
-            op.put("flipteam/v1/decision", b"forged decision")
-            # ... and what it may publish, a replay, gets through the router to the Inbox, which refuses it.
-            for raw in captured:
-                op.put("flipteam/v1/operator/intent", raw)
-            wait_until(lambda: refused.get("zenoh/duplicate", 0) + refused.get("zenoh/out-of-order", 0) >= 3, 60,
-                       f"the replays refused by the arbiter ({refused})")
-            assert st.wait_arbiter(120) == 0, st.arbiter.tail()
-            for s in subs:
-                s.undeclare()
+            with Refusals(ep, creds["monitor"]) as refused:
+                mon = refused.session
+                genuine: list[bytes] = []
+                decisions: list[bytes] = []
+                subs = [mon.declare_subscriber("flipteam/v1/operator/intent", lambda s: genuine.append(s.payload.to_bytes())),
+                        mon.declare_subscriber("flipteam/v1/decision", lambda s: decisions.append(s.payload.to_bytes()))]
+                wait_until(lambda: len(genuine) >= 10, 60, "10 genuine intents")
+                # The healthchecks' identity sees both tokens and the state (docker/README.md).
+                assert probe([ep], alive=["flipteam/v1/arbiter/alive", "flipteam/v1/operator/alive"],
+                             sample=["flipteam/v1/state"], within=60, auth_file=creds["monitor"]) is None
+                captured = genuine[:3]
+                last = P.decode(genuine[-1])
+                impostor = P.Outbox("v1", "operator-impostor")
+                # The monitor identity (valid credentials, may subscribe only): a fresh override, a setpoint,
+                # and replays of captured genuine intents. Dropped by the router.
+                for _ in range(3):
+                    mon.put("flipteam/v1/operator/intent", P.encode(impostor.make(
+                        P.Intent, k=last.k, episode=last.episode, stamp=time.time(), intent="override", pi_H=1)))
+                mon.put("flipteam/v1/operator/setpoint", P.encode(impostor.make(
+                    P.Setpoint, k=last.k, episode=last.episode, stamp=time.time(), u=[5.0], source="operator")))
+                for raw in captured:
+                    mon.put("flipteam/v1/operator/intent", raw)
+                # The operator identity may not publish what the arbiter publishes ...
+                op.put("flipteam/v1/decision", b"forged decision")
+                # ... and what it may publish, a replay, gets through the router to the Inbox, which refuses it.
+                for raw in captured:
+                    op.put("flipteam/v1/operator/intent", raw)
+                refused.wait(lambda r: r.get("zenoh/duplicate", 0) + r.get("zenoh/out-of-order", 0) >= 3,
+                             "the replays refused by the arbiter", arbiter=st.arbiter)
+                st.wait_line(st.arbiter, "episode 3", 120)  # a few whole episodes to hold against the offline run
+                for s in subs:
+                    s.undeclare()
         finally:
-            diag_sub.undeclare()
             close_session(op)
-            close_session(mon)
     finally:
         if st is not None:
             st.stop()
         rc, err = stop(router)
+    assert st.arbiter.proc.returncode == 0, st.arbiter.tail()
     assert rc == 0, err
     assert not any(b"forged" in d for d in decisions)
     # Counted at the router: exactly the 7 puts of the monitor and the operator's forged decision;
@@ -339,5 +360,5 @@ def test_only_the_operator_identity_commands_and_replays_are_refused(tmp_path):
     assert [samples.count(raw) for raw in captured] == [2, 2, 2]
     stats = st.stats()["refused"]
     assert stats.get("zenoh/duplicate", 0) + stats.get("zenoh/out-of-order", 0) == 3, stats
-    eps = _offline_check(st, 25)
+    eps = _offline_check(st, st.stats()["episodes"])
     assert sum(len(e.override_steps) for e in eps) > 0  # the operator's overrides went through the router
