@@ -138,7 +138,7 @@ class Arbiter:
         elif isinstance(ev, VehicleHeartbeat):
             self.vehicle_mode = ev.mode
         elif isinstance(ev, MavlinkRefused):
-            self._refuse(f"mavlink/{ev.reason}")
+            self.refused[key] = self.refused.get(key := f"mavlink/{ev.reason}", 0) + ev.count
         elif isinstance(ev, Tick):
             self.shell_stats = dict(ev.stats)
         self._on_time(now)

@@ -32,9 +32,11 @@ class ResetAck(_Event, kw_only=True, frozen=True, tag="reset-ack"):
 
 
 class MavlinkRefused(_Event, kw_only=True, frozen=True, tag="mavlink-refused"):
-    """A MAVLink input the shell refused (bad CRC, foreign system, non-finite field ...)."""
+    """A MAVLink input the shell refused (bad CRC, foreign system, non-finite field ...);
+    ``count`` of them at once (the strangers' datagrams the kernel set aside, counted at 1 Hz)."""
 
     reason: str
+    count: int = 1
 
 
 class Sample(_Event, kw_only=True, frozen=True, tag="sample"):

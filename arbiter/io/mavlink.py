@@ -119,6 +119,94 @@ def udp_sender(sock: socket.socket, peer: Peer):
     return write
 
 
+#: <linux/sock_diag.h>: getsockopt(SOL_SOCKET, SO_MEMINFO) is a u32 array; SK_MEMINFO_DROPS is
+#: the socket's sk_drops, every datagram the kernel dropped for it (a full buffer), cumulative
+SO_MEMINFO, SK_MEMINFO_DROPS = 55, 8
+_MEMINFO = struct.Struct("9I")
+
+
+def _disconnect(sock: socket.socket) -> None:
+    """Dissolve a UDP socket's association: connect() to an AF_UNSPEC address (Linux, POSIX).
+    Python's connect() takes only its family's addresses, hence libc; the bound address stays."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    unspec = struct.pack("H14x", socket.AF_UNSPEC)
+    if libc.connect(sock.fileno(), unspec, len(unspec)) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+
+
+class StrangerFilter:
+    """The kernel sets strangers aside for a listening link (issue 14; docs/measurements.md, "A
+    flood of strangers"): a flood then costs the arbiter one read a second, not one per datagram.
+
+    Once the link has a :class:`Peer`, its socket is ``connect()``-ed to it -- Linux delivers to a
+    connected UDP socket only its peer's datagrams -- and a second socket is bound to the same
+    address (SO_REUSEADDR, as pymavlink binds the first): the kernel's lookup prefers the
+    connected socket for the peer's datagrams and gives everyone else's to the second. The
+    second is not polled; its buffer is the kernel's minimum (two small datagrams), and
+    :meth:`take` (1 Hz) reads what is queued and the kernel's drops for it since the last call
+    (SO_MEMINFO's sk_drops): every stranger's datagram is counted, read or dropped, none parsed.
+    SO_RXQ_OVFL would not do: it stamps a queued datagram with the drops *before* it, so the tail
+    of a burst stays uncounted until another datagram comes. All of this was checked on Linux
+    6.18 loopback first (the report of issue 14's kernel filter).
+
+    :meth:`release` (the peer's silence) closes the second socket and disconnects the first, so
+    a restarted vehicle's datagrams from a new address reach the link again. In the microseconds
+    of :meth:`attach` both sockets are unconnected and the second may get the peer's datagram:
+    :meth:`attach` returns what it holds, for the link to judge like any other."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.others: socket.socket | None = None  # the strangers' socket, while attached
+        self._drops = 0  # sk_drops of ``others`` when last read
+
+    @property
+    def attached(self) -> bool:
+        return self.others is not None
+
+    def attach(self, addr: tuple) -> list:
+        """Connect the link's socket to ``addr`` (again, if the peer moved); the datagrams the
+        strangers' socket got meanwhile, as (data, address). [] and no filter if it cannot bind."""
+        if self.others is None:
+            others = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                others.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                others.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1)  # the kernel's minimum
+                others.bind(self.sock.getsockname())
+            except OSError:  # the link's socket was bound without SO_REUSEADDR: filter in Python
+                others.close()
+                return []
+            others.setblocking(False)
+            self.others, self._drops = others, 0
+        self.sock.connect(addr)
+        return self.take()[0]
+
+    def take(self) -> tuple[list, int]:
+        """The strangers' datagrams queued, as (data, address), and the number dropped since the
+        last call (read after the queue: a drop meanwhile is in the next call's)."""
+        queued, recvfrom = [], self.others.recvfrom
+        while True:
+            try:
+                queued.append(recvfrom(65536))
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # no ICMP errors on an unconnected socket; nothing else to read
+                break
+        drops = _MEMINFO.unpack(self.others.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO.size))[SK_MEMINFO_DROPS]
+        dropped, self._drops = (drops - self._drops) & 0xFFFFFFFF, drops
+        return queued, dropped
+
+    def release(self) -> tuple[list, int]:
+        """:meth:`take` for the last time, close the strangers' socket, disconnect the link's."""
+        queued, dropped = self.take()
+        self.others.close()
+        self.others = None
+        _disconnect(self.sock)
+        return queued, dropped
+
+
 def probe_bind(host: str, port: int, url: str) -> None:
     # pymavlink binds udpin with SO_REUSEADDR, and on Linux two such sockets share a port
     # silently (the newer one steals the traffic). Binding once without it detects a holder.

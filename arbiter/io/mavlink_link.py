@@ -13,7 +13,10 @@ Its vehicle (issue 14): one address, :class:`~.mavlink.Peer` -- the source of th
 frame, moved only after the telemetry timeout's silence. Everything is sent there and only there;
 a datagram from any other address is one ``foreign-source`` refusal, not parsed. The socket is
 read here (``recvfrom``) and written with ``sendto``: pymavlink's ``udpin`` client list, which
-kept every source ever heard and sent every frame to all of them, is not used.
+kept every source ever heard and sent every frame to all of them, is not used. Once the vehicle
+is known the kernel sets strangers aside (:class:`~.mavlink.StrangerFilter`): the socket is
+connected to the vehicle, the others' datagrams land on a second socket, counted at 1 Hz
+(:meth:`MavlinkLink.strangers`) as one refusal carrying their number.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from ..core.arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, 
 from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, PARSE_ERRORS,
                       SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, ConfigError, guard_stream_timestamps,
                       mavlink, mavutil, parse_datagram, parse_udp_url, peer_for, probe_bind, split_frames,
-                      udp_sender)
+                      StrangerFilter, udp_sender)
 from .tlog import TlogWriter
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -78,12 +81,17 @@ class MavlinkLink:
         self.frames_out = 0
         self.frames_passed = 0  # not decoded: messages the arbiter does not use
         self.frames_foreign = 0  # datagrams refused unread: not from the vehicle's address
+        # A listening link has the kernel set strangers aside once it has a vehicle (issue 14):
+        # its socket connect()-ed to the vehicle, the others' datagrams on a second socket.
+        self.filter = StrangerFilter(self.sock) if server else None
         self._valid = False  # the datagram being read held a valid frame of the vehicle
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
     def close(self) -> None:
+        if self.filter is not None and self.filter.others is not None:
+            self.filter.others.close()
         try:
             self.conn.close()
         except OSError:
@@ -96,7 +104,7 @@ class MavlinkLink:
     def receive(self, limit: int = _DRAIN_LIMIT) -> list:
         """Events of the datagrams waiting on the socket, at most ``limit`` of them (non-blocking)."""
         events = []
-        recvfrom, peer = self.sock.recvfrom, self.peer
+        recvfrom = self.sock.recvfrom
         foreign = 0  # strangers' datagrams do not count against ``limit``: drained in one call, not
         while limit > 0:  # one loop wake-up each (a flood's cost), at most _DRAIN_LIMIT of them
             try:
@@ -109,21 +117,8 @@ class MavlinkLink:
                 events.append(MavlinkRefused(now=self.clock(), reason="socket-error"))
                 break
             now = self.clock()
-            if addr == peer.address:
+            if self._judge(data, addr, now, events):
                 limit -= 1
-                self._valid = False
-                self._datagram(data, now, events)
-                if self._valid:
-                    peer.heard = now
-            elif peer.candidate(now):  # no vehicle yet, or it has been silent: adopt a valid sender
-                limit -= 1
-                self._valid = False
-                self._datagram(data, now, events)
-                if self._valid:
-                    old = peer.heard_from(addr, now)
-                    if self.log is not None:
-                        self.log(f"MAVLink {self.url}: vehicle at {addr[0]}:{addr[1]}"
-                                 + ("" if old is None else f" (was {old[0]}:{old[1]}, silent)"))
             else:  # a stranger: not parsed, nothing kept but the count
                 self.frames_foreign += 1
                 events.append(MavlinkRefused(now=now, reason="foreign-source"))
@@ -131,6 +126,58 @@ class MavlinkLink:
                 if foreign >= _DRAIN_LIMIT:
                     break
         return events
+
+    def strangers(self) -> list:
+        """Due at 1 Hz (the loop's heartbeat): the strangers' datagrams the kernel set aside since
+        the last call (:class:`~.mavlink.StrangerFilter`) as one ``foreign-source`` refusal of
+        their count; once the vehicle has been silent for the telemetry timeout, the filter is
+        lifted, so that a vehicle restarted on a new port is heard again."""
+        f = self.filter
+        if f is None or not f.attached:
+            return []
+        events = []
+        now = self.clock()
+        self._set_aside(*f.take(), now, events)
+        if self.peer.candidate(now) and f.attached:  # silent (and no new vehicle among the set-aside)
+            self._set_aside(*f.release(), now, events)
+        return events
+
+    def _set_aside(self, queued: list, dropped: int, now: float, events: list) -> None:
+        """The datagrams of the strangers' socket, read (``queued``) or dropped by the kernel: each
+        judged as if read here (the peer's own may land there while the filter attaches), the
+        strangers' as one refusal of their count."""
+        n = dropped
+        for data, addr in queued:
+            if not self._judge(data, addr, now, events):
+                n += 1
+        if n:
+            self.frames_foreign += n
+            events.append(MavlinkRefused(now=now, reason="foreign-source", count=n))
+
+    def _judge(self, data: bytes, addr: tuple, now: float, events: list) -> bool:
+        """The events of a datagram from ``addr`` onto ``events``; False, and nothing parsed, if
+        it is a stranger's."""
+        peer = self.peer
+        if addr == peer.address:
+            self._valid = False
+            self._datagram(data, now, events)
+            if self._valid:
+                peer.heard = now
+                if self.filter is not None and not self.filter.attached:  # heard again after a silence
+                    self._set_aside(self.filter.attach(addr), 0, now, events)
+            return True
+        if peer.candidate(now):  # no vehicle yet, or it has been silent: adopt a valid sender
+            self._valid = False
+            self._datagram(data, now, events)
+            if self._valid:
+                old = peer.heard_from(addr, now)
+                if self.log is not None:
+                    self.log(f"MAVLink {self.url}: vehicle at {addr[0]}:{addr[1]}"
+                             + ("" if old is None else f" (was {old[0]}:{old[1]}, silent)"))
+                if self.filter is not None:
+                    self._set_aside(self.filter.attach(addr), 0, now, events)
+            return True
+        return False
 
     def _datagram(self, data: bytes, now: float, events: list) -> None:
         """The events of one datagram's frames onto ``events``; ``self._valid`` set if one of

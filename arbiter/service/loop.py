@@ -268,15 +268,18 @@ class Service:
                 mono = time.monotonic()
                 if end is not None and mono >= end:
                     break
+                events = []
                 if mono >= next_heartbeat:
                     for lane in self.lanes:
                         lane.mav.heartbeat()
+                        events += [(lane, ev) for ev in lane.mav.strangers()]  # counted at 1 Hz (issue 14)
                     next_heartbeat = mono + 1.0
                 timeout = min(0.2, next_heartbeat - mono)
                 first = self.deadlines.first()
                 if first is not None:
                     timeout = min(timeout, first - time.time())
-                events = []
+                if events:
+                    timeout = 0.0
                 for fd, _ in poller.poll(max(0.0, timeout) * scale):
                     if fd == wake_r:
                         try:

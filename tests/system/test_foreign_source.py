@@ -74,7 +74,9 @@ def _encoder(key: bytes | None):
 
 
 def _foreign_refusals(records) -> int:
-    return sum(isinstance(r.event, MavlinkRefused) and r.event.reason == "foreign-source" for r in records)
+    """Strangers' datagrams refused in a recording: one event each, or one per 1 Hz drain of the
+    kernel's filter carrying their number (MavlinkRefused.count)."""
+    return sum(r.event.count for r in records if isinstance(r.event, MavlinkRefused) and r.event.reason == "foreign-source")
 
 
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
@@ -244,3 +246,79 @@ def test_the_fault_proxy_answers_the_vehicle_and_the_ground_only():
     assert received == 0
     assert stats["to_ground"]["foreign"] == 20 and stats["to_vehicle"]["foreign"] == 20, stats
     assert plant.stats["bad_frames"] == 0 and plant.stats["setpoints_accepted"] == 20, plant.stats
+
+
+# ---------------------------------------------------------------------------------------------
+# the kernel's filter (arbiter.io.mavlink.StrangerFilter): a real link on loopback, its clock ours
+
+
+def _link_with_vehicle():
+    from arbiter.io.mavlink_link import MavlinkLink
+
+    port, t = free_port(), [1000.0]
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", 1, clock=lambda: t[0], silence=1.5)
+    vehicle = _stranger()
+    enc = _encoder(None)
+    lpn = enc.local_position_ned_encode(0, 0, 0, -10.0, 0, 0, 0).pack(enc)
+    vehicle.sendto(lpn, ("127.0.0.1", port))
+    wait_until(lambda: select.select([link.sock], [], [], 0.1)[0] and link.receive(), 10, "the vehicle's frame")
+    assert link.peer.address == vehicle.getsockname() and link.filter.attached
+    return link, vehicle, lpn, port, t
+
+
+def _foreign(events) -> int:
+    return sum(ev.count for ev in events if isinstance(ev, MavlinkRefused) and ev.reason == "foreign-source")
+
+
+def test_a_burst_larger_than_the_strangers_buffer_is_counted_exactly():
+    """5,000 datagrams from a stranger at once: the strangers' socket holds two or so, the kernel
+    drops the rest, and the drops are counted too (SO_MEMINFO): the 1 Hz drain's refusals sum to
+    exactly 5,000, and none of them reaches the link's own socket."""
+    link, vehicle, lpn, port, t = _link_with_vehicle()
+    stranger = _stranger()
+    n = 5000
+    try:
+        for i in range(n):
+            stranger.sendto((b"\x00garbage", lpn)[i % 2], ("127.0.0.1", port))
+        vehicle.sendto(lpn, ("127.0.0.1", port))  # the vehicle still talks: its socket hears it alone
+        events = wait_until(lambda: select.select([link.sock], [], [], 0.1)[0] and link.receive(), 10, "the vehicle")
+        assert _foreign(events) == 0 and any(type(ev).__name__ == "Telemetry" for ev in events)
+        counted, drains = 0, []
+        end = time.monotonic() + 30
+        while counted < n and time.monotonic() < end:  # one drain should do; poll generously
+            t[0] += 1.0
+            link.peer.heard = t[0]  # the vehicle keeps talking: no release
+            drains.append(_foreign(link.strangers()))
+            counted += drains[-1]
+        t[0] += 1.0
+        link.peer.heard = t[0]
+        counted += _foreign(link.strangers())
+        assert link.filter.attached and link.frames_foreign == n
+    finally:
+        stranger.close()
+        vehicle.close()
+        link.close()
+    assert counted == n, drains
+
+
+def test_after_the_vehicles_silence_the_filter_is_lifted_and_a_new_port_is_heard():
+    link, vehicle, lpn, port, t = _link_with_vehicle()
+    restarted, stranger = _stranger(), _stranger()
+    try:
+        stranger.sendto(b"\x00garbage", ("127.0.0.1", port))
+        t[0] += 1.0  # 1 s of silence: still the vehicle's, the stranger's datagram counted
+        assert _foreign(link.strangers()) == 1 and link.filter.attached
+        t[0] += 1.0  # 2 s: lifted
+        assert _foreign(link.strangers()) == 0 and not link.filter.attached
+        restarted.sendto(lpn, ("127.0.0.1", port))
+        wait_until(lambda: select.select([link.sock], [], [], 0.1)[0] and link.receive(), 10, "the new port")
+        assert link.peer.address == restarted.getsockname() and link.filter.attached
+        stranger.sendto(b"\x00garbage", ("127.0.0.1", port))
+        vehicle.sendto(lpn, ("127.0.0.1", port))  # the old port is a stranger now
+        t[0] += 1.0
+        link.peer.heard = t[0]
+        assert wait_until(lambda: _foreign(link.strangers()), 10, "the strangers counted") == 2
+    finally:
+        for s in (vehicle, restarted, stranger):
+            s.close()
+        link.close()
