@@ -8,6 +8,8 @@ system id. Per round: the arbiter's CPU (share of one core, /proc), the longest 
 setpoints received by the vehicle (its .tlog), and the frames the arbiter sent to any stranger
 (every 100th flood socket is kept open and read). Before issue 14 each stranger joined pymavlink's
 client list and received every frame sent: ~38,000 of them took the arbiter to 0.97 of a core.
+Since the kernel filters strangers (arbiter.io.mavlink.StrangerFilter) they are counted at 1 Hz,
+read or dropped by the kernel: "uncounted" is the flood's datagrams the arbiter did not refuse.
 
     .venv/bin/python -m bench.flood [--rounds 3] [--seconds 20] [--rate 2500]
 """
@@ -166,8 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{kind}: arbiter CPU {spread([100 * x['cpu'] for x in v], '{:.1f}', ' %')}; longest setpoint gap "
               f"{spread([1000 * x['gap'] for x in v], '{:.0f}', ' ms')}; host steal "
               f"{spread([100 * x['steal'] for x in v], '{:.0f}', ' %')}")
+    foreign = refused.get('mavlink/foreign-source', 0)
     print(f"flood: {flood.sent} datagrams from {min(flood.next, SOURCES)} distinct addresses; arbiter refused "
-          f"{refused.get('mavlink/foreign-source', 0)} as mavlink/foreign-source, other MAVLink refusals "
+          f"{foreign} as mavlink/foreign-source ({flood.sent - foreign} uncounted), other MAVLink refusals "
           f"{ {k: n for k, n in refused.items() if k.startswith('mavlink/') and k != 'mavlink/foreign-source'} }; "
           f"frames received by the {len(flood.watch)} watched strangers: {stray}; UDP receive-buffer drops "
           f"on the host meanwhile (all sockets): {drops}")

@@ -304,6 +304,9 @@ class Service:
                     stats = self._stats()
                     for i in due:
                         self.feed(self.lanes[i], Tick(now=now, stats=stats))
+            for lane in self.lanes:  # the strangers of the last second, counted (issue 14)
+                for ev in lane.mav.strangers():
+                    self.feed(lane, ev)
         finally:
             if epoll:
                 poller.close()
