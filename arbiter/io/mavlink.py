@@ -149,8 +149,8 @@ class StrangerFilter:
     :meth:`take` (1 Hz) reads what is queued and the kernel's drops for it since the last call
     (SO_MEMINFO's sk_drops): every stranger's datagram is counted, read or dropped, none parsed.
     SO_RXQ_OVFL would not do: it stamps a queued datagram with the drops *before* it, so the tail
-    of a burst stays uncounted until another datagram comes. All of this was checked on Linux
-    6.18 loopback first (the report of issue 14's kernel filter).
+    of a burst stays uncounted until another datagram comes (seen on Linux 6.18 loopback; the
+    delivery and the count are held by tests/system/test_foreign_source.py).
 
     :meth:`release` (the peer's silence) closes the second socket and disconnects the first, so
     a restarted vehicle's datagrams from a new address reach the link again. In the microseconds
