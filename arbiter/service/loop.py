@@ -281,15 +281,18 @@ class Service:
                 mono = time.monotonic()
                 if end is not None and mono >= end:
                     break
+                events = []
                 if mono >= next_heartbeat:
                     for lane in self.lanes:
                         lane.mav.heartbeat()
+                        events += [(lane, ev) for ev in lane.mav.strangers()]  # counted at 1 Hz (issue 14)
                     next_heartbeat = mono + 1.0
                 timeout = min(0.2, next_heartbeat - mono)
                 first = self.deadlines.first()
                 if first is not None:
                     timeout = min(timeout, first - time.time())
-                events = []
+                if events:
+                    timeout = 0.0
                 for fd, _ in poller.poll(max(0.0, timeout) * scale):
                     if fd == wake_r:
                         try:
@@ -314,6 +317,9 @@ class Service:
                     stats = self._stats()
                     for i in due:
                         self.feed(self.lanes[i], Tick(now=now, stats=stats))
+            for lane in self.lanes:  # the strangers of the last second, counted (issue 14)
+                for ev in lane.mav.strangers():
+                    self.feed(lane, ev)
         finally:
             if epoll:
                 poller.close()
