@@ -113,6 +113,7 @@ class Arbiter:
     is_H = property(lambda self: self.cycle.is_H)
     pending = property(lambda self: self.cycle.pending)
     failsafes = property(lambda self: self.cycle.failsafes)
+    releases = property(lambda self: self.cycle.releases)
     believed = property(lambda self: self.propensity.believed)
     counts = property(lambda self: self.propensity.counts)
     results = property(lambda self: self.ledger.results)

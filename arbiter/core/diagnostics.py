@@ -27,4 +27,7 @@ def diagnostics(core: "Arbiter", now: float) -> dict[str, Any]:
         "refused": {**{f"zenoh/{r}": n for r, n in core.inbox.refusals.items() if n}, **core.refused},
         "accepted": core.inbox.accepted, "counters": dict(core.counters), "failsafes": core.failsafes,
         "episodes_done": core.episodes_done, "shell": core.shell_stats,
+        # Only once there is one: the diagnostics of a run without releases keep their bytes, so
+        # earlier recordings replay identically.
+        **({"releases": core.cycle.releases} if core.cycle.releases else {}),
     }

@@ -1,6 +1,6 @@
 """The account of the episodes: the cost J of eq. 5, switches, the share of steps under H, the
-override opportunities and their outcomes (what eq. 24 counts), spontaneous overrides and
-failsafes; one :class:`EpisodeAccount` per episode, and the :class:`Ledger` of them all."""
+override opportunities and their outcomes (what eq. 24 counts), spontaneous overrides,
+failsafes and the person's releases (apart from failsafes); one :class:`EpisodeAccount` per episode, and the :class:`Ledger` of them all."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ class EpisodeAccount:
     """One episode, step by step."""
 
     __slots__ = ("model", "J", "switches", "human_steps", "opportunity_steps", "override_steps",
-                 "spontaneous", "failsafes")
+                 "spontaneous", "failsafes", "release_steps")
 
     def __init__(self, model: TeamModel):
         self.model = model
@@ -25,6 +25,7 @@ class EpisodeAccount:
         self.switches = self.human_steps = self.spontaneous = self.failsafes = 0
         self.opportunity_steps: list[int] = []
         self.override_steps: list[int] = []
+        self.release_steps: list[int] = []
 
     def step(self, k: int, x, is_H: bool, pi_H: int, pi_A: int, next_H: bool) -> None:
         """Step k: alpha_k = H iff ``is_H``, (pi_H, pi_A) paid (eq. 5), alpha_{k+1} = H iff ``next_H``."""
@@ -41,9 +42,10 @@ class EpisodeAccount:
     def close(self, x, is_H: bool) -> dict:
         """The terminal cost at x_{L+1}; the fields of the episode's summary (:class:`P.Episode`)."""
         self.J += terminal_cost(self.model, x, is_H)
+        releases = {"release_steps": self.release_steps} if self.release_steps else {}  # see P.Episode
         return dict(J=self.J, switches=self.switches, human_fraction=self.human_steps / self.model.L,
                     opportunity_steps=self.opportunity_steps, override_steps=self.override_steps,
-                    spontaneous=self.spontaneous, failsafes=self.failsafes)
+                    spontaneous=self.spontaneous, failsafes=self.failsafes, **releases)
 
 
 class Ledger:

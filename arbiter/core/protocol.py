@@ -193,10 +193,14 @@ class Decision(_Message, kw_only=True, frozen=True, tag="decision"):
 
 class Intent(_Message, kw_only=True, frozen=True, tag="intent"):
     """What the human does at step k: ``override`` (pi_H = 1 under A: exercising the override or
-    accepting a handoff), ``request-handoff`` (pi_H = 1 under H) or ``idle`` (pi_H = 0).
-    ``spontaneous``: an override the decision did not call for (only with ``override``)."""
+    accepting a handoff), ``request-handoff`` (pi_H = 1 under H: agreeing to a handoff, which
+    passes authority only if autonomy agrees too, eq. 3), ``release`` (pi_H = 1 under H: the
+    person lets go; authority passes to autonomy at the next step whatever the policy decided,
+    as an override passes it to the human, and the step is priced like a handoff, (1, 1) of
+    eq. 5) or ``idle`` (pi_H = 0). A release for a step under A is refused: there is nothing to
+    let go. ``spontaneous``: an override the decision did not call for (only with ``override``)."""
 
-    intent: Literal["override", "request-handoff", "idle"]
+    intent: Literal["override", "request-handoff", "release", "idle"]
     pi_H: Bit
     spontaneous: bool = False
 
@@ -235,8 +239,9 @@ Steps = Annotated[list[Annotated[int, msgspec.Meta(ge=1, le=2**31)]], msgspec.Me
 class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
     """The summary of a finished episode: cost J (eq. 5, on the estimate), number of switches,
     share of steps under H; the steps k that were override opportunities and those where the
-    override was exercised (what eq. 24 counts), spontaneous overrides, failsafes, the policy
-    and the smoothed p_hat (eq. 25) at the end of the episode."""
+    override was exercised (what eq. 24 counts), spontaneous overrides, failsafes, the steps the
+    person released authority (counted apart from failsafes), the policy and the smoothed p_hat
+    (eq. 25) at the end of the episode."""
 
     J: Finite
     switches: Annotated[int, msgspec.Meta(ge=0)]
@@ -247,6 +252,10 @@ class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
     override_steps: Steps = []
     spontaneous: Annotated[int, msgspec.Meta(ge=0)] = 0
     failsafes: Annotated[int, msgspec.Meta(ge=0)] = 0
+    # The steps at which the person released authority (Intent ``release``). Absent (UNSET, not
+    # encoded) in an episode without one, so that the summaries of every earlier recording keep
+    # their bytes and replay identically.
+    release_steps: Steps | msgspec.UnsetType = msgspec.UNSET
 
 
 Message = Union[State, Decision, Intent, Setpoint, Alert, Diagnostics, Episode]

@@ -8,7 +8,9 @@
    next_authority(alpha_k, pi_H', pi_A, exercised) with pi_H' the operator's answer (eqs. 3-4):
    a human override is always honoured (the human has the higher authority), an override called
    for but not exercised keeps A; an operator lost while holding authority loses it to autonomy
-   (a failsafe). The setpoint is :meth:`.sources.Sources.select`'s; the step is accounted for
+   (a failsafe). A person's ``release`` under H passes authority to autonomy whatever the
+   policy decided, as an override passes it to the human, priced like a handoff (1, 1) and
+   counted apart from failsafes (``releases``). The setpoint is :meth:`.sources.Sources.select`'s; the step is accounted for
    (eq. 5, eqs. 24-25, alerts) and forwarded.
 """
 
@@ -49,6 +51,7 @@ class StepCycle:
         self.t_resent: float | None = None  # its last copy
         self.u_applied = 0.0  # the input the vehicle flies until the next setpoint (the filter's u)
         self.failsafes = 0  # over the run
+        self.releases = 0  # over the run: the person let go (Intent "release"), not a failsafe
 
     def begin(self, ms: int) -> None:
         """A new episode whose x_1 is the sample stamped ``ms``."""
@@ -128,6 +131,8 @@ class StepCycle:
         self.sources.operator.t_heard = now
         if p.intent is not None:
             return "step/second-answer"
+        if msg.intent == "release" and not self.is_H:
+            return "step/release-without-authority"  # nothing to let go under A
         p.intent = msg
         return None
 
@@ -140,7 +145,8 @@ class StepCycle:
         if p.intent is None and not op_expired:
             return False
         pi_H = p.intent.pi_H if p.intent is not None else 0
-        next_H = bool(next_authority(self.is_H, pi_H, p.choice.pi_A, bool(pi_H)))
+        release = p.intent is not None and p.intent.intent == "release"  # only filed under H
+        next_H = False if release else bool(next_authority(self.is_H, pi_H, p.choice.pi_A, bool(pi_H)))
         failsafe = None
         if p.intent is None and self.is_H:
             failsafe = "operator lost" if op_gone else "operator timeout"
@@ -155,7 +161,7 @@ class StepCycle:
             return False  # external autonomy may still answer
         self.counters["held"] += sel.source == "hold"
         self.counters["clipped"] += sel.clipped
-        self._account(now, p, pi_H, next_H, failsafe)
+        self._account(now, p, pi_H, next_H, failsafe, release)
         fwd = Forward(episode=self.episode, k=p.k, time_boot_ms=p.time_boot_ms, u=sel.u, source=sel.source)
         self.out.emit(fwd)
         self.counters["forwarded"] += 1
@@ -168,12 +174,18 @@ class StepCycle:
         self.pending = None
         return True
 
-    def _account(self, now: float, p: PendingStep, pi_H: int, next_H: bool, failsafe: str | None) -> None:
+    def _account(self, now: float, p: PendingStep, pi_H: int, next_H: bool, failsafe: str | None,
+                 release: bool = False) -> None:
         """Cost (eq. 5), metrics, propensity estimates (eqs. 24-25) and alerts of step k."""
         a, choice, k = self.account, p.choice, p.k
         # h is paid when the team policy calls for the human (pi_H = 1, attempted or not, as
-        # offline) and when the human acts uncalled for (a spontaneous override).
-        a.step(k, p.x, self.is_H, max(choice.pi_H, pi_H), choice.pi_A, next_H)
+        # offline) and when the human acts uncalled for (a spontaneous override); a release is
+        # a handoff the person makes: both agents act, h and a (pi_H = pi_A = 1).
+        a.step(k, p.x, self.is_H, max(choice.pi_H, pi_H), 1 if release else choice.pi_A, next_H)
+        if release:
+            a.release_steps.append(k)
+            self.releases += 1
+            self.out.note(f"RELEASE episode {self.episode} step {k}: the operator let go: authority to autonomy")
         if failsafe is not None:
             a.failsafes += 1
             self.failsafes += 1

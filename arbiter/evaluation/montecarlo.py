@@ -79,9 +79,14 @@ class Trajectories:
 
 
 def simulate(model: TeamModel, policy: Policy, draws: Draws, start_H: bool,
-             p_true: np.ndarray | None = None) -> Trajectories:
+             p_true: np.ndarray | None = None, releases: np.ndarray | None = None) -> Trajectories:
     """Run ``policy`` on every trajectory of ``draws``; overrides succeed with ``p_true``
-    (default: the model's own profile)."""
+    (default: the model's own profile).
+
+    ``releases`` (N, L) bool: the person lets go at step k (``releases[:, k-1]``), as the live
+    core honours an Intent ``release``: where alpha_k = H, alpha_{k+1} = A whatever the policy
+    decided, and the step is priced like a handoff (pi_H = pi_A = 1 in eq. 5); ignored under A.
+    None (the paper's evaluation): no release, and the arithmetic is the same as without it."""
     p_true = model.p if p_true is None else np.asarray(p_true)
     N, L = draws.U.shape
     X = draws.x1.copy()
@@ -96,6 +101,11 @@ def simulate(model: TeamModel, policy: Policy, draws: Draws, start_H: bool,
         code = policy.decide_batch(k, X, is_H)
         codes[:, i] = code
         pi_H, pi_A = PI_H[code], PI_A[code]
+        released = None
+        if releases is not None:
+            # A release is a handoff the person makes: (1, 1) under H, which eq. 3 passes to A.
+            released = is_H & releases[:, i]
+            pi_H, pi_A = np.where(released, 1, pi_H), np.where(released, 1, pi_A)
         XX = outer_flat(X)
         g = np.where(is_H, quad(model.G_H[i], XX), quad(model.G_A[i], XX))
         stage[:, i] = g + pi_H * quad(model.H[i], XX) + pi_A * quad(model.A[i], XX)
