@@ -25,6 +25,7 @@ DELEGATED = {
     "operator": ("operator_sim.cli", "the simulated operator"),
     "router": ("arbiter.tools.router", "a Zenoh router"),
     "health": ("arbiter.tools.health", "a health probe over Zenoh (container healthchecks)"),
+    "console": ("arbiter.tools.console", "the operator console in the browser: a person on the loop"),
 }
 
 

@@ -168,7 +168,7 @@ class OperatorNode:
         intent, pi_H, spont = ("idle", 0, False) if r is None else (r.intent, r.pi_H, r.spontaneous)
         pub_intent.put(P.encode(self.outbox.make(
             P.Intent, k=d.k, episode=d.episode, stamp=now, intent=intent, pi_H=pi_H, spontaneous=spont)))
-        self.stats.intents[intent] += 1
+        self.stats.intents[intent] = self.stats.intents.get(intent, 0) + 1  # also the console's "release"
         self.stats.spontaneous += int(spont)
 
     def summary(self) -> str:

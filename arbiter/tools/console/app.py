@@ -1,0 +1,88 @@
+"""The console's web application: Starlette (ASGI routing, static files, WebSockets) served by
+uvicorn in a thread of its own.
+
+Why this stack: both are small, widely used and maintained (encode/starlette, encode/uvicorn),
+pure Python wheels on PyPI, and give WebSockets without a framework around them; the page is
+static files shipped in the package (``static/``, the vendored uPlot included), so nothing is
+fetched from a CDN. Routes: ``/`` the page, ``/static/...`` its files, ``/ws`` the one WebSocket
+of a page, ``/status`` the console's counters as JSON (for scripts and the tests).
+
+A WebSocket whose ``Origin`` is not this console's own address is refused before it is accepted
+(HTTP 403) and counted (``foreign-origin``): a page of another site, open in the same browser,
+must not fly the vehicle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+from starlette.applications import Starlette
+from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.routing import Mount, Route, WebSocketRoute
+from starlette.staticfiles import StaticFiles
+from starlette.websockets import WebSocket, WebSocketDisconnect
+
+from .bridge import Console
+
+STATIC = Path(__file__).parent / "static"
+
+
+def allowed_origins(host: str, port: int) -> set[str]:
+    """The origins of this console's own page: the address it serves, and loopback's two names."""
+    hosts = {host, "127.0.0.1", "localhost"} if host in ("127.0.0.1", "localhost", "::1") else {host}
+    return {f"http://{h}:{port}" for h in hosts} | ({f"http://[::1]:{port}"} if host == "::1" else set())
+
+
+def build_app(console: Console, origins: set[str]) -> Starlette:
+    async def index(request):
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+
+    async def status(request):
+        return JSONResponse(console.status())
+
+    async def socket(ws: WebSocket):
+        if ws.headers.get("origin") not in origins:
+            console.refuse("foreign-origin")
+            await ws.close(code=1008)  # before accept: the handshake is answered 403
+            return
+        asked = ws.query_params.get("vehicle")
+        if asked is not None and asked != console.vehicle:
+            console.refuse("unknown-vehicle")
+            await ws.close(code=1008)
+            return
+        console.loop = asyncio.get_running_loop()
+        await ws.accept()
+        other = console.pilot is None and await asyncio.to_thread(console.other_operator)
+        page = console.join(ws, other)
+        sender = asyncio.create_task(_send(page))
+        try:
+            while True:
+                msg = await ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    break
+                raw = msg.get("text")
+                if raw is None:
+                    raw = msg.get("bytes") or b""
+                console.receive(page, raw)
+        except WebSocketDisconnect:
+            pass
+        finally:
+            console.leave(page)
+            sender.cancel()
+
+    async def _send(page):
+        try:
+            while True:
+                await page.ready.wait()
+                page.ready.clear()
+                while page.queue:
+                    await page.ws.send_text(page.queue.popleft())
+        except (WebSocketDisconnect, RuntimeError, OSError):
+            pass  # the page went; receive() ends the session
+
+    async def favicon(request):
+        return Response(status_code=204)  # none: a browser asks, and a 404 would be logged
+
+    return Starlette(routes=[Route("/", index), Route("/status", status), Route("/favicon.ico", favicon), WebSocketRoute("/ws", socket),
+                             Mount("/static", StaticFiles(directory=STATIC), name="static")])

@@ -1,0 +1,159 @@
+// flipteam console: the page. One WebSocket to the console process; the charts are uPlot's.
+// What the person does is sent as {"type":"input","hold":bool,"u":number} at every change and
+// every 50 ms: the heartbeat by which the console tells a live page from a frozen one.
+"use strict";
+(() => {
+  const WINDOW = 300;          // points kept per chart: 30 s at 10 Hz
+  const HEARTBEAT_MS = 50;
+  const $ = (id) => document.getElementById(id);
+  const st = { role: "-", uLimit: 20, target: 0, hold: false, u: 0, authority: "-", decision: null };
+
+  // ---------------------------------------------------------------- charts
+  const stepped = uPlot.paths.stepped({ align: 1 });
+  function chart(el, title, series, scales) {
+    const opts = { title, width: Math.max(400, el.parentElement.clientWidth - 20), height: 170,
+      scales: Object.assign({ x: { time: true } }, scales || {}),
+      series: [{}].concat(series), legend: { live: false } };
+    const data = [[]].concat(series.map(() => []));
+    return { plot: new uPlot(opts, data, el), data, dirty: false };
+  }
+  const charts = {
+    altitude: chart($("chart-altitude"), "altitude (m) against the target",
+      [{ label: "altitude", stroke: "#26c", width: 2 }, { label: "target", stroke: "#999", dash: [5, 5], points: { show: false } }]),
+    setpoint: chart($("chart-setpoint"), "setpoint applied (m/s²), by whom",
+      [{ label: "by the person (H)", stroke: "#e60", width: 2, paths: stepped },
+       { label: "by autonomy (A)", stroke: "#26c", width: 2, paths: stepped }]),
+    authority: chart($("chart-authority"), "authority per step (1 = H, 0 = A); failsafes, releases",
+      [{ label: "authority", stroke: "#283", width: 2, paths: stepped },
+       { label: "failsafe", stroke: "#c00", paths: () => null, points: { show: true, size: 10, fill: "#c00" } },
+       { label: "release", stroke: "#e60", paths: () => null, points: { show: true, size: 8, fill: "#e60" } }],
+      { y: { range: [-0.2, 1.2] } }),
+    phat: chart($("chart-phat"), "p̂ with the band [p_lower, p_upper]",
+      [{ label: "p_hat", stroke: "#93c", width: 2 }, { label: "p_lower", stroke: "#c33", dash: [4, 4] },
+       { label: "p_upper", stroke: "#283", dash: [4, 4] }], { y: { range: [0, 1] } }),
+  };
+  function add(c, values) {
+    const t = Date.now() / 1000;
+    c.data[0].push(t);
+    values.forEach((v, i) => c.data[i + 1].push(v === undefined ? null : v));
+    if (c.data[0].length > WINDOW) c.data.forEach((a) => a.shift());
+    c.dirty = true;
+  }
+  function draw() {   // once per frame, whatever the message rate: the page keeps up
+    for (const c of Object.values(charts)) if (c.dirty) { c.plot.setData(c.data); c.dirty = false; }
+    requestAnimationFrame(draw);
+  }
+  requestAnimationFrame(draw);
+
+  // ---------------------------------------------------------------- the socket
+  let ws = null;
+  function send(msg) { if (ws && ws.readyState === 1) ws.send(JSON.stringify(msg)); }
+  function sendInput() { if (st.role === "pilot") send({ type: "input", hold: st.hold, u: st.u }); }
+  function connect() {
+    const q = new URLSearchParams(location.search).get("vehicle");
+    ws = new WebSocket(`ws://${location.host}/ws` + (q ? `?vehicle=${encodeURIComponent(q)}` : ""));
+    ws.onopen = () => { $("link").textContent = "connected"; $("link").className = "ok"; };
+    ws.onclose = () => {
+      $("link").textContent = "disconnected: reload to reconnect"; $("link").className = "bad";
+      setRole("disconnected", "");
+    };
+    ws.onmessage = (ev) => { const m = JSON.parse(ev.data); (handlers[m.type] || (() => {}))(m); };
+  }
+  setInterval(sendInput, HEARTBEAT_MS);
+
+  function setRole(role, why) {
+    st.role = role;
+    const el = $("role");
+    el.textContent = role === "pilot" ? "you fly this vehicle" : (why || role);
+    el.className = "role " + role;
+    $("hold").disabled = role !== "pilot";
+    $("u").disabled = role !== "pilot";
+    if (role !== "pilot") setHold(false);
+  }
+
+  const handlers = {
+    hello(m) {
+      $("vehicle").textContent = m.vehicle; st.uLimit = m.u_limit; st.target = m.target;
+      $("target").textContent = m.target.toFixed(1);
+      $("u").min = -m.u_limit; $("u").max = m.u_limit;
+      setRole(m.role, m.why);
+    },
+    state(m) {
+      const d = m.data, alt = st.target + d.x_hat[0];
+      st.authority = d.authority;
+      $("authority").textContent = d.authority === "H" ? "H (the person)" : "A (autonomy)";
+      $("altitude").textContent = alt.toFixed(2);
+      $("step").textContent = d.k; $("episode").textContent = d.episode;
+      add(charts.altitude, [alt, st.target]);
+      add(charts.authority, [d.authority === "H" ? 1 : 0, null, null]);
+    },
+    decision(m) {
+      const d = m.data; st.decision = d;
+      const el = $("request");
+      let text = `policy ${d.policy}: ${d.regime} at step ${d.k} under ${d.authority}`, toYou = false;
+      if (d.authority === "A" && d.regime === "override") { text = "TAKE OVER requested: hold Space to fly"; toYou = true; }
+      else if (d.authority === "A" && d.regime === "handoff") { text = "HANDOFF offered to you: hold Space to accept"; toYou = true; }
+      else if (d.authority === "H" && d.regime === "handoff") { text = "The policy asks you to HAND BACK: let go of Space"; toYou = true; }
+      el.textContent = text; el.className = "request" + (toYou ? " to-you" : "");
+      el.dataset.regime = d.regime; el.dataset.toYou = toYou ? "1" : "0";
+    },
+    applied(m) {
+      $("applied").textContent = m.u === null ? `by ${m.by}` : `${m.u.toFixed(2)} by ${m.by}`;
+      $("applied").dataset.by = m.by;
+      add(charts.setpoint, m.by === "H" ? [m.u, null] : [null, m.u]);
+    },
+    answer(m) { $("answer").textContent = `${m.intent} at step ${m.k}` + (m.u === null ? "" : `, u = ${m.u.toFixed(2)}`); },
+    alert(m) {
+      const d = m.data, li = document.createElement("li");
+      li.textContent = `episode ${d.episode} step ${d.k}: ${d.reason} (p_hat ${d.p_hat.toFixed(2)})`;
+      $("alerts").prepend(li);
+      if (d.reason.startsWith("failsafe")) { add(charts.authority, [0, 0, null]); }
+    },
+    diagnostics(m) {
+      const f = m.data.fields, body = $("sources").tBodies[0];
+      body.innerHTML = "";
+      for (const [name, s] of Object.entries(f.sources || {})) {
+        const tr = body.insertRow(); tr.insertCell().textContent = name;
+        const c = tr.insertCell(); c.textContent = s; c.className = s;
+      }
+      if (typeof f.p_hat === "number") add(charts.phat, [f.p_hat, f.p_lower, f.p_upper]);
+    },
+    episode(m) {
+      const d = m.data, tr = $("episodes").tBodies[0].insertRow(0);
+      const rel = (d.release_steps || []).length;
+      [d.episode, d.J.toFixed(2), d.switches, (100 * d.human_fraction).toFixed(0),
+       `${d.override_steps.length} / ${d.opportunity_steps.length}`, rel, d.failsafes,
+       d.p_hat === null ? "-" : d.p_hat.toFixed(2)].forEach((v) => { tr.insertCell().textContent = v; });
+      for (let i = 0; i < rel; i++) add(charts.authority, [null, null, 0.5]);
+    },
+  };
+
+  // ---------------------------------------------------------------- the person's inputs
+  function setHold(h) {
+    if (h && st.role !== "pilot") return;
+    if (st.hold === h) return;
+    st.hold = h;
+    $("hold").classList.toggle("held", h);
+    $("you").textContent = h ? "HOLDING: you want authority" : "not holding";
+    sendInput();
+  }
+  function setU(u) {
+    st.u = Math.max(-st.uLimit, Math.min(st.uLimit, Math.round(u * 10) / 10));
+    $("u").value = st.u; $("u-value").textContent = st.u.toFixed(1);
+    sendInput();
+  }
+  document.addEventListener("keydown", (e) => {
+    if (e.code === "Space") { e.preventDefault(); if (!e.repeat) setHold(true); }
+    else if (e.code === "ArrowUp") { e.preventDefault(); setU(st.u + 0.5); }
+    else if (e.code === "ArrowDown") { e.preventDefault(); setU(st.u - 0.5); }
+  });
+  document.addEventListener("keyup", (e) => { if (e.code === "Space") { e.preventDefault(); setHold(false); } });
+  // A key held while the page loses focus never sees its keyup: letting go is the safe reading.
+  window.addEventListener("blur", () => setHold(false));
+  document.addEventListener("visibilitychange", () => { if (document.hidden) setHold(false); });
+  const btn = $("hold");
+  btn.addEventListener("pointerdown", (e) => { btn.setPointerCapture(e.pointerId); setHold(true); });
+  for (const ev of ["pointerup", "pointercancel", "lostpointercapture"]) btn.addEventListener(ev, () => setHold(false));
+  $("u").addEventListener("input", (e) => setU(parseFloat(e.target.value)));
+  connect();
+})();
