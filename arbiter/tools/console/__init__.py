@@ -115,8 +115,9 @@ def _main(argv: list[str], stop: threading.Event) -> int:
         if args.host not in LOOPBACK:
             print(f"{PROG}: warning: serving on {args.host}, not loopback: anyone who reaches port {port} "
                   f"can open the page and fly {args.vehicle}", file=sys.stderr, flush=True)
-        # The one line a person needs (printed even with --quiet: it is the console's address).
-        print(f"{PROG}: vehicle {args.vehicle}: open http://{host}:{port}/", flush=True)
+        # The one line a person needs, on stderr like every command's startup line (printed even
+        # with --quiet: it is the console's address).
+        print(f"{PROG}: vehicle {args.vehicle}: open http://{host}:{port}/", file=sys.stderr, flush=True)
         stop.wait(args.duration)
     finally:
         server.should_exit = True

@@ -1,0 +1,146 @@
+"""The console in a real browser (headless Debian chromium, driven by Playwright): plant_sim and
+the arbiter on the wall clock, ``flipteam console`` as the vehicle's operator, a person's keys.
+
+What the person does is checked where it lands: in the arbiter's recording, the setpoints it
+forwarded to the vehicle (with their source) and its published diagnostics; never in the page's
+own text alone. Missing chromium or Playwright fails these tests (.ci/install-browser), never skips.
+"""
+
+from __future__ import annotations
+
+import pytest
+from playwright.sync_api import sync_playwright
+
+from tests.support.console import ConsoleStack, launch_chromium
+from tests.support.stack import forwards, notes, published, wait_until
+
+DEADLINE = 60.0
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    cs = ConsoleStack(tmp_path_factory.mktemp("console"))
+    try:
+        yield cs
+    finally:
+        cs.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as p:
+        b = launch_chromium(p)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture
+def page(live, browser):
+    """The pilot's page, once the console says it flies the vehicle; closed after the test."""
+    ctx = browser.new_context()
+    pg = ctx.new_page()
+    wait_until(lambda: not live.status()["pilot"], DEADLINE, "no pilot page left from an earlier test")
+    pg.goto(live.url)
+    wait_until(lambda: "you fly" in (pg.text_content("#role") or ""), DEADLINE, "the page to be the pilot")
+    yield pg
+    ctx.close()
+
+
+def _forwards_since(live, n_records):
+    return [f for _, f in forwards(live.records()[n_records:]) if not f.resend]
+
+
+def _operator_steps(live, since, u=None):
+    """Steps forwarded with the operator's setpoint (of value ``u`` if given) after record ``since``."""
+    return [f for f in _forwards_since(live, since) if f.source == "operator" and (u is None or f.u == [u])]
+
+
+def _diagnostics(live, since):
+    return [m.fields for _, m in published(live.records()[since:], "diagnostics")]
+
+
+def test_the_page_loads_and_the_altitude_updates(live, page):
+    first = wait_until(lambda: page.text_content("#altitude") not in (None, "-") and page.text_content("#altitude"),
+                       DEADLINE, "a first altitude")
+    wait_until(lambda: page.text_content("#altitude") != first, DEADLINE, "the altitude to change")
+    steps = [int(page.text_content("#step"))]
+    wait_until(lambda: int(page.text_content("#step")) != steps[0], DEADLINE, "the step to advance")
+
+
+def test_holding_space_flies_arrows_set_the_acceleration_and_letting_go_hands_back(live, page):
+    mark = len(live.records())
+    page.keyboard.down("Space")
+    # Authority passes to the person: the vehicle receives the operator's setpoints ...
+    wait_until(lambda: _operator_steps(live, mark), DEADLINE, "a setpoint of the person forwarded to the vehicle")
+    # ... and the arbiter's diagnostics say so.
+    wait_until(lambda: any(d["authority"] == "H" and d["selected"] == "operator" for d in _diagnostics(live, mark)),
+               DEADLINE, "diagnostics with authority H, operator selected")
+    for _ in range(4):
+        page.keyboard.press("ArrowUp")  # +0.5 m/s^2 each
+    wait_until(lambda: _operator_steps(live, mark, 2.0), DEADLINE, "u = 2.0 forwarded from the person")
+    page.keyboard.press("ArrowDown")
+    wait_until(lambda: _operator_steps(live, mark, 1.5), DEADLINE, "u = 1.5 forwarded from the person")
+    held = len(live.records())
+    page.keyboard.up("Space")
+    # Letting go is a release: autonomy at the next step, noted and counted, no failsafe.
+    wait_until(lambda: any("RELEASE" in t for _, t in notes(live.records()[held:])), DEADLINE, "the RELEASE note")
+    wait_until(lambda: any(d.get("releases", 0) >= 1 for d in _diagnostics(live, held)), DEADLINE,
+               "diagnostics counting the release")
+    released = len(live.records())
+    wait_until(lambda: len(_forwards_since(live, released)) >= 5, DEADLINE, "five more steps")
+    assert all(f.source == "autonomy" for f in _forwards_since(live, released))
+    assert not any("FAILSAFE" in t for _, t in notes(live.records()[mark:]))
+    page.keyboard.press("ArrowDown")  # back to 0 for the next test
+    page.keyboard.press("ArrowDown")
+    page.keyboard.press("ArrowDown")
+
+
+def _take_over(live, page):
+    page.keyboard.down("Space")
+    mark = len(live.records())
+    wait_until(lambda: _operator_steps(live, mark), DEADLINE, "the person flying")
+    return len(live.records())
+
+
+def _ends_authority(live, since, why):
+    wait_until(lambda: any("operator lost" in t for _, t in notes(live.records()[since:])), DEADLINE,
+               f"operator lost after {why}")
+    after = len(live.records())
+    wait_until(lambda: len(_forwards_since(live, after)) >= 5, DEADLINE, "five more steps")
+    assert all(f.source == "autonomy" for f in _forwards_since(live, after))
+    assert not live.status()["answering"]
+
+
+def test_closing_the_page_ends_the_persons_authority(live, page):
+    since = _take_over(live, page)
+    page.close()
+    _ends_authority(live, since, "the page closed")
+
+
+def test_a_frozen_page_ends_the_persons_authority(live, page):
+    since = _take_over(live, page)
+    lapses = live.status()["counters"]["pilot_lapses"]
+    # The page's one thread busy for 5 s: no heartbeat, no keyup, the WebSocket still open.
+    page.evaluate("setTimeout(() => { const end = Date.now() + 5000; while (Date.now() < end) {} }, 0)")
+    _ends_authority(live, since, "the page froze")
+    assert live.status()["counters"]["pilot_lapses"] == lapses + 1
+    wait_until(lambda: "authority ended" in (page.text_content("#role") or ""), DEADLINE,
+               "the thawed page saying its authority ended")
+
+
+def test_a_second_tab_is_read_only(live, page, browser):
+    ctx = browser.new_context()
+    try:
+        second = ctx.new_page()
+        second.goto(live.url)
+        wait_until(lambda: "read-only" in (second.text_content("#role") or ""), DEADLINE, "read-only")
+        assert second.is_disabled("#hold")
+        mark = len(live.records())
+        second.keyboard.down("Space")
+        wait_until(lambda: len(_forwards_since(live, mark)) >= 10, DEADLINE, "ten steps")
+        assert not _operator_steps(live, mark)  # the second tab's Space flies nothing
+        assert live.status()["pilot"]  # the first page still is the pilot
+    finally:
+        ctx.close()
