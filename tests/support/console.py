@@ -12,7 +12,7 @@ from pathlib import Path
 from arbiter.core import protocol as P
 from arbiter.tools.processes import Child, free_port
 
-from .stack import Stack, wait_until
+from .stack import Stack, forwards, wait_until
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -32,6 +32,8 @@ class ConsoleStack:
         self.url = re.search(r"http://\S+", line).group(0)
         self.origin = self.url.rstrip("/")
         self.keys = P.VehicleKeys("v1")
+        wait_until(lambda: (self.stack.record / "events.jsonl").exists() and forwards(self.records()), 60,
+                   "the arbiter forwarding setpoints")
 
     def _died(self):
         raise AssertionError(f"console exited {self.console.proc.returncode}: {self.console.tail(5)}")

@@ -36,7 +36,7 @@ from operator_sim.human import Response
 
 # What the console counts as refused from a page (and never acts on).
 REFUSALS = ("malformed", "unknown-vehicle", "out-of-range", "foreign-origin", "read-only")
-MAX_MESSAGE = 4096  # bytes of one page message; the WebSocket is closed beyond it
+MAX_MESSAGE = 4096  # bytes of one page message: refused (malformed) beyond it
 
 
 class Input(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True, tag_field="type",
