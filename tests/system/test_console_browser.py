@@ -88,6 +88,9 @@ def test_holding_space_flies_arrows_set_the_acceleration_and_letting_go_hands_ba
     wait_until(lambda: any("RELEASE" in t for _, t in notes(live.records()[held:])), DEADLINE, "the RELEASE note")
     wait_until(lambda: any(d.get("releases", 0) >= 1 for d in _diagnostics(live, held)), DEADLINE,
                "diagnostics counting the release")
+    # The episode's summary lists the released step (the steps of one episode, 3 s at 10 Hz).
+    wait_until(lambda: any(getattr(m, "release_steps", None) for _, m in published(live.records()[held:], "episode")),
+               DEADLINE, "an episode summary with release_steps")
     released = len(live.records())
     wait_until(lambda: len(_forwards_since(live, released)) >= 5, DEADLINE, "five more steps")
     assert all(f.source == "autonomy" for f in _forwards_since(live, released))
