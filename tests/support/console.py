@@ -10,7 +10,8 @@ import urllib.request
 from pathlib import Path
 
 from arbiter.core import protocol as P
-from arbiter.tools.processes import Child, free_port
+from arbiter.io.recording import read
+from arbiter.tools.processes import Child, free_port, free_ports
 
 from .stack import Stack, forwards, wait_until
 
@@ -22,18 +23,27 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
 class ConsoleStack:
     """plant + arbiter (realtime, episodes for ever) + console on fresh loopback ports."""
 
-    def __init__(self, tmp_path, *console_args, arbiter_args=("--policy", "theorem")):
-        self.stack = Stack(tmp_path, *arbiter_args, clock="realtime", operator=False, await_operator=0)
+    def __init__(self, tmp_path, *console_args, arbiter_args=("--policy", "theorem"), fleet: int | None = None):
+        """``fleet``: the arbiter serves v1..vN (--fleet N), one plant each, and so does the console."""
+        self.fleet = fleet
+        fleet_args = () if fleet is None else ("--fleet", str(fleet))
+        self.stack = st = Stack(tmp_path, *arbiter_args, *fleet_args, clock="realtime", operator=False,
+                                await_operator=0, udp=free_ports(fleet or 1))
+        for i in range(1, fleet or 1):  # vehicle i + 1 on the arbiter's MAVLink port + i
+            st.plant = Child(f"plant{i + 1}", ["plant", "--mavlink", f"udpout:127.0.0.1:{st.udp + i}",
+                                               *st.plant_args])
+            st.plants.append(st.plant)
         self.port = free_port(socket.SOCK_STREAM)
         self.console = Child("console", ["console", "--connect", self.stack.endpoint, "--port", str(self.port),
-                                         *console_args])
+                                         *fleet_args, *console_args])
         line = wait_until(lambda: next((ln for ln in self.console.lines if "open http://" in ln), None)
                           if self.console.proc.poll() is None else self._died(), 60, "the console's URL")
         self.url = re.search(r"http://\S+", line).group(0)
         self.origin = self.url.rstrip("/")
         self.keys = P.VehicleKeys("v1")
-        wait_until(lambda: (self.stack.record / "events.jsonl").exists() and forwards(self.records()), 60,
-                   "the arbiter forwarding setpoints")
+        for v in self.vehicles:
+            wait_until(lambda: (self._record(v) / "events.jsonl").exists() and forwards(self.records(v)), 60,
+                       f"the arbiter forwarding setpoints to {v}")
 
     def _died(self):
         raise AssertionError(f"console exited {self.console.proc.returncode}: {self.console.tail(5)}")
@@ -42,8 +52,19 @@ class ConsoleStack:
         with urllib.request.urlopen(self.url + "status", timeout=10) as r:
             return json.loads(r.read())
 
-    def records(self):
-        return self.stack.records()
+    def lane(self, vehicle: str = "v1") -> dict:
+        """The console's status of one vehicle: pilot, answering, answers, intents."""
+        return self.status()["vehicles"][vehicle]
+
+    @property
+    def vehicles(self) -> list[str]:
+        return [f"v{i}" for i in range(1, (self.fleet or 1) + 1)]
+
+    def _record(self, vehicle: str) -> Path:
+        return self.stack.record if self.fleet is None else self.stack.record / vehicle
+
+    def records(self, vehicle: str = "v1"):
+        return read(self._record(vehicle))[1]
 
     def stop(self):
         self.console.stop()

@@ -82,7 +82,7 @@ def test_a_page_of_another_origin_is_refused(live):
             _ws(live, origin=origin)
         assert exc.value.response.status_code == 403
     assert live.status()["refused"]["foreign-origin"] == before + 3
-    assert not live.status()["pilot"]  # none of them became the pilot
+    assert not live.lane()["pilot"]  # none of them became the pilot
 
 
 def test_an_unknown_vehicle_is_refused(live):

@@ -41,7 +41,7 @@ def page(live, browser):
     """The pilot's page, once the console says it flies the vehicle; closed after the test."""
     ctx = browser.new_context()
     pg = ctx.new_page()
-    wait_until(lambda: not live.status()["pilot"], DEADLINE, "no pilot page left from an earlier test")
+    wait_until(lambda: not live.lane()["pilot"], DEADLINE, "no pilot page left from an earlier test")
     pg.goto(live.url)
     wait_until(lambda: "you fly" in (pg.text_content("#role") or ""), DEADLINE, "the page to be the pilot")
     yield pg
@@ -113,7 +113,7 @@ def _ends_authority(live, since, why):
     after = len(live.records())
     wait_until(lambda: len(_forwards_since(live, after)) >= 5, DEADLINE, "five more steps")
     assert all(f.source == "autonomy" for f in _forwards_since(live, after))
-    assert not live.status()["answering"]
+    assert not live.lane()["answering"]
 
 
 def test_closing_the_page_ends_the_persons_authority(live, page):
@@ -144,6 +144,31 @@ def test_a_second_tab_is_read_only(live, page, browser):
         second.keyboard.down("Space")
         wait_until(lambda: len(_forwards_since(live, mark)) >= 10, DEADLINE, "ten steps")
         assert not _operator_steps(live, mark)  # the second tab's Space flies nothing
-        assert live.status()["pilot"]  # the first page still is the pilot
+        assert live.lane()["pilot"]  # the first page still is the pilot
     finally:
         ctx.close()
+
+
+def test_the_fleet_selector_turns_the_page_and_the_controls_to_another_vehicle(tmp_path, browser):
+    cs = ConsoleStack(tmp_path, fleet=2)
+    ctx = browser.new_context()
+    try:
+        pg = ctx.new_page()
+        pg.goto(cs.url)
+        wait_until(lambda: "you fly" in (pg.text_content("#role") or ""), DEADLINE, "the pilot of v1")
+        assert pg.is_visible("#vehicles") and cs.lane("v1")["pilot"]
+        pg.select_option("#vehicles", "v2")
+        wait_until(lambda: pg.text_content("#vehicle") == "v2" and cs.lane("v2")["pilot"], DEADLINE, "v2's pilot")
+        assert not cs.lane("v1")["pilot"]  # turning away let go of v1
+        first = wait_until(lambda: pg.text_content("#step") not in (None, "-") and pg.text_content("#step"),
+                           DEADLINE, "v2's steps on the page")
+        wait_until(lambda: pg.text_content("#step") != first, DEADLINE, "v2's step advancing")
+        marks = {v: len(cs.records(v)) for v in ("v1", "v2")}
+        pg.keyboard.down("Space")
+        wait_until(lambda: any(f.source == "operator" for _, f in forwards(cs.records("v2")[marks["v2"]:])),
+                   DEADLINE, "the person flying v2")
+        pg.keyboard.up("Space")
+        assert not any(f.source == "operator" for _, f in forwards(cs.records("v1")[marks["v1"]:]))
+    finally:
+        ctx.close()
+        cs.stop()

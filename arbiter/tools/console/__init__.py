@@ -18,7 +18,8 @@ import socket
 import sys
 import threading
 
-from ...io.cli import ConfigError, OneLineParser, add_zenoh_flags, non_negative, positive, run_command, zenoh_options
+from ...io.cli import (ConfigError, OneLineParser, add_zenoh_flags, non_negative, positive, positive_int, run_command,
+                       zenoh_options)
 
 PROG = "flipteam console"
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -30,6 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog=PROG, description="The operator console in the browser: watch a vehicle, "
                        "take over (hold Space) and hand back (let go).")
     ap.add_argument("--vehicle", default="v1", help="vehicle id (default v1)")
+    ap.add_argument("--fleet", type=positive_int, metavar="N",
+                    help="the vehicles v1..vN of an arbiter's --fleet, with a selector on the page "
+                         "(default: one vehicle, --vehicle)")
+    ap.add_argument("--fleet-start", type=positive_int, default=1, metavar="S",
+                    help="with --fleet: the vehicles are vS..vS+N-1 (default 1)")
     ap.add_argument("--scenario", default="quadrotor-altitude",
                     help="packaged scenario name or TOML file, the arbiter's (default quadrotor-altitude)")
     add_zenoh_flags(ap, connect=f"Zenoh endpoint to connect to (default {DEFAULT_CONNECT} when no --listen is given)",
@@ -75,6 +81,10 @@ def _main(argv: list[str], stop: threading.Event) -> int:
         validate_vehicle(args.vehicle)
     except ValueError as exc:
         raise ConfigError(f"--vehicle: {exc}") from None
+    if args.fleet is not None and "--vehicle" in argv:
+        raise ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
+    first = args.fleet_start
+    vehicles = [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(first, first + args.fleet)]
     try:
         scenario = load(args.scenario)
     except (ValueError, OSError) as exc:
@@ -94,7 +104,7 @@ def _main(argv: list[str], stop: threading.Event) -> int:
             print(text, file=sys.stderr, flush=True)
 
     port = sock.getsockname()[1]
-    console = Console(args.vehicle, opts, model=scenario.model, target=scenario.target_altitude, u_limit=u_limit,
+    console = Console(vehicles, opts, model=scenario.model, target=scenario.target_altitude, u_limit=u_limit,
                       page_timeout=args.page_timeout, log=log)
     try:
         console.open()
@@ -114,10 +124,11 @@ def _main(argv: list[str], stop: threading.Event) -> int:
         watchdog.start()
         if args.host not in LOOPBACK:
             print(f"{PROG}: warning: serving on {args.host}, not loopback: anyone who reaches port {port} "
-                  f"can open the page and fly {args.vehicle}", file=sys.stderr, flush=True)
+                  f"can open the page and fly {', '.join(vehicles)}", file=sys.stderr, flush=True)
         # The one line a person needs, on stderr like every command's startup line (printed even
         # with --quiet: it is the console's address).
-        print(f"{PROG}: vehicle {args.vehicle}: open http://{host}:{port}/", file=sys.stderr, flush=True)
+        who = f"vehicle {vehicles[0]}" if len(vehicles) == 1 else f"vehicles {vehicles[0]}..{vehicles[-1]}"
+        print(f"{PROG}: {who}: open http://{host}:{port}/", file=sys.stderr, flush=True)
         stop.wait(args.duration)
     finally:
         server.should_exit = True
@@ -126,7 +137,8 @@ def _main(argv: list[str], stop: threading.Event) -> int:
         console.close()
         sock.close()
     st = console.status()
-    log(f"{PROG}: {st['counters']['pages']} pages, {st['counters']['answers']} decisions answered, "
+    answers = sum(v["answers"] for v in st["vehicles"].values())
+    log(f"{PROG}: {st['counters']['pages']} pages, {answers} decisions answered, "
         f"refused {({k: v for k, v in st['refused'].items() if v}) or 0}")
     return 0
 

@@ -46,15 +46,14 @@ def build_app(console: Console, origins: set[str]) -> Starlette:
             console.refuse("foreign-origin")
             await ws.close(code=1008)  # before accept: the handshake is answered 403
             return
-        asked = ws.query_params.get("vehicle")
-        if asked is not None and asked != console.vehicle:
+        vehicle = ws.query_params.get("vehicle", console.vehicles[0])
+        if vehicle not in console.lanes:
             console.refuse("unknown-vehicle")
             await ws.close(code=1008)
             return
         console.loop = asyncio.get_running_loop()
         await ws.accept()
-        other = console.pilot is None and await asyncio.to_thread(console.other_operator)
-        page = console.join(ws, other)
+        page = console.join(ws, vehicle, await _other_operator(vehicle))
         sender = asyncio.create_task(_send(page))
         try:
             while True:
@@ -64,12 +63,19 @@ def build_app(console: Console, origins: set[str]) -> Starlette:
                 raw = msg.get("text")
                 if raw is None:
                     raw = msg.get("bytes") or b""
-                console.receive(page, raw)
+                turn_to = console.receive(page, raw)
+                if turn_to is not None:
+                    console.select(page, turn_to, await _other_operator(turn_to))
         except WebSocketDisconnect:
             pass
         finally:
             console.leave(page)
             sender.cancel()
+
+    async def _other_operator(vehicle: str) -> bool:
+        """Whether another operator holds the vehicle, asked off the loop (a Zenoh query)."""
+        lane = console.lanes[vehicle]
+        return lane.pilot is None and await asyncio.to_thread(lane.other_operator)
 
     async def _send(page):
         try:

@@ -6,7 +6,7 @@
   const WINDOW = 300;          // points kept per chart: 30 s at 10 Hz
   const HEARTBEAT_MS = 50;
   const $ = (id) => document.getElementById(id);
-  const st = { role: "-", uLimit: 20, target: 0, hold: false, u: 0, authority: "-", decision: null };
+  const st = { vehicle: null, role: "-", uLimit: 20, target: 0, hold: false, u: 0, authority: "-", decision: null };
 
   // ---------------------------------------------------------------- charts
   const stepped = uPlot.paths.stepped({ align: 1 });
@@ -57,9 +57,21 @@
       $("link").textContent = "disconnected: reload to reconnect"; $("link").className = "bad";
       setRole("disconnected", "");
     };
-    ws.onmessage = (ev) => { const m = JSON.parse(ev.data); (handlers[m.type] || (() => {}))(m); };
+    ws.onmessage = (ev) => {
+      const m = JSON.parse(ev.data);
+      if (m.vehicle !== undefined && m.type !== "hello" && m.vehicle !== st.vehicle) return;  // in flight before a turn
+      (handlers[m.type] || (() => {}))(m);
+    };
   }
   setInterval(sendInput, HEARTBEAT_MS);
+
+  function clearViews() {
+    for (const c of Object.values(charts)) { c.data.forEach((a) => { a.length = 0; }); c.dirty = true; }
+    $("episodes").tBodies[0].innerHTML = ""; $("alerts").innerHTML = "";
+    for (const id of ["altitude", "authority", "step", "episode", "applied", "answer"]) $(id).textContent = "-";
+  }
+  // The fleet's selector: the page turns to another vehicle (and lets go of this one).
+  $("vehicles").addEventListener("change", (e) => { setHold(false); send({ type: "select", vehicle: e.target.value }); });
 
   function setRole(role, why) {
     st.role = role;
@@ -73,7 +85,15 @@
 
   const handlers = {
     hello(m) {
-      $("vehicle").textContent = m.vehicle; st.uLimit = m.u_limit; st.target = m.target;
+      if (m.vehicle !== st.vehicle) clearViews();
+      st.vehicle = m.vehicle;
+      $("vehicle").textContent = m.vehicle;
+      const sel = $("vehicles");
+      if (m.vehicles.length > 1 && sel.options.length !== m.vehicles.length) {
+        sel.innerHTML = "";
+        for (const v of m.vehicles) sel.add(new Option(v, v));
+      }
+      sel.hidden = m.vehicles.length < 2; sel.value = m.vehicle; st.uLimit = m.u_limit; st.target = m.target;
       $("target").textContent = m.target.toFixed(1);
       $("u").min = -m.u_limit; $("u").max = m.u_limit;
       setRole(m.role, m.why);
