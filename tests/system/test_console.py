@@ -115,6 +115,8 @@ def _console(*args, timeout=60):
     (["--port", "70000"], "--port"),
     (["--scenario", "no-such-scenario"], "--scenario"),
     (["--connect", "tcp/nowhere"], "endpoint"),
+    (["--recording", "/nonexistent/recording"], "--recording"),
+    (["--fleet", "2", "--vehicle", "v1"], "--fleet"),
 ])
 def test_bad_command_lines_are_one_line(args, fragment):
     r = _console(*args)

@@ -8,11 +8,14 @@ own text alone. Missing chromium or Playwright fails these tests (.ci/install-br
 
 from __future__ import annotations
 
+import socket
+
 import pytest
 from playwright.sync_api import sync_playwright
 
+from arbiter.tools.processes import Child, free_port
 from tests.support.console import ConsoleStack, launch_chromium
-from tests.support.stack import forwards, notes, published, wait_until
+from tests.support.stack import Stack, forwards, notes, published, wait_until
 
 DEADLINE = 60.0
 
@@ -172,3 +175,43 @@ def test_the_fleet_selector_turns_the_page_and_the_controls_to_another_vehicle(t
     finally:
         ctx.close()
         cs.stop()
+
+
+def _scrub(pg, index):
+    pg.eval_on_selector("#timeline", "(el, i) => { el.value = i; el.dispatchEvent(new Event('input')); }", index)
+
+
+def test_a_recording_opens_scrubs_and_plays(tmp_path, browser):
+    st = Stack(tmp_path, "--policy", "theorem", "--episodes", "2")
+    try:
+        assert st.wait_arbiter() == 0
+    finally:
+        st.stop()
+    port = free_port(socket.SOCK_STREAM)
+    con = Child("console", ["console", "--recording", str(st.record), "--port", str(port)])
+    ctx = browser.new_context()
+    try:
+        wait_until(lambda: any("open http://" in ln for ln in con.lines), DEADLINE, "the console's URL")
+        pg = ctx.new_page()
+        pg.goto(f"http://127.0.0.1:{port}/")
+        wait_until(lambda: "playback" in (pg.text_content("#role") or ""), DEADLINE, "the playback role")
+        assert pg.is_disabled("#hold") and pg.is_visible("#timeline")
+        n = int(pg.get_attribute("#timeline", "max")) + 1
+        timeline = published(st.records(), "state")
+        assert n > 2 * len(timeline)  # states, decisions, applied setpoints, ...
+        _scrub(pg, n // 4)  # a quarter in: episode 1 (both episodes have as many steps)
+        wait_until(lambda: pg.text_content("#episode") == "1", DEADLINE, "episode 1 shown")
+        _scrub(pg, n - 1)  # the end: both episodes' results
+        wait_until(lambda: len(pg.query_selector_all("#episodes tbody tr")) == 2, DEADLINE, "two episode rows")
+        assert pg.text_content("#episode") == "2"
+        recorded = [m for _, m in published(st.records(), "episode")]
+        shown = sorted(float(r.query_selector("td:nth-child(2)").text_content())
+                       for r in pg.query_selector_all("#episodes tbody tr"))
+        assert shown == sorted(round(e.J, 2) for e in recorded)
+        _scrub(pg, 0)
+        wait_until(lambda: len(pg.query_selector_all("#episodes tbody tr")) == 0, DEADLINE, "no rows at the start")
+        pg.click("#play")
+        wait_until(lambda: int(pg.input_value("#timeline")) > n // 50, DEADLINE, "playing moves the timeline")
+    finally:
+        ctx.close()
+        con.stop()

@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--page-timeout", type=positive, default=0.25, metavar="S",
                     help="a page silent this long is frozen: the person's authority ends (default 0.25 s, "
                          "the arbiter's default operator timeout)")
+    ap.add_argument("--recording", metavar="DIR",
+                    help="open a recording (flipteam arbiter --record DIR; a fleet's root too) in the same views, "
+                         "with a timeline to scrub and play back; read-only, no Zenoh session")
     ap.add_argument("--duration", type=non_negative, metavar="S", help="exit 0 after S seconds")
     ap.add_argument("--quiet", action="store_true", help="no startup line, no summary at exit")
     return ap
@@ -104,13 +107,25 @@ def _main(argv: list[str], stop: threading.Event) -> int:
             print(text, file=sys.stderr, flush=True)
 
     port = sock.getsockname()[1]
-    console = Console(vehicles, opts, model=scenario.model, target=scenario.target_altitude, u_limit=u_limit,
-                      page_timeout=args.page_timeout, log=log)
-    try:
-        console.open()
-    except ZenohSetupError:
-        sock.close()
-        raise
+    if args.recording is not None:
+        from ...io.recording import RecordingError
+        from .playback import Playback
+
+        try:
+            console = Playback(args.recording, target=scenario.target_altitude, u_limit=u_limit, L=scenario.model.L)
+            console.open()
+        except (RecordingError, OSError) as exc:
+            sock.close()
+            raise ConfigError(f"--recording: {str(exc).splitlines()[0]}") from None
+        vehicles = console.vehicles
+    else:
+        console = Console(vehicles, opts, model=scenario.model, target=scenario.target_altitude, u_limit=u_limit,
+                          page_timeout=args.page_timeout, log=log)
+        try:
+            console.open()
+        except ZenohSetupError:
+            sock.close()
+            raise
     host = f"[{args.host}]" if ":" in args.host else args.host
     app = build_app(console, allowed_origins(host, port))
     from .pilot import MAX_MESSAGE  # counted as malformed beyond it; the socket is closed beyond 16 times it
@@ -137,7 +152,7 @@ def _main(argv: list[str], stop: threading.Event) -> int:
         console.close()
         sock.close()
     st = console.status()
-    answers = sum(v["answers"] for v in st["vehicles"].values())
+    answers = sum(v["answers"] for v in st.get("vehicles", {}).values())
     log(f"{PROG}: {st['counters']['pages']} pages, {answers} decisions answered, "
         f"refused {({k: v for k, v in st['refused'].items() if v}) or 0}")
     return 0

@@ -23,7 +23,6 @@ from starlette.routing import Mount, Route, WebSocketRoute
 from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from .bridge import Console
 
 STATIC = Path(__file__).parent / "static"
 
@@ -34,7 +33,8 @@ def allowed_origins(host: str, port: int) -> set[str]:
     return {f"http://{h}:{port}" for h in hosts} | ({f"http://[::1]:{port}"} if host == "::1" else set())
 
 
-def build_app(console: Console, origins: set[str]) -> Starlette:
+def build_app(console, origins: set[str]) -> Starlette:
+    """``console``: a :class:`.bridge.Console` (live) or a :class:`.playback.Playback`."""
     async def index(request):
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 
@@ -74,8 +74,7 @@ def build_app(console: Console, origins: set[str]) -> Starlette:
 
     async def _other_operator(vehicle: str) -> bool:
         """Whether another operator holds the vehicle, asked off the loop (a Zenoh query)."""
-        lane = console.lanes[vehicle]
-        return lane.pilot is None and await asyncio.to_thread(lane.other_operator)
+        return console.lanes[vehicle].pilot is None and await asyncio.to_thread(console.other_operator, vehicle)
 
     async def _send(page):
         try:

@@ -191,6 +191,9 @@ class Console:
         if self.session is not None:
             close_session(self.session)
 
+    def other_operator(self, vehicle: str) -> bool:
+        return self.lanes[vehicle].other_operator()
+
     # ------------------------------------------------------------------ pages
 
     def push(self, lane: Lane, *messages: dict[str, Any]) -> None:

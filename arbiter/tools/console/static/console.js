@@ -32,8 +32,9 @@
       [{ label: "p_hat", stroke: "#93c", width: 2 }, { label: "p_lower", stroke: "#c33", dash: [4, 4] },
        { label: "p_upper", stroke: "#283", dash: [4, 4] }], { y: { range: [0, 1] } }),
   };
+  let clock = null;  // playback: the recorded time of the message being shown; live: null (now)
   function add(c, values) {
-    const t = Date.now() / 1000;
+    const t = clock !== null ? clock : Date.now() / 1000;
     c.data[0].push(t);
     values.forEach((v, i) => c.data[i + 1].push(v === undefined ? null : v));
     if (c.data[0].length > WINDOW) c.data.forEach((a) => a.shift());
@@ -60,7 +61,7 @@
     ws.onmessage = (ev) => {
       const m = JSON.parse(ev.data);
       if (m.vehicle !== undefined && m.type !== "hello" && m.vehicle !== st.vehicle) return;  // in flight before a turn
-      (handlers[m.type] || (() => {}))(m);
+      dispatch(m);
     };
   }
   setInterval(sendInput, HEARTBEAT_MS);
@@ -83,7 +84,44 @@
     if (role !== "pilot") setHold(false);
   }
 
+  function dispatch(m) { (handlers[m.type] || (() => {}))(m); }
+
+  // ---------------------------------------------------------------- playback of a recording
+  const pb = { timeline: [], index: -1, timer: null };
+  function showUpTo(i) {   // the views as they were at message i: rebuilt from the messages before it
+    clearViews();
+    const tl = pb.timeline, from = Math.max(0, i - 3000);
+    for (let j = 0; j < from; j++) if (tl[j][1].type === "episode") { clock = tl[j][0]; dispatch(tl[j][1]); }
+    for (let j = from; j <= i; j++) { clock = tl[j][0]; dispatch(tl[j][1]); }
+    pb.index = i;
+    tick();
+  }
+  function tick() {
+    const tl = pb.timeline;
+    $("timeline").value = pb.index;
+    $("clock").textContent = tl.length ? `${(tl[Math.max(pb.index, 0)][0] - tl[0][0]).toFixed(1)} s of ${(tl[tl.length - 1][0] - tl[0][0]).toFixed(1)} s` : "-";
+  }
+  function play() {
+    if (pb.timer !== null) { clearInterval(pb.timer); pb.timer = null; $("play").textContent = "play"; return; }
+    $("play").textContent = "pause";
+    let t = pb.index >= 0 ? pb.timeline[pb.index][0] : pb.timeline[0][0];
+    pb.timer = setInterval(() => {   // the recorded pace: 100 ms of the recording per 100 ms
+      t += 0.1;
+      const tl = pb.timeline;
+      while (pb.index + 1 < tl.length && tl[pb.index + 1][0] <= t) { pb.index++; clock = tl[pb.index][0]; dispatch(tl[pb.index][1]); }
+      tick();
+      if (pb.index + 1 >= tl.length) play();
+    }, 100);
+  }
+  $("play").addEventListener("click", play);
+  $("timeline").addEventListener("input", (e) => showUpTo(parseInt(e.target.value, 10)));
+
   const handlers = {
+    recording(m) {
+      pb.timeline = m.timeline;
+      $("timeline").max = Math.max(0, m.timeline.length - 1);
+      if (m.timeline.length) showUpTo(0);
+    },
     hello(m) {
       if (m.vehicle !== st.vehicle) clearViews();
       st.vehicle = m.vehicle;
@@ -96,6 +134,7 @@
       sel.hidden = m.vehicles.length < 2; sel.value = m.vehicle; st.uLimit = m.u_limit; st.target = m.target;
       $("target").textContent = m.target.toFixed(1);
       $("u").min = -m.u_limit; $("u").max = m.u_limit;
+      $("playback").hidden = m.role !== "playback";
       setRole(m.role, m.why);
     },
     state(m) {

@@ -1,0 +1,142 @@
+"""``flipteam console --recording DIR``: a recorded run (:mod:`arbiter.io.recording`) in the live
+views, with a timeline to scrub and play back. Read-only: no Zenoh session, nobody to fly.
+
+What the page gets, per vehicle: every message the arbiter published on the keys the live console
+shows (state, decision, alert, diagnostics, episode), stamped with the ``now`` of the event that
+caused it, and for each forwarded setpoint who applied it and its value (the recording has the
+actual u_k and source, where the live view derives autonomy's from the scenario's gain). DIR is
+one vehicle's recording, or a fleet's (``DIR/v<i>/``, one per vehicle).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from arbiter.core import protocol as P
+from arbiter.core.events import Forward, Publish
+from arbiter.io.recording import EVENTS, read
+
+from .bridge import Page
+from .pilot import REFUSALS, Input, Select, parse
+
+SHOWN = {"state", "decision", "alert", "diagnostics", "episode"}
+
+
+def vehicles_of(directory: str | Path) -> dict[str, Path]:
+    """The recordings under ``directory``: itself (one vehicle, named by its header), or its
+    subdirectories holding one each (a fleet). Raises RecordingError (a ValueError) if none."""
+    d = Path(directory)
+    if (d / EVENTS).exists():
+        header, _, _ = read(d)
+        return {header.config.vehicle: d}
+    found = {p.name: p for p in sorted(d.glob("*")) if (p / EVENTS).exists()} if d.is_dir() else {}
+    if not found:
+        read(d)  # the one-line RecordingError naming what is missing
+    return found
+
+
+def timeline(directory: Path) -> list[list[Any]]:
+    """``[t, message]`` of the recording, in order: the published messages the views show, and
+    ``applied`` for each setpoint forwarded (not the resends)."""
+    _, records, _ = read(directory)
+    out: list[list[Any]] = []
+    for r in records:
+        t = r.event.now
+        for a in r.actions:
+            if isinstance(a, Publish):
+                parsed = P.parse_key(a.key)
+                if parsed is None or parsed[1] not in SHOWN:
+                    continue
+                msg = P.decode(a.payload)
+                out.append([t, {"type": parsed[1], "vehicle": parsed[0], "data": msgspec.to_builtins(msg)}])
+            elif isinstance(a, Forward) and not a.resend:
+                by = "H" if a.source == "operator" else "A"
+                out.append([t, {"type": "applied", "episode": a.episode, "k": a.k, "by": by, "u": a.u[0],
+                                "source": a.source}])
+    return out
+
+
+class _Lane:
+    def __init__(self, directory: Path):
+        self.directory = directory
+        self.pilot = None
+        self._text: str | None = None
+
+    def text(self, vehicle: str) -> str:
+        """The recording message, built once (a recording does not change)."""
+        if self._text is None:
+            self._text = json.dumps({"type": "recording", "vehicle": vehicle, "timeline": timeline(self.directory)},
+                                    separators=(",", ":"))
+        return self._text
+
+
+class Playback:
+    """The interface of :class:`.bridge.Console` that :mod:`.app` uses, over recordings."""
+
+    def __init__(self, directory: str | Path, *, target: float, u_limit: float, L: int):
+        self.lanes = {v: _Lane(p) for v, p in vehicles_of(directory).items()}
+        self.vehicles = list(self.lanes)
+        self.target, self.u_limit, self.L = float(target), float(u_limit), L
+        self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
+        self.counters = {"pages": 0, "selections": 0}
+        self.pages: set[Page] = set()
+        self.loop = None
+
+    def open(self) -> None:
+        for v, lane in self.lanes.items():
+            lane.text(v)  # read now: a bad recording is an error at start, not on the page
+
+    def close(self) -> None:
+        pass
+
+    def other_operator(self, vehicle: str) -> bool:
+        return False
+
+    def refuse(self, reason: str) -> None:
+        self.refused[reason] += 1
+
+    def _show(self, page: Page, vehicle: str) -> None:
+        page.lane, page.role = self.lanes[vehicle], "playback"
+        page.queue.append(json.dumps({"type": "hello", "vehicle": vehicle, "vehicles": self.vehicles,
+                                      "role": "playback", "why": "playback of a recording: read-only",
+                                      "u_limit": self.u_limit, "target": self.target, "L": self.L}))
+        page.queue.append(page.lane.text(vehicle))
+        page.ready.set()
+
+    def join(self, ws, vehicle: str, other_operator: bool) -> Page:
+        self.counters["pages"] += 1
+        page = Page(ws, self.lanes[vehicle])
+        self.pages.add(page)
+        self._show(page, vehicle)
+        return page
+
+    def select(self, page: Page, vehicle: str, other_operator: bool) -> None:
+        self.counters["selections"] += 1
+        self._show(page, vehicle)
+
+    def leave(self, page: Page) -> None:
+        self.pages.discard(page)
+
+    def receive(self, page: Page, raw) -> str | None:
+        msg = parse(raw, self.u_limit)
+        if isinstance(msg, str):
+            self.refuse(msg)
+        elif isinstance(msg, Select):
+            if msg.vehicle not in self.lanes:
+                self.refuse("unknown-vehicle")
+            else:
+                return msg.vehicle
+        elif isinstance(msg, Input):
+            self.refuse("read-only")
+        return None
+
+    def watch(self, stop, period: float = 0.02) -> None:
+        stop.wait()
+
+    def status(self) -> dict[str, Any]:
+        return {"recording": {v: str(lane.directory) for v, lane in self.lanes.items()},
+                "refused": dict(self.refused), "counters": dict(self.counters), "pages": len(self.pages)}
