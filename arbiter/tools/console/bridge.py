@@ -159,6 +159,23 @@ class Lane:
                 "zenoh_refused": {r: n for r, n in self.inbox.refusals.items() if n}}
 
 
+def checked(console, page: Page, raw: str | bytes) -> Input | str | None:
+    """A page message through the rules every console applies (live or playback): refused and
+    counted if it does not parse or names a vehicle not served; the vehicle a Select turns to;
+    an Input for the caller to act on; None for nothing to do."""
+    msg = parse(raw, console.u_limit)
+    if isinstance(msg, str):
+        console.refuse(msg)
+    elif isinstance(msg, Select):
+        if msg.vehicle not in console.lanes:
+            console.refuse("unknown-vehicle")
+        elif msg.vehicle != page.lane.vehicle:
+            return msg.vehicle
+    else:
+        return msg
+    return None
+
+
 class Console:
     def __init__(self, vehicles: list[str], zopts: ZenohOptions, *, model, target: float, u_limit: float,
                  page_timeout: float = 0.25, log=None):
@@ -264,22 +281,16 @@ class Console:
     def receive(self, page: Page, raw: str | bytes) -> str | None:
         """Act on one page message; the vehicle the page asks to turn to, if any (the caller
         asks :meth:`Lane.other_operator` off the event loop, then calls :meth:`select`)."""
-        msg = parse(raw, self.u_limit)
-        if isinstance(msg, str):
-            self.refuse(msg)
-        elif isinstance(msg, Select):
-            if msg.vehicle not in self.lanes:
-                self.refuse("unknown-vehicle")
-            elif msg.vehicle != page.lane.vehicle:
-                return msg.vehicle
-        elif isinstance(msg, Input):
+        msg = checked(self, page, raw)
+        if isinstance(msg, Input):
             if page.lane.pilot is not page:
                 self.refuse("read-only")
             else:
                 # Three attribute stores, read by the Zenoh thread: at worst one answer pairs
                 # the new key state with the old u, both of them the person's.
                 page.lane.person.update(msg, time.monotonic())
-        return None
+            return None
+        return msg
 
     def watch(self, stop: threading.Event, period: float = 0.02) -> None:
         """The watchdog: a pilot page silent for ``page_timeout`` (frozen) loses its vehicle."""

@@ -20,8 +20,8 @@ from arbiter.core import protocol as P
 from arbiter.core.events import Forward, Publish
 from arbiter.io.recording import EVENTS, read
 
-from .bridge import Page
-from .pilot import REFUSALS, Input, Select, parse
+from .bridge import Page, checked
+from .pilot import REFUSALS, Input
 
 SHOWN = {"state", "decision", "alert", "diagnostics", "episode"}
 
@@ -61,15 +61,15 @@ def timeline(directory: Path) -> list[list[Any]]:
 
 
 class _Lane:
-    def __init__(self, directory: Path):
-        self.directory = directory
+    def __init__(self, vehicle: str, directory: Path):
+        self.vehicle, self.directory = vehicle, directory
         self.pilot = None
         self._text: str | None = None
 
-    def text(self, vehicle: str) -> str:
+    def text(self) -> str:
         """The recording message, built once (a recording does not change)."""
         if self._text is None:
-            self._text = json.dumps({"type": "recording", "vehicle": vehicle, "timeline": timeline(self.directory)},
+            self._text = json.dumps({"type": "recording", "vehicle": self.vehicle, "timeline": timeline(self.directory)},
                                     separators=(",", ":"))
         return self._text
 
@@ -78,7 +78,7 @@ class Playback:
     """The interface of :class:`.bridge.Console` that :mod:`.app` uses, over recordings."""
 
     def __init__(self, directory: str | Path, *, target: float, u_limit: float, L: int):
-        self.lanes = {v: _Lane(p) for v, p in vehicles_of(directory).items()}
+        self.lanes = {v: _Lane(v, p) for v, p in vehicles_of(directory).items()}
         self.vehicles = list(self.lanes)
         self.target, self.u_limit, self.L = float(target), float(u_limit), L
         self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
@@ -87,8 +87,8 @@ class Playback:
         self.loop = None
 
     def open(self) -> None:
-        for v, lane in self.lanes.items():
-            lane.text(v)  # read now: a bad recording is an error at start, not on the page
+        for lane in self.lanes.values():
+            lane.text()  # read now: a bad recording is an error at start, not on the page
 
     def close(self) -> None:
         pass
@@ -104,7 +104,7 @@ class Playback:
         page.queue.append(json.dumps({"type": "hello", "vehicle": vehicle, "vehicles": self.vehicles,
                                       "role": "playback", "why": "playback of a recording: read-only",
                                       "u_limit": self.u_limit, "target": self.target, "L": self.L}))
-        page.queue.append(page.lane.text(vehicle))
+        page.queue.append(page.lane.text())
         page.ready.set()
 
     def join(self, ws, vehicle: str, other_operator: bool) -> Page:
@@ -122,17 +122,11 @@ class Playback:
         self.pages.discard(page)
 
     def receive(self, page: Page, raw) -> str | None:
-        msg = parse(raw, self.u_limit)
-        if isinstance(msg, str):
-            self.refuse(msg)
-        elif isinstance(msg, Select):
-            if msg.vehicle not in self.lanes:
-                self.refuse("unknown-vehicle")
-            else:
-                return msg.vehicle
-        elif isinstance(msg, Input):
+        msg = checked(self, page, raw)
+        if isinstance(msg, Input):
             self.refuse("read-only")
-        return None
+            return None
+        return msg
 
     def watch(self, stop, period: float = 0.02) -> None:
         stop.wait()
