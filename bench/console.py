@@ -9,7 +9,8 @@ the Sample event carrying the intent for that (episode, k): both the arbiter's c
 the whole path arbiter -> Zenoh -> operator -> Zenoh -> arbiter. The browser is not on that
 path by design (the console answers from the person's current inputs on Zenoh's thread); it is
 on the path of the person's inputs, which the console samples at every decision. CPU: the
-console process's user + system time over the run, in % of one core (the browser's apart).
+console process's user + system time over the run, in % of one core (the browser's apart); then
+with an arbiter's fleet of ``--fleet`` vehicles, the page selecting each in turn.
 
 ``python -m bench.console [--seconds 20] [--repeat 2]`` from the repository root.
 """
@@ -71,6 +72,31 @@ def run_console(seconds: float, playwright) -> tuple[np.ndarray, float, int]:
     return latencies(records), cpu, human
 
 
+def run_fleet(seconds: float, n: int, playwright) -> tuple[float, int, float]:
+    """The console's CPU (% of a core) serving an arbiter's fleet of ``n`` (realtime, 10 Hz each),
+    one page selecting each vehicle in turn; the selections made and the arbiter's CPU."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cs = ConsoleStack(tmp, fleet=n)
+        browser = launch_chromium(playwright)
+        try:
+            page = browser.new_page()
+            page.goto(cs.url)
+            wait_until(lambda: "you fly" in (page.text_content("#role") or ""), 60, "the pilot page")
+            cpu0, a0, t0 = cs.console.cpu_seconds(), cs.stack.arbiter.cpu_seconds(), time.monotonic()
+            turns = 0
+            while time.monotonic() - t0 < seconds:
+                turns += 1
+                page.select_option("#vehicles", f"v{turns % n + 1}")
+                time.sleep(seconds / (2 * n))
+            dt = time.monotonic() - t0
+            cpu = (cs.console.cpu_seconds() - cpu0) / dt
+            arbiter = (cs.stack.arbiter.cpu_seconds() - a0) / dt
+        finally:
+            browser.close()
+            cs.stop()
+    return cpu, turns, arbiter
+
+
 def run_operator(seconds: float) -> np.ndarray:
     with tempfile.TemporaryDirectory() as tmp:
         st = Stack(tmp, "--policy", "theorem", clock="realtime", operator=True, await_operator=30)
@@ -87,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20, help="seconds per run (default %(default)s)")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each, alternated (default %(default)s)")
+    ap.add_argument("--fleet", type=int, default=20, help="vehicles of the fleet run (default %(default)s; 0: none)")
     args = ap.parse_args(argv)
     from playwright.sync_api import sync_playwright
 
@@ -102,18 +129,24 @@ def main(argv: list[str] | None = None) -> int:
             res["console"][0].append(np.median(lat) * 1e3)
             res["console"][1].append(percentile(lat, 99) * 1e3)
             cpus.append(100 * cpu)
-            print(f"  run {i} console : {lat.size} steps, p50 {res['console'][0][-1]:.2f} ms, "
+            print(f"  run {i} console : {lat.size} steps recorded, p50 {res['console'][0][-1]:.2f} ms, "
                   f"p99 {res['console'][1][-1]:.2f} ms; console CPU {cpus[-1]:.1f} % of a core; "
                   f"{human} steps flown by the person; {h}")
             with HostLoad() as h:
                 lat = run_operator(args.seconds)
             res["operator"][0].append(np.median(lat) * 1e3)
             res["operator"][1].append(percentile(lat, 99) * 1e3)
-            print(f"  run {i} operator: {lat.size} steps, p50 {res['operator'][0][-1]:.2f} ms, "
+            print(f"  run {i} operator: {lat.size} steps recorded, p50 {res['operator'][0][-1]:.2f} ms, "
                   f"p99 {res['operator'][1][-1]:.2f} ms; {h}")
     for name, (p50, p99) in res.items():
         print(f"{name:8}: decision -> intent p50 {spread(p50, '{:.2f}', ' ms')}, p99 {spread(p99, '{:.2f}', ' ms')}")
     print(f"console CPU at 10 Hz with one page: {spread(cpus, '{:.1f}', ' %')} of one core")
+    if args.fleet:
+        with sync_playwright() as pw, HostLoad() as h:
+            cpu, turns, arbiter = run_fleet(args.seconds, args.fleet, pw)
+        print(f"fleet of {args.fleet} (10 Hz each), one page selecting each in turn ({turns} selections in "
+              f"{args.seconds:g} s): console CPU {100 * cpu:.1f} % of one core (the arbiter's "
+              f"{100 * arbiter:.1f} %); {h}")
     return 0
 
 
