@@ -17,7 +17,7 @@ from typing import Any
 import msgspec
 
 from arbiter.core import protocol as P
-from arbiter.core.events import Forward, Publish
+from arbiter.core.events import Forward, Publish, Sample
 from arbiter.io.recording import EVENTS, read
 
 from .bridge import Page, checked
@@ -41,11 +41,18 @@ def vehicles_of(directory: str | Path) -> dict[str, Path]:
 
 def timeline(directory: Path) -> list[list[Any]]:
     """``[t, message]`` of the recording, in order: the published messages the views show, and
-    ``applied`` for each setpoint forwarded (not the resends)."""
+    ``applied`` for each setpoint forwarded (not the resends), ``answer`` for each intent received."""
     _, records, _ = read(directory)
     out: list[list[Any]] = []
     for r in records:
-        t = r.event.now
+        t, ev = r.event.now, r.event
+        if isinstance(ev, Sample) and ev.key.endswith("/operator/intent"):
+            try:  # the operator's answers as received (a refused one is not shown)
+                m = P.decode(ev.payload)
+            except P.ProtocolError:
+                m = None
+            if isinstance(m, P.Intent):
+                out.append([t, {"type": "answer", "episode": m.episode, "k": m.k, "intent": m.intent, "u": None}])
         for a in r.actions:
             if isinstance(a, Publish):
                 parsed = P.parse_key(a.key)

@@ -161,7 +161,10 @@
       $("applied").dataset.by = m.by;
       add(charts.setpoint, m.by === "H" ? [m.u, null] : [null, m.u]);
     },
-    answer(m) { $("answer").textContent = `${m.intent} at step ${m.k}` + (m.u === null ? "" : `, u = ${m.u.toFixed(2)}`); },
+    answer(m) {
+      $("answer").textContent = `${m.intent} at step ${m.k}` + (m.u === null ? "" : `, u = ${m.u.toFixed(2)}`);
+      if (m.intent === "release") add(charts.authority, [null, null, 0.5]);
+    },
     alert(m) {
       const d = m.data, li = document.createElement("li");
       li.textContent = `episode ${d.episode} step ${d.k}: ${d.reason} (p_hat ${d.p_hat.toFixed(2)})`;
@@ -183,7 +186,6 @@
       [d.episode, d.J.toFixed(2), d.switches, (100 * d.human_fraction).toFixed(0),
        `${d.override_steps.length} / ${d.opportunity_steps.length}`, rel, d.failsafes,
        d.p_hat === null ? "-" : d.p_hat.toFixed(2)].forEach((v) => { tr.insertCell().textContent = v; });
-      for (let i = 0; i < rel; i++) add(charts.authority, [null, null, 0.5]);
     },
   };
 
