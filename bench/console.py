@@ -8,7 +8,8 @@ recording: the ``now`` of the event whose actions publish the step's decision, t
 the Sample event carrying the intent for that (episode, k): both the arbiter's clock, so it is
 the whole path arbiter -> Zenoh -> operator -> Zenoh -> arbiter. The browser is not on that
 path by design (the console answers from the person's current inputs on Zenoh's thread); it is
-on the path of the person's inputs, which the console samples at every decision. CPU: the
+on the path of the person's inputs, which the console samples at every decision. Page lag:
+from the arbiter's stamp of each state to the page's handling of it (same host clock). CPU: the
 console process's user + system time over the run, in % of one core (the browser's apart); then
 with an arbiter's fleet of ``--fleet`` vehicles, the page selecting each in turn.
 
@@ -49,7 +50,7 @@ def latencies(records) -> np.ndarray:
     return np.array([answered[s] - t for s, t in decided.items() if s in answered])
 
 
-def run_console(seconds: float, playwright) -> tuple[np.ndarray, float, int]:
+def run_console(seconds: float, playwright) -> tuple[np.ndarray, float, int, np.ndarray]:
     with tempfile.TemporaryDirectory() as tmp:
         cs = ConsoleStack(tmp)
         browser = launch_chromium(playwright)
@@ -64,12 +65,13 @@ def run_console(seconds: float, playwright) -> tuple[np.ndarray, float, int]:
             page.keyboard.up("Space")
             time.sleep(seconds / 3)
             cpu = (cs.console.cpu_seconds() - cpu0) / (time.monotonic() - t0)
+            lag = np.array(page.evaluate("window.flipteamLag"))
             records = cs.records()
             human = sum(f.source == "operator" for _, f in forwards(records))
         finally:
             browser.close()
             cs.stop()
-    return latencies(records), cpu, human
+    return latencies(records), cpu, human, lag
 
 
 def run_fleet(seconds: float, n: int, playwright) -> tuple[float, int, float]:
@@ -121,17 +123,20 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.seconds:g} s per run, {args.repeat} runs each, alternated; console with one headless "
           f"chromium page, Space held for the middle third")
     res = {"console": ([], []), "operator": ([], [])}
-    cpus = []
+    cpus, lags = [], ([], [])
     with sync_playwright() as pw:
         for i in range(args.repeat):
             with HostLoad() as h:
-                lat, cpu, human = run_console(args.seconds, pw)
+                lat, cpu, human, lag = run_console(args.seconds, pw)
             res["console"][0].append(np.median(lat) * 1e3)
             res["console"][1].append(percentile(lat, 99) * 1e3)
             cpus.append(100 * cpu)
+            lags[0].append(np.median(lag) * 1e3)
+            lags[1].append(percentile(lag, 99) * 1e3)
             print(f"  run {i} console : {lat.size} steps recorded, p50 {res['console'][0][-1]:.2f} ms, "
                   f"p99 {res['console'][1][-1]:.2f} ms; console CPU {cpus[-1]:.1f} % of a core; "
-                  f"{human} steps flown by the person; {h}")
+                  f"{human} steps flown by the person; state on the page {lags[0][-1]:.1f} ms after the "
+                  f"arbiter stamped it (p99 {lags[1][-1]:.1f} ms, {lag.size} states); {h}")
             with HostLoad() as h:
                 lat = run_operator(args.seconds)
             res["operator"][0].append(np.median(lat) * 1e3)
@@ -141,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, (p50, p99) in res.items():
         print(f"{name:8}: decision -> intent p50 {spread(p50, '{:.2f}', ' ms')}, p99 {spread(p99, '{:.2f}', ' ms')}")
     print(f"console CPU at 10 Hz with one page: {spread(cpus, '{:.1f}', ' %')} of one core")
+    print(f"arbiter's state stamp -> the page's handler: p50 {spread(lags[0], '{:.1f}', ' ms')}, "
+          f"p99 {spread(lags[1], '{:.1f}', ' ms')}")
     if args.fleet:
         with sync_playwright() as pw, HostLoad() as h:
             cpu, turns, arbiter = run_fleet(args.seconds, args.fleet, pw)

@@ -28,7 +28,7 @@ class ConsoleStack:
         self.fleet = fleet
         fleet_args = () if fleet is None else ("--fleet", str(fleet))
         self.stack = st = Stack(tmp_path, *arbiter_args, *fleet_args, clock="realtime", operator=False,
-                                await_operator=0, udp=free_ports(fleet or 1))
+                                await_operator=0, udp=free_port() if fleet is None else free_ports(fleet))
         for i in range(1, fleet or 1):  # vehicle i + 1 on the arbiter's MAVLink port + i
             st.plant = Child(f"plant{i + 1}", ["plant", "--mavlink", f"udpout:127.0.0.1:{st.udp + i}",
                                                *st.plant_args])

@@ -110,6 +110,18 @@ def _take_over(live, page):
     return len(live.records())
 
 
+def test_a_page_losing_focus_lets_go(live, page):
+    """A key held while the page loses focus never sees its key-up: the page lets go (a release)."""
+    since = _take_over(live, page)
+    page.evaluate("window.dispatchEvent(new Event('blur'))")
+    wait_until(lambda: any("RELEASE" in t for _, t in notes(live.records()[since:])), DEADLINE, "the release")
+    after = len(live.records())
+    wait_until(lambda: len(_forwards_since(live, after)) >= 5, DEADLINE, "five more steps")
+    assert all(f.source == "autonomy" for f in _forwards_since(live, after))
+    assert live.lane()["answering"]  # the page is still there: let go, not lost
+    page.keyboard.up("Space")
+
+
 def _ends_authority(live, since, why):
     wait_until(lambda: any("operator lost" in t for _, t in notes(live.records()[since:])), DEADLINE,
                f"operator lost after {why}")

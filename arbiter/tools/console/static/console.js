@@ -32,6 +32,7 @@
       [{ label: "p_hat", stroke: "#93c", width: 2 }, { label: "p_lower", stroke: "#c33", dash: [4, 4] },
        { label: "p_upper", stroke: "#283", dash: [4, 4] }], { y: { range: [0, 1] } }),
   };
+  const lag = window.flipteamLag = [];  // s from the arbiter's stamp of a state to its handling here
   let clock = null;  // playback: the recorded time of the message being shown; live: null (now)
   function add(c, values) {
     const t = clock !== null ? clock : Date.now() / 1000;
@@ -139,6 +140,10 @@
     },
     state(m) {
       const d = m.data, alt = st.target + d.x_hat[0];
+      if (clock === null) {  // live: how long after the arbiter stamped it the page shows it (bench.console)
+        lag.push(Date.now() / 1000 - d.stamp);
+        if (lag.length > 4096) lag.shift();
+      }
       st.authority = d.authority;
       $("authority").textContent = d.authority === "H" ? "H (the person)" : "A (autonomy)";
       $("altitude").textContent = alt.toFixed(2);
