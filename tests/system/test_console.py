@@ -5,6 +5,7 @@ forwarded, and the console keeps serving; bad command lines are one line and exi
 from __future__ import annotations
 
 import json
+import secrets
 import socket
 import subprocess
 import sys
@@ -13,9 +14,10 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+from arbiter.tools.processes import Child, free_port
 from tests.support.console import ConsoleStack
-from tests.support.processes import one_line_error
-from tests.support.stack import forwards, published, wait_until
+from tests.support.processes import ROOT, one_line_error, stop
+from tests.support.stack import Stack, forwards, published, wait_until
 
 DEADLINE = 60.0
 
@@ -138,3 +140,43 @@ def test_another_address_than_loopback_warns(tmp_path):
                  "--mode", "peer")
     assert r.returncode == 0, r.stderr
     assert "warning: serving on 0.0.0.0" in r.stderr
+
+
+def test_with_the_routers_access_control_only_the_operator_role_flies(tmp_path):
+    """Through a router with docs/security.md's ACL: a console with the monitor's credentials
+    shows the vehicle but cannot fly it (its token and intents are dropped at the router); one
+    with operator-v1's credentials flies."""
+    from tests.system.test_security import _router  # the router with users and ACL of those tests
+
+    users = {u: f"{u}-" + secrets.token_hex(8) for u in ("arbiter-v1", "operator-v1", "monitor")}
+    acl = json.loads((ROOT / "docker" / "acl.json").read_text())
+    router, ep, creds = _router(tmp_path, acl, users)
+    st = Stack(tmp_path, "--policy", "theorem", "--auth-file", creds["arbiter-v1"], clock="realtime",
+               operator=False, router=ep, await_operator=0)
+    consoles = []
+    try:
+        wait_until(lambda: (st.record / "events.jsonl").exists() and forwards(st.records()), DEADLINE, "steps")
+        for user in ("monitor", "operator-v1"):
+            port = free_port(socket.SOCK_STREAM)
+            consoles.append((user, port, Child(f"console-{user}", [
+                "console", "--mode", "client", "--connect", ep, "--auth-file", creds[user], "--port", str(port),
+                "--page-timeout", "30"])))
+        for user, port, con in consoles:
+            wait_until(lambda: any("open http://" in ln for ln in con.lines), DEADLINE, f"{user}'s console")
+            url = f"ws://127.0.0.1:{port}/ws"
+            with connect(url, origin=f"http://127.0.0.1:{port}", open_timeout=20) as ws:
+                assert _hello(ws)["role"] == "pilot"  # nobody else holds v1's token
+                mark = len(st.records())
+                ws.send('{"type":"input","hold":true,"u":0.5}')
+                if user == "monitor":
+                    wait_until(lambda: len(forwards(st.records()[mark:])) >= 20, DEADLINE, "twenty steps")
+                    assert all(f.source != "operator" for _, f in forwards(st.records()[mark:]))
+                else:
+                    wait_until(lambda: any(f.source == "operator" and f.u == [0.5]
+                                           for _, f in forwards(st.records()[mark:])), DEADLINE, "operator-v1 flying")
+                ws.send('{"type":"input","hold":false,"u":0}')
+    finally:
+        for _, _, con in consoles:
+            con.stop()
+        st.stop()
+        stop(router)
