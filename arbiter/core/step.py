@@ -10,7 +10,8 @@
    for but not exercised keeps A; an operator lost while holding authority loses it to autonomy
    (a failsafe). A person's ``release`` under H passes authority to autonomy whatever the
    policy decided, as an override passes it to the human, priced like a handoff (1, 1) and
-   counted apart from failsafes (``releases``). The setpoint is :meth:`.sources.Sources.select`'s; the step is accounted for
+   counted apart from failsafes (``releases``).
+   The setpoint is :meth:`.sources.Sources.select`'s; the step is accounted for
    (eq. 5, eqs. 24-25, alerts) and forwarded.
 """
 

@@ -53,7 +53,8 @@ def test_a_page_that_went_lets_go():
     ('{"type":"input","hold":1,"u":0}', "malformed"), ('{"type":"input","hold":true,"u":"1"}', "malformed"),
     ('{"type":"input","hold":true,"u":0,"x":0}', "malformed"), ('{"type":"nope"}', "malformed"),
     (b"\xff\xfe", "malformed"), ('{"type":"select"}', "malformed"), ("{" * 100000, "malformed"),
-    ('{"type":"input","hold":true,"u":5.0001}', "out-of-range"), ('{"type":"input","hold":true,"u":-1e300}', "out-of-range"),
+    ('{"type":"input","hold":true,"u":5.0001}', "out-of-range"),
+    ('{"type":"input","hold":true,"u":-1e300}', "out-of-range"),
     ('{"type":"input","hold":true,"u":1e999}', "malformed"),
 ])
 def test_bad_page_messages_are_refused_by_name(raw, reason):

@@ -130,7 +130,8 @@ def _main(argv: list[str], stop: threading.Event) -> int:
     app = build_app(console, allowed_origins(host, port))
     from .pilot import MAX_MESSAGE  # counted as malformed beyond it; the socket is closed beyond 16 times it
 
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", ws="websockets-sansio", ws_max_size=16 * MAX_MESSAGE,
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", ws="websockets-sansio",
+                                           ws_max_size=16 * MAX_MESSAGE,
                                            lifespan="off", access_log=False))
     web = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="console-http", daemon=True)
     watchdog = threading.Thread(target=console.watch, args=(stop,), name="console-watchdog", daemon=True)

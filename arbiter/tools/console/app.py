@@ -89,5 +89,6 @@ def build_app(console, origins: set[str]) -> Starlette:
     async def favicon(request):
         return Response(status_code=204)  # none: a browser asks, and a 404 would be logged
 
-    return Starlette(routes=[Route("/", index), Route("/status", status), Route("/favicon.ico", favicon), WebSocketRoute("/ws", socket),
+    return Starlette(routes=[Route("/", index), Route("/status", status), Route("/favicon.ico", favicon),
+                             WebSocketRoute("/ws", socket),
                              Mount("/static", StaticFiles(directory=STATIC), name="static")])

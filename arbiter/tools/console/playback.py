@@ -76,8 +76,8 @@ class _Lane:
     def text(self) -> str:
         """The recording message, built once (a recording does not change)."""
         if self._text is None:
-            self._text = json.dumps({"type": "recording", "vehicle": self.vehicle, "timeline": timeline(self.directory)},
-                                    separators=(",", ":"))
+            msg = {"type": "recording", "vehicle": self.vehicle, "timeline": timeline(self.directory)}
+            self._text = json.dumps(msg, separators=(",", ":"))
         return self._text
 
 
