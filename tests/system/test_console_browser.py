@@ -20,9 +20,14 @@ from tests.support.stack import Stack, forwards, notes, published, wait_until
 DEADLINE = 60.0
 
 
+# A page heartbeat every 50 ms; on this shared 2-core host a page can stall for a few hundred ms
+# under load, so the tests give it 1 s (the default, 0.25 s, is the arbiter's operator timeout).
+PAGE_TIMEOUT = ("--page-timeout", "1")
+
+
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    cs = ConsoleStack(tmp_path_factory.mktemp("console"))
+    cs = ConsoleStack(tmp_path_factory.mktemp("console"), *PAGE_TIMEOUT)
     try:
         yield cs
     finally:
@@ -165,7 +170,7 @@ def test_a_second_tab_is_read_only(live, page, browser):
 
 
 def test_the_fleet_selector_turns_the_page_and_the_controls_to_another_vehicle(tmp_path, browser):
-    cs = ConsoleStack(tmp_path, fleet=2)
+    cs = ConsoleStack(tmp_path, *PAGE_TIMEOUT, fleet=2)
     ctx = browser.new_context()
     try:
         pg = ctx.new_page()
