@@ -62,6 +62,11 @@ __all__ = ["Action", "Arbiter", "ArbiterConfig", "ConfigurationError", "Event", 
            "Telemetry", "Tick", "VehicleHeartbeat"]
 
 
+#: The core's counters, in the diagnostics' order (docs/arbiter.md, "Diagnostics").
+COUNTERS = ("telemetry", "telemetry_repeats", "steps", "forwarded", "resent", "held", "clipped", "decisions",
+            "alerts", "resets", "episodes_aborted")
+
+
 class Phase(StrEnum):
     WAITING = "waiting"  # for telemetry (and an operator, up to await_operator) before an episode
     RESETTING = "resetting"  # the vehicle to the episode's x_1, until it acknowledges
@@ -78,9 +83,8 @@ class Arbiter:
 
     def __init__(self, scenario: Scenario, config: ArbiterConfig, sender: str, policy: Policy | None = None,
                  grid: PolicyGrid | None = None):
-        """``policy``: the policy ``config.policy`` of ``scenario.model`` if already solved (the
-        vehicles of a fleet share one; policies are immutable); solved here otherwise. ``grid``:
-        likewise the learner's policy grid with ``config.learn`` (:func:`.propensity.learning_grid`)."""
+        """``policy`` (``config.policy`` of the model) and ``grid`` (the learner's, with ``config.learn``):
+        if already solved, as a fleet's vehicles share them (both immutable); solved here otherwise."""
         check(config, scenario)
         self.scenario, self.model, self.config = scenario, scenario.model, config
         self.L = self.model.L
@@ -96,9 +100,7 @@ class Arbiter:
                                self.model)
         self.propensity = OperatorPropensity(self.model, config, policy, grid)
         self.ledger = Ledger()
-        self.counters = {"telemetry": 0, "telemetry_repeats": 0, "steps": 0, "forwarded": 0,
-                         "resent": 0, "held": 0, "clipped": 0, "decisions": 0, "alerts": 0,
-                         "resets": 0, "episodes_aborted": 0}
+        self.counters = dict.fromkeys(COUNTERS, 0)
         self.cycle = StepCycle(self.model, config, self.sources, self.propensity, self.out, self.counters,
                                int(round(scenario.dt * 1000)))
         self.phase = Phase.WAITING
@@ -116,7 +118,6 @@ class Arbiter:
     is_H = property(lambda self: self.cycle.is_H)
     pending = property(lambda self: self.cycle.pending)
     failsafes = property(lambda self: self.cycle.failsafes)
-    releases = property(lambda self: self.cycle.releases)
     believed = property(lambda self: self.propensity.believed)
     counts = property(lambda self: self.propensity.counts)
     results = property(lambda self: self.ledger.results)
@@ -226,10 +227,8 @@ class Arbiter:
 
     def _begin_episode(self, ms: int) -> None:
         self.cycle.begin(ms)
-        if self.propensity.learning:  # what the learner knows and acts on in this episode
-            ad = self.propensity.adaptive
-            self.out.note(f"learn: episode {self.episode}: p_hat {ad.p_hat:.6f}, acting on {ad.acted_on:.6f} "
-                          f"(theta {ad.grid.thetas[ad.index]:+.2f})")
+        if (note := self.propensity.episode_note(self.episode)) is not None:
+            self.out.note(note)
         self.phase = Phase.IDLE
         if self.config.reset_vehicle:
             self.estimator.restart()

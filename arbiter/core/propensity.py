@@ -81,6 +81,14 @@ class OperatorPropensity:
     def rule(self, k: int) -> str:
         return decision_rule(self.smoothed.p_hat, self.p_lower[k - 1], self.p_upper[k - 1])
 
+    def episode_note(self, episode: int) -> str | None:
+        """With ``learn``, the log line of what the learner knows and acts on in this episode."""
+        if not self.learning:
+            return None
+        ad = self.adaptive
+        return (f"learn: episode {episode}: p_hat {ad.p_hat:.6f}, acting on {ad.acted_on:.6f} "  # type: ignore[union-attr]
+                f"(theta {ad.grid.thetas[ad.index]:+.2f})")  # type: ignore[union-attr]
+
     def episode_ended(self) -> bool:
         """One more episode for the adaptive policy; True if it was re-solved (never when learning:
         the counts are discounted, the next episode picks from the grid)."""

@@ -76,7 +76,7 @@ def test_a_release_passes_authority_to_autonomy_at_the_next_step_and_is_no_fails
     res = loop.run()
     core = loop.core
     n = sum(len(getattr(e, "release_steps", None) or []) for e in res)
-    assert n > 0 and core.releases == n and core.failsafes == 0
+    assert n > 0 and core.cycle.releases == n and core.failsafes == 0
     assert sum(e.failsafes for e in res) == 0
     notes = [a.text for a in loop.actions if isinstance(a, Note)]
     assert sum("RELEASE" in t for t in notes) == n and not any("FAILSAFE" in t for t in notes)
@@ -102,7 +102,7 @@ def test_a_release_under_autonomy_is_refused_and_counted():
     loop.feed(Sample(now=loop.now, key=loop.keys.operator_intent, payload=P.encode(loop.operator.make(
         P.Intent, k=d.k, episode=loop.core.episode, stamp=loop.now, intent="release", pi_H=1))))
     assert loop.core.refused.get("step/release-without-authority") == 1
-    assert loop.core.releases == 0
+    assert loop.core.cycle.releases == 0
 
 
 def test_the_release_intent_on_the_wire():
@@ -136,7 +136,7 @@ def test_a_recording_with_releases_replays_identically(tmp_path):
     loop.feed = recorded
     loop.run()
     recorder.close()
-    assert loop.core.releases > 0
+    assert loop.core.cycle.releases > 0
     result = recording.replay(tmp_path)
     assert result.difference is None, result.difference
     assert result.records == len(loop.events)
