@@ -165,6 +165,21 @@ def zenoh_options(args, *, default_listen=(), default_connect=(), **fields):
 # ---------------------------------------------------------------------- main()
 
 
+def fleet_vehicles(args, argv: list[str]) -> list[str]:
+    """The vehicles a command serves: ``--vehicle``, or ``--fleet N`` (with ``--fleet-start S``)
+    naming vS..vS+N-1, as ``flipteam arbiter --fleet`` names them; ConfigError for a bad name or both."""
+    from ..core.protocol import validate_vehicle  # here, not at import: --help stays light
+
+    try:
+        validate_vehicle(args.vehicle)
+    except ValueError as exc:
+        raise ConfigError(f"--vehicle: {exc}") from None
+    if args.fleet is not None and "--vehicle" in argv:
+        raise ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
+    first = args.fleet_start
+    return [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(first, first + args.fleet)]
+
+
 def run_command(prog: str, build_parser, body, argv: list[str] | None, *, errors: tuple = (),
                 signals: bool = True, interrupted: int = 130) -> int:
     """The ``main()`` of every command; returns its exit status.

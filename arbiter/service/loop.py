@@ -25,8 +25,8 @@ import time
 from ..core import protocol as P
 from ..core.events import Note, Publish, Tick  # not core.arbitration: `--help` must not load filterpy/scipy
 from ..flipteam.names import LivePolicy
-from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, non_negative, non_negative_int, positive,
-                      positive_int, run_command, zenoh_options)
+from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, fleet_vehicles, non_negative,
+                      non_negative_int, positive, positive_int, run_command, zenoh_options)
 
 PROG = "flipteam arbiter"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -93,14 +93,7 @@ def _configure(argv):
     from ..flipteam.scenario import loads, read_text
 
     args = build_parser().parse_args(argv)
-    try:
-        P.validate_vehicle(args.vehicle)
-    except ValueError as exc:
-        raise ConfigError(f"--vehicle: {exc}") from None
-    if args.fleet is not None and "--vehicle" in argv:
-        raise ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
-    first = args.fleet_start
-    vehicles = [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(first, first + args.fleet)]
+    vehicles = fleet_vehicles(args, argv)
     try:
         label, text = read_text(args.scenario)
         scenario = loads(label, text)

@@ -18,8 +18,8 @@ import socket
 import sys
 import threading
 
-from ...io.cli import (ConfigError, OneLineParser, add_zenoh_flags, non_negative, positive, positive_int, run_command,
-                       zenoh_options)
+from ...io.cli import (ConfigError, OneLineParser, add_zenoh_flags, fleet_vehicles, non_negative, positive,
+                       positive_int, run_command, zenoh_options)
 
 PROG = "flipteam console"
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
@@ -77,17 +77,9 @@ def _bind(host: str, port: int) -> socket.socket:
 def _main(argv: list[str], stop: threading.Event) -> int:
     args = build_parser().parse_args(argv)
     from ...core.config import ArbiterConfig
-    from ...core.protocol import validate_vehicle
     from ...flipteam.scenario import load
 
-    try:
-        validate_vehicle(args.vehicle)
-    except ValueError as exc:
-        raise ConfigError(f"--vehicle: {exc}") from None
-    if args.fleet is not None and "--vehicle" in argv:
-        raise ConfigError("--fleet names its vehicles v1..vN: give --fleet or --vehicle, not both")
-    first = args.fleet_start
-    vehicles = [args.vehicle] if args.fleet is None else [f"v{i}" for i in range(first, first + args.fleet)]
+    vehicles = fleet_vehicles(args, argv)
     try:
         scenario = load(args.scenario)
     except (ValueError, OSError) as exc:
