@@ -160,6 +160,7 @@ class StrangerFilter:
     def __init__(self, sock: socket.socket):
         self.sock = sock
         self.others: socket.socket | None = None  # the strangers' socket, while attached
+        self.unavailable = False  # its bind failed once: the link filters in Python from then on
         self._drops = 0  # sk_drops of ``others`` when last read
 
     @property
@@ -169,6 +170,8 @@ class StrangerFilter:
     def attach(self, addr: tuple) -> list:
         """Connect the link's socket to ``addr`` (again, if the peer moved); the datagrams the
         strangers' socket got meanwhile, as (data, address). [] and no filter if it cannot bind."""
+        if self.unavailable:
+            return []
         if self.others is None:
             others = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
@@ -176,7 +179,8 @@ class StrangerFilter:
                 others.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1)  # the kernel's minimum
                 others.bind(self.sock.getsockname())
             except OSError:  # the link's socket was bound without SO_REUSEADDR: filter in Python
-                others.close()
+                others.close()  # (and do not try again at every datagram of the vehicle)
+                self.unavailable = True
                 return []
             others.setblocking(False)
             self.others, self._drops = others, 0

@@ -120,11 +120,12 @@ class MavlinkLink:
             if self._judge(data, addr, now, events):
                 limit -= 1
             else:  # a stranger: not parsed, nothing kept but the count
-                self.frames_foreign += 1
-                events.append(MavlinkRefused(now=now, reason="foreign-source"))
                 foreign += 1
                 if foreign >= _DRAIN_LIMIT:
                     break
+        if foreign:  # one refusal of their number, as the kernel filter's drain gives
+            self.frames_foreign += foreign
+            events.append(MavlinkRefused(now=self.clock(), reason="foreign-source", count=foreign))
         return events
 
     def strangers(self) -> list:
@@ -158,26 +159,25 @@ class MavlinkLink:
         """The events of a datagram from ``addr`` onto ``events``; False, and nothing parsed, if
         it is a stranger's."""
         peer = self.peer
-        if addr == peer.address:
-            self._valid = False
-            self._datagram(data, now, events)
-            if self._valid:
-                peer.heard = now
-                if self.filter is not None and not self.filter.attached:  # heard again after a silence
-                    self._set_aside(self.filter.attach(addr), 0, now, events)
+        known = addr == peer.address
+        if not known and not peer.candidate(now):  # a vehicle talks, or spoke within the silence
+            return False
+        self._valid = False
+        self._datagram(data, now, events)
+        if not self._valid:
             return True
-        if peer.candidate(now):  # no vehicle yet, or it has been silent: adopt a valid sender
-            self._valid = False
-            self._datagram(data, now, events)
-            if self._valid:
-                old = peer.heard_from(addr, now)
-                if self.log is not None:
-                    self.log(f"MAVLink {self.url}: vehicle at {addr[0]}:{addr[1]}"
-                             + ("" if old is None else f" (was {old[0]}:{old[1]}, silent)"))
-                if self.filter is not None:
-                    self._set_aside(self.filter.attach(addr), 0, now, events)
-            return True
-        return False
+        if known:
+            peer.heard = now
+            attach = self.filter is not None and not self.filter.attached  # heard again after a silence
+        else:  # no vehicle yet, or it has been silent: this valid sender is the vehicle now
+            old = peer.heard_from(addr, now)
+            if self.log is not None:
+                self.log(f"MAVLink {self.url}: vehicle at {addr[0]}:{addr[1]}"
+                         + ("" if old is None else f" (was {old[0]}:{old[1]}, silent)"))
+            attach = self.filter is not None
+        if attach:
+            self._set_aside(self.filter.attach(addr), 0, now, events)
+        return True
 
     def _datagram(self, data: bytes, now: float, events: list) -> None:
         """The events of one datagram's frames onto ``events``; ``self._valid`` set if one of
