@@ -119,3 +119,42 @@ def stop(proc: subprocess.Popen, timeout: float = 3.0, sig: int = signal.SIGTERM
                 os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     return proc.returncode
+
+
+# ---------------------------------------------------------------------- what a figure was taken with
+
+
+def versions(*dists: str) -> str:
+    """``python 3.11.2, pymavlink 2.4.50, MAVProxy 1.8.75``: the interpreter and the installed
+    distributions ``dists`` (``not installed`` for one that is not), for a bench's conditions line."""
+    import importlib.metadata
+
+    def version(dist: str) -> str:
+        try:
+            return importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            return "not installed"
+
+    return ", ".join([f"python {platform.python_version()}", *(f"{d} {version(d)}" for d in dists)])
+
+
+def session_cpu_seconds(sessions) -> float:
+    """CPU seconds (user + system, with those of their reaped children) used so far by every process
+    in the sessions ``sessions`` (the pids of children started by :func:`spawn`, each the leader
+    of its own session), read from Linux's /proc; NaN elsewhere."""
+    sessions = set(sessions)
+    if not os.path.isdir("/proc/self"):
+        return float("nan")
+    ticks = 0
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry.name}/stat") as f:
+                stat = f.read()
+        except OSError:  # gone meanwhile
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()  # from field 3 (state) on: proc(5)
+        if int(fields[3]) in sessions:  # field 6, session
+            ticks += sum(int(v) for v in fields[11:15])  # fields 14-17: utime stime cutime cstime
+    return ticks / os.sysconf("SC_CLK_TCK")
