@@ -113,6 +113,7 @@ class Harness:
         self._seq = 0
         self._next_heartbeat = 0.0
         self._procs: list[tuple[str, subprocess.Popen, Path]] = []
+        self._refused: list[tuple[str, str]] = []  # (process, text its output must not contain)
         self._tmp = tempfile.TemporaryDirectory(prefix="flipteam-latency-")
         self.tmp = Path(self._tmp.name)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -148,7 +149,17 @@ class Harness:
         """CPU seconds used so far by the system's processes (their children included)."""
         return session_cpu_seconds(p.pid for _, p, _ in self._procs)
 
+    def refuse_output(self, name: str, text: str) -> None:
+        """Fail the bench (at the next :meth:`check_alive`) if process ``name`` prints ``text``."""
+        self._refused.append((name, text))
+
     def check_alive(self) -> None:
+        """BenchError if a process has exited, or printed what :meth:`refuse_output` refuses."""
+        logs = {name: log for name, _, log in self._procs}
+        for name, text in self._refused:
+            bad = [line for line in logs[name].read_text(errors="replace").splitlines() if text in line]
+            if bad:
+                raise BenchError(f"{name}: {bad[0].strip()}")
         for name, p, log in self._procs:
             if p.poll() is not None:
                 tail = log.read_text(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
@@ -183,6 +194,7 @@ class Harness:
             if time.monotonic() > end:
                 self.check_alive()
                 raise BenchError(f"no setpoint came back from udp 127.0.0.1:{port} within {self.startup:g} s")
+        self.check_alive()
         self._paced(self.warmup)
 
     def measure(self, n: int) -> tuple[np.ndarray, int]:
@@ -260,6 +272,9 @@ def _mavproxy(h: Harness, *flags: str) -> int:
     vehicle_side = free_port()
     h.spawn("mavproxy", [sys.executable, _mavproxy_script(), f"--master=udpin:127.0.0.1:{vehicle_side}",
                          f"--out=udpout:127.0.0.1:{companion}", "--non-interactive", *flags], cwd=h.tmp)
+    # MAVProxy goes on without a module it could not load (one wanting a display, say), so
+    # the bench checks: its modules are loaded before it relays the first setpoint.
+    h.refuse_output("mavproxy", "Failed to load module")
     return vehicle_side
 
 
