@@ -393,7 +393,7 @@ class Summary:
                          f"{added[0]:>17} {added[1]:>19} {sum(r.lost for r in rounds.values()):5d} "
                          f"{_over_rounds([100 * r.cpu for r in rounds.values()], '{:.1f}'):>15}")
         lines.append("median over the rounds (min..max); +: added over the floor in the same round; "
-                     "CPU: the system's processes (the companion's included), % of one core")
+                     "CPU: the system's own processes (the companion's included), % of one core")
         return "\n".join(lines)
 
     def goals(self) -> list[str]:
