@@ -158,3 +158,14 @@ def session_cpu_seconds(sessions) -> float:
         if int(fields[3]) in sessions:  # field 6, session
             ticks += sum(int(v) for v in fields[11:15])  # fields 14-17: utime stime cutime cstime
     return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def checkout() -> str:
+    """``commit 1a2b3c4`` (``-dirty`` when the working tree has changes) of the repository the
+    bench runs from, or ``commit unknown`` outside a git checkout: which code a figure is of."""
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return "commit unknown"
+    return f"commit {out.stdout.strip()}" if out.returncode == 0 and out.stdout.strip() else "commit unknown"

@@ -55,7 +55,7 @@ import numpy as np
 
 from arbiter.io.cli import ConfigError, OneLineParser, non_negative, non_negative_int, positive, positive_int, run_command
 from arbiter.tools.processes import free_endpoint, free_port
-from bench.common import HostLoad, bench_command, percentile, session_cpu_seconds, spawn, stop, versions
+from bench.common import HostLoad, bench_command, checkout, percentile, session_cpu_seconds, spawn, stop, versions
 from tests.support.harness import GroundLink, mavlink  # MAVLink 2, as the vehicle speaks
 
 PROG = "bench.latency"
@@ -352,8 +352,8 @@ def conditions(args, names: list[str]) -> str:
               (cpuinfo.read_text().splitlines() if cpuinfo.exists() else []) if line.startswith("model name")]
     cpu = models[0] if models else platform.processor()
     return (f"machine: {platform.system()} {platform.machine()}, {os.cpu_count()} cores, {cpu}\n"
-            f"{versions('pymavlink', 'MAVProxy', 'eclipse-zenoh')}\n"
-            f"{args.rounds} rounds of {', '.join(names)}, every process fresh per round, the order rotated "
+            f"{versions('pymavlink', 'MAVProxy', 'eclipse-zenoh')}; flipteam {checkout()}\n"
+            f"{args.rounds} round{'s' * (args.rounds != 1)} of {', '.join(names)}, every process fresh per round, the order rotated "
             f"each round; {args.samples} samples per system per round after {args.warmup} warm-up, "
             f"{f'{args.rate:g} Hz' if args.rate else 'back to back'}, one in flight, loopback UDP\n"
             f"latency = LOCAL_POSITION_NED sent -> SET_POSITION_TARGET_LOCAL_NED's "
