@@ -12,15 +12,24 @@
    (tests/support/pure_loop.py), learning off, learning on and the re-solving ``adaptive``
    (re-solve after every episode): p50 / p99 / max over all events and the max of the events that
    end an episode (where a re-solve would run). The grid's solve before the first event is
-   timed apart.
+   timed apart;
+5. (``--only fleet``) the fleet with learning on and off *at the same time*: two ``flipteam
+   arbiter --fleet N`` processes side by side on the host, one with ``--learn``, each with its N
+   vehicles (bench/fleet.py's vehicles mode) and N operators, so that both halves see the same
+   host load (alternated runs cannot: on a shared 2-core host the load moves between them). Per
+   half: the arbiter's CPU per forwarded control step (CPU time from /proc over the measured
+   seconds / the vehicles' answered steps), the latency p50/p99 and the drops as the vehicles
+   measure them.
 
     .venv/bin/python -m bench.learning [--explore thompson,ucb,greedy] [--forgetting 0.99] [--seeds 0,1,2]
     .venv/bin/python -m bench.learning --only handle
+    .venv/bin/python -m bench.learning --only fleet [--vehicles 50] [--rounds 3] [--seconds 15]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -135,23 +144,136 @@ def handle_times(episodes: int = 20) -> list[str]:
     return lines
 
 
+def run_operators(first: int, n: int, endpoint: str) -> None:
+    """N operator_sim human models of vehicles v<first>..: bench/fleet.py's operators mode, from any first vehicle."""
+    import threading
+
+    from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
+    from operator_sim.human import HumanModel
+    from operator_sim.operator import OperatorNode
+
+    model = load("quadrotor-altitude").model
+    opts = ZenohOptions(mode="peer", connect=(endpoint,))
+    s = open_session(opts)
+    nodes = [OperatorNode(HumanModel(model.p, model.K, seed=i), f"v{i}", opts) for i in range(first, first + n)]
+    try:
+        for node in nodes:
+            node.attach(s)
+        threading.Event().wait()
+    finally:
+        close_session(s)
+
+
+def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int) -> list[str]:
+    """Two arbiters at once, learning off (vehicles v1..vN) and on (v(N+1)..v2N); see the docstring."""
+    import json
+    import socket
+    import subprocess
+    import sys
+
+    from arbiter.tools.processes import cpu_seconds, free_ports
+    from bench.common import HostLoad, bench_command, spawn, stop
+    from bench.fleet import _Lines
+
+    lines = [f"fleet side by side: {n} vehicles learning off and {n} learning on at the same time, two arbiter "
+             f"processes, paper scenario, optimal policy, 50 Hz telemetry, 10 Hz control; {seconds:g} s measured "
+             f"after {warmup:g} s; CPU per step = arbiter CPU time / answered steps; latency = sample sent -> "
+             f"setpoint's arrival at the vehicle",
+             f"{'round':>5} {'learn':>5} {'cores':>6} {'CPU us/step':>11} {'steps':>6} {'drops':>6} {'p50 ms':>7} "
+             f"{'p99 ms':>7}  host"]
+    per = {False: [], True: []}
+    for r in range(rounds):
+        halves = (False, True) if r % 2 == 0 else (True, False)  # which one starts first alternates
+        procs, arbs, vehs = [], {}, {}
+        try:
+            for learn in halves:
+                first = 1 + n * learn
+                base = free_ports(n)
+                ep = f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM)}"
+                a = spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(n), "--fleet-start", str(first),
+                           "--mavlink", f"udpin:127.0.0.1:{base}", "--listen", ep, *(("--learn",) if learn else ())],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                procs.append(a)
+                log = _Lines(a)
+                log.wait_for(f"{n} vehicles v{first}..", 1, 180)
+                ops = spawn(bench_command("learning", "--mode", "operators", "--first", str(first), "--n", str(n),
+                                          "--endpoint", ep), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                procs.append(ops)
+                log.wait_for("operator alive", n, 120)
+                arbs[learn] = (a, log)
+                vehs[learn] = base
+            for learn in halves:  # both fleets' vehicles start together
+                v = spawn(bench_command("fleet", "--mode", "vehicles", "--n", str(n), "--base-port", str(vehs[learn]),
+                                        "--seconds", str(seconds), "--warmup", str(warmup)),
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                procs.append(v)
+                vehs[learn] = v
+            time.sleep(warmup)
+            cpu0 = {h: cpu_seconds(arbs[h][0].pid) for h in halves}
+            t0 = time.monotonic()
+            with HostLoad() as host:
+                time.sleep(seconds * 0.95)
+            cpu1 = {h: cpu_seconds(arbs[h][0].pid) for h in halves}
+            span = time.monotonic() - t0
+            res = {h: json.loads(vehs[h].communicate(timeout=seconds + 60)[0].strip().splitlines()[-1]) for h in halves}
+        finally:
+            for p in procs:
+                stop(p)
+        for learn in (False, True):
+            rr = res[learn]
+            cores = (cpu1[learn] - cpu0[learn]) / span
+            # the arbiter's CPU over the measured span per control step answered in it
+            us = 1e6 * cores * seconds / max(rr["answered"], 1)
+            per[learn].append((us, rr["p99_ms"], rr["drops"]))
+            lines.append(f"{r + 1:>5} {'on' if learn else 'off':>5} {cores:>6.2f} {us:>11.1f} {rr['steps']:>6} "
+                         f"{rr['drops']:>6} {rr['p50_ms']:>7.2f} {rr['p99_ms']:>7.2f}  {host}, load {os.getloadavg()[0]:.1f}")
+    for learn in (False, True):
+        us, p99, drops = zip(*per[learn])
+        lines.append(f"learning {'on ' if learn else 'off'}: CPU per step median {np.median(us):.1f} us "
+                     f"({min(us):.1f}..{max(us):.1f}), p99 median {np.median(p99):.2f} ms ({min(p99):.2f}..{max(p99):.2f}), "
+                     f"drops {sum(drops)} over {rounds} rounds")
+    ratio = [a[0] / b[0] for a, b in zip(per[True], per[False])]
+    lines.append(f"CPU per step, on / off in the same round: median {np.median(ratio):.3f} "
+                 f"({min(ratio):.3f}..{max(ratio):.3f})")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--explore", default=",".join(EXPLORATIONS[:2]), help="rules to compare (default %(default)s)")
     ap.add_argument("--forgetting", type=float, default=LearnSettings().forgetting, help="gamma (default %(default)s)")
+    ap.add_argument("--episode-forgetting", type=float, default=LearnSettings().episode_forgetting,
+                    help="gamma_e, per episode (default %(default)s)")
     ap.add_argument("--prior-weight", type=float, default=LearnSettings().prior_weight, help="w (default %(default)s)")
     ap.add_argument("--seeds", default="0,1,2", help="seeds, the figures their mean (default %(default)s)")
-    ap.add_argument("--only", choices=("matrix", "drift", "paper", "handle"), help="one part only")
+    ap.add_argument("--only", choices=("matrix", "drift", "paper", "handle", "fleet"), help="one part only")
+    ap.add_argument("--vehicles", type=int, default=50, help="--only fleet: vehicles per half (default %(default)s)")
+    ap.add_argument("--rounds", type=int, default=3, help="--only fleet: rounds (default %(default)s)")
+    ap.add_argument("--seconds", type=float, default=15.0, help="--only fleet: measured seconds (default %(default)s)")
+    ap.add_argument("--warmup", type=float, default=5.0, help="--only fleet: seconds before (default %(default)s)")
+    ap.add_argument("--mode", choices=("bench", "operators"), default="bench", help=argparse.SUPPRESS)
+    ap.add_argument("--first", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--endpoint", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.mode == "operators":
+        run_operators(args.first, args.n, args.endpoint)
+        return 0
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.only == "fleet":
+        print(f"bench.learning: {conditions()}", flush=True)
+        print("\n".join(fleet_side_by_side(args.vehicles, args.seconds, args.warmup, args.rounds)), flush=True)
+        return 0
     if args.only == "handle":
         print(f"bench.learning: {conditions()}", flush=True)
         print("\n".join(handle_times()))
         return 0
     print(f"bench.learning: {conditions()}; grid optima on {LearnSettings().n_directions} directions, "
-          f"prior weight {args.prior_weight}, forgetting {args.forgetting} per opportunity", flush=True)
+          f"prior weight {args.prior_weight}, forgetting {args.forgetting} per opportunity and "
+          f"{args.episode_forgetting} per episode", flush=True)
     for rule in args.explore.split(","):
-        settings = LearnSettings(prior_weight=args.prior_weight, forgetting=args.forgetting, explore=rule)
+        settings = LearnSettings(prior_weight=args.prior_weight, forgetting=args.forgetting,
+                                 episode_forgetting=args.episode_forgetting, explore=rule)
         t = time.perf_counter()
         print(f"\n== exploration: {rule}", flush=True)
         verdict = []

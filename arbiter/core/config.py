@@ -35,6 +35,7 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     learn: bool = False
     explore: Literal["thompson-first", "thompson", "optimistic", "ucb", "greedy"] = "thompson-first"
     forgetting: float = 0.98  # gamma of the discounted counts, per opportunity (learn)
+    episode_forgetting: float = 0.997  # gamma_e of the discounted counts, per episode (learn)
     learn_directions: int = 512  # direction set of the grid's optima (learn, policy optimal)
     autonomy: Literal["internal", "external"] = "internal"
     operator_timeout: float = 0.25  # s for the operator's answer to a decision
@@ -84,6 +85,8 @@ def check(config: ArbiterConfig, scenario: Scenario) -> None:
         raise ConfigurationError("adapt-every: must be >= 1")
     if config.adaptive and config.learn:
         raise ConfigurationError("adaptive and learn: give one (learn replaces the re-solving adaptive policy)")
+    if config.learn and not (0.0 < config.episode_forgetting <= 1.0):
+        raise ConfigurationError(f"episode-forgetting: must lie in (0, 1], got {config.episode_forgetting}")
     if config.learn and not (0.0 < config.forgetting <= 1.0):
         raise ConfigurationError(f"forgetting: must lie in (0, 1], got {config.forgetting!r}")
     if config.learn and config.learn_directions < 2:

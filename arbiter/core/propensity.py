@@ -31,7 +31,8 @@ class OperatorPropensity:
         self.alerting = False  # p_hat is below p_lower (alerted once when it fell)
         self.learning = config.learn
         if config.learn:  # the believed profile is the Beta prior; counts discounted across episodes
-            self.counts = EpisodeCounts(model.L, model.p, config.prior_weight, config.forgetting)
+            self.counts = EpisodeCounts(model.L, model.p, config.prior_weight, config.forgetting,
+                                        config.episode_forgetting)
             grid = grid if grid is not None else learning_grid(model, config)
             self.adaptive = AdaptiveProfile(model, grid.solve, 1, self.counts, config.clip, grid=grid,
                                             explore=config.explore, seed=config.seed)

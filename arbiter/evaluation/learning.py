@@ -29,6 +29,7 @@ class LearnSettings:
 
     prior_weight: float = 1.0  # Beta pseudo-count of the believed profile
     forgetting: float = 0.98  # gamma: the counts of an opportunity i opportunities ago weigh gamma^i
+    episode_forgetting: float = 0.997  # gamma_e: and those of e episodes ago gamma_e^e
     explore: str = THOMPSON_FIRST
     policy: str = "optimal"  # the live policy the grid is solved for (theorem, state, optimal)
     n_directions: int = 512  # direction set of the grid's and the oracle's optima
@@ -56,7 +57,7 @@ class LearnRun:
     true_p: np.ndarray  # (E, L)
     p_hat: np.ndarray  # (E, L)
     acted_on: np.ndarray  # (E,)
-    p_start: np.ndarray  # (E,) the pooled posterior mean at each episode's start (what the live core notes)
+    p_start: np.ndarray  # (E,) the pooled posterior mean at each episode's start, discounted (what the live core notes)
     opportunities: np.ndarray  # (E,)
     learnt: AdaptiveProfile | None = None  # the learner after the last episode (its counts, its grid)
 
@@ -113,7 +114,7 @@ def learner(model: TeamModel, settings: LearnSettings, seed: int, grid: PolicyGr
     """The learner of the believed ``model`` (its profile is the Beta prior's), on ``grid``
     (default: a new one, solved on demand)."""
     grid = grid or PolicyGrid(model, solver(settings.policy, settings.n_directions), clip=settings.clip)
-    counts = EpisodeCounts(model.L, model.p, settings.prior_weight, settings.forgetting)
+    counts = EpisodeCounts(model.L, model.p, settings.prior_weight, settings.forgetting, settings.episode_forgetting)
     return AdaptiveProfile(model, grid.solve, 1, counts, settings.clip, grid=grid, explore=settings.explore,
                            seed=seed)
 
@@ -133,9 +134,8 @@ def run_learning(model: TeamModel, truth: OperatorTruth, draws: Draws, seed: int
     p_start = np.empty(E)
     opp = np.empty(E, dtype=np.int64)
     for i in range(E):
-        p_start[i] = ad.p_hat
         ad.begin_episode(i + 1)
-        acted[i] = ad.acted_on
+        p_start[i], acted[i] = ad.p_hat, ad.acted_on
         t = simulate(ad.believed, ad.policy, Draws(draws.x1[i:i + 1], draws.U[i:i + 1]), start_H=False,
                      p_true=truths[i])
         ad.counts.observe_batch(t.opportunities, t.exercised)

@@ -31,25 +31,41 @@ class EpisodeCounts:
     weighs gamma^i: eq. 25's exponential smoothing (updated at each opportunity only), carried
     across episodes (docs/mathematics.md, "Learning the operator"). Where no override is called
     for nothing is forgotten: a policy that stops asking keeps what it knew. gamma = 1 is eq. 24
-    (the counts stay whole numbers, held as floats)."""
+    (the counts stay whole numbers, held as floats).
 
-    def __init__(self, L: int, prior=0.5, prior_weight: float = 0.0, forgetting: float = 1.0):
-        if not 0.0 < forgetting <= 1.0:
-            raise ValueError(f"forgetting factor: must lie in (0, 1], got {forgetting}")
+    ``episode_forgetting`` gamma_e in (0, 1]: at each episode's start (:meth:`new_episode`) every
+    count is discounted once more, whether or not the episode brings an opportunity: what was seen
+    e episodes ago weighs gamma_e^e. Without it, a policy that stops asking keeps what it knew
+    for ever, and a propensity that rises meanwhile is never seen; with it the counts fall back
+    towards the prior, the posterior widens and the exploration resumes (docs/mathematics.md,
+    "Noticing a propensity that rises")."""
+
+    def __init__(self, L: int, prior=0.5, prior_weight: float = 0.0, forgetting: float = 1.0,
+                 episode_forgetting: float = 1.0):
+        for name, g in (("forgetting factor", forgetting), ("forgetting factor per episode", episode_forgetting)):
+            if not 0.0 < g <= 1.0:
+                raise ValueError(f"{name}: must lie in (0, 1], got {g}")
         self.N = np.zeros(L)
         self.M = np.zeros(L)
         self.prior = np.broadcast_to(np.asarray(prior, dtype=float), (L,)).copy()
         self.prior_weight = float(prior_weight)
         self.forgetting = float(forgetting)
+        self.episode_forgetting = float(episode_forgetting)
         self.W2 = 0.0  # sum of the squared weights of the pooled opportunities (their effective number)
 
-    def observe(self, k: int, exercised: bool) -> None:
-        """One opportunity at step k (1-based) and its outcome."""
-        g = self.forgetting
+    def _discount(self, g: float) -> None:
         if g != 1.0:
             self.N *= g
             self.M *= g
             self.W2 *= g * g
+
+    def new_episode(self) -> None:
+        """An episode begins: the counts are discounted by gamma_e (time passes)."""
+        self._discount(self.episode_forgetting)
+
+    def observe(self, k: int, exercised: bool) -> None:
+        """One opportunity at step k (1-based) and its outcome."""
+        self._discount(self.forgetting)
         self.N[k - 1] += 1
         self.M[k - 1] += bool(exercised)
         self.W2 += 1.0
@@ -278,6 +294,7 @@ class AdaptiveProfile:
         """Choose the policy of ``episode`` (learning mode; nothing in re-solving mode)."""
         if self.grid is None:
             return
+        self.counts.new_episode()
         a, b = self.counts.beta()
         self.acted_on = exploration_draw(self.explore, a, b, self.seed, episode, float(self.counts.N.sum()))
         self._choose(self.theta_of(self.acted_on))

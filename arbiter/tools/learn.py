@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the exploration rule (default thompson-first)")
     ap.add_argument("--forgetting", type=float, default=0.98, metavar="G",
                     help="discount of the counts per opportunity, in (0, 1] (default 0.98)")
+    ap.add_argument("--episode-forgetting", type=float, default=0.997, metavar="GE",
+                    help="discount of the counts per episode, in (0, 1] (default 0.997)")
     ap.add_argument("--prior-weight", type=float, default=1.0, metavar="W0",
                     help="Beta pseudo-count of the belief (default 1)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -77,6 +79,8 @@ def _main(argv: list[str], stop) -> int:
     m = sc.model
     if not (0.0 < args.forgetting <= 1.0):
         raise ConfigError(f"--forgetting: must lie in (0, 1], got {args.forgetting:g}")
+    if not (0.0 < args.episode_forgetting <= 1.0):
+        raise ConfigError(f"--episode-forgetting: must lie in (0, 1], got {args.episode_forgetting:g}")
     if not (args.prior_weight > 0 and np.isfinite(args.prior_weight)):
         raise ConfigError(f"--prior-weight: must be a positive number, got {args.prior_weight:g}")
     believed = m if args.believed is None else m.with_p(_profile(args.believed, m.L, "--believed"))
@@ -94,7 +98,8 @@ def _main(argv: list[str], stop) -> int:
         plots is None or plots.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"--plots: cannot create {plots}: {exc.strerror}") from None
-    settings = LearnSettings(prior_weight=args.prior_weight, forgetting=args.forgetting, explore=args.explore)
+    settings = LearnSettings(prior_weight=args.prior_weight, forgetting=args.forgetting,
+                             episode_forgetting=args.episode_forgetting, explore=args.explore)
 
     def progress(what, n, total):  # long runs show progress on stderr (stdout stays the result)
         if total >= 200 and (n % (total // 10) == 0 or n == total):
@@ -111,7 +116,8 @@ def _main(argv: list[str], stop) -> int:
         return 0
     drift_text = "" if drift is None else f", drift {':'.join(f'{v:g}' if not isinstance(v, str) else v for v in drift)}"
     print(f"{sc.name}: believed p mean {believed.p.mean():.3g}, true p at episode 1 mean {np.mean(p0):.3g}{drift_text}; "
-          f"{args.episodes} episodes, seed {args.seed}, exploration {args.explore}, forgetting {args.forgetting:g}, "
+          f"{args.episodes} episodes, seed {args.seed}, exploration {args.explore}, forgetting {args.forgetting:g} "
+          f"per opportunity and {args.episode_forgetting:g} per episode, "
           f"prior weight {args.prior_weight:g}; costs are window means on the same draws")
     head = f"{'episodes':>11} {'learner':>9} {'oracle':>9} {'fixed':>9} {'true p':>7} {'p_hat':>7}"
     print(head)

@@ -16,6 +16,7 @@ from arbiter.evaluation.learning import LearnSettings, episode_draws, run_learni
 from arbiter.flipteam.model import ModelError
 from arbiter.flipteam.propensity import (EpisodeCounts, OperatorTruth, PolicyGrid, SmoothedPropensity,
                                          exploration_draw, shifted, solver)
+from arbiter.flipteam.regime import Regime
 from arbiter.flipteam.scenario import load, loads
 from operator_sim.human import HumanModel
 from tests.support.pure_loop import PureLoop
@@ -243,3 +244,64 @@ def test_learning_is_off_by_default_and_refuses_adaptive_with_it():
         Arbiter(load("quadrotor-altitude"), ArbiterConfig(adaptive=True, learn=True), "s")
     with pytest.raises(ConfigurationError, match="forgetting"):
         Arbiter(load("quadrotor-altitude"), ArbiterConfig(learn=True, forgetting=1.5), "s")
+
+
+# ---------------------------------------------------------------- a propensity that rises
+
+
+def _noticing_bound(ad, x1s, delta, evidence=10.0):
+    """Episodes after the change within which an opportunity comes with probability >= 1 - delta
+    (docs/mathematics.md, "Noticing a propensity that rises"). ``ad``: the learner as the change
+    finds it; ``x1s``: x_1 of the episodes after the change. While no opportunity comes, the counts
+    at episode c + t are the change's times gamma_e^t; once their sum is below ``evidence`` the
+    episode acts on a Thompson draw q ~ Beta(a_t, b_t), independent across episodes, and flies the
+    grid point nearest theta(q); if that point's policy calls for an override at step 1 at the
+    episode's x_1 (every episode starts under A), the episode has an opportunity. P_t is the Beta
+    mass of those draws; P(no opportunity through c + T) <= prod_{t <= T} (1 - P_t)."""
+    c, grid, g = ad.counts, ad.grid, ad.counts.episode_forgetting
+    w, bar = c.prior_weight, float(c.prior.mean())
+    r = float(np.clip(c.believed_rate(), ad.clip, 1 - ad.clip))
+    mids = (grid.thetas[1:] + grid.thetas[:-1]) / 2
+    edges = np.concatenate([[0.0], 1 / (1 + np.exp(-(np.log(r / (1 - r)) + mids))), [1.0]])  # q of each point
+    n0, m0 = float(c.N.sum()), float(c.M.sum())
+    log_miss = 0.0
+    for t, x1 in enumerate(x1s, start=1):
+        n, m = n0 * g ** t, m0 * g ** t
+        if n < evidence:
+            asks = np.array([grid.policy(i).decide(1, x1, "A").regime is Regime.OVERRIDE for i in range(len(grid))])
+            cdf = beta_dist.cdf(edges, w * bar + m, w * (1 - bar) + n - m)
+            p_t = float(np.sum(np.diff(cdf)[asks]))
+            if p_t >= 1.0:
+                return t
+            log_miss += math.log1p(-p_t)
+        if log_miss <= math.log(delta):
+            return t
+    return None
+
+
+def test_a_propensity_that_rises_is_noticed_within_the_derived_bound():
+    """Override-prone, believed 0.7, the operator 0.2 for 250 episodes then 0.9. At 0.2 overrides
+    do not pay: the learner learns so and stops asking (the policy hands off at step 1). With the
+    counts discounted per episode as well as per opportunity, the evidence decays while nothing is
+    asked, Thompson sampling resumes, and the rise is noticed: the first opportunity after the
+    change comes within the bound B(delta) derived from the learner's state at the change, and
+    from c + B on every 50-episode window costs within 5 % of the oracle's on the same draws.
+    Without the per-episode discount (gamma_e = 1) nothing after the change is ever asked."""
+    sc = load(PRONE)
+    c, horizon, seed, delta = 250, 600, 5, 1e-4
+    truth = OperatorTruth(np.full(30, 0.2), OperatorTruth.parse_drift(f"step:0.9:{c + 1}"))
+    before = run_learning(sc.model, truth, episode_draws(sc.x1_mean, sc.x1_cov, 30, seed, c), seed, baselines=False)
+    assert before.learnt.p_hat < 0.4  # it has learnt that overrides do not pay (the grid asks from ~0.46 on)
+    later = episode_draws(sc.x1_mean, sc.x1_cov, 30, seed, horizon, first=c + 1)
+    B = _noticing_bound(before.learnt, later.x1, delta)
+    assert B is not None, f"no bound within {horizon} episodes"
+    E = c + B + 100  # two windows past the bound
+    d = episode_draws(sc.x1_mean, sc.x1_cov, 30, seed, E)
+    run = run_learning(sc.model, truth, d, seed)
+    np.testing.assert_array_equal(run.learner[:c], before.learner)  # the same run up to the change
+    after = np.flatnonzero(run.opportunities[c:])
+    assert after.size and after[0] + 1 <= B, (after[:3], B)
+    worst = max(run.learner[s:s + 50].mean() / run.oracle[s:s + 50].mean() - 1 for s in range(c + B, E - 49))
+    assert worst <= 0.05, (worst, B)
+    stuck = run_learning(sc.model, truth, d, seed, LearnSettings(episode_forgetting=1.0), baselines=False)
+    assert stuck.opportunities[c:].sum() == 0  # the gap this closes: the rise is never seen
