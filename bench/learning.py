@@ -8,22 +8,29 @@
    step from 0.9 to 0.2 at episode 250: the worst 50-episode window cost / the oracle's from 50
    episodes after the change (episode 51 for the linear drift, 300 for the step);
 3. the paper scenario with the paper's p: the learner's mean cost against flipteam-optimal's;
+   and (``rise``) an operator 0.2 for 250 episodes then 0.9: when the learner first asks after
+   the change, and from when its windows stay within 5 % of the oracle's;
 4. (``--only handle``) the core's ``Arbiter.handle`` times in a closed loop without I/O
    (tests/support/pure_loop.py), learning off, learning on and the re-solving ``adaptive``
    (re-solve after every episode): p50 / p99 / max over all events and the max of the events that
    end an episode (where a re-solve would run). The grid's solve before the first event is
    timed apart;
 5. (``--only fleet``) the fleet with learning on and off *at the same time*: two ``flipteam
-   arbiter --fleet N`` processes side by side on the host, one with ``--learn``, each with its N
+   arbiter --fleet N`` processes side by side on the host, B with ``--learn`` (``--a-flags``,
+   ``--b-flags``: any flags; the same on both is the A/A control), each with its N
    vehicles (bench/fleet.py's vehicles mode) and N operators, so that both halves see the same
    host load (alternated runs cannot: on a shared 2-core host the load moves between them). Per
    half: the arbiter's CPU per forwarded control step (CPU time from /proc over the measured
    seconds / the vehicles' answered steps), the latency p50/p99 and the drops as the vehicles
-   measure them.
+   measure them;
+6. (``--only replay``) two fleet recordings (e.g. the halves of 5 with ``--record DIR`` in their
+   flags) fed back to fresh cores in their live order: per forwarded step, the events, actions
+   and published bytes, the core's CPU (alternated rounds) and its Python calls.
 
     .venv/bin/python -m bench.learning [--explore thompson,ucb,greedy] [--forgetting 0.99] [--seeds 0,1,2]
     .venv/bin/python -m bench.learning --only handle
-    .venv/bin/python -m bench.learning --only fleet [--vehicles 50] [--rounds 3] [--seconds 15]
+    .venv/bin/python -m bench.learning --only fleet [--vehicles 50] [--rounds 3] [--seconds 15] [--b-flags ""]
+    .venv/bin/python -m bench.learning --only replay --recordings OFF_DIR,ON_DIR [--rounds 6]
 """
 
 from __future__ import annotations
@@ -99,6 +106,32 @@ def drift(settings, seeds, episodes=500) -> tuple[list[str], bool]:
     return lines, ok
 
 
+def rise(settings, seeds, change=250, episodes=600) -> tuple[list[str], bool]:
+    """The operator 0.2 for ``change`` episodes, then 0.9 (override-prone, believed 0.7 and 0.2):
+    the first episode after the change with an opportunity (the rise noticed), and the first
+    window start (by 10) from which every 50-episode window is within 5 % of the oracle's."""
+    sc = load(PRONE)
+    L = sc.model.L
+    truth = OperatorTruth(np.full(L, 0.2), OperatorTruth.parse_drift(f"step:0.9:{change + 1}"))
+    lines = [f"a rise on override-prone: 0.2 for {change} episodes then 0.9, {episodes} episodes, seeds {seeds}: "
+             "first opportunity after the change; first window start from which every 50-episode window is "
+             "within 5 % of the oracle's"]
+    ok = True
+    for b in (0.7, 0.2):
+        cells = []
+        for s in seeds:
+            r = _run(sc, b, truth, episodes, s, settings)
+            after = np.flatnonzero(r.opportunities[change:])
+            rel = [r.learner[s0:s0 + 50].mean() / r.oracle[s0:s0 + 50].mean() - 1
+                   for s0 in range(change, episodes - 49, 10)]
+            within = next((change + 1 + 10 * i for i in range(len(rel)) if max(rel[i:]) <= 0.05), None)
+            ok &= within is not None
+            cells.append(f"{change + 1 + after[0] if after.size else 'never'} / "
+                         f"{within if within is not None else f'never (last {100 * rel[-1]:+.1f} %)'}")
+        lines.append(f"  believed {b}: " + "; ".join(cells))
+    return lines, ok
+
+
 def paper(settings, seeds, episodes=500) -> tuple[list[str], bool]:
     sc = load("quadrotor-altitude")
     runs = [_run(sc, None, OperatorTruth(sc.model.p), episodes, s, settings) for s in seeds]
@@ -164,9 +197,13 @@ def run_operators(first: int, n: int, endpoint: str) -> None:
         close_session(s)
 
 
-def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int) -> list[str]:
-    """Two arbiters at once, learning off (vehicles v1..vN) and on (v(N+1)..v2N); see the docstring."""
+def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int,
+                       halves: tuple[str, str] = ("", "--learn")) -> list[str]:
+    """Two arbiters at once, vehicles v1..vN with the flags ``halves[0]`` (default: learning off)
+    and v(N+1)..v2N with ``halves[1]`` (default ``--learn``); see the module docstring. The same
+    flags on both halves (an A/A run) show how much the halves differ by chance."""
     import json
+    import shlex
     import socket
     import subprocess
     import sys
@@ -175,23 +212,24 @@ def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int) -> li
     from bench.common import HostLoad, bench_command, spawn, stop
     from bench.fleet import _Lines
 
-    lines = [f"fleet side by side: {n} vehicles learning off and {n} learning on at the same time, two arbiter "
-             f"processes, paper scenario, optimal policy, 50 Hz telemetry, 10 Hz control; {seconds:g} s measured "
-             f"after {warmup:g} s; CPU per step = arbiter CPU time / answered steps; latency = sample sent -> "
-             f"setpoint's arrival at the vehicle",
-             f"{'round':>5} {'learn':>5} {'cores':>6} {'CPU us/step':>11} {'steps':>6} {'drops':>6} {'p50 ms':>7} "
+    label = [h or "(none)" for h in halves]
+    lines = [f"fleet side by side: two arbiter processes at the same time, {n} vehicles each, flags A {label[0]!r}, "
+             f"B {label[1]!r}; paper scenario, optimal policy, 50 Hz telemetry, 10 Hz control; {seconds:g} s measured "
+             f"after {warmup:g} s; CPU per step = arbiter CPU time over the measured span / answered steps; latency = "
+             f"sample sent -> setpoint's arrival at the vehicle",
+             f"{'round':>5} {'half':>4} {'cores':>6} {'CPU us/step':>11} {'steps':>6} {'drops':>6} {'p50 ms':>7} "
              f"{'p99 ms':>7}  host"]
-    per = {False: [], True: []}
+    per: dict[int, list] = {0: [], 1: []}
     for r in range(rounds):
-        halves = (False, True) if r % 2 == 0 else (True, False)  # which one starts first alternates
+        order = (0, 1) if r % 2 == 0 else (1, 0)  # which half starts first alternates
         procs, arbs, vehs = [], {}, {}
         try:
-            for learn in halves:
-                first = 1 + n * learn
+            for h in order:
+                first = 1 + n * h
                 base = free_ports(n)
                 ep = f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM)}"
                 a = spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(n), "--fleet-start", str(first),
-                           "--mavlink", f"udpin:127.0.0.1:{base}", "--listen", ep, *(("--learn",) if learn else ())],
+                           "--mavlink", f"udpin:127.0.0.1:{base}", "--listen", ep, *shlex.split(halves[h])],
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                 procs.append(a)
                 log = _Lines(a)
@@ -200,41 +238,122 @@ def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int) -> li
                                           "--endpoint", ep), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                 procs.append(ops)
                 log.wait_for("operator alive", n, 120)
-                arbs[learn] = (a, log)
-                vehs[learn] = base
-            for learn in halves:  # both fleets' vehicles start together
-                v = spawn(bench_command("fleet", "--mode", "vehicles", "--n", str(n), "--base-port", str(vehs[learn]),
+                arbs[h], vehs[h] = a, base
+            for h in order:  # both fleets' vehicles start together
+                v = spawn(bench_command("fleet", "--mode", "vehicles", "--n", str(n), "--base-port", str(vehs[h]),
                                         "--seconds", str(seconds), "--warmup", str(warmup)),
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                 procs.append(v)
-                vehs[learn] = v
+                vehs[h] = v
             time.sleep(warmup)
-            cpu0 = {h: cpu_seconds(arbs[h][0].pid) for h in halves}
+            cpu0 = {h: cpu_seconds(arbs[h].pid) for h in order}
             t0 = time.monotonic()
             with HostLoad() as host:
                 time.sleep(seconds * 0.95)
-            cpu1 = {h: cpu_seconds(arbs[h][0].pid) for h in halves}
+            cpu1 = {h: cpu_seconds(arbs[h].pid) for h in order}
             span = time.monotonic() - t0
-            res = {h: json.loads(vehs[h].communicate(timeout=seconds + 60)[0].strip().splitlines()[-1]) for h in halves}
+            res = {h: json.loads(vehs[h].communicate(timeout=seconds + 60)[0].strip().splitlines()[-1]) for h in order}
         finally:
             for p in procs:
                 stop(p)
-        for learn in (False, True):
-            rr = res[learn]
-            cores = (cpu1[learn] - cpu0[learn]) / span
-            # the arbiter's CPU over the measured span per control step answered in it
-            us = 1e6 * cores * seconds / max(rr["answered"], 1)
-            per[learn].append((us, rr["p99_ms"], rr["drops"]))
-            lines.append(f"{r + 1:>5} {'on' if learn else 'off':>5} {cores:>6.2f} {us:>11.1f} {rr['steps']:>6} "
-                         f"{rr['drops']:>6} {rr['p50_ms']:>7.2f} {rr['p99_ms']:>7.2f}  {host}, load {os.getloadavg()[0]:.1f}")
-    for learn in (False, True):
-        us, p99, drops = zip(*per[learn])
-        lines.append(f"learning {'on ' if learn else 'off'}: CPU per step median {np.median(us):.1f} us "
-                     f"({min(us):.1f}..{max(us):.1f}), p99 median {np.median(p99):.2f} ms ({min(p99):.2f}..{max(p99):.2f}), "
-                     f"drops {sum(drops)} over {rounds} rounds")
-    ratio = [a[0] / b[0] for a, b in zip(per[True], per[False])]
-    lines.append(f"CPU per step, on / off in the same round: median {np.median(ratio):.3f} "
-                 f"({min(ratio):.3f}..{max(ratio):.3f})")
+        for h in (0, 1):
+            rr = res[h]
+            cores = (cpu1[h] - cpu0[h]) / span
+            us = 1e6 * cores * seconds / max(rr["answered"], 1)  # the measured span's CPU per step answered in it
+            per[h].append((us, rr["p99_ms"], rr["drops"]))
+            lines.append(f"{r + 1:>5} {'AB'[h]:>4} {cores:>6.2f} {us:>11.1f} {rr['steps']:>6} {rr['drops']:>6} "
+                         f"{rr['p50_ms']:>7.2f} {rr['p99_ms']:>7.2f}  {host}, load {os.getloadavg()[0]:.1f}")
+    for h in (0, 1):
+        us, p99, drops = zip(*per[h])
+        lines.append(f"{'AB'[h]} {label[h]!r}: CPU per step median {np.median(us):.1f} us ({min(us):.1f}..{max(us):.1f}), "
+                     f"p99 median {np.median(p99):.2f} ms ({min(p99):.2f}..{max(p99):.2f}), drops {sum(drops)} "
+                     f"over {rounds} rounds")
+    cpu = [b[0] / a[0] for a, b in zip(per[0], per[1])]
+    tail = [b[1] / a[1] for a, b in zip(per[0], per[1])]
+    lines.append(f"B / A in the same round: CPU per step median {np.median(cpu):.3f} ({min(cpu):.3f}..{max(cpu):.3f}); "
+                 f"p99 median {np.median(tail):.2f} ({min(tail):.2f}..{max(tail):.2f}), B's p99 higher in "
+                 f"{sum(t > 1 for t in tail)} of {rounds} rounds")
+    return lines
+
+
+def replay_side_by_side(dirs: list[str], rounds: int, events: int | None = None) -> list[str]:
+    """What the cores of two fleet recordings did per forwarded step (``flipteam arbiter --fleet N
+    --record DIR``, e.g. the two halves of ``--only fleet`` with ``--record`` in their flags): the
+    events and actions, the published bytes, and the core's CPU and Python calls per step, each
+    recording's events fed to fresh cores in their live order across the vehicles (by event time,
+    as the loop fed them), the recordings alternated round by round. ``events``: feed only the
+    first so many (0: build the cores and stop; run under ``valgrind --tool=callgrind`` with and
+    without, the difference is the instructions of the events' handling)."""
+    import cProfile
+    import gc
+    import pstats
+    from pathlib import Path
+
+    from arbiter.core.arbitration import Arbiter, Forward, Note, Publish
+    from arbiter.core.propensity import learning_grid
+    from arbiter.flipteam.scenario import loads
+    from arbiter.flipteam.strategies import make_policy
+    from arbiter.io import recording
+
+    lines = ["fleet recordings replayed in their live order (core only, no I/O): per forwarded step"]
+    runs = []
+    for d in dirs:
+        heads, merged, counts = [], [], {}
+        for i, v in enumerate(sorted(Path(d).iterdir(), key=lambda p: int(p.name[1:]))):
+            h, recs, _ = recording.read(v)
+            heads.append(h)
+            for r in recs:
+                merged.append((r.event.now, i, r.i, r.event))
+                counts[type(r.event).__name__] = counts.get(type(r.event).__name__, 0) + 1
+                for a in r.actions:
+                    kind = a.key.rsplit("/", 1)[1] if isinstance(a, Publish) else type(a).__name__
+                    counts[kind] = counts.get(kind, 0) + 1
+                    counts["bytes published"] = counts.get("bytes published", 0) + (len(a.payload) if isinstance(a, Publish) else 0)
+        merged.sort(key=lambda t: t[:3])
+        sc = loads(heads[0].scenario_label, heads[0].scenario_text)
+        cfg = heads[0].config
+        grid = learning_grid(sc.model, cfg) if cfg.learn else None
+        policy = None if cfg.learn or cfg.adaptive else make_policy(cfg.policy, sc.model)
+        runs.append((d, sc, heads, [(i, e) for _, i, _, e in merged][:events], grid, policy, counts))
+    gc.collect()
+    gc.freeze()
+    if events is not None:  # one pass, for an instruction count
+        for run in runs:
+            cs = [Arbiter(run[1], h.config, h.sender, run[5], run[4]) for h in run[2]]
+            for i, e in run[3]:
+                cs[i].handle(e)
+            lines.append(f"  {run[0]}: {len(run[3])} events fed, {sum(c.counters['forwarded'] for c in cs)} steps")
+        return lines
+
+    def cores(run):
+        _, sc, heads, _, grid, policy, _ = run
+        return [Arbiter(sc, h.config, h.sender, policy, grid) for h in heads]
+
+    for d, *_, counts in runs:
+        n = counts.get("Forward", 1)
+        lines.append(f"  {d} (learn {runs[[r[0] for r in runs].index(d)][2][0].config.learn}): {n} steps; "
+                     + ", ".join(f"{k} {v / n:.3f}" for k, v in sorted(counts.items()) if k != "Forward"))
+    cpu: dict[str, list[float]] = {r[0]: [] for r in runs}
+    for rnd in range(rounds):
+        for run in (runs if rnd % 2 == 0 else runs[::-1]):
+            cs = cores(run)
+            handles = [c.handle for c in cs]
+            t0 = time.process_time()
+            for i, e in run[3]:
+                handles[i](e)
+            dt = time.process_time() - t0
+            cpu[run[0]].append(1e6 * dt / sum(c.counters["forwarded"] for c in cs))
+    for run in runs:
+        cs = cores(run)
+        prof = cProfile.Profile()
+        prof.enable()
+        for i, e in run[3]:
+            cs[i].handle(e)
+        prof.disable()
+        calls = sum(v[1] for v in pstats.Stats(prof).stats.values()) / sum(c.counters["forwarded"] for c in cs)
+        v = cpu[run[0]]
+        lines.append(f"  {run[0]}: core CPU per step median {np.median(v):.1f} us ({min(v):.1f}..{max(v):.1f}, "
+                     f"{rounds} rounds); Python calls per step {calls:.1f}")
     return lines
 
 
@@ -246,11 +365,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="gamma_e, per episode (default %(default)s)")
     ap.add_argument("--prior-weight", type=float, default=LearnSettings().prior_weight, help="w (default %(default)s)")
     ap.add_argument("--seeds", default="0,1,2", help="seeds, the figures their mean (default %(default)s)")
-    ap.add_argument("--only", choices=("matrix", "drift", "paper", "handle", "fleet"), help="one part only")
+    ap.add_argument("--only", choices=("matrix", "drift", "paper", "rise", "handle", "fleet", "replay"),
+                    help="one part only")
+    ap.add_argument("--recordings", help="--only replay: two fleet recording directories, comma-separated")
+    ap.add_argument("--events", type=int, help="--only replay: feed only the first N events, once (for callgrind)")
     ap.add_argument("--vehicles", type=int, default=50, help="--only fleet: vehicles per half (default %(default)s)")
     ap.add_argument("--rounds", type=int, default=3, help="--only fleet: rounds (default %(default)s)")
     ap.add_argument("--seconds", type=float, default=15.0, help="--only fleet: measured seconds (default %(default)s)")
     ap.add_argument("--warmup", type=float, default=5.0, help="--only fleet: seconds before (default %(default)s)")
+    ap.add_argument("--a-flags", default="", help="--only fleet: arbiter flags of half A (default: none)")
+    ap.add_argument("--b-flags", default="--learn", help="--only fleet: arbiter flags of half B (default %(default)s)")
     ap.add_argument("--mode", choices=("bench", "operators"), default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--first", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -262,7 +386,12 @@ def main(argv: list[str] | None = None) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.only == "fleet":
         print(f"bench.learning: {conditions()}", flush=True)
-        print("\n".join(fleet_side_by_side(args.vehicles, args.seconds, args.warmup, args.rounds)), flush=True)
+        print("\n".join(fleet_side_by_side(args.vehicles, args.seconds, args.warmup, args.rounds,
+                                           (args.a_flags, args.b_flags))), flush=True)
+        return 0
+    if args.only == "replay":
+        print(f"bench.learning: {conditions()}", flush=True)
+        print("\n".join(replay_side_by_side(args.recordings.split(","), args.rounds, args.events)), flush=True)
         return 0
     if args.only == "handle":
         print(f"bench.learning: {conditions()}", flush=True)
@@ -277,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
         t = time.perf_counter()
         print(f"\n== exploration: {rule}", flush=True)
         verdict = []
-        for name, part in (("matrix", matrix), ("drift", drift), ("paper", paper)):
+        for name, part in (("matrix", matrix), ("drift", drift), ("paper", paper), ("rise", rise)):
             if args.only and args.only != name:
                 continue
             lines, ok = part(settings, seeds)

@@ -55,6 +55,7 @@ def test_learn_table_plots_and_progress(tmp_path):
     (("--operator-drift", "down:0.3:5"), "--operator-drift: drift 'down:0.3:5': expected"),
     (("--operator-drift", "step:0.3:0"), "--operator-drift: drift 'step:0.3:0': EPISODE must be a whole number"),
     (("--forgetting", "0"), "--forgetting: must lie in (0, 1]"),
+    (("--episode-forgetting", "1.5"), "--episode-forgetting: must lie in (0, 1], got 1.5"),
     (("--episodes", "0"), "--episodes"),
     (("--explore", "random"), "--explore"),
     (("--scenario", "nowhere.toml"), "--scenario: nowhere.toml: no such file"),

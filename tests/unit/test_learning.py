@@ -305,3 +305,27 @@ def test_a_propensity_that_rises_is_noticed_within_the_derived_bound():
     assert worst <= 0.05, (worst, B)
     stuck = run_learning(sc.model, truth, d, seed, LearnSettings(episode_forgetting=1.0), baselines=False)
     assert stuck.opportunities[c:].sum() == 0  # the gap this closes: the rise is never seen
+
+
+def test_counts_discounted_per_episode_equal_their_closed_form():
+    """With gamma_e, an opportunity i opportunities and e episode starts ago weighs gamma^i gamma_e^e."""
+    g, ge = 0.9, 0.8
+    c = EpisodeCounts(3, 0.5, 1.0, g, ge)
+    seen = []  # (k, outcome, episode)
+    for e, episode in enumerate([[(1, True), (2, False)], [], [], [(3, True)], []]):
+        c.new_episode()
+        for k, x in episode:
+            c.observe(k, x)
+            seen.append((k, x, e))
+    n, starts = len(seen), 5
+    N, M, W2 = np.zeros(3), np.zeros(3), 0.0
+    for i, (k, x, e) in enumerate(seen):
+        w = g ** (n - 1 - i) * ge ** (starts - 1 - e)
+        N[k - 1] += w
+        M[k - 1] += w * x
+        W2 += w * w
+    np.testing.assert_allclose(c.N, N, rtol=1e-12)
+    np.testing.assert_allclose(c.M, M, rtol=1e-12)
+    assert c.W2 == pytest.approx(W2, rel=1e-12)
+    with pytest.raises(ValueError, match="per episode"):
+        EpisodeCounts(3, 0.5, 1.0, 0.9, 0.0)
