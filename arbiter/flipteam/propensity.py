@@ -209,9 +209,10 @@ def exploration_draw(rule: str, a: float, b: float, seed: int, episode: int, evi
     """The propensity the learner acts on in ``episode``, from the pooled posterior Beta(a, b):
     Thompson sampling (a draw), the upper credible bound (the UCB_LEVEL quantile) or greedy (the
     posterior mean); ``thompson-first`` is Thompson while ``evidence`` (the discounted number of
-    opportunities, sum N_k) is below EVIDENCE, the posterior mean from then on (with the discount
-    per opportunity the evidence never falls back below it: each opportunity adds 1, and
-    gamma EVIDENCE + 1 >= EVIDENCE for gamma >= 0.9); ``optimistic`` is Thompson's draw where it lies above the mean, the mean
+    opportunities, sum N_k) is below EVIDENCE, the posterior mean from then on (opportunities
+    alone never take the evidence back below it: each adds 1, and gamma EVIDENCE + 1 >= EVIDENCE
+    for gamma >= 0.9; the per-episode discount does, when nothing is asked for long enough, and
+    Thompson sampling then resumes); ``optimistic`` is Thompson's draw where it lies above the mean, the mean
     otherwise (optimistic Bayesian sampling, May et al. 2012). The Thompson draw comes from ``default_rng([seed, episode, 0])``: a function
     of the seed and the episode only, so the live arbiter, replay and the offline learner draw
     alike (the simulated operator's draws are ``[seed, episode, k]`` with k >= 1: another stream)."""
