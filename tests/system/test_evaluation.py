@@ -1,6 +1,7 @@
 """The evaluation: Monte Carlo against its loop reference and exact expectations; the CLI."""
 
 import json
+import re
 import subprocess
 import sys
 from importlib import resources
@@ -169,6 +170,33 @@ def test_cli_solve_and_threshold_json():
     r = run("threshold", "--model", "quadrotor-altitude", "--json", "--x", "1,-2")
     out = json.loads(r.stdout)
     assert np.allclose(out["p_lower"], 0.6) and np.allclose(out["p_star"], 0.6)
+
+
+#: The outputs of `flipteam ARGS`, recorded at commit 2955a47 (before the start-up work of issue 13)
+#: into tests/fixtures/cli-outputs-0.1.0/NAME. Every float printed in full (the JSON's 17 digits).
+RECORDED = [
+    ("evaluate-seed3.json", ("evaluate", "--trajectories", "1000", "--seed", "3", "--json")),
+    ("evaluate-seed0.json", ("evaluate", "--trajectories", "1000", "--seed", "0", "--json")),
+    ("evaluate-override-prone.json", ("evaluate", "--scenario", str(ROOT / "tests" / "scenarios" / "override-prone.toml"),
+                                      "--trajectories", "1000", "--seed", "0", "--json")),
+    ("evaluate.txt", ("evaluate",)),
+    ("solve.txt", ("solve",)),
+    ("solve.json", ("solve", "--json")),
+    ("threshold.txt", ("threshold",)),
+    ("threshold.json", ("threshold", "--json")),
+    ("threshold-x.json", ("threshold", "--x", "1,-2", "--json")),
+]
+
+
+@pytest.mark.parametrize("name, args", RECORDED, ids=[name for name, _ in RECORDED])
+def test_cli_outputs_are_the_recorded_bytes(name, args):
+    """Speed work changes no output: the numbers of solve, threshold and evaluate (every strategy,
+    the adaptive one's re-solves included) are byte for byte those recorded before it. The
+    table's one wall-clock figure ("Monte Carlo 0.53 s") is masked."""
+    r = run(*args)
+    assert r.returncode == 0, r.stderr
+    mask = lambda text: re.sub(r"Monte Carlo \d+\.\d+ s", "Monte Carlo * s", text)
+    assert mask(r.stdout) == mask((ROOT / "tests" / "fixtures" / "cli-outputs-0.1.0" / name).read_text())
 
 
 @pytest.mark.parametrize("args, words", [
