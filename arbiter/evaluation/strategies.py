@@ -8,7 +8,6 @@ The names, the start authority and the policy of each are :mod:`arbiter.flipteam
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 
 import numpy as np
 
@@ -35,8 +34,21 @@ class AdaptiveSettings:
     clip: float = 0.01  # p_hat is kept in [clip, 1 - clip], as the model needs p in (0, 1)
 
 
-def _optimal(model: TeamModel, n_directions: int) -> OptimalPolicy:
-    return OptimalPolicy(model, solve_optimum(model, n_directions=n_directions))
+class _Resolve:
+    """The adaptive strategy's solver, ``believed model -> policy``: each re-solve starts from the
+    previous one (``solve_optimum(previous=...)``: only the steps up to the last p_hat_k that moved
+    are solved again), and the previous policy is itself the answer when no p_hat_k moved."""
+
+    def __init__(self, n_directions: int):
+        self.n_directions = n_directions
+        self.policy: OptimalPolicy | None = None
+
+    def __call__(self, model: TeamModel) -> OptimalPolicy:
+        previous = self.policy.optimum if self.policy else None
+        optimum = solve_optimum(model, n_directions=self.n_directions, previous=previous)
+        if optimum is not previous:
+            self.policy = OptimalPolicy(model, optimum)
+        return self.policy  # type: ignore[return-value]
 
 
 def simulate_adaptive(model: TeamModel, draws: Draws, settings: AdaptiveSettings = AdaptiveSettings()
@@ -44,7 +56,7 @@ def simulate_adaptive(model: TeamModel, draws: Draws, settings: AdaptiveSettings
     """flipteam-adaptive: episodes in batches; after each batch the counts (eq. 24) update p_hat
     and the optimum is re-solved with it. Outcomes always follow the true p (the model's).
     Returns the trajectories and the p_hat profile after each batch, (batches, L)."""
-    adaptive = AdaptiveProfile(model, partial(_optimal, n_directions=settings.n_directions), settings.batch,
+    adaptive = AdaptiveProfile(model, _Resolve(settings.n_directions), settings.batch,
                                EpisodeCounts(model.L, settings.prior, settings.prior_weight), settings.clip)
     parts, history = [], []
     N = len(draws.x1)

@@ -49,17 +49,21 @@ def _as_steps(name: str, value, L: int, ndim: int) -> np.ndarray:
 
 
 def _check_cost(name: str, M: np.ndarray) -> None:
-    """Cost matrices must be symmetric positive semidefinite (eq. 8)."""
+    """Cost matrices must be symmetric positive semidefinite (eq. 8). The first step that is not
+    is named; every step is checked at once (numpy's stacked eigvalsh), as each model the adaptive
+    strategy re-solves is built, and validated, anew."""
     stack = M if M.ndim == 3 else M[None]
-    for i, Mi in enumerate(stack):
-        where = f" at k = {i + 1}" if M.ndim == 3 and len(stack) > 1 else ""
-        scale = max(1.0, float(np.abs(Mi).max()))
-        asym = float(np.abs(Mi - Mi.T).max())
-        if asym > COST_RTOL * scale:
-            raise ModelError(f"{name}: not symmetric{where} (max |M - M'| = {asym:.3g})")
-        lam = float(np.linalg.eigvalsh(Mi).min())
-        if lam < -COST_RTOL * scale:
-            raise ModelError(f"{name}: not positive semidefinite{where} (smallest eigenvalue {lam:.3g})")
+    scale = np.maximum(1.0, np.abs(stack).max(axis=(1, 2)))
+    asym = np.abs(stack - stack.transpose(0, 2, 1)).max(axis=(1, 2))
+    lam = np.linalg.eigvalsh(stack).min(axis=1)
+    bad = np.flatnonzero((asym > COST_RTOL * scale) | (lam < -COST_RTOL * scale))
+    if not bad.size:
+        return
+    i = int(bad[0])
+    where = f" at k = {i + 1}" if M.ndim == 3 and len(stack) > 1 else ""
+    if asym[i] > COST_RTOL * scale[i]:
+        raise ModelError(f"{name}: not symmetric{where} (max |M - M'| = {float(asym[i]):.3g})")
+    raise ModelError(f"{name}: not positive semidefinite{where} (smallest eigenvalue {float(lam[i]):.3g})")
 
 
 @dataclass(frozen=True, eq=False)
