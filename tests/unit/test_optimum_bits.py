@@ -64,6 +64,42 @@ def _tied(seed: int, n: int, L: int) -> TeamModel:
                                  H=np.diag(np.diag(m.H[0])), A=np.diag(np.diag(m.H[0])), p=[0.5] * L)
 
 
+def _switch_free(seed: int, n: int, L: int) -> TeamModel:
+    """The tied model without switching costs (H = A = 0): retain, override and handoff are then
+    equal at many directions, so the blocks of candidates tie with each other."""
+    m = _tied(seed, n, L)
+    return TeamModel.from_arrays(E=m.E[0], B=m.B[0], C=m.C[0], K=m.K[0], W=m.W[0], G_H=m.G_H[0],
+                                 G_A=m.G_A[0], H=0 * m.H[0], A=0 * m.A[0], p=m.p)
+
+
+#: block -> (the stage cost scaled 1e18 at k = 3, the scales of H and A at k = 2)
+_SPIKES = {"handoff under H": ("G_H", 1e16, 1e16), "override": ("G_A", 1e16, 1e19), "handoff under A": ("G_A", 1e16, 1e16)}
+
+
+def _rounding_ties(seed: int, block: str) -> TeamModel:
+    """Ties made by rounding inside a block: at step k = 2, switching costs 1e16 times the others
+    beside a stage cost 1e18 times them at k = 3 (the human's where the handoff from H must be the
+    least, autonomy's where it is the override or the handoff from A; the override's rival, the
+    handoff, made dearer by A 1e19 times), so that adding them maps distinct values of the pieces
+    of V_3 onto one float where that block is the least. Its first minimum is then not that of
+    the pieces alone."""
+    m = random_model(seed, 2, 8)
+    G = {"G_H": np.array(m.G_H), "G_A": np.array(m.G_A)}
+    stage, h, a = _SPIKES[block]
+    G[stage][2] *= 1e18
+    H, A = np.array(m.H), np.array(m.A)
+    H[1] *= h
+    A[1] *= a
+    return TeamModel.from_arrays(E=m.E, B=m.B, C=m.C, K=m.K, W=m.W, G_H=G["G_H"], G_A=G["G_A"], H=H, A=A, p=m.p)
+
+
+@pytest.mark.parametrize("block", list(_SPIKES))
+@pytest.mark.parametrize("seed", range(6))
+def test_ties_by_rounding_inside_a_block_are_broken_as_argmin_does(seed, block):
+    model = _rounding_ties(seed, block)
+    _assert_same_bits(solve_optimum(model), _reference(model))
+
+
 @pytest.mark.parametrize("scenario, n_directions", [
     ("quadrotor-altitude", None), ("quadrotor-altitude", 512),  # the evaluation's two solves
     (str(SCENARIOS / "override-prone.toml"), None)])
@@ -72,10 +108,10 @@ def test_scenarios_optimum_is_the_full_pruning_bit_for_bit(scenario, n_direction
     _assert_same_bits(solve_optimum(model, n_directions=n_directions), _reference(model, n_directions))
 
 
-@given(st.integers(0, 2**31), st.integers(1, 4), st.integers(1, 8), st.booleans(),
+@given(st.integers(0, 2**31), st.integers(1, 4), st.integers(1, 8), st.sampled_from([random_model, _tied, _switch_free]),
        st.sampled_from([None, 16, 64]))
-def test_random_models_optimum_is_the_full_pruning_bit_for_bit(seed, n, L, tied, n_directions):
-    model = (_tied if tied else random_model)(seed, n, L)
+def test_random_models_optimum_is_the_full_pruning_bit_for_bit(seed, n, L, family, n_directions):
+    model = family(seed, n, L)
     _assert_same_bits(solve_optimum(model, n_directions=n_directions), _reference(model, n_directions))
 
 
