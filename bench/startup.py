@@ -37,6 +37,8 @@ FLIPTEAM = [sys.executable, "-m", "arbiter.cli"]  # what the `flipteam` script r
 #: (label, argv, goal in s, goal relative to the floor?)
 COMMANDS = [
     ("floor: python -c 'import numpy'", [sys.executable, "-c", "import numpy"], None, False),
+    # What the evaluation pays for its LQR gains (scipy.linalg.solve_discrete_are) before computing.
+    ("floor + import scipy.linalg", [sys.executable, "-c", "import numpy, scipy.linalg"], None, False),
     ("flipteam --help", [*FLIPTEAM, "--help"], 0.15, True),
     ("flipteam arbiter --help", [*FLIPTEAM, "arbiter", "--help"], 0.15, True),
     ("flipteam evaluate --trajectories 1000", [*FLIPTEAM, "evaluate", "--trajectories", "1000", "--json"], 0.6, False),
@@ -78,9 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"start-up, whole processes, wall time, median of {args.repeat} runs (interleaved"
           f"{', alternated with the baseline ' + str(args.baseline) if args.baseline else ''}); "
           f"{conditions()}; load average {os.getloadavg()[0]:.2f}")
-    # The floor imports no code of a tree: it is run once per round, in this one.
+    # The floor (and scipy's import) import no code of a tree: run once per round, in this one.
     runs = [(label, cmd, tree, cwd) for label, cmd, *_ in COMMANDS for tree, cwd in trees.items()
-            if tree == "this" or cmd is not COMMANDS[0][1]]
+            if tree == "this" or cmd[0] != sys.executable or cmd[1] != "-c"]
     times: dict[tuple[str, str], list[float]] = {(tree, label): [] for label, _, tree, _ in runs}
     cpu: dict[tuple[str, str], list[float]] = {key: [] for key in times}
     with HostLoad() as load:

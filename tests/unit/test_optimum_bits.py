@@ -171,3 +171,24 @@ def test_a_value_that_overflows_is_one_model_error():
                                   G_A=[[1.0]], H=[[0.1]], A=[[0.1]], p=[0.5] * 400)
     with pytest.raises(ModelError, match=r"exact optimum: the value overflows at k = \d+"):
         solve_optimum(model)
+
+
+def test_a_numpy_riccati_fixed_point_is_not_scipys_dare_bit_for_bit():
+    """Why the LQR gains still import scipy.linalg (docs/measurements.md, "Start-up"): iterating
+    the Riccati equation in numpy until it stops moving gives a P within 1e-13 (relative) of
+    scipy's solve_discrete_are but not its bits, so the gains, and every output, would change."""
+    import scipy.linalg
+
+    sc = load("quadrotor-altitude")
+    E, B = sc.model.E[0], sc.model.B[0]
+    for Q, R in ((3.5 * np.eye(2), np.eye(1)), (np.eye(2), 4.0 * np.eye(1))):
+        P_scipy = scipy.linalg.solve_discrete_are(E, B, Q, R)
+        P = Q.copy()
+        for _ in range(10000):
+            nxt = E.T @ P @ E - E.T @ P @ B @ np.linalg.solve(R + B.T @ P @ B, B.T @ P @ E) + Q
+            nxt = (nxt + nxt.T) / 2
+            if np.array_equal(nxt, P):
+                break
+            P = nxt
+        assert np.allclose(P, P_scipy, rtol=1e-13, atol=0)
+        assert P.tobytes() != P_scipy.tobytes()
