@@ -77,6 +77,12 @@ class Phase(StrEnum):
     DONE = "done"  # every episode ran, or the vehicle denied a reset
 
 
+# The phases (and the clock's verdicts) by module name: an Enum member looked up on its class costs
+# ~0.1 us in Python 3.11, and one control step looked up some twenty (bench/handle.py).
+WAITING, RESETTING, STARTING, IDLE, AWAITING, LOST, DONE = Phase
+NEW, REPEAT, STALE, RESTARTED = Clock
+
+
 class Arbiter:
     """The arbitration core of one vehicle. ``handle(event)`` returns the actions to carry out;
     ``next_deadline()`` is when a :class:`Tick` is next needed; ``done`` once ``episodes`` ran."""
@@ -103,7 +109,7 @@ class Arbiter:
         self.counters = dict.fromkeys(COUNTERS, 0)
         self.cycle = StepCycle(self.model, config, self.sources, self.propensity, self.out, self.counters,
                                int(round(scenario.dt * 1000)))
-        self.phase = Phase.WAITING
+        self.phase = WAITING
         self.vehicle_mode: int | None = None
         self.shell_stats: dict[str, Any] = {}
         self.refused: dict[str, int] = {}
@@ -123,15 +129,14 @@ class Arbiter:
     results = property(lambda self: self.ledger.results)
     episodes_done = property(lambda self: self.ledger.episodes_done)
     totals = property(lambda self: self.ledger.totals)
-    done = property(lambda self: self.phase is Phase.DONE)
+    done = property(lambda self: self.phase is DONE)
 
     def handle(self, ev: Event) -> list[Action]:
         """Consume one event; return the actions it causes, in order."""
         self.out.actions = []
         now = ev.now
         if self.t_first is None:
-            self.t_first = now
-            self.next_diagnostics = now
+            self.t_first = self.next_diagnostics = now
         if isinstance(ev, Telemetry):
             self._on_telemetry(ev)
         elif isinstance(ev, Sample):
@@ -155,9 +160,9 @@ class Arbiter:
         times = [self.next_diagnostics, self._resend_due()]
         if self.pending is not None:
             times.append(self.pending.t_decided + self.sources.wait_limit())
-        if self.phase is Phase.RESETTING and self.t_reset is not None:
+        if self.phase is RESETTING and self.t_reset is not None:
             times.append(self.t_reset + c.reset_timeout)
-        if self.phase is Phase.WAITING and self.t_first is not None and c.await_operator > 0:
+        if self.phase is WAITING and self.t_first is not None and c.await_operator > 0:
             times.append(self.t_first + c.await_operator)
         due = self._telemetry_due_since()
         if due is not None:
@@ -167,10 +172,10 @@ class Arbiter:
     def _on_time(self, now: float) -> None:
         """Whatever is due at ``now``, in this order (each sees what the previous did)."""
         c = self.config
-        if self.phase is Phase.WAITING and self.clock.t_heard is not None:
+        if self.phase is WAITING and self.clock.t_heard is not None:
             if self.sources.operator.alive or c.await_operator <= 0 or now >= self.t_first + c.await_operator:
                 self._start_episode(now)
-        elif self.phase is Phase.RESETTING and now >= self.t_reset + c.reset_timeout:
+        elif self.phase is RESETTING and now >= self.t_reset + c.reset_timeout:
             self.out.note("vehicle did not acknowledge the reset: sending it again")
             self._send_reset(now, again=True)
         if self.pending is not None and now >= self.pending.t_decided + self.sources.wait_limit():
@@ -183,58 +188,59 @@ class Arbiter:
             self.out.note(f"telemetry lost: no sample for {c.telemetry_timeout:g} s; forwarding "
                           f"stopped (the vehicle's failsafe holds)")
             self._abort_episode("telemetry lost")
-            self.phase = Phase.LOST
+            self.phase = LOST
             self.cycle.alert(now, "telemetry-lost")
         if self.next_diagnostics is not None and now >= self.next_diagnostics:
             self.out.publish(P.Diagnostics, now, self.k, self.episode, fields=self.diagnostics(now))
             self.next_diagnostics = max(self.next_diagnostics + c.diagnostics_period, now)
 
     def _telemetry_due_since(self) -> float | None:
-        """Since when a telemetry sample has been due (None: none is due now)."""
-        if self.phase not in (Phase.IDLE, Phase.STARTING) or self.clock.t_heard is None:
+        """Since when a telemetry sample has been due (None: none is due now): the latest of three times."""
+        due, t_forward, t_reset = self.clock.t_heard, self.cycle.t_forward, self.t_reset  # no generator: every event
+        if (self.phase is not IDLE and self.phase is not STARTING) or due is None:
             return None
-        return max(t for t in (self.clock.t_heard, self.cycle.t_forward, self.t_reset) if t is not None)
+        return max(due, due if t_forward is None else t_forward, due if t_reset is None else t_reset)
 
     def _resend_due(self) -> float | None:
         """When the last setpoint is to be sent again (the vehicle has not moved on since)."""
-        return self.cycle.resend_due(self.clock.last_ms) if self.phase is Phase.IDLE else None
+        return self.cycle.resend_due(self.clock.last_ms) if self.phase is IDLE else None
 
     def _start_episode(self, now: float) -> None:
         if self.config.episodes is not None and self.episodes_done >= self.config.episodes:
-            self.phase = Phase.DONE
+            self.phase = DONE
         elif self.config.reset_vehicle:
             self._send_reset(now)
         else:
-            self.phase = Phase.STARTING
+            self.phase = STARTING
 
     def _send_reset(self, now: float, again: bool = False) -> None:
         episode = self.episode + (0 if again else 1)
         x1 = episode_x1(self.scenario.x1_mean, self.scenario.x1_cov, self.config.seed, episode)
         self.out.emit(ResetVehicle(altitude=float(self.target + x1[0]), velocity=float(x1[1])))
         self.counters["resets"] += 1
-        self.phase = Phase.RESETTING
+        self.phase = RESETTING
         self.t_reset = now
 
     def _on_reset_ack(self, ev: ResetAck) -> None:
-        if self.phase is not Phase.RESETTING:
+        if self.phase is not RESETTING:
             self._refuse("mavlink/unexpected-reset-ack")
         elif not ev.accepted:
             self.out.note("vehicle denied the reset: stopping")
-            self.phase = Phase.DONE
+            self.phase = DONE
         else:
-            self.phase = Phase.STARTING
+            self.phase = STARTING
             self.clock.restart()  # the vehicle's clock restarts at 0
 
     def _begin_episode(self, ms: int) -> None:
         self.cycle.begin(ms)
         if (note := self.propensity.episode_note(self.episode)) is not None:
             self.out.note(note)
-        self.phase = Phase.IDLE
+        self.phase = IDLE
         if self.config.reset_vehicle:
             self.estimator.restart()
 
     def _abort_episode(self, why: str) -> None:
-        if self.phase in (Phase.IDLE, Phase.AWAITING) and self.k >= 1:
+        if self.phase in (IDLE, AWAITING) and self.k >= 1:
             self.counters["episodes_aborted"] += 1
             self.out.note(f"episode {self.episode} aborted at step {self.k}: {why}")
         self.cycle.abort()
@@ -242,41 +248,41 @@ class Arbiter:
     def _on_telemetry(self, ev: Telemetry) -> None:
         self.counters["telemetry"] += 1
         now, ms = ev.now, ev.time_boot_ms
-        if self.phase is Phase.LOST:
+        if self.phase is LOST:
             self.out.note("telemetry restored")
-            self.phase = Phase.WAITING
+            self.phase = WAITING
             self.clock.restart()
             self.estimator.restart()
         self.clock.t_heard = now
-        if self.phase is Phase.RESETTING:
+        if self.phase is RESETTING:
             return  # samples of the previous episode still in flight
         last_ms = self.clock.last_ms
         verdict = self.clock.observe(ms)
-        if verdict is Clock.REPEAT:
+        if verdict is REPEAT:
             self.counters["telemetry_repeats"] += 1
-            if self.phase is Phase.IDLE and self.cycle.repeat_unanswered(ms, now):
+            if self.phase is IDLE and self.cycle.repeat_unanswered(ms, now):
                 self.cycle.resend(now)  # the vehicle still waits at the step we answered
             return
-        if verdict is Clock.STALE:  # a late copy (a reordering link) or a restarted vehicle: the next tells
+        if verdict is STALE:  # a late copy (a reordering link) or a restarted vehicle: the next tells
             self._refuse("telemetry/stale")
             return
-        if verdict is Clock.RESTARTED:
+        if verdict is RESTARTED:
             self._refuse("telemetry/time-went-back")
             self.out.note(f"vehicle clock went back ({last_ms} -> {ms} ms): vehicle restarted?")
             self._abort_episode("vehicle restarted")
             self.estimator.restart()
-            self.phase = Phase.WAITING
+            self.phase = WAITING
             self._on_time(now)
-            if self.phase is Phase.RESETTING:
+            if self.phase is RESETTING:
                 return
             self.clock.observe(ms)  # the first sample of the restarted vehicle's clock
-        if self.phase is Phase.WAITING:
+        if self.phase is WAITING:
             self._on_time(now)
-        if self.phase is Phase.STARTING:
+        if self.phase is STARTING:
             self._begin_episode(ms)
-        elif self.phase is Phase.AWAITING and self.cycle.due(ms, ahead=1):
+        elif self.phase is AWAITING and self.cycle.due(ms, ahead=1):
             self._resolve(now, force=True)  # realtime: the next step is due, decide without them
-        control = self.phase is Phase.IDLE and self.cycle.due(ms)
+        control = self.phase is IDLE and self.cycle.due(ms)
         if control or self.config.estimator_rate == "telemetry" or not self.estimator.initialised:
             x = self.estimator.take(ms, self.cycle.u_applied, ev.altitude, ev.velocity)
             if control:
@@ -286,14 +292,14 @@ class Arbiter:
         """Step k at x_hat_k; after step L, x_{L+1} closes the episode (and may open the next)."""
         if self.k <= self.L:
             self.cycle.decide(now, ms, x)
-            self.phase = Phase.AWAITING
+            self.phase = AWAITING
             self._resolve(now)
             return
         self.ledger.record(self.cycle.finish(now, x, self.keys.episode))
         if self.propensity.episode_ended():
             self.out.note(f"adaptive: re-solved on p_hat after {self.episodes_done} episodes")
         self._start_episode(now)
-        if self.phase is Phase.STARTING:  # no reset: this sample is x_1 of the next episode too
+        if self.phase is STARTING:  # no reset: this sample is x_1 of the next episode too
             self._begin_episode(ms)
             self._step(now, ms, x)
 
@@ -319,7 +325,7 @@ class Arbiter:
 
     def _resolve(self, now: float, force: bool = False) -> None:
         if self.cycle.resolve(now, force):
-            self.phase = Phase.IDLE
+            self.phase = IDLE
 
     def _refuse(self, reason: str) -> None:
         self.refused[reason] = self.refused.get(reason, 0) + 1

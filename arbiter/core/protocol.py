@@ -344,6 +344,7 @@ class Outbox:
             raise ValueError(f"invalid sender id {sender!r}")
         self.sender = sender
         self.seq = 0
+        self.keys = VehicleKeys(self.vehicle)
         self._keys: dict[str, str] = {}  # channel -> key expression
 
     def make(self, kind: type, *, k: int, episode: int, stamp: float, **fields) -> Message:
@@ -353,13 +354,43 @@ class Outbox:
                     stamp=float(stamp), **fields)
 
     def encode(self, kind: type, **kwargs) -> tuple[str, bytes]:
-        """``(key expression, payload)`` for a new message (see :meth:`make`)."""
+        """``(key expression, payload)`` for a new message (see :meth:`make`), re-validated by :func:`encode`."""
         msg = self.make(kind, **kwargs)
+        return self.key_of(msg), encode(msg)
+
+    # The step's two messages, built by the arbiter's core from its own values at every control
+    # step (x_hat from the filter of validated telemetry, the policy's choice, p_hat in [0, 1], the
+    # shell's clock): encoded once, not re-decoded to check them as :meth:`encode` does, which cost
+    # as much again as building and encoding them, and with explicit parameters, since forwarding
+    # keyword arguments cost more than the message itself (docs/measurements.md, "The core's cost
+    # per event"). The same bytes as :meth:`encode`, and accepted by :class:`Inbox`, for any values
+    # of the core's domain: tests/unit/test_protocol.py holds them to both. Whatever comes *in*
+    # is validated in full.
+
+    def encode_decision(self, k: int, episode: int, stamp: float, pi_H: int, pi_A: int, regime: str,
+                        authority: str, x_hat: list[float], p_hat: float | None, policy: str) -> tuple[str, bytes]:
+        """``(key expression, payload)`` of the step's :class:`Decision` (see above)."""
+        self.seq += 1
+        msg = Decision(vehicle=self.vehicle, sender=self.sender, seq=self.seq, k=k, episode=episode,
+                       stamp=float(stamp), pi_H=pi_H, pi_A=pi_A, regime=regime, authority=authority, x_hat=x_hat,
+                       p_hat=p_hat, policy=policy)
+        return self.keys.decision, _encoder.encode(msg)
+
+    def encode_state(self, k: int, episode: int, stamp: float, authority: str, x_hat: list[float],
+                     t: float) -> tuple[str, bytes]:
+        """``(key expression, payload)`` of the step's :class:`State` (see above)."""
+        self.seq += 1
+        msg = State(vehicle=self.vehicle, sender=self.sender, seq=self.seq, k=k, episode=episode,
+                    stamp=float(stamp), authority=authority, x_hat=x_hat, t=t)
+        return self.keys.state, _encoder.encode(msg)
+
+    def key_of(self, msg: Message) -> str:
+        """The key expression ``msg`` is published on (memoised per channel)."""
         channel = channel_of(msg)
         key_expr = self._keys.get(channel)
         if key_expr is None:
             key_expr = self._keys[channel] = key(self.vehicle, channel)
-        return key_expr, encode(msg)
+        return key_expr
 
 
 # ---------------------------------------------------------------------------------------------

@@ -92,7 +92,7 @@ class AutonomySource:
 
     def offer(self, step: PendingStep, now: float, expired: bool):
         if not self.external:
-            return [float(v) for v in self.W[step.k - 1] @ step.x]
+            return (self.W[step.k - 1] @ step.x).tolist()  # numpy's product: recordings hold its bits
         if "autonomy" in step.setpoints:
             return list(step.setpoints["autonomy"].u)
         if not expired and self.t_heard is not None and now - self.t_heard <= self.timeout:
@@ -150,7 +150,7 @@ class Sources:
             if u is WAIT:
                 return None
             if u is not None:
-                clipped = max(abs(v) for v in u) > self.u_limit
+                clipped = max(map(abs, u)) > self.u_limit
                 if clipped:  # only autonomy's can be: a source's setpoint beyond the limit is refused
                     u = [float(np.clip(v, -self.u_limit, self.u_limit)) for v in u]
                 return Selection(u, source.name, clipped)

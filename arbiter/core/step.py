@@ -31,6 +31,8 @@ from ..flipteam.authority import next_authority
 from ..flipteam.model import TeamModel
 from ..flipteam.regime import Regime
 
+REGIME_LABELS = {r: r.label for r in Regime}  # the wire's names, looked up at every step
+
 
 class StepCycle:
     """The steps of the current episode: ``episode`` (1-based, 0 before the first), ``k``,
@@ -113,14 +115,20 @@ class StepCycle:
     def decide(self, now: float, ms: int, x) -> None:
         """Step k's decision at x_hat_k, published; its answers are then awaited."""
         authority = "H" if self.is_H else "A"
-        choice = self.propensity.policy.decide(self.k, x, authority)
+        k, episode = self.k, self.episode
+        choice = self.propensity.policy.decide(k, x, authority)
         self.counters["decisions"] += 1
-        xs = [float(v) for v in x]
-        # The decision first: the operator answers it, the state is for whoever watches.
-        self.publish(P.Decision, now, pi_H=choice.pi_H, pi_A=choice.pi_A, regime=choice.regime.label,
-                     authority=authority, x_hat=xs, p_hat=self.propensity.p_hat, policy=self.config.policy)
-        self.publish(P.State, now, authority=authority, x_hat=xs, t=(ms - self.t0_ms) / 1000.0)
-        self.pending = PendingStep(self.k, x, choice, now, ms)
+        xs = x.tolist()
+        # The decision first: the operator answers it, the state is for whoever watches. Both are
+        # built from the core's own values, encoded once (P.Outbox.encode_decision).
+        outbox, emit = self.out.outbox, self.out.emit
+        key_expr, payload = outbox.encode_decision(k, episode, now, choice.pi_H, choice.pi_A,
+                                                   REGIME_LABELS[choice.regime], authority, xs,
+                                                   self.propensity.p_hat, self.config.policy)
+        emit(Publish(key=key_expr, payload=payload))
+        key_expr, payload = outbox.encode_state(k, episode, now, authority, xs, (ms - self.t0_ms) / 1000.0)
+        emit(Publish(key=key_expr, payload=payload))
+        self.pending = PendingStep(k, x, choice, now, ms)
 
     def answer(self, msg: P.Intent | P.Setpoint, now: float) -> str | None:
         """File an answer to the pending step; the refusal reason if it is not one."""

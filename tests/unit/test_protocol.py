@@ -230,3 +230,35 @@ def test_mutated_decisions_never_raise(mutation):
         assert isinstance(out, P.Decision) and ib.accepted == 1
         assert all(math.isfinite(v) for v in out.x_hat)
         assert out.regime == P.regime_of(out.authority, out.pi_H, out.pi_A)
+
+
+# The step's two messages, encoded once (Outbox.encode_decision / encode_state): the core's domain.
+_finite = st.floats(allow_nan=False, allow_infinity=False)
+_stamp = st.one_of(st.floats(0.0, 1e11), st.integers(0, 10**11))  # the shell's time (an int in tests)
+_x_hat = st.lists(_finite, min_size=1, max_size=8)
+# The policy's choices: under H only retain (0, 0) or handoff (1, 1) (eq. 3); under A all three.
+_choice = st.sampled_from([("H", 0, 0, "retain"), ("H", 1, 1, "handoff"), ("A", 0, 0, "retain"),
+                           ("A", 1, 0, "override"), ("A", 1, 1, "handoff")])
+
+
+@given(k=st.integers(1, 2**31), episode=st.integers(0, 2**31), stamp=_stamp, choice=_choice, x_hat=_x_hat,
+       p_hat=st.one_of(st.none(), st.floats(0.0, 1.0)),
+       policy=st.sampled_from(["optimal", "theorem", "state", "always-autonomous", ""]))
+def test_the_decision_encoded_once_is_the_checked_encoding_and_is_accepted(k, episode, stamp, choice, x_hat,
+                                                                           p_hat, policy):
+    authority, pi_H, pi_A, regime = choice
+    once = outbox().encode_decision(k, episode, stamp, pi_H, pi_A, regime, authority, x_hat, p_hat, policy)
+    checked = outbox().encode(P.Decision, k=k, episode=episode, stamp=stamp, pi_H=pi_H, pi_A=pi_A, regime=regime,
+                              authority=authority, x_hat=x_hat, p_hat=p_hat, policy=policy)
+    assert once == checked
+    msg = P.Inbox("v1").receive(once[1], once[0], float(stamp))
+    assert isinstance(msg, P.Decision) and (msg.k, msg.x_hat, msg.regime, msg.p_hat) == (k, x_hat, regime, p_hat)
+
+
+@given(k=st.integers(1, 2**31), episode=st.integers(0, 2**31), stamp=_stamp,
+       authority=st.sampled_from(["H", "A"]), x_hat=_x_hat, t=_finite)
+def test_the_state_encoded_once_is_the_checked_encoding_and_is_accepted(k, episode, stamp, authority, x_hat, t):
+    once = outbox().encode_state(k, episode, stamp, authority, x_hat, t)
+    assert once == outbox().encode(P.State, k=k, episode=episode, stamp=stamp, authority=authority, x_hat=x_hat, t=t)
+    msg = P.Inbox("v1").receive(once[1], once[0], float(stamp))
+    assert isinstance(msg, P.State) and (msg.k, msg.x_hat, msg.t) == (k, x_hat, t)

@@ -1,0 +1,240 @@
+"""In-process cost of ``Arbiter.handle`` per event kind, on replayed recordings (issue 17's Core goal:
+a control-step telemetry sample at most 20 us p50).
+
+    .venv/bin/python -m bench.handle [--recording DIR ...] [--rounds 5] [--repeat 3] [--against REV]
+                                     [--callgrind]
+
+Without ``--recording`` it first records two runs on loopback (real processes, as a user runs them):
+``autonomy``, the vehicle on the wall clock (50 Hz telemetry, 10 Hz control) and internal autonomy,
+no operator, so each control step's sample is decided, published and forwarded in one ``handle``;
+``operator``, lockstep with ``flipteam operator`` answering every decision over Zenoh (intents,
+setpoints). Each round replays every recording ``--repeat`` times through a fresh core in a fresh
+process (:func:`worker`), checks that the actions are the recorded ones bit for bit, and times each
+``handle`` call with ``perf_counter_ns``. The kinds are read from the recording (so every side
+counts the same events):
+
+- ``control step``: a telemetry sample that decides step k (its actions publish a decision),
+  ``+forward`` when the setpoint goes out in the same call (no answer awaited) or ``awaiting``;
+- ``telemetry``: a sample that is no control step (filter only, or a repeat);
+- ``intent``, ``setpoint``: the operator's Zenoh samples; ``other``: the rest (ticks, liveliness...).
+
+``--against REV`` runs the same rounds on the core of git revision REV (its ``arbiter/`` exported
+with ``git archive`` into a temporary directory and put first on the worker's ``PYTHONPATH``),
+alternated with this tree's, and prints both side by side with the ratio. ``--callgrind`` adds the
+instruction count per replayed event (valgrind's callgrind, repeatable where the host's noise is
+not): the difference between a worker replaying ``repeat + 1`` and ``1`` times, over the events.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+KINDS = ("control step +forward", "control step awaiting", "telemetry", "intent", "setpoint", "other")
+GOAL = "control step +forward"
+
+
+def kind_of(record) -> str:
+    """The kind of a recorded event, from the event and the actions it caused (see the docstring)."""
+    tag = record.event.__struct_config__.tag
+    if tag == "telemetry":
+        types = [a.__struct_config__.tag for a in record.actions]
+        decided = any(a.__struct_config__.tag == "publish" and a.key.endswith("/decision") for a in record.actions)
+        if not decided:
+            return "telemetry"
+        return "control step +forward" if "forward" in types else "control step awaiting"
+    if tag == "sample":
+        channel = record.event.key.rsplit("/", 1)[-1]
+        return channel if channel in ("intent", "setpoint") else "other"
+    return "other"
+
+
+def worker(directories: list[str], repeat: int) -> dict:
+    """Replay each recording ``repeat`` times through a fresh core; ``{kind: [ns, ...]}`` and where
+    ``arbiter`` was imported from. Only :mod:`arbiter.io.recording` is used, so that the core of
+    another revision can be timed by the same code."""
+    import msgspec
+
+    import arbiter
+    from arbiter.io.recording import build_core, read
+
+    enc = msgspec.json.Encoder()
+    times: dict[str, list[int]] = {k: [] for k in KINDS}
+    clock = time.perf_counter_ns
+    for d in directories:
+        header, records, _ = read(d)
+        kinds = [kind_of(r) for r in records]
+        wanted = [[enc.encode(a) for a in r.actions] for r in records]
+        for _ in range(repeat):
+            core = build_core(header)
+            got = []
+            for rec, kind in zip(records, kinds):
+                t0 = clock()
+                actions = core.handle(rec.event)
+                t1 = clock()
+                times[kind].append(t1 - t0)
+                got.append(actions)
+            for rec, g, w in zip(records, got, wanted):  # outside the timed calls
+                if [enc.encode(a) for a in g] != w:
+                    raise SystemExit(f"{d}: record {rec.i} replayed differently: the bench times a wrong core")
+    return {"times": times, "arbiter": str(Path(arbiter.__file__).parent)}
+
+
+# ---------------------------------------------------------------------- recording
+
+
+def record(directory: Path, operator: bool, episodes: int) -> Path:
+    """One recording of ``flipteam arbiter`` with the simulated vehicle (and operator): see the docstring."""
+    from arbiter.tools.processes import Child, free_endpoint, free_port
+
+    udp, endpoint = free_port(), free_endpoint()
+    args = ["--await-operator", "10", "--operator-timeout", "2"] if operator else []
+    children = [Child("arbiter", ["arbiter", "--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint,
+                                  "--episodes", str(episodes), "--reset-vehicle", "--record", str(directory),
+                                  "--quiet", *args])]
+    try:
+        if operator:
+            children.append(Child("operator", ["operator", "--connect", endpoint, "--quiet"]))
+        clock = ["--clock", "lockstep", "--setpoint-timeout", "5"] if operator else ["--clock", "realtime"]
+        children.append(Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{udp}", "--quiet", *clock]))
+        rc = children[0].proc.wait(120 + 10 * episodes)
+        if rc != 0:
+            raise SystemExit(f"bench.handle: the arbiter exited {rc} while recording: {children[0].tail()}")
+    finally:
+        for c in reversed(children):
+            c.stop()
+    return directory
+
+
+# ---------------------------------------------------------------------- the rounds
+
+
+def run_worker(tree: Path | None, directories: list[str], repeat: int, prefix: tuple = ()) -> dict:
+    """:func:`worker` in a fresh process; ``tree``: a directory whose ``arbiter/`` is imported instead."""
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(tree), env.get("PYTHONPATH"))))
+    out = subprocess.run([*prefix, sys.executable, str(Path(__file__).resolve()), "--worker", "--repeat",
+                          str(repeat), *directories], env=env, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.splitlines()[-1])
+
+
+def callgrind(tree: Path | None, directories: list[str], repeat: int, events: int) -> float:
+    """Instructions per replayed event: callgrind's totals of ``repeat + 1`` and of 1 replays, differenced."""
+    totals = []
+    for n in (1, repeat + 1):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "callgrind.out"
+            run_worker(tree, directories, n, ("valgrind", "--tool=callgrind", f"--callgrind-out-file={out}"))
+            totals.append(next(int(line.split()[1]) for line in out.read_text().splitlines()
+                               if line.startswith("summary:")))
+    return (totals[1] - totals[0]) / (repeat * events)
+
+
+def export(rev: str) -> tuple[Path, str]:
+    """``arbiter/`` of git revision ``rev`` in a new temporary directory, and the revision's short hash."""
+    from bench.common import ROOT
+
+    short = subprocess.run(["git", "rev-parse", "--short", rev], cwd=ROOT, check=True, capture_output=True,
+                           text=True).stdout.strip()
+    tree = Path(tempfile.mkdtemp(prefix=f"bench-handle-{short}-"))
+    archive = subprocess.run(["git", "archive", rev, "arbiter"], cwd=ROOT, check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    return tree, short
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("recording", nargs="*", help=argparse.SUPPRESS)  # the worker's
+    ap.add_argument("--recording", dest="recordings", action="append", metavar="DIR",
+                    help="replay this recording (repeatable; default: record the two runs of the docstring)")
+    ap.add_argument("--episodes", type=int, default=5, help="episodes of each recording made (default 5)")
+    ap.add_argument("--rounds", type=int, default=5, help="rounds, each side in a fresh process (default 5)")
+    ap.add_argument("--repeat", type=int, default=3, help="replays of every recording per round (default 3)")
+    ap.add_argument("--against", metavar="REV", help="also time the core of git revision REV, rounds alternated")
+    ap.add_argument("--callgrind", action="store_true", help="add instructions per event (valgrind)")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(args.recording, args.repeat)))
+        return 0
+    return _bench(args)
+
+
+def _bench(args) -> int:
+    import shutil
+    import statistics
+
+    from bench.common import HostLoad, conditions, percentile, spread
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-handle-"))
+    sides: list[tuple[str, Path | None]] = [("this tree", None)]
+    try:
+        if args.against:
+            tree, short = export(args.against)
+            sides.insert(0, (short, tree))
+        dirs = args.recordings or [str(record(tmp / "autonomy", False, args.episodes)),
+                                   str(record(tmp / "operator", True, args.episodes * 4))]
+        loadavg = open("/proc/loadavg").read().split()[:3]
+        # per side, per kind: the p50/p90/p99 of each round (a round: one fresh process)
+        figures = {name: {k: {q: [] for q in (50, 90, 99)} for k in KINDS} for name, _ in sides}
+        counts: dict[str, int] = {}
+        with HostLoad() as host:
+            for _ in range(args.rounds):
+                for name, tree in sides:  # alternated: A B A B ...
+                    out = run_worker(tree, dirs, args.repeat)
+                    for k, t in out["times"].items():
+                        counts[k] = len(t) // args.repeat
+                        for q in (50, 90, 99):
+                            if t:
+                                figures[name][k][q].append(percentile(t, q) / 1e3)
+        print(f"Arbiter.handle per event kind, in process, replayed recordings {', '.join(dirs)}; "
+              f"{args.rounds} rounds x {args.repeat} replays, sides alternated, each round a fresh process; "
+              f"{conditions()}; load average {' '.join(loadavg)} at the start, {host}")
+        print("figures: the median over the rounds of each round's percentile, in us (min..max over the rounds)")
+        head = f"{'kind':<24} {'events':>6}"
+        for name, _ in sides:
+            head += f" | {name + ' p50':>22} {'p90':>7} {'p99':>7}"
+        if len(sides) == 2:
+            head += f" | {'p50 ratio':>9}"
+        print(head)
+        for k in KINDS:
+            if not counts.get(k):
+                continue
+            row = f"{k:<24} {counts[k]:>6}"
+            p50s = []
+            for name, _ in sides:
+                f = figures[name][k]
+                p50s.append(statistics.median(f[50]))
+                row += (f" | {p50s[-1]:7.1f} ({min(f[50]):5.1f}..{max(f[50]):5.1f})"
+                        f" {statistics.median(f[90]):7.1f} {statistics.median(f[99]):7.1f}")
+            if len(sides) == 2:
+                row += f" | {p50s[1] / p50s[0]:9.2f}"
+            print(row)
+        goal = [statistics.median(figures[name][GOAL][50]) for name, _ in sides if figures[name][GOAL][50]]
+        if goal:
+            print(f"goal: {GOAL} p50 <= 20 us: {spread(figures[sides[-1][0]][GOAL][50], '{:.1f}', ' us')} "
+                  f"-> {'met' if goal[-1] <= 20 else 'NOT met'}")
+        if args.callgrind:
+            events = sum(counts.values())
+            for name, tree in sides:
+                print(f"callgrind, {name}: {callgrind(tree, dirs, 1, events):,.0f} instructions per event "
+                      f"(all kinds, {events} events)")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        for _, tree in sides:
+            if tree is not None:
+                shutil.rmtree(tree, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+        sys.path.pop(0)  # run as a script (the worker): bench/'s modules must not shadow any other
+    raise SystemExit(main())
