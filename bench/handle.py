@@ -21,8 +21,8 @@ counts the same events):
 ``--against REV`` runs the same rounds on the core of git revision REV (its ``arbiter/`` exported
 with ``git archive`` into a temporary directory and put first on the worker's ``PYTHONPATH``),
 alternated with this tree's, and prints both side by side with the ratio. ``--callgrind`` adds the
-instruction count per replayed event (valgrind's callgrind, repeatable where the host's noise is
-not): the difference between a worker replaying ``repeat + 1`` and ``1`` times, over the events.
+instructions of each ``handle`` call by kind, median and p90 (valgrind's callgrind, one replay per
+side: repeatable where the host's timing is not, see :func:`callgrind`).
 """
 
 from __future__ import annotations
@@ -55,10 +55,12 @@ def kind_of(record) -> str:
     return "other"
 
 
-def worker(directories: list[str], repeat: int) -> dict:
+def worker(directories: list[str], repeat: int, check: bool = True) -> dict:
     """Replay each recording ``repeat`` times through a fresh core; ``{kind: [ns, ...]}`` and where
     ``arbiter`` was imported from. Only :mod:`arbiter.io.recording` is used, so that the core of
-    another revision can be timed by the same code."""
+    another revision can be timed by the same code. ``check``: the actions must be the recorded ones
+    (not under valgrind, whose floating point differs from the CPU's in the last bit: numpy's
+    products use fused multiply-adds)."""
     import msgspec
 
     import arbiter
@@ -81,7 +83,7 @@ def worker(directories: list[str], repeat: int) -> dict:
                 times[kind].append(t1 - t0)
                 got.append(actions)
             for rec, g, w in zip(records, got, wanted):  # outside the timed calls
-                if [enc.encode(a) for a in g] != w:
+                if check and [enc.encode(a) for a in g] != w:
                     raise SystemExit(f"{d}: record {rec.i} replayed differently: the bench times a wrong core")
     return {"times": times, "arbiter": str(Path(arbiter.__file__).parent)}
 
@@ -115,26 +117,38 @@ def record(directory: Path, operator: bool, episodes: int) -> Path:
 # ---------------------------------------------------------------------- the rounds
 
 
-def run_worker(tree: Path | None, directories: list[str], repeat: int, prefix: tuple = ()) -> dict:
+def run_worker(tree: Path | None, directories: list[str], repeat: int, prefix: tuple = (), check: bool = True) -> dict:
     """:func:`worker` in a fresh process; ``tree``: a directory whose ``arbiter/`` is imported instead."""
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(tree), env.get("PYTHONPATH"))))
     out = subprocess.run([*prefix, sys.executable, str(Path(__file__).resolve()), "--worker", "--repeat",
-                          str(repeat), *directories], env=env, check=True, capture_output=True, text=True)
+                          str(repeat), *(() if check else ("--unchecked",)), *directories], env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout.splitlines()[-1])
 
 
-def callgrind(tree: Path | None, directories: list[str], repeat: int, events: int) -> float:
-    """Instructions per replayed event: callgrind's totals of ``repeat + 1`` and of 1 replays, differenced."""
-    totals = []
-    for n in (1, repeat + 1):
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / "callgrind.out"
-            run_worker(tree, directories, n, ("valgrind", "--tool=callgrind", f"--callgrind-out-file={out}"))
-            totals.append(next(int(line.split()[1]) for line in out.read_text().splitlines()
-                               if line.startswith("summary:")))
-    return (totals[1] - totals[0]) / (repeat * events)
+def callgrind(tree: Path | None, directories: list[str]) -> dict[str, list[int]]:
+    """Instructions of each ``handle`` call, by kind: :func:`worker` replays every recording once
+    under valgrind's callgrind, which dumps its counters at every ``time.perf_counter_ns`` (the
+    worker calls it just before and just after each ``handle``, and nothing else does), so the
+    dumps alternate: a ``handle`` call, the bookkeeping between two."""
+    from arbiter.io.recording import read
+
+    kinds = [kind_of(r) for d in directories for r in read(d)[1]]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "callgrind.out"
+        run_worker(tree, directories, 1, ("valgrind", "--tool=callgrind", "--dump-before=time_perf_counter_ns",
+                                          "--dump-instr=no", f"--callgrind-out-file={out}"), check=False)
+
+        def total(n: int) -> int:
+            text = Path(f"{out}.{n}").read_text()
+            return int(text[text.index("\ntotals:") + 8:].split(None, 1)[0])
+
+        # dump 1: the start, up to the first call; then 2, 4, ...: the handle calls
+        counts: dict[str, list[int]] = {k: [] for k in KINDS}
+        for i, kind in enumerate(kinds):
+            counts[kind].append(total(2 + 2 * i))
+    return counts
 
 
 def export(rev: str) -> tuple[Path, str]:
@@ -160,9 +174,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--against", metavar="REV", help="also time the core of git revision REV, rounds alternated")
     ap.add_argument("--callgrind", action="store_true", help="add instructions per event (valgrind)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--unchecked", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        print(json.dumps(worker(args.recording, args.repeat)))
+        print(json.dumps(worker(args.recording, args.repeat, not args.unchecked)))
         return 0
     return _bench(args)
 
@@ -222,10 +237,18 @@ def _bench(args) -> int:
             print(f"goal: {GOAL} p50 <= 20 us: {spread(figures[sides[-1][0]][GOAL][50], '{:.1f}', ' us')} "
                   f"-> {'met' if goal[-1] <= 20 else 'NOT met'}")
         if args.callgrind:
-            events = sum(counts.values())
-            for name, tree in sides:
-                print(f"callgrind, {name}: {callgrind(tree, dirs, 1, events):,.0f} instructions per event "
-                      f"(all kinds, {events} events)")
+            instructions = {name: callgrind(tree, dirs) for name, tree in sides}
+            print("callgrind: instructions per handle call, median (p90) over one replay of the recordings")
+            for k in KINDS:
+                if counts.get(k):
+                    row = f"{k:<24} {counts[k]:>6}"
+                    for name, _ in sides:
+                        c = instructions[name][k]
+                        row += f" | {name:>10} {statistics.median(c):>9,.0f} ({percentile(c, 90):>9,.0f})"
+                    if len(sides) == 2:
+                        a, b = (statistics.median(instructions[name][k]) for name, _ in sides)
+                        row += f" | ratio {b / a:.2f}"
+                    print(row)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         for _, tree in sides:

@@ -3,7 +3,9 @@
 One thread runs the loop: ``epoll`` on the MAVLink sockets and a wake pipe (Zenoh callbacks
 enqueue and write one byte), then every event, in arrival order, goes through its vehicle's
 ``core.handle``; the event and its actions are recorded (``--record``, before they are carried
-out: a crash never loses the record of a setpoint sent) and the actions carried out. A Tick is
+out: a crash never loses the record of a setpoint sent) and the actions carried out: the vehicle's
+at once, the publications once every event of the wake-up has been handled, so that a setpoint
+never waits behind Zenoh (:meth:`Service._execute`). A Tick is
 fed when a core's next deadline passes (:class:`Deadlines`). HEARTBEAT to each vehicle at 1 Hz.
 (Handling Zenoh samples on Zenoh's own thread, under a lock, saved a thread switch per step
 for one vehicle but starved that thread behind the loop's MAVLink work with many: a lock is not
@@ -186,6 +188,7 @@ class Service:
         self.handle_times: list[float] = []
         self.events = 0
         self.worst_handle = 0.0
+        self.outgoing: list = []  # (core, Publish) of this wake-up, published at its end
         # Each core's next deadline, refreshed when that core has handled an event (only its own
         # events move it): the loop must not ask every core at every wake-up of a large fleet.
         self.deadlines = Deadlines()
@@ -209,22 +212,31 @@ class Service:
                 "vehicles": len(self.lanes)}
 
     def _execute(self, lane, actions) -> None:
-        core = lane.core
+        """The vehicle's actions at once, the publications at the end of the wake-up (:meth:`_publish`):
+        a step's setpoint goes to its vehicle before the step's decision and state go on Zenoh, and
+        before another vehicle's event of the same wake-up is handled. The recording keeps the
+        core's order (replay compares it); only the carrying out is reordered."""
         for a in actions:
             if isinstance(a, Publish):
-                self.zen.publish(a.key, a.payload)
-                if self.progress and a.key == core.keys.episode:
-                    e = P.decode(a.payload)
-                    total = f"/{core.config.episodes}" if core.config.episodes else ""
-                    who = f"{e.vehicle} " if len(self.lanes) > 1 else ""
-                    self.log(f"{who}episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, "
-                             f"{100 * e.human_fraction:.0f} % human, p_hat = {e.p_hat:.3f}"
-                             + (f", {e.failsafes} failsafes" if e.failsafes else ""))
+                self.outgoing.append((lane.core, a))
             elif isinstance(a, Note):
                 if self.progress:
-                    self.log(a.text if len(self.lanes) == 1 else f"{core.keys.vehicle}: {a.text}")
+                    self.log(a.text if len(self.lanes) == 1 else f"{lane.core.keys.vehicle}: {a.text}")
             else:
                 lane.mav.execute(a)
+
+    def _publish(self) -> None:
+        """The wake-up's publications, in the order the cores made them."""
+        for core, a in self.outgoing:
+            self.zen.publish(a.key, a.payload)
+            if self.progress and a.key == core.keys.episode:
+                e = P.decode(a.payload)
+                total = f"/{core.config.episodes}" if core.config.episodes else ""
+                who = f"{e.vehicle} " if len(self.lanes) > 1 else ""
+                self.log(f"{who}episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, "
+                         f"{100 * e.human_fraction:.0f} % human, p_hat = {e.p_hat:.3f}"
+                         + (f", {e.failsafes} failsafes" if e.failsafes else ""))
+        self.outgoing.clear()
 
     def feed(self, lane, ev) -> None:
         t0 = time.perf_counter()
@@ -310,9 +322,11 @@ class Service:
                     stats = self._stats()
                     for i in due:
                         self.feed(self.lanes[i], Tick(now=now, stats=stats))
+                self._publish()
             for lane in self.lanes:  # the strangers of the last second, counted (issue 14)
                 for ev in lane.mav.strangers():
                     self.feed(lane, ev)
+            self._publish()
         finally:
             if epoll:
                 poller.close()

@@ -60,3 +60,55 @@ def test_zenoh_callbacks_write_one_wake_up_byte_per_drain():
     finally:
         os.close(r)
         os.close(w)
+
+
+def test_the_setpoint_goes_to_the_vehicle_before_the_steps_decision_is_published():
+    """Internal autonomy, no operator: no answer is awaited, so the step's setpoint is sent to the
+    vehicle (a real plant, lockstep) before the step's decision and state go on Zenoh. Seen from the
+    service's real links: when its Zenoh link is asked to publish the decision or the state of step
+    (episode, k), its MAVLink link has already sent the setpoint of (episode, k) (with the
+    publications first, the last one sent was the step before's)."""
+    import threading
+
+    from arbiter.core import protocol as P
+    from arbiter.core.events import Forward
+    from arbiter.io.mavlink_link import MavlinkLink
+    from arbiter.service.loop import Lane, Service, _configure
+    from arbiter.tools.processes import Child, free_endpoint, free_port
+
+    from tests.support.stack import wait_until
+
+    udp, endpoint = free_port(), free_endpoint()
+    _, cores, zopts, _, _ = _configure(["--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint, "--quiet"])
+    sent = []  # the (episode, k) of each setpoint sent, resends apart
+    seen = []  # (channel, (episode, k) of the message, the last setpoint sent by then)
+
+    class WatchedMavlink(MavlinkLink):
+        def execute(self, action):
+            super().execute(action)
+            if isinstance(action, Forward) and not action.resend:
+                sent.append((action.episode, action.k))
+
+    class WatchedZenoh(ZenohLink):
+        def publish(self, key_expr, payload):
+            channel = key_expr.rsplit("/", 1)[-1]
+            if channel in ("decision", "state"):
+                msg = P.decode(payload)
+                seen.append((channel, (msg.episode, msg.k), sent[-1] if sent else None))
+            super().publish(key_expr, payload)
+
+    service = Service([Lane(cores[0], WatchedMavlink(f"udpin:127.0.0.1:{udp}"))], WatchedZenoh(zopts, ["v1"]),
+                      progress=False)
+    stop = threading.Event()
+    loop = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    loop.start()
+    plant = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{udp}", "--clock", "lockstep", "--quiet"])
+    try:
+        wait_until(lambda: len(seen) >= 80 or not loop.is_alive(), 60.0, "40 steps published")
+    finally:
+        stop.set()
+        plant.stop()
+        loop.join(10.0)
+    assert len(seen) >= 80 and {channel for channel, _, _ in seen} == {"decision", "state"}
+    late = [(channel, step, last) for channel, step, last in seen if last != step]
+    assert not late, late[:5]
