@@ -156,18 +156,15 @@ class Arbiter:
 
     def next_deadline(self) -> float | None:
         """The earliest time at which the core wants a :class:`Tick` (each is checked in :meth:`_on_time`)."""
-        c = self.config
-        times = [self.next_diagnostics, self._resend_due()]
-        if self.pending is not None:
-            times.append(self.pending.t_decided + self.sources.wait_limit())
-        if self.phase is RESETTING and self.t_reset is not None:
-            times.append(self.t_reset + c.reset_timeout)
-        if self.phase is WAITING and self.t_first is not None and c.await_operator > 0:
-            times.append(self.t_first + c.await_operator)
-        due = self._telemetry_due_since()
-        if due is not None:
-            times.append(due + c.telemetry_timeout)
-        return min((t for t in times if t is not None), default=None)
+        c, pending, due, earliest = self.config, self.pending, self._telemetry_due_since(), None
+        for t in (self.next_diagnostics, self._resend_due(),
+                  None if pending is None else pending.t_decided + self.sources.wait_limit(),
+                  self.t_reset + c.reset_timeout if self.phase is RESETTING and self.t_reset is not None else None,
+                  self.t_first + c.await_operator if self.phase is WAITING and self.t_first is not None
+                  and c.await_operator > 0 else None, None if due is None else due + c.telemetry_timeout):
+            if t is not None and (earliest is None or t < earliest):  # min() of a generator cost twice this
+                earliest = t
+        return earliest
 
     def _on_time(self, now: float) -> None:
         """Whatever is due at ``now``, in this order (each sees what the previous did)."""

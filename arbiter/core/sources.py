@@ -132,7 +132,7 @@ class Sources:
         """File a setpoint for the pending step; the refusal reason if it is not acceptable."""
         if len(sp.u) != self.m:
             return "step/wrong-dimension"
-        if max(abs(v) for v in sp.u) > self.u_limit:
+        if max(map(abs, sp.u)) > self.u_limit:
             return "step/over-limit"
         if sp.source == "autonomy" and not self.autonomy.external:
             return "step/autonomy-is-internal"

@@ -14,7 +14,8 @@ import numpy as np
 
 def next_authority(is_H, pi_H, pi_A, exercised):
     """alpha_{k+1} as ``is_H`` (eqs. 3-4); all arguments broadcast (bool/0-1 arrays or scalars)."""
-    if not any(isinstance(v, np.ndarray) for v in (is_H, pi_H, pi_A, exercised)):
+    if not (isinstance(is_H, np.ndarray) or isinstance(pi_H, np.ndarray) or isinstance(pi_A, np.ndarray)
+            or isinstance(exercised, np.ndarray)):  # not any() of a generator: it cost more than the rest
         # One vehicle, one step (the live service): the same logic on Python scalars, without
         # numpy's per-call overhead; the tests check it against the array form.
         if is_H:

@@ -127,7 +127,13 @@ class TablePolicy(Policy):
         if authority == "H":
             code = HANDOFF if table_H[1] < table_H[0] else RETAIN
         else:
-            code = min(range(3), key=table_A.__getitem__)  # the first minimum: ties go to the lower code
+            # The first minimum, as min(range(3), key=table_A.__getitem__) finds it, without its
+            # per-call cost: ties go to the lower code.
+            code = 0
+            if table_A[1] < table_A[code]:
+                code = 1
+            if table_A[2] < table_A[code]:
+                code = 2
         return Choice.of(code)
 
 
