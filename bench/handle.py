@@ -117,13 +117,16 @@ def record(directory: Path, operator: bool, episodes: int) -> Path:
 # ---------------------------------------------------------------------- the rounds
 
 
-def run_worker(tree: Path | None, directories: list[str], repeat: int, prefix: tuple = (), check: bool = True) -> dict:
-    """:func:`worker` in a fresh process; ``tree``: a directory whose ``arbiter/`` is imported instead."""
+def run_worker(tree: Path | None, directories: list[str], repeat: int, prefix: tuple = (),
+               check: bool = True) -> dict:
+    """:func:`worker` in a fresh process (under ``prefix``, e.g. valgrind); ``tree``: a directory whose
+    ``arbiter/`` is imported instead of this tree's."""
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(tree), env.get("PYTHONPATH"))))
-    out = subprocess.run([*prefix, sys.executable, str(Path(__file__).resolve()), "--worker", "--repeat",
-                          str(repeat), *(() if check else ("--unchecked",)), *directories], env=env, check=True, capture_output=True, text=True)
+    argv = [*prefix, sys.executable, str(Path(__file__).resolve()), "--worker", "--repeat", str(repeat),
+            *(() if check else ("--unchecked",)), *directories]
+    out = subprocess.run(argv, env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout.splitlines()[-1])
 
 

@@ -38,11 +38,13 @@ class PendingStep:
     """Step k decided and published, waiting for its answers: the operator's intent and the
     setpoints, by source, each matched by (episode, k)."""
 
-    __slots__ = ("k", "x", "choice", "t_decided", "intent", "setpoints", "time_boot_ms")
+    __slots__ = ("k", "x", "choice", "t_decided", "intent", "setpoints", "time_boot_ms", "xs")
 
-    def __init__(self, k: int, x: np.ndarray, choice: Choice, t_decided: float, time_boot_ms: int):
+    def __init__(self, k: int, x: np.ndarray, choice: Choice, t_decided: float, time_boot_ms: int,
+                 xs: list[float] | None = None):
         self.k, self.x, self.choice, self.t_decided = k, x, choice, t_decided
         self.time_boot_ms = time_boot_ms
+        self.xs = x.tolist() if xs is None else xs  # x_hat in Python floats: the wire's, and eq. 5's
         self.intent: P.Intent | None = None
         self.setpoints: dict[str, P.Setpoint] = {}
 

@@ -128,7 +128,7 @@ class StepCycle:
         emit(Publish(key=key_expr, payload=payload))
         key_expr, payload = outbox.encode_state(k, episode, now, authority, xs, (ms - self.t0_ms) / 1000.0)
         emit(Publish(key=key_expr, payload=payload))
-        self.pending = PendingStep(k, x, choice, now, ms)
+        self.pending = PendingStep(k, x, choice, now, ms, xs)
 
     def answer(self, msg: P.Intent | P.Setpoint, now: float) -> str | None:
         """File an answer to the pending step; the refusal reason if it is not one."""
@@ -190,7 +190,8 @@ class StepCycle:
         # h is paid when the team policy calls for the human (pi_H = 1, attempted or not, as
         # offline) and when the human acts uncalled for (a spontaneous override); a release is
         # a handoff the person makes: both agents act, h and a (pi_H = pi_A = 1).
-        a.step(k, p.x, self.is_H, max(choice.pi_H, pi_H), 1 if release else choice.pi_A, next_H)
+        # x_hat in floats (p.xs): eq. 5 on the array would iterate numpy scalars
+        a.step(k, p.xs, self.is_H, max(choice.pi_H, pi_H), 1 if release else choice.pi_A, next_H)
         if release:
             a.release_steps.append(k)
             self.releases += 1
