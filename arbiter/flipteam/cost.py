@@ -12,7 +12,12 @@ from .model import TeamModel
 
 
 def quadratic(M: list, x: list) -> float:
-    """``x' M x`` for one state, in floats: the columns of ``x @ M``, then their dot with x."""
+    """``x' M x`` for one state, in floats: the columns of ``x @ M``, then their dot with x, summed
+    in this order from 0.0 (recordings hold the bits of the episodes' J)."""
+    if len(x) == 2:  # the paper's altitude model: the same sums unrolled, without the loops' cost
+        (m00, m01), (m10, m11) = M
+        x0, x1 = x
+        return (0.0 + (0.0 + x0 * m00 + x1 * m10) * x0) + (0.0 + x0 * m01 + x1 * m11) * x1
     total = 0.0
     for j, xj in enumerate(x):
         column = 0.0

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from tests.support.models import random_model, small_models
 
@@ -183,3 +183,25 @@ def test_stage_and_terminal_cost_in_floats_equal_the_matrix_forms(data):
         for is_H in (True, False):
             G = model.G_H_terminal if is_H else model.G_A_terminal
             assert terminal_cost(model, list(x), is_H) == pytest.approx(x @ G @ x, rel=1e-12, abs=1e-12)
+
+
+_entry = st.floats(-1e6, 1e6)  # -0.0 included
+
+
+@given(M=st.lists(st.lists(_entry, min_size=2, max_size=2), min_size=2, max_size=2),
+       x=st.lists(_entry, min_size=2, max_size=2))
+@example(M=[[-1.0, -1.0], [-1.0, -1.0]], x=[0.0, 0.0])  # -0.0 products: the sums must start from 0.0
+def test_the_two_state_quadratic_gives_the_bits_of_the_loops(M, x):
+    """cost.quadratic's unrolled n = 2 case sums in the loops' order from 0.0, so the episodes' J
+    of every recording keep their bits (signed zeros too)."""
+    import struct
+
+    from arbiter.flipteam.cost import quadratic
+
+    want = 0.0
+    for j in range(2):
+        column = 0.0
+        for i in range(2):
+            column += x[i] * M[i][j]
+        want += column * x[j]
+    assert struct.pack("<d", quadratic(M, x)) == struct.pack("<d", want)
