@@ -1,5 +1,6 @@
-"""In-process cost of ``Arbiter.handle`` per event kind, on replayed recordings (issue 17's Core goal:
-a control-step telemetry sample at most 20 us p50).
+"""In-process cost of Arbiter.handle per event kind, on replayed recordings (issue 17).
+
+Issue 17's Core goal: a control-step telemetry sample at most 20 us p50.
 
     .venv/bin/python -m bench.handle [--recording DIR ...] [--rounds 5] [--repeat 3] [--against REV]
                                      [--callgrind]
@@ -171,11 +172,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("recording", nargs="*", help=argparse.SUPPRESS)  # the worker's
     ap.add_argument("--recording", dest="recordings", action="append", metavar="DIR",
                     help="replay this recording (repeatable; default: record the two runs of the docstring)")
-    ap.add_argument("--episodes", type=int, default=5, help="episodes of each recording made (default 5)")
+    ap.add_argument("--episodes", type=int, default=5,
+                    help="episodes of the autonomy recording made (default 5; the operator's: 4x)")
     ap.add_argument("--rounds", type=int, default=5, help="rounds, each side in a fresh process (default 5)")
     ap.add_argument("--repeat", type=int, default=3, help="replays of every recording per round (default 3)")
     ap.add_argument("--against", metavar="REV", help="also time the core of git revision REV, rounds alternated")
-    ap.add_argument("--callgrind", action="store_true", help="add instructions per event (valgrind)")
+    ap.add_argument("--callgrind", action="store_true", help="add the instructions of each call, by kind (valgrind)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--unchecked", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)

@@ -212,10 +212,11 @@ class Service:
                 "vehicles": len(self.lanes)}
 
     def _execute(self, lane, actions) -> None:
-        """The vehicle's actions at once, the publications at the end of the wake-up (:meth:`_publish`):
-        a step's setpoint goes to its vehicle before the step's decision and state go on Zenoh, and
-        before another vehicle's event of the same wake-up is handled. The recording keeps the
-        core's order (replay compares it); only the carrying out is reordered."""
+        """The vehicle's actions at once, the publications once the wake-up's events (then its Ticks)
+        are handled (:meth:`_publish`): a step's setpoint goes to its vehicle before the step's
+        decision and state go on Zenoh, and before another vehicle's event of the same wake-up is
+        handled. The recording keeps the core's order (replay compares it); only the carrying out
+        is reordered."""
         for a in actions:
             if isinstance(a, Publish):
                 self.outgoing.append((lane.core, a))
@@ -316,6 +317,7 @@ class Service:
                     events.sort(key=lambda pair: pair[1].now)  # stable: arrival order across the links
                 for lane, ev in events:
                     self.feed(lane, ev)
+                self._publish()  # before the Ticks: a decision does not wait for the diagnostics
                 now = time.time()
                 due = self.deadlines.pop_due(now)
                 if due:
