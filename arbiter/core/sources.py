@@ -38,11 +38,13 @@ class PendingStep:
     """Step k decided and published, waiting for its answers: the operator's intent and the
     setpoints, by source, each matched by (episode, k)."""
 
-    __slots__ = ("k", "x", "choice", "t_decided", "intent", "setpoints", "time_boot_ms")
+    __slots__ = ("k", "x", "choice", "t_decided", "intent", "setpoints", "time_boot_ms", "xs")
 
-    def __init__(self, k: int, x: np.ndarray, choice: Choice, t_decided: float, time_boot_ms: int):
+    def __init__(self, k: int, x: np.ndarray, choice: Choice, t_decided: float, time_boot_ms: int,
+                 xs: list[float] | None = None):
         self.k, self.x, self.choice, self.t_decided = k, x, choice, t_decided
         self.time_boot_ms = time_boot_ms
+        self.xs = x.tolist() if xs is None else xs  # x_hat in Python floats: the wire's, and eq. 5's
         self.intent: P.Intent | None = None
         self.setpoints: dict[str, P.Setpoint] = {}
 
@@ -92,7 +94,7 @@ class AutonomySource:
 
     def offer(self, step: PendingStep, now: float, expired: bool):
         if not self.external:
-            return [float(v) for v in self.W[step.k - 1] @ step.x]
+            return (self.W[step.k - 1] @ step.x).tolist()  # numpy's product: recordings hold its bits
         if "autonomy" in step.setpoints:
             return list(step.setpoints["autonomy"].u)
         if not expired and self.t_heard is not None and now - self.t_heard <= self.timeout:
@@ -132,7 +134,7 @@ class Sources:
         """File a setpoint for the pending step; the refusal reason if it is not acceptable."""
         if len(sp.u) != self.m:
             return "step/wrong-dimension"
-        if max(abs(v) for v in sp.u) > self.u_limit:
+        if max(map(abs, sp.u)) > self.u_limit:
             return "step/over-limit"
         if sp.source == "autonomy" and not self.autonomy.external:
             return "step/autonomy-is-internal"
@@ -150,7 +152,7 @@ class Sources:
             if u is WAIT:
                 return None
             if u is not None:
-                clipped = max(abs(v) for v in u) > self.u_limit
+                clipped = max(map(abs, u)) > self.u_limit
                 if clipped:  # only autonomy's can be: a source's setpoint beyond the limit is refused
                     u = [float(np.clip(v, -self.u_limit, self.u_limit)) for v in u]
                 return Selection(u, source.name, clipped)
