@@ -106,8 +106,11 @@ PLANT = ("--clock", "lockstep", "--initial-altitude", str(TARGET + 1.0), "--init
 
 def test_without_faults_the_lockstep_descent_is_exactly_the_direct_one():
     delay = Faults(delay=2.0)  # a fixed delay keeps order: lockstep must not notice it
-    with direct(*PLANT) as (p0, l0, _), proxied(*PLANT) as (p1, l1, x1), \
-            proxied(*PLANT, to_ground=delay, to_vehicle=delay) as (p2, l2, x2):
+    # The three plants wait while the others descend, and a loaded host can pause this process
+    # for over a second: their failsafe (1 s of wall time by default) is not what is tested here.
+    plant = (*PLANT, "--setpoint-timeout", "60")
+    with direct(*plant) as (p0, l0, _), proxied(*plant) as (p1, l1, x1), \
+            proxied(*plant, to_ground=delay, to_vehicle=delay) as (p2, l2, x2):
         ref = descent(l0, 30)
         assert descent(l1, 30) == ref
         assert descent(l2, 30) == ref
