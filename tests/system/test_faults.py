@@ -122,9 +122,12 @@ def test_operator_lost_or_hung(tmp_path, sig, holding):
     else:
         assert not fails and not by_operator, (fails, by_operator)
     assert [f for t, f in during if t > detected and f.source != "autonomy"] == []
-    # ... and the steps went on without it, none missed.
-    ks = [(f.episode, f.k) for _, f in during if not f.resend]
-    assert ks[0] in ((d.episode, d.k), (d.episode, d.k + 1)) and ks == _consecutive(ks[0], len(ks)), ks
+    # ... and the steps went on without it, none missed: from step k of the decision the signal
+    # followed (forwarded before the signal, if this process was slow to send it, or after).
+    ks = [(f.episode, f.k) for t, f in forwards(records)
+          if t < t_cont and not f.resend and (f.episode, f.k) >= (d.episode, d.k)]
+    assert ks[0] == (d.episode, d.k) and ks == _consecutive(ks[0], len(ks)), ks
+    assert len([x for x in during if not x[1].resend]) >= 5, during
     what = {signal.SIGSTOP: "SIGSTOP (hung)", signal.SIGKILL: "kill -9"}[sig]
     line = (f"operator {what} {'holding' if holding else 'not holding'} authority: liveliness gone "
             f"{gone - t_sig:.2f} s after the signal (lease 1 s)")
