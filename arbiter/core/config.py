@@ -9,13 +9,18 @@ from typing import Literal
 import msgspec
 
 from ..flipteam.scenario import Scenario
-from ..flipteam.names import LivePolicy
+from ..flipteam.names import EPISODE_FORGETTING, FORGETTING, LivePolicy
 
 #: Fields that older versions wrote in a recording's header and this one no longer has: a reader
 #: of recordings drops them (see :func:`arbiter.io.recording.read`) so that old recordings replay.
 #: ``adapt_directions`` (0.1.0) was never read: the live adaptive re-solves use the optimum's
 #: default direction set.
 RETIRED_FIELDS = frozenset({"adapt_directions"})
+#: Fields added since recordings were first made, with the value that gives the behaviour of the
+#: code before them: a recording whose configuration lacks one replays with that value, not with
+#: today's default. ``episode_forgetting`` (gamma_e): before it the counts were discounted per
+#: opportunity only, i.e. gamma_e = 1.
+ADDED_FIELDS = {"episode_forgetting": 1.0}
 
 
 class ConfigurationError(ValueError):
@@ -34,8 +39,8 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # (recordings made before these fields existed replay with it).
     learn: bool = False
     explore: Literal["thompson-first", "thompson", "optimistic", "ucb", "greedy"] = "thompson-first"
-    forgetting: float = 0.98  # gamma of the discounted counts, per opportunity (learn)
-    episode_forgetting: float = 0.997  # gamma_e of the discounted counts, per episode (learn)
+    forgetting: float = FORGETTING  # gamma of the discounted counts, per opportunity (learn)
+    episode_forgetting: float = EPISODE_FORGETTING  # gamma_e of the discounted counts, per episode (learn)
     learn_directions: int = 512  # direction set of the grid's optima (learn, policy optimal)
     autonomy: Literal["internal", "external"] = "internal"
     operator_timeout: float = 0.25  # s for the operator's answer to a decision

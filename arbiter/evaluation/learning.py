@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..flipteam.model import TeamModel
+from ..flipteam.names import EPISODE_FORGETTING, FORGETTING
 from ..flipteam.propensity import (THOMPSON_FIRST, AdaptiveProfile, EpisodeCounts, OperatorTruth, PolicyGrid,
                                    override_uniform, solver)
 from ..flipteam.scenario import episode_x1
@@ -28,8 +29,8 @@ class LearnSettings:
     """The learner's settings; the defaults are the live ``ArbiterConfig``'s."""
 
     prior_weight: float = 1.0  # Beta pseudo-count of the believed profile
-    forgetting: float = 0.98  # gamma: the counts of an opportunity i opportunities ago weigh gamma^i
-    episode_forgetting: float = 0.997  # gamma_e: and those of e episodes ago gamma_e^e
+    forgetting: float = FORGETTING  # gamma: the counts of an opportunity i opportunities ago weigh gamma^i
+    episode_forgetting: float = EPISODE_FORGETTING  # gamma_e: and those of e episodes ago gamma_e^e
     explore: str = THOMPSON_FIRST
     policy: str = "optimal"  # the live policy the grid is solved for (theorem, state, optimal)
     n_directions: int = 512  # direction set of the grid's and the oracle's optima

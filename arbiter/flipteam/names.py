@@ -41,3 +41,15 @@ LivePolicy = StrEnum("LivePolicy", [(s.live.upper(), s.live) for s in Strategy i
 LivePolicy.__doc__ = "A live Flip-Team policy: a :class:`Strategy` of the arbiter, by its short name."
 LivePolicy.strategy = property(lambda self: Strategy(_LIVE_PREFIX + self.value))  # type: ignore[attr-defined]
 LivePolicy.__module__ = __name__
+
+
+#: The exploration rules of the learning arbiter (docs/mathematics.md, "Learning the operator"),
+#: the first the default (``--explore``).
+THOMPSON_FIRST, THOMPSON, OPTIMISTIC, UCB, GREEDY = "thompson-first", "thompson", "optimistic", "ucb", "greedy"
+EXPLORATIONS = (THOMPSON_FIRST, THOMPSON, OPTIMISTIC, UCB, GREEDY)
+
+#: The learner's discounts of its Beta counts (docs/mathematics.md): gamma per opportunity
+#: (``--forgetting``) and gamma_e per episode (``--episode-forgetting``), the defaults of the live
+#: arbiter, of ``flipteam learn`` and of the offline learner alike.
+FORGETTING = 0.98
+EPISODE_FORGETTING = 0.997

@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from .names import EPISODE_FORGETTING, EXPLORATIONS, FORGETTING, GREEDY, OPTIMISTIC, THOMPSON, THOMPSON_FIRST, UCB  # noqa: F401 (re-exported)
 from .model import TeamModel
 from .policy import Policy
 
@@ -129,9 +130,6 @@ def pooled(N, M, prior: float | None = None, prior_weight: float = 0.0) -> float
 #: and steps of 0.25 to +-6, enough to take any believed p_k in [0.01, 0.99] to near 0 or 1.
 THETAS = np.round(np.arange(-24, 25) * 0.25, 2)
 
-#: The exploration rules of the learning arbiter (docs/mathematics.md, "Learning the operator").
-THOMPSON_FIRST, THOMPSON, OPTIMISTIC, UCB, GREEDY = "thompson-first", "thompson", "optimistic", "ucb", "greedy"
-EXPLORATIONS = (THOMPSON_FIRST, THOMPSON, OPTIMISTIC, UCB, GREEDY)
 #: The credible level of the upper credible bound rule.
 UCB_LEVEL = 0.9
 #: thompson-first: Thompson sampling until the discounted opportunities (sum N_k) reach this, then

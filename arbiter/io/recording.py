@@ -22,7 +22,7 @@ from pathlib import Path
 import msgspec
 
 from ..core.arbitration import Action, Arbiter, ArbiterConfig, Event
-from ..core.config import RETIRED_FIELDS
+from ..core.config import ADDED_FIELDS, RETIRED_FIELDS
 from ..flipteam.scenario import loads
 
 FORMAT = "flipteam-recording"
@@ -96,17 +96,17 @@ class EventLog:
 
 
 def _decode_header(line: bytes) -> Header:
-    """The header, strict; a configuration field an older version wrote and this one retired
-    (:data:`arbiter.core.config.RETIRED_FIELDS`) is dropped, so that old recordings replay."""
-    try:
-        return _header_decoder.decode(line)
-    except msgspec.ValidationError:
-        doc = msgspec.json.decode(line)
-        config = doc.get("config") if isinstance(doc, dict) else None
-        if not (isinstance(config, dict) and RETIRED_FIELDS & config.keys()):
-            raise
-        doc["config"] = {name: value for name, value in config.items() if name not in RETIRED_FIELDS}
-        return msgspec.convert(doc, Header)
+    """The header, strict, read as the version that wrote it ran: a configuration field that an
+    older version wrote and this one retired (:data:`arbiter.core.config.RETIRED_FIELDS`) is
+    dropped, and one added since (:data:`arbiter.core.config.ADDED_FIELDS`) that it lacks takes
+    the value of the code before it, so that old recordings replay."""
+    doc = msgspec.json.decode(line)
+    config = doc.get("config") if isinstance(doc, dict) else None
+    if not isinstance(config, dict):
+        return _header_decoder.decode(line)  # no configuration: the strict decoder says what is wrong
+    doc["config"] = {**{name: value for name, value in ADDED_FIELDS.items() if name not in config},
+                     **{name: value for name, value in config.items() if name not in RETIRED_FIELDS}}
+    return msgspec.convert(doc, Header)
 
 
 def read(directory: str | Path) -> tuple[Header, list[Record], str | None]:

@@ -26,7 +26,7 @@ import time
 
 from ..core import protocol as P
 from ..core.events import Note, Publish, Tick  # not core.arbitration: `--help` must not load filterpy/scipy
-from ..flipteam.names import LivePolicy
+from ..flipteam.names import EPISODE_FORGETTING, EXPLORATIONS, FORGETTING, LivePolicy
 from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, fleet_vehicles, non_negative,
                       non_negative_int, positive, positive_int, run_command, zenoh_options)
 
@@ -53,10 +53,12 @@ def build_parser() -> OneLineParser:
     a("--learn", action="store_true",
       help="learn the operator: discounted counts, exploration, a grid of policies solved before the start "
            "(docs/mathematics.md, \"Learning the operator\")")
-    a("--explore", choices=("thompson-first", "thompson", "optimistic", "ucb", "greedy"), default="thompson-first",
-      help="with --learn: the exploration rule (default thompson-first)")
-    a("--forgetting", type=positive, default=0.98, metavar="G",
-      help="with --learn: the counts of an opportunity i opportunities ago weigh G^i, G in (0, 1] (default 0.98)")
+    a("--explore", choices=EXPLORATIONS, default=EXPLORATIONS[0],
+      help="with --learn: the exploration rule (default %(default)s)")
+    a("--forgetting", type=positive, default=FORGETTING, metavar="G",
+      help="with --learn: the counts of an opportunity i opportunities ago weigh G^i, G in (0, 1] (default %(default)s)")
+    a("--episode-forgetting", type=positive, default=EPISODE_FORGETTING, metavar="GE",
+      help="with --learn: and those of an episode e episodes ago GE^e, GE in (0, 1] (default %(default)s)")
     a("--autonomy", choices=("internal", "external"), default="internal",
       help="internal: w = W x_hat in the arbiter; external: setpoints on flipteam/<vehicle>/autonomy/setpoint")
     a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
@@ -103,7 +105,7 @@ def _configure(argv):
         raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
     cfg = dict(
         policy=args.policy, adaptive=args.adaptive, adapt_every=args.adapt_every,
-        learn=args.learn, explore=args.explore, forgetting=args.forgetting,
+        learn=args.learn, explore=args.explore, forgetting=args.forgetting, episode_forgetting=args.episode_forgetting,
         autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,

@@ -15,6 +15,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..flipteam.names import EPISODE_FORGETTING, EXPLORATIONS, FORGETTING
 from ..io.cli import ConfigError, OneLineParser, floats, non_negative_int, positive_int, run_command
 
 PROG = "flipteam learn"
@@ -33,12 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", type=positive_int, default=500, help="episodes in sequence (default 500)")
     ap.add_argument("--seed", type=non_negative_int, default=0, help="x_1, the operator's and the learner's draws (default 0)")
     ap.add_argument("--window", type=positive_int, default=50, metavar="W", help="episodes per row (default 50)")
-    ap.add_argument("--explore", choices=("thompson-first", "thompson", "optimistic", "ucb", "greedy"), default="thompson-first",
-                    help="the exploration rule (default thompson-first)")
-    ap.add_argument("--forgetting", type=float, default=0.98, metavar="G",
-                    help="discount of the counts per opportunity, in (0, 1] (default 0.98)")
-    ap.add_argument("--episode-forgetting", type=float, default=0.997, metavar="GE",
-                    help="discount of the counts per episode, in (0, 1] (default 0.997)")
+    ap.add_argument("--explore", choices=EXPLORATIONS, default=EXPLORATIONS[0],
+                    help="the exploration rule (default %(default)s)")
+    ap.add_argument("--forgetting", type=float, default=FORGETTING, metavar="G",
+                    help="discount of the counts per opportunity, in (0, 1] (default %(default)s)")
+    ap.add_argument("--episode-forgetting", type=float, default=EPISODE_FORGETTING, metavar="GE",
+                    help="discount of the counts per episode, in (0, 1] (default %(default)s)")
     ap.add_argument("--prior-weight", type=float, default=1.0, metavar="W0",
                     help="Beta pseudo-count of the belief (default 1)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")

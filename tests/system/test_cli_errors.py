@@ -13,6 +13,7 @@ from tests.support.processes import ROOT, one_line_error
 BAD = [
     (["arbiter", "--fleet", "0"], "--fleet"),
     (["arbiter", "--lease-ms", "soon"], "--lease-ms"),
+    (["arbiter", "--learn", "--episode-forgetting", "2"], "episode-forgetting: must lie in (0, 1]"),
     (["demo", "--policy", "flipteam-optimal"], "--policy"),
     (["demo", "--episodes", "1"], "--episodes"),
     (["demo", "--seed", "-1"], "--seed"),
