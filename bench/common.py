@@ -89,6 +89,19 @@ class HostLoad:
         return f"host steal {100 * self.steal:.0f} %, busy {100 * self.busy:.0f} %"
 
 
+def task_cpu_seconds(pid: int, tid: int | None = None) -> float | None:
+    """CPU time (user + system) one thread ``tid`` of process ``pid`` (default its main thread,
+    ``tid == pid``) has used so far (Linux /proc), None once it has gone. A service that runs one
+    Python thread is at its limit when that thread's share nears a core, whatever its other
+    threads take."""
+    try:
+        with open(f"/proc/{pid}/task/{pid if tid is None else tid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 # ---------------------------------------------------------------------- child processes
 
 

@@ -14,9 +14,15 @@ Three processes, whatever N:
   attached to one Zenoh session, each answering its vehicle's decisions.
 
 For each N the run lasts ``--seconds`` after a warm-up; the table gives the CPU of each process
-(share of one core), the latency p50/p99, drops, and the arbiter's own counts.
+(share of one core), of the arbiter's loop thread (the one Python thread that does all the
+MAVLink and core work: the fleet breaks when it nears a core), the arbiter's cost per
+vehicle-second (its CPU, all threads, over N), the latency p50/p99, drops, and the arbiter's own
+counts. ``--repeat R`` runs the sizes R times, round after round (each process fresh), and ends
+with the median and spread of each size's runs; ``--baseline DIR`` runs, in every round, the
+arbiter of another checkout (e.g. ``git worktree add /tmp/base COMMIT``) right after this one's,
+the same vehicles and operators driving both: side by side in one run, on the same host.
 
-    .venv/bin/python -m bench.fleet [--vehicles 1,10,50,100,200] [--seconds 20]
+    .venv/bin/python -m bench.fleet [--vehicles 1,10,50,100,200] [--seconds 20] [--repeat 3] [--baseline DIR]
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ import time
 import numpy as np
 
 from arbiter.tools.processes import cpu_seconds, free_ports
-from bench.common import HostLoad, bench_command, conditions, percentile, spawn
+from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, task_cpu_seconds
 
 RATE_HZ = 50.0
 DT_MS = 100  # the scenario's control step
@@ -190,8 +196,10 @@ def run_operators(n: int, endpoint: str, stop: threading.Event) -> None:
 # ---------------------------------------------------------------------- orchestration
 
 
-def _spawn(argv: list[str]) -> subprocess.Popen:
-    return spawn(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def _spawn(argv: list[str], tree: str | None = None) -> subprocess.Popen:
+    """A child of this checkout, or (``tree``) of another: run from it, its packages first."""
+    kw = {} if tree is None else {"cwd": tree, "env": {**os.environ, "PYTHONPATH": tree}}
+    return spawn(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
 class _Lines:
@@ -215,7 +223,7 @@ class _Lines:
 
 
 def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry",
-            aligned: bool = False, learn: bool = False) -> dict:
+            aligned: bool = False, learn: bool = False, tree: str | None = None) -> dict:
     base = free_ports(n)
     me = bench_command("fleet")
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
@@ -228,7 +236,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
             arbs.append(_spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(share[j]),
                                 "--fleet-start", str(starts[j]), "--mavlink", f"udpin:127.0.0.1:{base + starts[j] - 1}",
                                 "--listen", endpoints[j], "--estimator-rate", estimator_rate,
-                                *(("--learn",) if learn else ())]))
+                                *(("--learn",) if learn else ())], tree))
             logs.append(_Lines(arbs[-1]))
         for j, log in enumerate(logs):
             log.wait_for(f"{share[j]} vehicles v{starts[j]}..v{starts[j] + share[j] - 1}:", 1, 120)
@@ -239,11 +247,14 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
                       "--seconds", str(seconds), "--warmup", str(warmup), *(("--aligned",) if aligned else ())])
         time.sleep(warmup)
         procs = [("arbiter", p) for p in arbs] + [("vehicles", veh), ("operators", ops)]
+        load = os.getloadavg()[0]
         cpu0 = [cpu_seconds(p.pid) for _, p in procs]
+        loop0 = [task_cpu_seconds(p.pid) for p in arbs]
         t0 = time.monotonic()
         with HostLoad() as host:
             time.sleep(seconds * 0.95)
         cpu1 = [cpu_seconds(p.pid) for _, p in procs]
+        loop1 = [task_cpu_seconds(p.pid) for p in arbs]
         span = time.monotonic() - t0
         out, err = veh.communicate(timeout=seconds + 60)
         if veh.returncode != 0:
@@ -263,6 +274,12 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
     for (name, _), a, b in zip(procs, cpu0, cpu1):
         if a is not None and b is not None:
             res["cpu"][name] = res["cpu"].get(name, 0.0) + (b - a) / span
+    # the busiest arbiter's loop thread (one per arbiter process)
+    res["loop"] = max(((b - a) / span for a, b in zip(loop0, loop1) if a is not None and b is not None),
+                      default=float("nan"))
+    # the arbiters' CPU per vehicle-second [ms]: 1 core for 1 s is 1000 ms
+    res["cost_ms"] = 1000.0 * res["cpu"].get("arbiter", float("nan")) / n
+    res["load"] = load
     res["refused"] = sum(sum(s["refused"].values()) for s in stats)
     reasons: dict = {}
     for st in stats:
@@ -294,6 +311,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="arbiter processes sharing the fleet (vehicles partitioned; default %(default)s)")
     ap.add_argument("--learn", action="store_true",
                     help="the arbiters learn the operator (--learn: a policy per episode from the grid solved at start)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="rounds of the sizes, each process fresh; with more than one, the median of each size's runs")
+    ap.add_argument("--baseline", metavar="DIR",
+                    help="another checkout whose arbiter runs after this one's in every round (side by side)")
     args = ap.parse_args(argv)
     if args.mode == "vehicles":
         print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup, args.aligned)))
@@ -304,20 +325,42 @@ def main(argv: list[str] | None = None) -> int:
         run_operators(args.n, args.endpoint, stop)
         return 0
     sizes = [int(v) for v in args.vehicles.split(",")]
+    trees = [None] if args.baseline is None else [None, os.path.abspath(args.baseline)]
     print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, Kalman filter at the {args.estimator_rate} rate; CPU in cores (arbiter: all of them); latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles process read it; steal: the host's CPU time taken by the hypervisor")
-    print(f"{'N':>4} {'arbiter':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} {'drops':>6} "
-          f"{'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'refused':>8} {'failsafes':>9} {'steal':>6}")
-    for n in sizes:
-        r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned, args.learn)
-        c = r["cpu"]
-        print(f"{n:>4} {c.get('arbiter', float('nan')):>8.2f} {c.get('vehicles', float('nan')):>9.2f} "
-              f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
-              f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} "
-              f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
-              f"{r['failsafes']:>9} {100 * r['steal']:>5.0f}%"
-              + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
+          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, Kalman filter at the {args.estimator_rate} rate; "
+          f"{args.repeat} round(s) of the sizes{'' if args.baseline is None else f', in each round this checkout (this) then {trees[1]} (base)'}; "
+          "CPU in cores (arbiter: all of its threads; loop: the arbiter's loop thread); ms/veh-s: the arbiter's CPU per "
+          "vehicle-second; latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles "
+          "process read it; load: the 1-minute load average at the start of the measurement; steal: the host's CPU "
+          "time taken by the hypervisor during it")
+    tree_col = f"{'tree':>5} " if args.baseline is not None else ""
+    print(f"{'N':>4} {tree_col}{'arbiter':>8} {'loop':>5} {'ms/veh-s':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} "
+          f"{'drops':>6} {'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'refused':>8} {'failsafes':>9} {'load':>5} {'steal':>6}")
+    runs: dict = {}
+    for _ in range(args.repeat):
+        for n in sizes:
+            for tree in trees:
+                r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned,
+                            args.learn, tree)
+                runs.setdefault((n, tree), []).append(r)
+                c = r["cpu"]
+                name = (f"{'this' if tree is None else 'base':>5} " if args.baseline is not None else "")
+                print(f"{n:>4} {name}{c.get('arbiter', float('nan')):>8.2f} {r['loop']:>5.2f} {r['cost_ms']:>8.2f} "
+                      f"{c.get('vehicles', float('nan')):>9.2f} "
+                      f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
+                      f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} "
+                      f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
+                      f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}%"
+                      + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
+    if args.repeat > 1:
+        for (n, tree), rs in runs.items():
+            name = "" if args.baseline is None else (" this" if tree is None else " base")
+            print(f"N = {n}{name}: p99 {spread([r['p99_ms'] or float('nan') for r in rs], '{:.2f}', ' ms')}; "
+                  f"drops {spread([r['drops'] for r in rs])}; "
+                  f"{spread([r['cost_ms'] for r in rs], '{:.2f}', ' ms')} of arbiter CPU per vehicle-second; "
+                  f"loop thread {spread([r['loop'] for r in rs], '{:.2f}', ' cores')}; "
+                  f"steal {spread([100 * r['steal'] for r in rs], '{:.0f}', ' %')}")
     return 0
 
 
