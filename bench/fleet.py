@@ -73,8 +73,8 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
     it is kept too (``p99_seen_ms``). The telemetry frames are packed with
     :class:`arbiter.io.mavlink.FrameCodec`, the setpoints read with it (pymavlink's own
     packing made this load generator take 0.38 cores at 100 vehicles)."""
-    from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED,
-                                        SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram, split_frames)
+    from arbiter.io.mavlink import SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram, split_frames
+    from bench.mavlink_rx import telemetry_datagram
 
     sel = selectors.DefaultSelector()
     vehicles = []
@@ -128,10 +128,7 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
             h, vel = h + dt * vel + dt * dt / 2 * u, vel + dt * u
             v["h"], v["vel"] = h, vel
             seq = v["seq"]
-            frame = (ALTITUDE.frame(seq, 1, 1, ms * 1000, h, 488 + h, h, h, h, -1.0)
-                     + GLOBAL_POSITION_INT.frame((seq + 1) % 256, 1, 1, ms, 473977420, 85455940,
-                                                 int((488 + h) * 1000), int(h * 1000), 0, 0, int(-vel * 100), 65535)
-                     + LOCAL_POSITION_NED.frame((seq + 2) % 256, 1, 1, ms, 0.0, 0.0, -h, 0.0, 0.0, -vel))
+            frame = telemetry_datagram(seq, ms, h, vel)
             v["seq"] = (seq + 3) % 256
             if ms % DT_MS == 0:
                 v["sent"] = {k: t for k, t in v["sent"].items() if k >= ms - 5 * DT_MS}

@@ -271,26 +271,34 @@ def parse_datagram(mav, data: bytes) -> tuple[list, int, int]:
     return messages, errors, truncated
 
 
-def split_frames(data: bytes) -> list[tuple[int, bytes]] | None:
-    """``(msgid, frame)`` of every frame of a datagram, from the headers alone (no decoding, no
-    CRC check), or None if the bytes do not split cleanly into MAVLink 1/2 frames (then let
-    :func:`parse_datagram` sort them out). Lets a receiver decode only the messages it uses:
-    pymavlink's decoding is most of a telemetry sample's cost."""
-    frames, i, n = [], 0, len(data)
+def frame_spans(data: bytes) -> list[tuple[int, int, int]] | None:
+    """``(msgid, start, end)`` of every frame of a datagram, from the headers alone (no decoding,
+    no CRC check, no copy), or None if the bytes do not split cleanly into MAVLink 1/2 frames
+    (then let :func:`parse_datagram` sort them out). Lets a receiver decode only the messages it
+    uses, straight from the datagram (:meth:`FrameCodec.read`): pymavlink's decoding is most of
+    a telemetry sample's cost, and a copy of each frame a third of what is left."""
+    spans, i, n = [], 0, len(data)
     while i < n:
         magic = data[i]
         if magic == 0xFD and i + 10 <= n:
-            length = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+            end = i + 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
             msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
         elif magic == 0xFE and i + 6 <= n:
-            length, msgid = 8 + data[i + 1], data[i + 5]
+            end, msgid = i + 8 + data[i + 1], data[i + 5]
         else:
             return None
-        if i + length > n:
+        if end > n:
             return None
-        frames.append((msgid, data[i:i + length]))
-        i += length
-    return frames
+        spans.append((msgid, i, end))
+        i = end
+    return spans
+
+
+def split_frames(data: bytes) -> list[tuple[int, bytes]] | None:
+    """``(msgid, frame)`` of every frame of a datagram (:func:`frame_spans`, each frame copied
+    out), or None if the bytes do not split cleanly into frames."""
+    spans = frame_spans(data)
+    return None if spans is None else [(msgid, data[start:end]) for msgid, start, end in spans]
 
 
 _HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink 2: magic, len, incompat, compat, seq, system, component, msgid
@@ -298,9 +306,19 @@ _CRC = struct.Struct("<H")
 _mcrf4xx = getattr(mavlink, "mcrf4xx", None)  # fastcrc's, as pymavlink's own x25crc uses when it can
 
 
-def _checksum(data: bytes) -> int:
-    """MAVLink's CRC-16/MCRF4XX of ``data`` (its header after the magic, payload, CRC_EXTRA)."""
-    return _mcrf4xx(data, 0xFFFF) if _mcrf4xx is not None else mavlink.x25crc(data).crc
+_x25crc_python = getattr(mavlink, "_x25crc_slow", mavlink.x25crc)  # pymavlink's own, without fastcrc
+
+
+def x25crc(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` computed by pymavlink in Python: the fallback of
+    :data:`checksum` where fastcrc is missing (tests/unit/test_frame_codec.py holds them equal)."""
+    return _x25crc_python(data).crc
+
+
+#: MAVLink's CRC-16/MCRF4XX of ``data`` (a frame's header after the magic, its payload and the
+#: message's CRC_EXTRA), initial value 0xFFFF: fastcrc's C function itself where pymavlink has
+#: it (a Python wrapper around it cost a tenth of reading a frame), else :func:`x25crc`
+checksum = _mcrf4xx if _mcrf4xx is not None else x25crc
 
 
 class FrameCodec:
@@ -320,6 +338,7 @@ class FrameCodec:
         self.id = msg_class.id
         self.name = msg_class.msgname
         self._extra = bytes((msg_class.crc_extra,))
+        self._id3 = self.id.to_bytes(3, "little")  # the msgid's three bytes in a MAVLink 2 header
         self._struct = struct.Struct(msg_class.native_format.decode())
         self.size = self._struct.size
         declared, wire = msg_class.fieldnames, msg_class.ordered_fieldnames
@@ -333,7 +352,7 @@ class FrameCodec:
         of the payload cut as MAVLink 2 does (one byte kept)."""
         payload = self._struct.pack(*self._to_wire(fields)).rstrip(b"\0") or b"\0"
         head = _HEADER.pack(0xFD, len(payload), 0, 0, seq, system, component, self.id & 0xFFFF, self.id >> 16)
-        return head + payload + _CRC.pack(_checksum(head[1:] + payload + self._extra))
+        return head + payload + _CRC.pack(checksum(head[1:] + payload + self._extra))
 
     def send(self, mav, *fields) -> None:
         """What ``mav.<message>_send(*fields)`` does: one frame with mav's next seq, written to
@@ -349,21 +368,31 @@ class FrameCodec:
 
     def read(self, frame: bytes) -> tuple | None:
         """``(system, component, fields)`` of an unsigned MAVLink 2 frame of this message whose
-        CRC checks, ``fields`` a namedtuple; else None (then pymavlink decodes it, and judges it).
+        CRC checks, ``fields`` a namedtuple; else None (then pymavlink decodes it, and judges it)."""
+        got = self.read_at(frame, 0, len(frame))
+        return None if got is None else (got[0], got[1], self.fields._make(self._to_declared(got[2])))
+
+    def read_at(self, data: bytes, start: int, end: int) -> tuple | None:
+        """``(system, component, values)`` of the frame ``data[start:end]`` (``end <= len(data)``:
+        a span of :func:`frame_spans`) if it is an unsigned MAVLink 2 frame of this message whose
+        CRC checks, ``values`` in the wire's order (:meth:`wire_index`), read in place; else None.
         Same checks as pymavlink's (magic, no signature, length, CRC with the message's
         CRC_EXTRA), and the payload's cut trailing zeros restored."""
-        n = len(frame)
-        if n < 12 or frame[0] != 0xFD or frame[2] != 0:  # incompat_flags: a signed frame goes to pymavlink
+        length = end - start - 12
+        if (length < 0 or data[start] != 0xFD or data[start + 2] != 0  # incompat_flags: signed goes to pymavlink
+                or data[start + 1] != length or length > self.size or data[start + 7:start + 10] != self._id3):
             return None
-        length = frame[1]
-        msgid = self.id
-        if (length > self.size or n != 12 + length or frame[7] != msgid & 0xFF or frame[8] != (msgid >> 8) & 0xFF
-                or frame[9] != msgid >> 16):
+        if checksum(data[start + 1:start + 10 + length] + self._extra) != data[end - 2] | data[end - 1] << 8:
             return None
-        if _checksum(frame[1:10 + length] + self._extra) != frame[10 + length] | frame[11 + length] << 8:
-            return None
-        payload = frame[10:10 + length] + bytes(self.size - length)
-        return frame[5], frame[6], self.fields._make(self._to_declared(self._struct.unpack(payload)))
+        if length == self.size:
+            values = self._struct.unpack_from(data, start + 10)
+        else:
+            values = self._struct.unpack(data[start + 10:start + 10 + length] + bytes(self.size - length))
+        return data[start + 5], data[start + 6], values
+
+    def wire_index(self, field: str) -> int:
+        """Where ``field`` is in the values of :meth:`read_at` (the wire's order: largest types first)."""
+        return self.msg_class.ordered_fieldnames.index(field)
 
 
 #: The messages of every control step (docs/wire.md).

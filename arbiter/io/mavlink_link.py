@@ -27,7 +27,7 @@ import time
 from ..core.arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
 from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, PARSE_ERRORS,
                       SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, ConfigError, guard_stream_timestamps,
-                      mavlink, mavutil, parse_datagram, parse_udp_url, peer_for, probe_bind, split_frames,
+                      frame_spans, mavlink, mavutil, parse_datagram, parse_udp_url, peer_for, probe_bind,
                       StrangerFilter, udp_sender)
 from .tlog import TlogWriter
 
@@ -39,6 +39,8 @@ _DRAIN_LIMIT = 256  # datagrams per call, so the loop is never starved by a floo
 LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 DECODED = frozenset((LPN, mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
                      mavlink.MAVLINK_MSG_ID_STATUSTEXT))
+#: where a sample's fields are in LOCAL_POSITION_NED's values as read from its frame
+_MS, _Z, _VZ = (LOCAL_POSITION_NED.wire_index(f) for f in ("time_boot_ms", "z", "vz"))
 
 
 class MavlinkLink:
@@ -182,25 +184,28 @@ class MavlinkLink:
     def _datagram(self, data: bytes, now: float, events: list) -> None:
         """The events of one datagram's frames onto ``events``; ``self._valid`` set if one of
         them was a valid frame of the vehicle (a Telemetry, VehicleHeartbeat or ResetAck)."""
-        frames = split_frames(data)
-        if frames is None:  # not whole frames: pymavlink sorts the bytes out
+        spans = frame_spans(data)
+        if spans is None:  # not whole frames: pymavlink sorts the bytes out
             events += self._decode(data, now)
-            frames = ()
-        for msgid, frame in frames:  # in order: a reset's ACK comes before the next sample
-            if msgid not in DECODED:
-                self._pass_over(frame, now)
-            elif msgid == LPN and self.signing_key is None and (lpn := LOCAL_POSITION_NED.read(frame)):
+            spans = ()
+        tlog, unsigned = self.tlog, self.signing_key is None
+        for msgid, start, end in spans:  # in order: a reset's ACK comes before the next sample
+            if msgid not in DECODED:  # ALTITUDE and GLOBAL_POSITION_INT repeat the sample, echoes ...:
+                self.frames_passed += 1  # into the .tlog as received, not decoded
+                if tlog is not None:
+                    tlog.write(data[start:end], now, flush=False)
+            elif msgid == LPN and unsigned and (lpn := LOCAL_POSITION_NED.read_at(data, start, end)):
                 self.frames_in += 1
-                if self.tlog is not None:
-                    self.tlog.write(frame, now, flush=False)
-                system, component, f = lpn
-                ev = self._telemetry(now, system, component, f.time_boot_ms, f.z, f.vz)
+                if tlog is not None:
+                    tlog.write(data[start:end], now, flush=False)
+                system, component, values = lpn
+                ev = self._telemetry(now, system, component, values[_MS], values[_Z], values[_VZ])
                 if ev is not None:
                     events.append(ev)
             else:
-                events += self._decode(frame, now)
-        if self.tlog is not None:
-            self.tlog.flush()  # the datagram's frames in one write
+                events += self._decode(data[start:end], now)
+        if tlog is not None:
+            tlog.flush()  # the datagram's frames in one write
 
     def _decode(self, data: bytes, now: float) -> list:
         """Events of the frames in ``data``, decoded by pymavlink."""
@@ -216,13 +221,6 @@ class MavlinkLink:
             if ev is not None:
                 events.append(ev)
         return events
-
-    def _pass_over(self, frame: bytes, now: float) -> None:
-        """A frame of a message the arbiter does not use (ALTITUDE and GLOBAL_POSITION_INT repeat
-        the sample, echoes ...): into the .tlog as received, not decoded."""
-        self.frames_passed += 1
-        if self.tlog is not None:
-            self.tlog.write(frame, now, flush=False)
 
     def _event(self, m, now: float):
         mtype = m.get_type()
