@@ -154,8 +154,10 @@ class StrangerFilter:
 
     :meth:`release` (the peer's silence) closes the second socket and disconnects the first, so
     a restarted vehicle's datagrams from a new address reach the link again. In the microseconds
-    of :meth:`attach` both sockets are unconnected and the second may get the peer's datagram:
-    :meth:`attach` returns what it holds, for the link to judge like any other."""
+    of :meth:`attach` both sockets are unconnected and the second may get the peer's datagram,
+    and the first still holds what came before it was connected: :meth:`attach` returns both,
+    for the link to judge like any other. From then on, while attached, every datagram of the
+    first socket is the peer's."""
 
     def __init__(self, sock: socket.socket):
         self.sock = sock
@@ -185,19 +187,15 @@ class StrangerFilter:
             others.setblocking(False)
             self.others, self._drops = others, 0
         self.sock.connect(addr)
-        return self.take()[0]
+        # Linux keeps in the link's socket what it had queued before connect(), anyone's: read
+        # it now, for the link to judge, so that from here on that socket holds the peer's
+        # datagrams only (MavlinkLink.receive then reads them without their source address).
+        return _queued(self.sock) + self.take()[0]
 
     def take(self) -> tuple[list, int]:
         """The strangers' datagrams queued, as (data, address), and the number dropped since the
         last call (read after the queue: a drop meanwhile is in the next call's)."""
-        queued, recvfrom = [], self.others.recvfrom
-        while True:
-            try:
-                queued.append(recvfrom(65536))
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:  # no ICMP errors on an unconnected socket; nothing else to read
-                break
+        queued = _queued(self.others)
         drops = _MEMINFO.unpack(self.others.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO.size))[SK_MEMINFO_DROPS]
         dropped, self._drops = (drops - self._drops) & 0xFFFFFFFF, drops
         return queued, dropped
@@ -209,6 +207,20 @@ class StrangerFilter:
         self.others = None
         _disconnect(self.sock)
         return queued, dropped
+
+
+def _queued(sock: socket.socket) -> list:
+    """Every datagram waiting on a non-blocking UDP socket, as (data, address)."""
+    queued, recvfrom = [], sock.recvfrom
+    while True:
+        try:
+            queued.append(recvfrom(65536))
+        except (BlockingIOError, InterruptedError):
+            return queued
+        except ConnectionRefusedError:  # an ICMP error of an earlier send (connected): not a datagram
+            continue
+        except OSError:  # nothing else to read
+            return queued
 
 
 def probe_bind(host: str, port: int, url: str) -> None:

@@ -106,11 +106,14 @@ class MavlinkLink:
     def receive(self, limit: int = _DRAIN_LIMIT) -> list:
         """Events of the datagrams waiting on the socket, at most ``limit`` of them (non-blocking)."""
         events = []
-        recvfrom = self.sock.recvfrom
+        sock, peer, f = self.sock, self.peer, self.filter
         foreign = 0  # strangers' datagrams do not count against ``limit``: drained in one call, not
         while limit > 0:  # one loop wake-up each (a flood's cost), at most _DRAIN_LIMIT of them
             try:
-                data, addr = recvfrom(65536)
+                if f is not None and f.others is not None:  # connected: the peer's datagrams only
+                    data, addr = sock.recv(65536), peer.address  # (StrangerFilter.attach); no address read
+                else:
+                    data, addr = sock.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
                 break
             except ConnectionRefusedError:  # an ICMP error of an earlier send: not a datagram
