@@ -100,8 +100,9 @@ def _child(argv: list[str], tree: str | None, valgrind: str | None = None) -> di
     cmd = [sys.executable, os.path.abspath(__file__), "--child", *argv]
     if valgrind is not None:
         cmd = ["valgrind", "--tool=callgrind", f"--callgrind-out-file={valgrind}", *cmd]
-    out = subprocess.run(cmd, cwd=tree, env={**os.environ, "PYTHONPATH": tree}, capture_output=True, text=True,
-                         check=True)
+    # a fixed hash seed: the same dict and set layouts in every run (the instruction counts vary less)
+    out = subprocess.run(cmd, cwd=tree, env={**os.environ, "PYTHONPATH": tree, "PYTHONHASHSEED": "0"},
+                         capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
