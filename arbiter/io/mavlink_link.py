@@ -12,7 +12,7 @@ type_mask 3135, afz = -u: NED z is down) and the simulator's reset (COMMAND_LONG
 Its vehicle (issue 14): one address, :class:`~.mavlink.Peer` -- the source of the first valid
 frame, moved only after the telemetry timeout's silence. Everything is sent there and only there;
 a datagram from any other address is one ``foreign-source`` refusal, not parsed. The socket is
-read here (``recvfrom``) and written with ``sendto``: pymavlink's ``udpin`` client list, which
+read here (``recvfrom``; ``recv`` while it is connected to the vehicle) and written with ``sendto``: pymavlink's ``udpin`` client list, which
 kept every source ever heard and sent every frame to all of them, is not used. Once the vehicle
 is known the kernel sets strangers aside (:class:`~.mavlink.StrangerFilter`): the socket is
 connected to the vehicle, the others' datagrams land on a second socket, counted at 1 Hz
