@@ -29,7 +29,7 @@ what it needs with ``h.spawn`` (ended after its round, also on Ctrl-C or error) 
 udpin port the vehicle should send to.
 
     .venv/bin/pip install -e '.[test,bench]'          # MAVProxy
-    .venv/bin/python -m bench.latency [--rounds 3] [--samples 1000] [--rate 50] [--systems floor,mavproxy,arbiter] [--json]
+    .venv/bin/python -m bench.latency [--rounds 3] [--samples 1000] [--rate 50] [--systems floor,mavproxy,arbiter] [--baseline DIR] [--json]
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -292,25 +293,27 @@ def mavproxy_link(h: Harness) -> int:
     return _mavproxy(h, "--default-modules=", "--no-state", "--nowait", "--streamrate=-1", "--heartbeat-rate=0")
 
 
-def _arbiter(h: Harness, *extra: str) -> tuple[int, str]:
+def _arbiter(h: Harness, *extra: str, tree: str | None = None) -> tuple[int, str]:
+    """The arbiter of this checkout, or of the checkout ``tree`` (``--baseline``: ``python -m
+    arbiter`` run there imports that tree's package first)."""
     vehicle_side, endpoint = free_port(), free_endpoint()
     h.spawn("arbiter", [sys.executable, "-m", "arbiter", "arbiter", "--mavlink", f"udpin:127.0.0.1:{vehicle_side}",
-                        "--listen", endpoint, "--quiet", *extra])
+                        "--listen", endpoint, "--quiet", *extra], cwd=tree)
     return vehicle_side, endpoint
 
 
-def arbiter(h: Harness) -> int:
+def arbiter(h: Harness, tree: str | None = None) -> int:
     """The arbiter itself, deciding with the optimal policy at every sample (step_ms = the
     scenario's dt: every sample is a control step) and forwarding autonomy's setpoint; no
     operator connected, so nothing is waited for: the cost of the arbitration alone."""
-    return _arbiter(h)[0]
+    return _arbiter(h, tree=tree)[0]
 
 
-def arbiter_operator(h: Harness) -> int:
+def arbiter_operator(h: Harness, tree: str | None = None) -> int:
     """The arbiter with the simulated operator connected over Zenoh: every step also waits for
     the operator's answer to the decision (a Zenoh round trip to another process)."""
-    port, endpoint = _arbiter(h, "--await-operator", "30")
-    h.spawn("operator", [sys.executable, "-m", "arbiter", "operator", "--connect", endpoint, "--quiet"])
+    port, endpoint = _arbiter(h, "--await-operator", "30", tree=tree)
+    h.spawn("operator", [sys.executable, "-m", "arbiter", "operator", "--connect", endpoint, "--quiet"], cwd=tree)
     return port
 
 
@@ -411,10 +414,17 @@ class Summary:
             a, m = statistics.median(self.figure("arbiter", 99)), statistics.median(self.figure("mavproxy", 99))
             lines.append(f"arbiter p99 vs MAVProxy p99 = {a:.0f} vs {m:.0f} us "
                          f"(goal arbiter <= MAVProxy: {'met' if a <= m else 'not met'})")
-        if {"arbiter", "arbiter+operator"} <= have:
-            lines.append("operator round trip (arbiter+operator less arbiter, same round): "
-                         f"p50 {_over_rounds(self.figure('arbiter+operator', 50, 'arbiter'))} us, "
-                         f"p99 {_over_rounds(self.figure('arbiter+operator', 99, 'arbiter'))} us")
+        for tree in ("", "base:"):
+            if {f"{tree}arbiter", f"{tree}arbiter+operator"} <= have:
+                lines.append(f"{tree or 'this: '}operator round trip (arbiter+operator less arbiter, same round): "
+                             f"p50 {_over_rounds(self.figure(f'{tree}arbiter+operator', 50, f'{tree}arbiter'))} us, "
+                             f"p99 {_over_rounds(self.figure(f'{tree}arbiter+operator', 99, f'{tree}arbiter'))} us")
+        for name in ("arbiter", "arbiter+operator"):
+            if {name, f"base:{name}"} <= have:
+                this, base = self.figure(name, 50), self.figure(f"base:{name}", 50)
+                lines.append(f"{name} p50, this / base: {statistics.median(this):.0f} / {statistics.median(base):.0f} us = "
+                             f"{statistics.median(this) / statistics.median(base):.2f} "
+                             f"(per round {', '.join(f'{x / y:.2f}' for x, y in zip(this, base))})")
         return lines
 
     def host(self) -> str:
@@ -440,6 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--step-ms", type=positive_int, default=100,
       help="time_boot_ms between samples: the scenario's dt, every sample a control step (default %(default)s)")
     a("--systems", default=",".join(SYSTEMS), help="comma-separated, from: " + ", ".join(SYSTEMS))
+    a("--baseline", metavar="DIR",
+      help="another checkout: its arbiter and arbiter+operator also run in every round, as base:arbiter and "
+           "base:arbiter+operator (side by side with this one's)")
     a("--json", action="store_true", help="also print the raw rows (one per system and round) as one JSON line")
     a("--respond", type=int, metavar="PORT", help=argparse.SUPPRESS)  # the companion process
     return p
@@ -469,6 +482,13 @@ def _main(argv: list[str], _) -> int:
     unknown = [n for n in names if n not in SYSTEMS]
     if unknown or not names:
         raise ConfigError(f"unknown system {', '.join(unknown) or '(none)'}; choose from {', '.join(SYSTEMS)}")
+    if args.baseline is not None:
+        tree = str(Path(args.baseline).resolve())
+        if not (Path(tree) / "arbiter" / "__main__.py").is_file():
+            raise ConfigError(f"--baseline: {args.baseline} is not a flipteam checkout (no arbiter/__main__.py)")
+        for name in [n for n in names if n.startswith("arbiter")]:
+            SYSTEMS[f"base:{name}"] = functools.partial(SYSTEMS[name], tree=tree)
+            names.append(f"base:{name}")
     # SIGTERM and SIGHUP unwind like Ctrl-C (SIGINT too, even where a shell started us ignoring
     # it), so every Harness closes and no process is left behind.
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
