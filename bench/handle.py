@@ -127,7 +127,10 @@ def run_worker(tree: Path | None, directories: list[str], repeat: int, prefix: t
         env["PYTHONPATH"] = os.pathsep.join(filter(None, (str(tree), env.get("PYTHONPATH"))))
     argv = [*prefix, sys.executable, str(Path(__file__).resolve()), "--worker", "--repeat", str(repeat),
             *(() if check else ("--unchecked",)), *directories]
-    out = subprocess.run(argv, env=env, check=True, capture_output=True, text=True)
+    out = subprocess.run(argv, env=env, capture_output=True, text=True)
+    if out.returncode != 0:  # one line: the worker's last (a replay that differed, an import error)
+        last = (out.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise SystemExit(f"bench.handle: the worker for {tree or 'this tree'} failed: {last}")
     return json.loads(out.stdout.splitlines()[-1])
 
 
@@ -187,6 +190,27 @@ def main(argv: list[str] | None = None) -> int:
     return _bench(args)
 
 
+def older_copies(dirs: list[str], into: Path) -> list[str]:
+    """Copies of the recordings ``dirs`` whose headers lack the configuration fields added since
+    recordings were first made (:data:`arbiter.core.config.ADDED_FIELDS`), for a core older than
+    them; only recordings that do not learn, where those fields have no effect."""
+    import msgspec
+
+    from arbiter.core.config import ADDED_FIELDS
+
+    out = []
+    for i, d in enumerate(dirs):
+        head, rest = (Path(d) / "events.jsonl").read_bytes().split(b"\n", 1)
+        doc = msgspec.json.decode(head)
+        if doc["config"].get("learn"):
+            raise SystemExit(f"bench.handle: {d} learns: an older core would not replay it as recorded")
+        doc["config"] = {k: v for k, v in doc["config"].items() if k not in ADDED_FIELDS}
+        (into / str(i)).mkdir(parents=True)
+        (into / str(i) / "events.jsonl").write_bytes(msgspec.json.encode(doc) + b"\n" + rest)
+        out.append(str(into / str(i)))
+    return out
+
+
 def _bench(args) -> int:
     import shutil
     import statistics
@@ -201,6 +225,9 @@ def _bench(args) -> int:
             sides.insert(0, (short, tree))
         dirs = args.recordings or [str(record(tmp / "autonomy", False, args.episodes)),
                                    str(record(tmp / "operator", True, args.episodes * 4))]
+        # The older core cannot read fields added since (its header decoding is strict): it gets
+        # copies without them, which changes nothing for these recordings (learning off).
+        older = {name: (older_copies(dirs, tmp / "older") if tree is not None else dirs) for name, tree in sides}
         loadavg = open("/proc/loadavg").read().split()[:3]
         # per side, per kind: the p50/p90/p99 of each round (a round: one fresh process)
         figures = {name: {k: {q: [] for q in (50, 90, 99)} for k in KINDS} for name, _ in sides}
@@ -208,7 +235,7 @@ def _bench(args) -> int:
         with HostLoad() as host:
             for _ in range(args.rounds):
                 for name, tree in sides:  # alternated: A B A B ...
-                    out = run_worker(tree, dirs, args.repeat)
+                    out = run_worker(tree, older[name], args.repeat)
                     for k, t in out["times"].items():
                         counts[k] = len(t) // args.repeat
                         for q in (50, 90, 99):
