@@ -226,7 +226,7 @@ class Arbiter:
             self.phase = DONE
         else:
             self.phase = STARTING
-            self.clock.restart()  # the vehicle's clock restarts at 0
+            self.clock.restart(reset=True)  # the vehicle's clock restarts at 0
 
     def _begin_episode(self, ms: int) -> None:
         self.cycle.begin(ms)

@@ -4,7 +4,10 @@ The vehicle stamps each sample with its boot time (``time_boot_ms``). In lockste
 last sample while it waits for the setpoint of that step; a reordering link can deliver a late
 copy of an earlier sample; a restarted vehicle's clock starts again near 0. One sample on an
 earlier clock cannot tell the last two apart: the next one does (a second sample at or after the
-first earlier one means the vehicle restarted). Pure: boot times in, a verdict out.
+first earlier one means the vehicle restarted). After a reset the vehicle's clock restarts at 0:
+until a sample of the new clock is taken, one stamped at or after the last sample before the
+reset is a copy from before it (a duplicated or reordered datagram still in flight), not x_1 of
+the new episode. Pure: boot times in, a verdict out.
 """
 
 from __future__ import annotations
@@ -26,10 +29,15 @@ class VehicleClock:
         self.last_ms: int | None = None
         self.went_back: int | None = None  # an earlier time_boot_ms than last_ms, not yet confirmed
         self.t_heard: float | None = None  # unix time of the last sample, whatever its verdict
+        self.before_reset: int | None = None  # the last sample before an acknowledged reset, until one after it
 
     def observe(self, ms: int) -> Sample:
         """The verdict on a sample stamped ``ms``. NEW makes it the last sample; after RESTARTED
         the clock is restarted: observe the sample again to take it."""
+        if self.before_reset is not None:
+            if ms >= self.before_reset:
+                return Sample.STALE  # from before the reset: the new clock started at 0
+            self.before_reset = None
         last = self.last_ms
         if last is not None and ms == last:
             return Sample.REPEAT
@@ -42,6 +50,9 @@ class VehicleClock:
         self.last_ms, self.went_back = ms, None
         return Sample.NEW
 
-    def restart(self) -> None:
-        """Forget the vehicle's clock (it restarts at 0: a reset, lost telemetry, a restart)."""
+    def restart(self, reset: bool = False) -> None:
+        """Forget the vehicle's clock (it restarts at 0: a reset, lost telemetry, a restart);
+        ``reset``: the vehicle acknowledged a reset, so samples stamped at or after the last one
+        (if it was after 0) are from before it."""
+        self.before_reset = self.last_ms if reset and self.last_ms else None
         self.last_ms = self.went_back = None

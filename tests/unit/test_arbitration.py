@@ -10,7 +10,7 @@ import pytest
 
 from arbiter.core import protocol as P
 from arbiter.core.arbitration import (Arbiter, ArbiterConfig, ConfigurationError, Forward, Liveliness, Note,
-                                      Publish, Sample, Telemetry, Tick)
+                                      Publish, ResetAck, ResetVehicle, Sample, Telemetry, Tick)
 from arbiter.evaluation.montecarlo import Draws, simulate
 from arbiter.flipteam.scenario import episode_x1, load
 from arbiter.flipteam.names import LivePolicy
@@ -306,3 +306,38 @@ def test_estimating_at_the_control_rate_gives_the_same_steps_without_noise():
     assert [(a.k, a.time_boot_ms) for a in every] == [(a.k, a.time_boot_ms) for a in control]
     np.testing.assert_allclose([a.u[0] for a in every], [a.u[0] for a in control], rtol=1e-6, atol=1e-6)
 
+
+
+class _LateCopyAfterReset(PureLoop):
+    """A link that delivers, after the vehicle's reset acknowledgement, a copy of the last sample
+    it sent before the reset (a duplicated datagram, reordered behind the acknowledgement), then
+    the reset vehicle's first sample, stamped 0 on its new clock."""
+
+    def push_telemetry(self):
+        h, v = self.dyn.measure()
+        self.last = (self.ms, float(h), float(v))
+        self.push(Telemetry, time_boot_ms=self.ms, altitude=float(h), velocity=float(v))
+
+    def react(self, a):
+        if isinstance(a, ResetVehicle) and self.core.episode >= 1:
+            ms, h, v = self.last
+            self.dyn.reset((a.altitude, a.velocity))
+            self.ms = 0
+            self.push(ResetAck, accepted=True)
+            self.push(Telemetry, time_boot_ms=ms, altitude=h, velocity=v)  # from before the reset
+            self.push_telemetry()
+        else:
+            super().react(a)
+
+
+def test_a_copy_of_a_sample_from_before_the_reset_is_not_the_next_episodes_x1():
+    """It is refused as stale: episode 2 starts at the reset vehicle's first sample (stamped 0),
+    from its reset state, and nothing is aborted (taken as x_1, the copy made the new clock's
+    samples look like a restarted vehicle: episode 2 aborted at step 1)."""
+    loop = _LateCopyAfterReset(ArbiterConfig(policy="state", episodes=3, reset_vehicle=True, seed=2), operator=False)
+    res = loop.run(max_events=50_000)  # ~1500 suffice; without the check the loop never ends
+    assert [e.episode for e in res] == [1, 2, 3]
+    assert loop.core.counters["episodes_aborted"] == 0 and loop.core.refused.get("telemetry/stale") == 2
+    firsts = [a for a in loop.actions if isinstance(a, Forward) and a.k == 1]
+    assert [(f.episode, f.time_boot_ms) for f in firsts] == [(1, 0), (2, 0), (3, 0)]
+    assert loop.core.counters["steps"] == 3 * loop.scenario.model.L

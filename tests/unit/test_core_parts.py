@@ -32,6 +32,21 @@ def test_vehicle_clock_new_repeat_stale_restarted():
     assert clock.observe(100) is Sample.NEW and clock.last_ms == 100
 
 
+def test_vehicle_clock_after_a_reset_refuses_samples_from_before_it():
+    clock = VehicleClock()
+    assert [clock.observe(ms) for ms in (0, 100, 3100)] == [Sample.NEW] * 3
+    clock.restart(reset=True)  # the vehicle acknowledged a reset: its clock restarts at 0
+    assert clock.observe(3100) is Sample.STALE and clock.observe(3200) is Sample.STALE  # in flight
+    assert clock.observe(0) is Sample.NEW and clock.before_reset is None
+    assert clock.observe(3100) is Sample.NEW  # later on the new clock: its own sample
+    clock.restart()  # lost telemetry or a restart: no reset acknowledged, nothing refused
+    assert clock.observe(5000) is Sample.NEW
+    clock = VehicleClock()
+    clock.observe(0)
+    clock.restart(reset=True)  # a reset right after a sample stamped 0: the new 0 is taken
+    assert clock.observe(0) is Sample.NEW
+
+
 def _step(x=(1.0, -0.5)):
     return PendingStep(1, np.array(x), Choice.of(Regime.RETAIN), 10.0, 0)
 
