@@ -463,10 +463,10 @@ def main(argv: list[str] | None = None) -> int:
     return run_command(PROG, build_parser, _main, argv, signals=False)
 
 
-def measure(name: str, args, rnd: int, position: int) -> Result:
+def measure(name: str, system, args, rnd: int, position: int) -> Result:
     """One system in one round: started fresh, warmed up, measured, stopped."""
     with Harness(args.rate, args.warmup, args.timeout, args.startup, args.step_ms) as h:
-        h.connect(SYSTEMS[name](h))
+        h.connect(system(h))
         cpu, wall = h.cpu_seconds(), time.monotonic()
         with HostLoad() as host:
             latencies, lost = h.measure(args.samples)
@@ -479,7 +479,8 @@ def _main(argv: list[str], _) -> int:
     if args.respond is not None:
         return respond(args.respond)
     names = [s.strip() for s in args.systems.split(",") if s.strip()]
-    unknown = [n for n in names if n not in SYSTEMS]
+    systems = dict(SYSTEMS)  # and, with --baseline, the other checkout's arbiters
+    unknown = [n for n in names if n not in systems]
     if unknown or not names:
         raise ConfigError(f"unknown system {', '.join(unknown) or '(none)'}; choose from {', '.join(SYSTEMS)}")
     if args.baseline is not None:
@@ -487,7 +488,7 @@ def _main(argv: list[str], _) -> int:
         if not (Path(tree) / "arbiter" / "__main__.py").is_file():
             raise ConfigError(f"--baseline: {args.baseline} is not a flipteam checkout (no arbiter/__main__.py)")
         for name in [n for n in names if n.startswith("arbiter")]:
-            SYSTEMS[f"base:{name}"] = functools.partial(SYSTEMS[name], tree=tree)
+            systems[f"base:{name}"] = functools.partial(systems[name], tree=tree)
             names.append(f"base:{name}")
     # SIGTERM and SIGHUP unwind like Ctrl-C (SIGINT too, even where a shell started us ignoring
     # it), so every Harness closes and no process is left behind.
@@ -501,7 +502,7 @@ def _main(argv: list[str], _) -> int:
         for rnd in range(1, args.rounds + 1):
             shift = (rnd - 1) % len(names)
             for position, name in enumerate(names[shift:] + names[:shift], 1):
-                r = measure(name, args, rnd, position)
+                r = measure(name, systems[name], args, rnd, position)
                 results.append(r)
                 print(f"round {rnd} {name:<17} p50 {r.percentile(50):7.1f} us, p99 {r.percentile(99):7.1f} us, "
                       f"lost {r.lost}, CPU {100 * r.cpu:.1f} %; steal {100 * r.steal:.0f} %, busy {100 * r.busy:.0f} %, load {r.load:.2f}",
