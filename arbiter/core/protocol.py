@@ -45,6 +45,7 @@ import msgspec
 
 SCHEMA_VERSION = 1
 PREFIX = "flipteam"
+SOURCES = ("operator", "autonomy")  # who sends an arbiter setpoints; the operator also its intent
 
 VEHICLE_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 SENDER_RE = r"^[A-Za-z0-9_.:-]{1,64}$"
@@ -132,6 +133,18 @@ class VehicleKeys:
     operator_setpoint = functools.cached_property(lambda self: key(self.vehicle, "operator/setpoint"))
     autonomy_setpoint = functools.cached_property(lambda self: key(self.vehicle, "autonomy/setpoint"))
     operator_alive = functools.cached_property(lambda self: key(self.vehicle, "operator/alive"))
+
+    @functools.cached_property
+    def input_subscriptions(self) -> tuple[str, ...]:
+        """What an arbiter subscribes to: every key under ``operator/`` and ``autonomy/`` (wildcards,
+        so that a sample on a key that carries nothing is still seen, refused and counted)."""
+        return tuple(f"{self.root}/{source}/*" for source in SOURCES)
+
+    @functools.cached_property
+    def inputs(self) -> tuple[str, ...]:
+        """The data keys under :attr:`input_subscriptions` (the operator's intent and setpoint,
+        autonomy's setpoint): the channels of :data:`CHANNEL_KIND` under a source."""
+        return tuple(key(self.vehicle, c) for c in CHANNEL_KIND if c.split("/", 1)[0] in SOURCES)
     arbiter_alive = functools.cached_property(lambda self: key(self.vehicle, "arbiter/alive"))
 
 

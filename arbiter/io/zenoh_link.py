@@ -40,17 +40,23 @@ class ZenohLink:
         self.session = None
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._decls: list = []
+        self._keyexprs: list = []  # zenoh.KeyExpr, undeclared by the session
         self.published = 0
 
     def open(self) -> None:
         s = self.session = open_session(self.options)
         for vehicle, keys in self.keys.items():
+            # The keys the subscriptions below are for, declared in this session: Zenoh keeps the
+            # route of a sample on a declared key; on any other key it matches the sample against
+            # every subscription of the session, each time (O(vehicles) per sample: at 200
+            # vehicles 58 us of CPU per sample against 15 us, bench/zenoh_routes.py). The
+            # subscriptions stay wildcards, so a sample on another key is still refused and
+            # counted by the core.
+            self._keyexprs += [s.declare_keyexpr(k) for k in keys.inputs]
             on_sample = functools.partial(self._on_sample, vehicle)
-            self._decls += [s.declare_subscriber(f"{keys.root}/operator/*", on_zenoh_thread(on_sample)),
-                            s.declare_subscriber(f"{keys.root}/autonomy/*", on_zenoh_thread(on_sample)),
-                            s.liveliness().declare_subscriber(
-                                keys.operator_alive, on_zenoh_thread(functools.partial(self._on_alive, vehicle)),
-                                history=True)]
+            self._decls += [s.declare_subscriber(k, on_zenoh_thread(on_sample)) for k in keys.input_subscriptions]
+            self._decls.append(s.liveliness().declare_subscriber(
+                keys.operator_alive, on_zenoh_thread(functools.partial(self._on_alive, vehicle)), history=True))
         for keys in self.keys.values():
             self._decls.append(s.liveliness().declare_token(keys.arbiter_alive))
 
@@ -105,7 +111,12 @@ class ZenohLink:
                 d.undeclare()
             except Exception:  # noqa: BLE001 - closing anyway
                 pass
+        for ke in self._keyexprs:
+            try:
+                self.session.undeclare(ke)
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
         self._pubs.clear()
-        self._decls = []
+        self._decls, self._keyexprs = [], []
         close_session(self.session)
         self.session = None
