@@ -136,7 +136,7 @@ class Arbiter:
         self.out.actions = []
         now = ev.now
         if self.t_first is None:
-            self.t_first = self.next_diagnostics = now
+            self.t_first, self.next_diagnostics = now, now + self.config.diagnostics_phase
         if isinstance(ev, Telemetry):
             self._on_telemetry(ev)
         elif isinstance(ev, Sample):

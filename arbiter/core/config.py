@@ -64,6 +64,9 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     estimator_rate: Literal["telemetry", "control"] = "telemetry"
     process_noise: float = 1e-3  # Kalman Q spectral density [m^2/s^3]
     diagnostics_period: float = 1.0  # s
+    # s after the first event, the first diagnostics: a fleet spreads its vehicles' over the period
+    # (all at once, 200 vehicles' diagnostics made a 4 ms wake-up of the service every second)
+    diagnostics_phase: float = 0.0
     max_age: float = 2.0  # s: older Zenoh messages are stale
     future_tolerance: float = 0.5  # s
 
@@ -84,6 +87,8 @@ def check(config: ArbiterConfig, scenario: Scenario) -> None:
         v = getattr(config, name)
         if not (math.isfinite(v) and v > 0):
             raise ConfigurationError(f"{name.replace('_', '-')}: must be a positive number, got {v!r}")
+    if not (0.0 <= config.diagnostics_phase < config.diagnostics_period):
+        raise ConfigurationError(f"diagnostics-phase: must lie in [0, diagnostics-period), got {config.diagnostics_phase!r}")
     if config.episodes is not None and config.episodes < 1:
         raise ConfigurationError("episodes: must be >= 1")
     if config.adaptive and config.adapt_every < 1:

@@ -6,7 +6,8 @@ enqueue and write one byte), then every event, in arrival order, goes through it
 out: a crash never loses the record of a setpoint sent) and the actions carried out: the vehicle's
 at once, the publications once every event of the wake-up has been handled, so that a setpoint
 never waits behind Zenoh (:meth:`Service._execute`). A Tick is
-fed when a core's next deadline passes (:class:`Deadlines`). HEARTBEAT to each vehicle at 1 Hz.
+fed when a core's next deadline passes (:class:`Deadlines`). HEARTBEAT to each vehicle at 1 Hz,
+the vehicles' turns spread over the second (:class:`Rounds`).
 (Handling Zenoh samples on Zenoh's own thread, under a lock, saved a thread switch per step
 for one vehicle but starved that thread behind the loop's MAVLink work with many: a lock is not
 fair. One thread and one queue are.)
@@ -115,9 +116,12 @@ def _configure(argv):
         policy = None if args.adaptive or args.learn else make_policy(args.policy, scenario.model)  # solved once for all
         # --learn: the policy grid, solved here, before the first event, and shared by the fleet
         grid = learning_grid(scenario.model, ArbiterConfig(**cfg)) if args.learn else None
-        # In a fleet, vehicle i draws its x_1 from seed + i - 1: the vehicles are not clones.
-        cores = [Arbiter(scenario, ArbiterConfig(vehicle=v, **{**cfg, "seed": args.seed + i}), P.new_sender_id("arbiter"),
-                         policy, grid) for i, v in enumerate(vehicles)]
+        # In a fleet, vehicle i draws its x_1 from seed + i - 1: the vehicles are not clones; and
+        # its diagnostics come i / N of a period after its first event, not all in one wake-up.
+        n, period = len(vehicles), ArbiterConfig().diagnostics_period
+        cores = [Arbiter(scenario, ArbiterConfig(vehicle=v, **{**cfg, "seed": args.seed + i,
+                                                                "diagnostics_phase": period * i / n}),
+                         P.new_sender_id("arbiter"), policy, grid) for i, v in enumerate(vehicles)]
     except ConfigurationError as exc:
         raise ConfigError(str(exc)) from None
     zopts = zenoh_options(args, default_listen=[DEFAULT_LISTEN])
@@ -167,6 +171,30 @@ class Deadlines:
             self.at[i] = None
             due.append(i)
         return due
+
+
+class Rounds:
+    """Once-a-period work for each of ``n`` lanes (the HEARTBEAT to the vehicle and the count of its
+    strangers, issue 14), spread over the period: lane i's turn at ``t0 + (i + m n) period / n``.
+    Done for all lanes at once, a fleet of 200 had a 3 ms wake-up every second, and the steps that
+    came in meanwhile waited behind it. A loop late by more than a period does each lane once and
+    goes on from ``now`` (no burst to catch up)."""
+
+    def __init__(self, n: int, period: float, t0: float):
+        self.n, self.gap = n, period / n
+        self.next_at = t0  # the next lane's turn
+        self._i = 0  # the next lane
+
+    def due(self, now: float) -> list[int]:
+        """The lanes whose turn came by ``now``, in turn order."""
+        lanes = []
+        while self.next_at <= now and len(lanes) < self.n:
+            lanes.append(self._i)
+            self._i = (self._i + 1) % self.n
+            self.next_at += self.gap
+        if self.next_at <= now:
+            self.next_at = now + self.gap
+        return lanes
 
 
 class Lane:
@@ -283,19 +311,18 @@ class Service:
         for fd in (*by_fd, wake_r):
             poller.register(fd, select.POLLIN)
         end = None if duration is None else time.monotonic() + duration
-        next_heartbeat = time.monotonic()
+        beats = Rounds(len(self.lanes), 1.0, time.monotonic())
         try:
             while not stop.is_set() and not self.done:
                 mono = time.monotonic()
                 if end is not None and mono >= end:
                     break
                 events = []
-                if mono >= next_heartbeat:
-                    for lane in self.lanes:
-                        lane.mav.heartbeat()
-                        events += [(lane, ev) for ev in lane.mav.strangers()]  # counted at 1 Hz (issue 14)
-                    next_heartbeat = mono + 1.0
-                timeout = min(0.2, next_heartbeat - mono)
+                for i in beats.due(mono):
+                    lane = self.lanes[i]
+                    lane.mav.heartbeat()
+                    events += [(lane, ev) for ev in lane.mav.strangers()]  # counted at 1 Hz (issue 14)
+                timeout = min(0.2, beats.next_at - mono)
                 first = self.deadlines.first()
                 if first is not None:
                     timeout = min(timeout, first - time.time())

@@ -268,8 +268,11 @@ def test_one_arbiter_serves_a_fleet_each_vehicle_on_its_own_port_subtree_and_rec
     assert all(s["episodes"] == episodes and s["failsafes"] == 0 for s in stats), stats
     first_x = []
     for i in range(1, n + 1):
-        _, records, cut = read(rec / f"v{i}")
+        header, records, cut = read(rec / f"v{i}")
         assert cut is None
+        # vehicle i's diagnostics come (i - 1) / n of a period after its first event, not with the
+        # others' (the core's part: test_the_first_diagnostics_come_a_phase_after_the_first_event...)
+        assert header.config.diagnostics_phase == (i - 1) / n
         eps = [P.decode(a.payload) for r in records for a in r.actions
                if type(a).__name__ == "Publish" and a.key == f"flipteam/v{i}/episode"]
         assert len(eps) == episodes and all(e.vehicle == f"v{i}" for e in eps)

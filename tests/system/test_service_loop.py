@@ -1,5 +1,5 @@
-"""The service loop's own parts, without the processes: its deadline heap, and the wake-up byte
-the Zenoh callbacks write to its pipe."""
+"""The service loop's own parts, without the processes: its deadline heap, the lanes' turns for
+their once-a-second work, and the wake-up byte the Zenoh callbacks write to its pipe."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import os
 from arbiter.core.arbitration import Sample
 from arbiter.io.zenoh_link import ZenohLink
 from arbiter.io.zenoh_session import ZenohOptions
-from arbiter.service.loop import Deadlines
+from arbiter.service.loop import Deadlines, Rounds
 
 
 def test_the_services_deadline_heap_gives_each_lanes_latest_deadline_in_order():
@@ -27,6 +27,25 @@ def test_the_services_deadline_heap_gives_each_lanes_latest_deadline_in_order():
     d.set(1, 7.0)  # back to an earlier value: one lane, one due
     assert d.pop_due(10.0) == [1]
     assert d.first() is None
+
+
+def test_each_lanes_heartbeat_turn_comes_once_a_period_spread_over_it():
+    """Four lanes, a 1 s period from t = 10: lane i's turn at 10 + i/4 + m, each lane once per
+    period, never two in the same quarter; a loop late by two periods does each lane once, not
+    eight turns, and goes on from then."""
+    r = Rounds(4, 1.0, 10.0)
+    assert r.due(9.99) == []
+    assert r.due(10.0) == [0]
+    assert r.due(10.2) == []
+    assert r.next_at == 10.25
+    assert r.due(10.5) == [1, 2]
+    assert r.due(11.0) == [3, 0]
+    turns = [lane for k in range(1, 41) for lane in r.due(11.0 + k * 0.025)]  # the next second, finely
+    assert turns == [1, 2, 3, 0]
+    assert r.due(14.0) == [1, 2, 3, 0]  # two periods late: each once
+    assert r.next_at == 14.25 and r.due(14.2) == []
+    one = Rounds(1, 1.0, 0.0)  # one vehicle: once a second, as before
+    assert [one.due(t) for t in (0.0, 0.5, 1.0, 1.7, 2.0)] == [[0], [], [0], [], [0]]
 
 
 def test_zenoh_callbacks_write_one_wake_up_byte_per_drain():

@@ -130,6 +130,23 @@ def _idle(core, op, now=100.01, k=1):
     return core.handle(Sample(now=now, key=core.keys.operator_intent, payload=payload))
 
 
+def _diagnostics_times(core, times) -> list[float]:
+    return [t for t in times for a in core.handle(Tick(now=t, stats={}))
+            if isinstance(a, Publish) and a.key == core.keys.diagnostics]
+
+
+def test_the_first_diagnostics_come_a_phase_after_the_first_event_then_once_a_period():
+    """With diagnostics_phase 0.25 the first diagnostics go out 0.25 s after the core's first
+    event, then every diagnostics_period (1 s); with the default 0, at the first event."""
+    ticks = [100.0 + 0.05 * j for j in range(60)]  # 3 s
+    late, _ = _core(diagnostics_phase=0.25)
+    assert _diagnostics_times(late, ticks) == pytest.approx([100.25, 101.25, 102.25])
+    now, _ = _core()
+    assert _diagnostics_times(now, ticks) == pytest.approx([100.0, 101.0, 102.0])
+    with pytest.raises(ConfigurationError, match="diagnostics-phase"):
+        Arbiter(load("quadrotor-altitude"), ArbiterConfig(diagnostics_phase=1.0), "a")
+
+
 def test_refusals_are_counted_and_never_acted_on():
     core, op = _core()
     out = _start(core)
