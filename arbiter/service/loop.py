@@ -328,8 +328,10 @@ class Service:
                     timeout = min(timeout, first - time.time())
                 if events:
                     timeout = 0.0
+                woken = False  # by a Zenoh callback: its samples are queued
                 for fd, _ in poller.poll(max(0.0, timeout) * scale):
                     if fd == wake_r:
+                        woken = True
                         try:
                             os.read(wake_r, 4096)
                         except BlockingIOError:
@@ -341,19 +343,21 @@ class Service:
                     # a recv that fails (EAGAIN) per datagram when, as in a fleet, one is waiting,
                     # and would let a flooded link hold up the others.
                     events += [(lane, ev) for ev in lane.mav.receive(1)]
-                events += [(self.by_vehicle[v], ev) for v, ev in self.zen.receive()]
+                if woken:  # a sample queued without a byte is drained with the one that wrote it (ZenohLink.receive)
+                    events += [(self.by_vehicle[v], ev) for v, ev in self.zen.receive()]
                 if len(events) > 1:
                     events.sort(key=lambda pair: pair[1].now)  # stable: arrival order across the links
                 for lane, ev in events:
                     self.feed(lane, ev)
-                self._publish()  # before the Ticks: a decision does not wait for the diagnostics
+                if self.outgoing:
+                    self._publish()  # before the Ticks: a decision does not wait for the diagnostics
                 now = time.time()
                 due = self.deadlines.pop_due(now)
                 if due:
                     stats = self._stats()
                     for i in due:
                         self.feed(self.lanes[i], Tick(now=now, stats=stats))
-                self._publish()
+                    self._publish()
             for lane in self.lanes:  # the strangers of the last second, counted (issue 14)
                 for ev in lane.mav.strangers():
                     self.feed(lane, ev)
