@@ -65,7 +65,7 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     process_noise: float = 1e-3  # Kalman Q spectral density [m^2/s^3]
     diagnostics_period: float = 1.0  # s
     # s after the first event, the first diagnostics: a fleet spreads its vehicles' over the period
-    # (all at once, 200 vehicles' diagnostics made a 4 ms wake-up of the service every second)
+    # (all at once, a fleet's diagnostics made one long wake-up of the service every second)
     diagnostics_phase: float = 0.0
     max_age: float = 2.0  # s: older Zenoh messages are stale
     future_tolerance: float = 0.5  # s

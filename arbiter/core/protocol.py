@@ -133,6 +133,7 @@ class VehicleKeys:
     operator_setpoint = functools.cached_property(lambda self: key(self.vehicle, "operator/setpoint"))
     autonomy_setpoint = functools.cached_property(lambda self: key(self.vehicle, "autonomy/setpoint"))
     operator_alive = functools.cached_property(lambda self: key(self.vehicle, "operator/alive"))
+    arbiter_alive = functools.cached_property(lambda self: key(self.vehicle, "arbiter/alive"))
 
     @functools.cached_property
     def input_subscriptions(self) -> tuple[str, ...]:
@@ -145,7 +146,6 @@ class VehicleKeys:
         """The data keys under :attr:`input_subscriptions` (the operator's intent and setpoint,
         autonomy's setpoint): the channels of :data:`CHANNEL_KIND` under a source."""
         return tuple(key(self.vehicle, c) for c in CHANNEL_KIND if c.split("/", 1)[0] in SOURCES)
-    arbiter_alive = functools.cached_property(lambda self: key(self.vehicle, "arbiter/alive"))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -49,7 +49,7 @@ class ZenohLink:
             # The keys the subscriptions below are for, declared in this session: Zenoh keeps the
             # route of a sample on a declared key; on any other key it matches the sample against
             # every subscription of the session, each time (O(vehicles) per sample: at 200
-            # vehicles 58 us of CPU per sample against 15 us, bench/zenoh_routes.py). The
+            # vehicles 74 us of CPU per sample against 17.6 us, bench/zenoh_routes.py). The
             # subscriptions stay wildcards, so a sample on another key is still refused and
             # counted by the core.
             self._keyexprs += [s.declare_keyexpr(k) for k in keys.inputs]

@@ -176,8 +176,8 @@ class Deadlines:
 class Rounds:
     """Once-a-period work for each of ``n`` lanes (the HEARTBEAT to the vehicle and the count of its
     strangers, issue 14), spread over the period: lane i's turn at ``t0 + (i + m n) period / n``.
-    Done for all lanes at once, a fleet of 200 had a 3 ms wake-up every second, and the steps that
-    came in meanwhile waited behind it. A loop late by more than a period does each lane once and
+    Done for all lanes at once, it made one long wake-up every second, and the steps that came in
+    meanwhile waited behind it. A loop late by more than a period does each lane once and
     goes on from ``now`` (no burst to catch up)."""
 
     def __init__(self, n: int, period: float, t0: float):

@@ -262,3 +262,19 @@ def test_the_state_encoded_once_is_the_checked_encoding_and_is_accepted(k, episo
     assert once == outbox().encode(P.State, k=k, episode=episode, stamp=stamp, authority=authority, x_hat=x_hat, t=t)
     msg = P.Inbox("v1").receive(once[1], once[0], float(stamp))
     assert isinstance(msg, P.State) and (msg.k, msg.x_hat, msg.t) == (k, x_hat, t)
+
+
+def test_an_arbiters_declared_input_keys_are_the_data_keys_under_its_subscriptions():
+    """The keys the arbiter declares in its Zenoh session (so that Zenoh keeps their routes) are
+    exactly the data channels under its wildcard subscriptions: the operator's intent and
+    setpoint and autonomy's setpoint, each of them under one subscription."""
+    import zenoh
+
+    keys = P.VehicleKeys("v3")
+    assert keys.inputs == ("flipteam/v3/operator/intent", "flipteam/v3/operator/setpoint",
+                           "flipteam/v3/autonomy/setpoint")
+    assert keys.input_subscriptions == ("flipteam/v3/operator/*", "flipteam/v3/autonomy/*")
+    data_keys = [P.key("v3", channel) for channel in P.CHANNEL_KIND]
+    under = {k for k in data_keys
+             if any(zenoh.KeyExpr(sub).includes(zenoh.KeyExpr(k)) for sub in keys.input_subscriptions)}
+    assert set(keys.inputs) == under
