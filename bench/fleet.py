@@ -31,7 +31,7 @@ import argparse
 import heapq
 import json
 import os
-import selectors
+import select
 import signal
 import socket
 import struct
@@ -76,8 +76,8 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
     from arbiter.io.mavlink import SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram, split_frames
     from bench.mavlink_rx import telemetry_datagram
 
-    sel = selectors.DefaultSelector()
-    vehicles = []
+    ep = select.epoll()
+    vehicles, by_fd = [], {}
     for i in range(n):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind(("127.0.0.1", 0))
@@ -86,7 +86,8 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
         v = {"sock": s, "dest": ("127.0.0.1", base_port + i), "h": 11.0, "vel": 0.5, "u": 0.0, "seq": 0,
              "rx": mavlink.MAVLink(None), "sent": {}, "answered": set()}
         vehicles.append(v)
-        sel.register(s, selectors.EVENT_READ, v)
+        by_fd[s.fileno()] = v
+        ep.register(s.fileno(), select.EPOLLIN)
     period = dt = 1.0 / RATE_HZ
     per_step = int(round(DT_MS / 1000.0 / period))  # samples per control step (5)
     t_start = time.monotonic()
@@ -115,7 +116,9 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
         now = time.monotonic()
         if now >= t_end:
             break
-        if now >= heap[0][0]:
+        # Every sample due by now, then one look at the sockets (a look per sample cost this
+        # process an epoll_wait per datagram sent).
+        while now >= heap[0][0]:
             nxt = heap[0][1]
             v, i = vehicles[nxt], nxt
             ms = ticks[i] * int(period * 1000)
@@ -140,11 +143,8 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
                 pass
             ticks[i] += 1
             heapq.heapreplace(heap, (t_start + offset[i] + ticks[i] * period, i))
-            timeout = 0.0
-        else:
-            timeout = max(0.0, heap[0][0] - now)
-        for key, _ in sel.select(timeout):
-            v = key.data
+        for fd, _ in ep.poll(max(0.0, heap[0][0] - time.monotonic())):
+            v = by_fd[fd]
             while True:
                 try:
                     data, ancillary, _, _ = v["sock"].recvmsg(65535, socket.CMSG_SPACE(_TIMESPEC.size))
@@ -160,6 +160,7 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
                         if sent[1]:
                             latencies.append(t_arrival - sent[0])
                             seen.append(t_read - sent[0])
+    ep.close()
     lat, saw = np.array(latencies) * 1e3, np.array(seen) * 1e3
     return {"steps": steps, "drops": drops, "answered": int(lat.size),
             "p50_ms": percentile(lat, 50) if lat.size else None,
