@@ -312,6 +312,9 @@ class Service:
             poller.register(fd, select.POLLIN)
         end = None if duration is None else time.monotonic() + duration
         beats = Rounds(len(self.lanes), 1.0, time.monotonic())
+        # The loop's own figures for the Ticks (_stats: O(vehicles)), computed at most every 0.1 s:
+        # a fleet's ticks are spread over the second, and one computation per tick grew as N^2.
+        stats, stats_t = None, float("-inf")
         try:
             while not stop.is_set() and not self.done:
                 mono = time.monotonic()
@@ -354,7 +357,8 @@ class Service:
                 now = time.time()
                 due = self.deadlines.pop_due(now)
                 if due:
-                    stats = self._stats()
+                    if now - stats_t >= 0.1:
+                        stats, stats_t = self._stats(), now
                     for i in due:
                         self.feed(self.lanes[i], Tick(now=now, stats=stats))
                     self._publish()
