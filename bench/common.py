@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from arbiter.tools.processes import die_with_parent
+from arbiter.tools.processes import die_with_parent, stat_cpu_seconds
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -94,12 +94,7 @@ def task_cpu_seconds(pid: int, tid: int | None = None) -> float | None:
     ``tid == pid``) has used so far (Linux /proc), None once it has gone. A service that runs one
     Python thread is at its limit when that thread's share nears a core, whatever its other
     threads take."""
-    try:
-        with open(f"/proc/{pid}/task/{pid if tid is None else tid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
+    return stat_cpu_seconds(f"/proc/{pid}/task/{pid if tid is None else tid}/stat")
 
 
 # ---------------------------------------------------------------------- child processes

@@ -64,14 +64,20 @@ def die_with_parent(sig: int = signal.SIGTERM):
     return arm if sys.platform.startswith("linux") else None
 
 
-def cpu_seconds(pid: int) -> float | None:
-    """CPU time (user + system) process ``pid`` has used so far (Linux /proc), None once it has gone."""
+def stat_cpu_seconds(path: str) -> float | None:
+    """CPU time (user + system) in a Linux ``/proc/.../stat`` file (a process's or a thread's),
+    None once it has gone."""
     try:
-        with open(f"/proc/{pid}/stat") as f:
+        with open(path) as f:
             fields = f.read().rsplit(")", 1)[1].split()
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return None
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """CPU time (user + system) process ``pid`` has used so far (Linux /proc), None once it has gone."""
+    return stat_cpu_seconds(f"/proc/{pid}/stat")
 
 
 class Child:
