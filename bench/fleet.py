@@ -13,6 +13,11 @@ Three processes, whatever N:
 - ``operators``: this script in operator mode: N operator_sim human models (``OperatorNode``)
   attached to one Zenoh session, each answering its vehicle's decisions.
 
+With ``--router`` a fourth, ``flipteam router``, sits between them, the arbiter and the operators
+its clients, as deployed (docker/compose.yaml); without it the operators connect to the arbiter as
+peers. ``--steal F`` takes F of each CPU away from all of them the way a hypervisor's steal does
+(bench/steal.py), for the runs a quiet host does not give.
+
 For each N the run lasts ``--seconds`` after a warm-up; the table gives the CPU of each process
 (share of one core), of the arbiter's loop thread (the one Python thread that does all the
 MAVLink and core work: the fleet breaks when it nears a core), the arbiter's cost per
@@ -23,6 +28,7 @@ arbiter of another checkout (e.g. ``git worktree add /tmp/base COMMIT``) right a
 the same vehicles and operators driving both: side by side in one run, on the same host.
 
     .venv/bin/python -m bench.fleet [--vehicles 1,10,50,100,200] [--seconds 20] [--repeat 3] [--baseline DIR]
+                                    [--router] [--steal 0.2]
 """
 
 from __future__ import annotations
@@ -43,7 +49,8 @@ import time
 import numpy as np
 
 from arbiter.tools.processes import cpu_seconds, free_ports
-from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, task_cpu_seconds
+from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, stop, task_cpu_seconds
+from bench.steal import DEFAULT_PERIOD_MS, Steal
 
 RATE_HZ = 50.0
 DT_MS = 100  # the scenario's control step
@@ -171,14 +178,14 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
 # ---------------------------------------------------------------------- operators mode
 
 
-def run_operators(n: int, endpoint: str, stop: threading.Event) -> None:
+def run_operators(n: int, endpoint: str, stop: threading.Event, mode: str = "peer") -> None:
     from arbiter.flipteam.scenario import load
     from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
     from operator_sim.human import HumanModel
     from operator_sim.operator import OperatorNode
 
     model = load("quadrotor-altitude").model
-    opts = ZenohOptions(mode="peer", connect=tuple(endpoint.split(",")))
+    opts = ZenohOptions(mode=mode, connect=tuple(endpoint.split(",")))
     s = open_session(opts)
     nodes = [OperatorNode(HumanModel(model.p, model.K, seed=i), f"v{i}", opts) for i in range(1, n + 1)]
     try:
@@ -220,41 +227,71 @@ class _Lines:
         return self.lines
 
 
+def _wait_listening(port: int, proc: subprocess.Popen, timeout: float) -> None:
+    """Until something accepts TCP connections on 127.0.0.1:``port`` (the router is up)."""
+    end = time.monotonic() + timeout
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"router exited {proc.returncode}: {proc.stderr.read().strip()[-300:]}")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        if time.monotonic() > end:
+            raise RuntimeError(f"router not listening on {port} after {timeout:g} s")
+        time.sleep(0.05)
+
+
 def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry",
-            aligned: bool = False, learn: bool = False, tree: str | None = None) -> dict:
+            aligned: bool = False, learn: bool = False, tree: str | None = None, router: bool = False,
+            steal: float = 0.0) -> dict:
     base = free_ports(n)
     me = bench_command("fleet")
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
     starts = [1 + sum(share[:j]) for j in range(arbiters)]
-    endpoints = [f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM) + j}" for j in range(arbiters)]
+    tcp = free_ports(arbiters, socket.SOCK_STREAM)
+    endpoints = [f"tcp/127.0.0.1:{tcp + j}" for j in range(arbiters)]
     arbs, logs = [], []
-    ops = None
+    ops = rtr = None
+    stolen = Steal(steal)
     try:
+        if router:
+            # the deployment's shape (docker/compose.yaml): a router, the arbiters and the operators
+            # its clients; the router is this checkout's whichever arbiter runs
+            rtr = _spawn([sys.executable, "-m", "arbiter", "router", "--listen", endpoints[0], "--quiet"])
+            _wait_listening(tcp, rtr, 60)
+            zenoh = [("--mode", "client", "--connect", endpoints[0])] * arbiters
+            ops_endpoints, ops_mode = endpoints[0], "client"
+        else:
+            zenoh = [("--listen", ep) for ep in endpoints]
+            ops_endpoints, ops_mode = ",".join(endpoints), "peer"
         for j in range(arbiters):
             arbs.append(_spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(share[j]),
                                 "--fleet-start", str(starts[j]), "--mavlink", f"udpin:127.0.0.1:{base + starts[j] - 1}",
-                                "--listen", endpoints[j], "--estimator-rate", estimator_rate,
+                                *zenoh[j], "--estimator-rate", estimator_rate,
                                 *(("--learn",) if learn else ())], tree))
             logs.append(_Lines(arbs[-1]))
         for j, log in enumerate(logs):
             log.wait_for(f"{share[j]} vehicles v{starts[j]}..v{starts[j] + share[j] - 1}:", 1, 120)
-        ops = _spawn([*me, "--mode", "operators", "--n", str(n), "--endpoint", ",".join(endpoints)])
+        ops = _spawn([*me, "--mode", "operators", "--n", str(n), "--endpoint", ops_endpoints,
+                      "--zenoh-mode", ops_mode])
         for j, log in enumerate(logs):
             log.wait_for("operator alive", share[j], 120)
         veh = _spawn([*me, "--mode", "vehicles", "--n", str(n), "--base-port", str(base),
                       "--seconds", str(seconds), "--warmup", str(warmup), *(("--aligned",) if aligned else ())])
-        time.sleep(warmup)
-        procs = [("arbiter", p) for p in arbs] + [("vehicles", veh), ("operators", ops)]
-        load = os.getloadavg()[0]
-        cpu0 = [cpu_seconds(p.pid) for _, p in procs]
-        loop0 = [task_cpu_seconds(p.pid) for p in arbs]
-        t0 = time.monotonic()
-        with HostLoad() as host:
-            time.sleep(seconds * 0.95)
-        cpu1 = [cpu_seconds(p.pid) for _, p in procs]
-        loop1 = [task_cpu_seconds(p.pid) for p in arbs]
-        span = time.monotonic() - t0
-        out, err = veh.communicate(timeout=seconds + 60)
+        with stolen:  # from the warm-up on, so that the measured seconds start in its steady state
+            time.sleep(warmup)
+            procs = ([("arbiter", p) for p in arbs] + [("vehicles", veh), ("operators", ops)]
+                     + ([("router", rtr)] if rtr is not None else []))
+            load = os.getloadavg()[0]
+            cpu0 = [cpu_seconds(p.pid) for _, p in procs]
+            loop0 = [task_cpu_seconds(p.pid) for p in arbs]
+            t0 = time.monotonic()
+            with HostLoad() as host:
+                time.sleep(seconds * 0.95)
+            cpu1 = [cpu_seconds(p.pid) for _, p in procs]
+            loop1 = [task_cpu_seconds(p.pid) for p in arbs]
+            span = time.monotonic() - t0
+            out, err = veh.communicate(timeout=seconds + 60)
         if veh.returncode != 0:
             raise RuntimeError(f"vehicles exited {veh.returncode}: {err.strip().splitlines()[-1:]}")
         res = json.loads(out.strip().splitlines()[-1])
@@ -264,6 +301,8 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
                 p.send_signal(signal.SIGTERM)
     for p in arbs:
         p.wait(60)
+    if rtr is not None:
+        stop(rtr, timeout=10)
     arb_err = "\n".join(line for log in logs for line in log.join())
     if ops is not None:
         ops.communicate(timeout=60)
@@ -288,6 +327,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
     res["forwarded"] = sum(s["counters"]["forwarded"] for s in stats)
     res["n"] = n
     res["steal"] = host.steal
+    res["taken"] = min(stolen.taken, default=0.0)  # the emulated steal, its least-taken CPU
     return res
 
 
@@ -297,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--base-port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", help=argparse.SUPPRESS)
+    ap.add_argument("--zenoh-mode", default="peer", help=argparse.SUPPRESS)
     ap.add_argument("--vehicles", default="1,10,50,100,200", help="fleet sizes (default %(default)s)")
     ap.add_argument("--seconds", type=float, default=20.0, help="measured seconds per size (default %(default)s)")
     ap.add_argument("--warmup", type=float, default=5.0, help="seconds before measuring (default %(default)s)")
@@ -309,6 +350,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="arbiter processes sharing the fleet (vehicles partitioned; default %(default)s)")
     ap.add_argument("--learn", action="store_true",
                     help="the arbiters learn the operator (--learn: a policy per episode from the grid solved at start)")
+    ap.add_argument("--router", action="store_true",
+                    help="through a Zenoh router (flipteam router), the arbiters and operators its clients, as "
+                         "deployed (docker/compose.yaml); default: the operators connect to the arbiters as peers")
+    ap.add_argument("--steal", default="0", metavar="F[,F...]",
+                    help="emulated steal (bench/steal.py): this share of each CPU taken by a SCHED_FIFO process "
+                         f"in slices every {DEFAULT_PERIOD_MS:g} ms, from the warm-up on (needs root); several "
+                         "shares are run one after the other in every round (default: none)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds of the sizes, each process fresh; with more than one, the median of each size's runs")
     ap.add_argument("--baseline", metavar="DIR",
@@ -320,28 +368,43 @@ def main(argv: list[str] | None = None) -> int:
     if args.mode == "operators":
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        run_operators(args.n, args.endpoint, stop)
+        run_operators(args.n, args.endpoint, stop, args.zenoh_mode)
         return 0
+    try:
+        steals = [float(v) for v in args.steal.split(",")]
+    except ValueError:
+        ap.error(f"--steal {args.steal!r}: not a comma-separated list of shares")
+    if not all(0.0 <= f < 0.95 for f in steals):
+        ap.error(f"--steal {args.steal}: each share must be in [0, 0.95)")
+    if any(steals):
+        try:
+            with Steal(max(steals), DEFAULT_PERIOD_MS):  # fail now, not after the first size's start-up
+                pass
+        except PermissionError as e:
+            print(f"bench.fleet: {e}", file=sys.stderr)
+            return 2
     sizes = [int(v) for v in args.vehicles.split(",")]
     trees = [None] if args.baseline is None else [None, os.path.abspath(args.baseline)]
     print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, Kalman filter at the {args.estimator_rate} rate; "
+          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, {'through a Zenoh router (all clients of it)' if args.router else 'operators connected to the arbiters as Zenoh peers'}, {' then '.join(str(Steal(f)) for f in steals)}, Kalman filter at the {args.estimator_rate} rate; "
           f"{args.repeat} round(s) of the sizes{'' if args.baseline is None else f', in each round this checkout (this) then {trees[1]} (base)'}; "
           "CPU in cores (arbiter: all of its threads; loop: the arbiter's loop thread); ms/veh-s: the arbiter's CPU per "
           "vehicle-second; latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles "
           "process read it; load: the 1-minute load average at the start of the measurement; steal: the host's CPU "
-          "time taken by the hypervisor during it")
+          "time taken by the hypervisor during it; taken: the emulated steal's share of its least-taken CPU"
+          + ("; router: the router's CPU" if args.router else ""))
     tree_col = f"{'tree':>5} " if args.baseline is not None else ""
     print(f"{'N':>4} {tree_col}{'arbiter':>8} {'loop':>5} {'ms/veh-s':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} "
-          f"{'drops':>6} {'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'refused':>8} {'failsafes':>9} {'load':>5} {'steal':>6}")
+          f"{'drops':>6} {'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'refused':>8} {'failsafes':>9} {'load':>5} {'steal':>6}"
+          f"{'':>1}{'taken':>6}" + (f" {'router':>7}" if args.router else ""))
     runs: dict = {}
     for _ in range(args.repeat):
         for n in sizes:
-            for tree in trees:
+            for steal, tree in [(f, t) for f in steals for t in trees]:
                 r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned,
-                            args.learn, tree)
-                runs.setdefault((n, tree), []).append(r)
+                            args.learn, tree, args.router, steal)
+                runs.setdefault((n, steal, tree), []).append(r)
                 c = r["cpu"]
                 name = (f"{'this' if tree is None else 'base':>5} " if args.baseline is not None else "")
                 print(f"{n:>4} {name}{c.get('arbiter', float('nan')):>8.2f} {r['loop']:>5.2f} {r['cost_ms']:>8.2f} "
@@ -349,16 +412,19 @@ def main(argv: list[str] | None = None) -> int:
                       f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
                       f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} "
                       f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
-                      f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}%"
+                      f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}% {100 * r['taken']:>5.0f}%"
+                      + (f" {c.get('router', float('nan')):>7.2f}" if args.router else "")
                       + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
     if args.repeat > 1:
-        for (n, tree), rs in runs.items():
-            name = "" if args.baseline is None else (" this" if tree is None else " base")
+        for (n, steal, tree), rs in runs.items():
+            name = ("" if args.baseline is None else (" this" if tree is None else " base")) + \
+                   (f" emulated steal {100 * steal:.0f} %" if any(steals) else "")
             print(f"N = {n}{name}: p99 {spread([r['p99_ms'] or float('nan') for r in rs], '{:.2f}', ' ms')}; "
                   f"drops {spread([r['drops'] for r in rs])}; "
                   f"{spread([r['cost_ms'] for r in rs], '{:.2f}', ' ms')} of arbiter CPU per vehicle-second; "
                   f"loop thread {spread([r['loop'] for r in rs], '{:.2f}', ' cores')}; "
-                  f"steal {spread([100 * r['steal'] for r in rs], '{:.0f}', ' %')}")
+                  f"steal {spread([100 * r['steal'] for r in rs], '{:.0f}', ' %')}"
+                  + (f"; emulated steal taken {spread([100 * r['taken'] for r in rs], '{:.0f}', ' %')}" if steal else ""))
     return 0
 
 
