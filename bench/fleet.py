@@ -243,7 +243,7 @@ def _wait_listening(port: int, proc: subprocess.Popen, timeout: float) -> None:
 
 def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry",
             aligned: bool = False, learn: bool = False, tree: str | None = None, router: bool = False,
-            steal: float = 0.0) -> dict:
+            steal: float = 0.0, extra: tuple[str, ...] = ()) -> dict:
     base = free_ports(n)
     me = bench_command("fleet")
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
@@ -268,7 +268,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
             arbs.append(_spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(share[j]),
                                 "--fleet-start", str(starts[j]), "--mavlink", f"udpin:127.0.0.1:{base + starts[j] - 1}",
                                 *zenoh[j], "--estimator-rate", estimator_rate,
-                                *(("--learn",) if learn else ())], tree))
+                                *(("--learn",) if learn else ()), *extra], tree))
             logs.append(_Lines(arbs[-1]))
         for j, log in enumerate(logs):
             log.wait_for(f"{share[j]} vehicles v{starts[j]}..v{starts[j] + share[j] - 1}:", 1, 120)
@@ -357,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="emulated steal (bench/steal.py): this share of each CPU taken by a SCHED_FIFO process "
                          f"in slices every {DEFAULT_PERIOD_MS:g} ms, from the warm-up on (needs root); several "
                          "shares are run one after the other in every round (default: none)")
+    ap.add_argument("--arbiter-flag", action="append", default=[], metavar="FLAG",
+                    help="a further flag for every arbiter (repeatable; e.g. --arbiter-flag=--no-lowlatency)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds of the sizes, each process fresh; with more than one, the median of each size's runs")
     ap.add_argument("--baseline", metavar="DIR",
@@ -387,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     trees = [None] if args.baseline is None else [None, os.path.abspath(args.baseline)]
     print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, {'through a Zenoh router (all clients of it)' if args.router else 'operators connected to the arbiters as Zenoh peers'}, {' then '.join(str(Steal(f)) for f in steals)}, Kalman filter at the {args.estimator_rate} rate; "
+          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, {'through a Zenoh router (all clients of it)' if args.router else 'operators connected to the arbiters as Zenoh peers'}, {' then '.join(str(Steal(f)) for f in steals)}, {'arbiter flags ' + ' '.join(args.arbiter_flag) + ', ' if args.arbiter_flag else ''}Kalman filter at the {args.estimator_rate} rate; "
           f"{args.repeat} round(s) of the sizes{'' if args.baseline is None else f', in each round this checkout (this) then {trees[1]} (base)'}; "
           "CPU in cores (arbiter: all of its threads; loop: the arbiter's loop thread); ms/veh-s: the arbiter's CPU per "
           "vehicle-second; latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles "
@@ -403,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         for n in sizes:
             for steal, tree in [(f, t) for f in steals for t in trees]:
                 r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned,
-                            args.learn, tree, args.router, steal)
+                            args.learn, tree, args.router, steal, tuple(args.arbiter_flag))
                 runs.setdefault((n, steal, tree), []).append(r)
                 c = r["cpu"]
                 name = (f"{'this' if tree is None else 'base':>5} " if args.baseline is not None else "")
