@@ -50,6 +50,7 @@ import numpy as np
 
 from arbiter.tools.processes import cpu_seconds, free_ports
 from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, stop, task_cpu_seconds
+from bench.hiccups import Hiccups
 from bench.steal import DEFAULT_PERIOD_MS, Steal
 
 RATE_HZ = 50.0
@@ -286,7 +287,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
             cpu0 = [cpu_seconds(p.pid) for _, p in procs]
             loop0 = [task_cpu_seconds(p.pid) for p in arbs]
             t0 = time.monotonic()
-            with HostLoad() as host:
+            with HostLoad() as host, Hiccups() as hiccups:
                 time.sleep(seconds * 0.95)
             cpu1 = [cpu_seconds(p.pid) for _, p in procs]
             loop1 = [task_cpu_seconds(p.pid) for p in arbs]
@@ -328,6 +329,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
     res["n"] = n
     res["steal"] = host.steal
     res["taken"] = min(stolen.taken, default=0.0)  # the emulated steal, its least-taken CPU
+    res["hiccup_ms"] = hiccups.result.get("max_ms", float("nan"))
     return res
 
 
@@ -394,12 +396,13 @@ def main(argv: list[str] | None = None) -> int:
           "CPU in cores (arbiter: all of its threads; loop: the arbiter's loop thread); ms/veh-s: the arbiter's CPU per "
           "vehicle-second; latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles "
           "process read it; load: the 1-minute load average at the start of the measurement; steal: the host's CPU "
-          "time taken by the hypervisor during it; taken: the emulated steal's share of its least-taken CPU"
+          "time taken by the hypervisor during it; taken: the emulated steal's share of its least-taken CPU; hiccup: the latest wake-up of a "
+          "1 ms sleeper at real-time priority during the measurement (bench/hiccups.py: the host's own stalls)"
           + ("; router: the router's CPU" if args.router else ""))
     tree_col = f"{'tree':>5} " if args.baseline is not None else ""
     print(f"{'N':>4} {tree_col}{'arbiter':>8} {'loop':>5} {'ms/veh-s':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} "
           f"{'drops':>6} {'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'refused':>8} {'failsafes':>9} {'load':>5} {'steal':>6}"
-          f"{'':>1}{'taken':>6}" + (f" {'router':>7}" if args.router else ""))
+          f"{'':>1}{'taken':>6} {'hiccup':>7}" + (f" {'router':>7}" if args.router else ""))
     runs: dict = {}
     for _ in range(args.repeat):
         for n in sizes:
@@ -414,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
                       f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} "
                       f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
-                      f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}% {100 * r['taken']:>5.0f}%"
+                      f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}% {100 * r['taken']:>5.0f}% {r['hiccup_ms']:>7.1f}"
                       + (f" {c.get('router', float('nan')):>7.2f}" if args.router else "")
                       + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
     if args.repeat > 1:
@@ -425,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"drops {spread([r['drops'] for r in rs])}; "
                   f"{spread([r['cost_ms'] for r in rs], '{:.2f}', ' ms')} of arbiter CPU per vehicle-second; "
                   f"loop thread {spread([r['loop'] for r in rs], '{:.2f}', ' cores')}; "
-                  f"steal {spread([100 * r['steal'] for r in rs], '{:.0f}', ' %')}"
+                  f"steal {spread([100 * r['steal'] for r in rs], '{:.0f}', ' %')}; "
+                  f"hiccup {spread([r['hiccup_ms'] for r in rs], '{:.1f}', ' ms')}"
                   + (f"; emulated steal taken {spread([100 * r['taken'] for r in rs], '{:.0f}', ' %')}" if steal else ""))
     return 0
 
