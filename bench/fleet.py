@@ -48,6 +48,7 @@ import time
 
 import numpy as np
 
+from arbiter.flipteam.scenario import load as load_scenario
 from arbiter.tools.processes import cpu_seconds, free_ports
 from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, stop, task_cpu_seconds
 from bench.hiccups import Hiccups
@@ -55,6 +56,7 @@ from bench.steal import DEFAULT_PERIOD_MS, Steal
 
 RATE_HZ = 50.0
 DT_MS = 100  # the scenario's control step
+SCENARIO = "quadrotor-altitude"  # the arbiters' default, the operators' model
 
 
 # ---------------------------------------------------------------------- vehicles mode
@@ -107,7 +109,11 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
     offset = [spread * i / n for i in range(n)]
     ticks = [0] * n
     latencies: list[float] = []  # sent -> arrival (kernel stamp)
+    closing: list[float] = []  # the same, of the steps that close an episode (and open the next)
     seen: list[float] = []  # sent -> read by this process
+    # Each arbiter core begins its first episode at its vehicle's first sample (ms 0) and, with no
+    # reset, the next at the sample that closes one: the closing steps are those at ms = j L dt.
+    episode_ms = DT_MS * load_scenario(SCENARIO).model.L
     steps = drops = 0
     heap = [(t_start + offset[i], i) for i in range(n)]  # (due time of the next sample, vehicle)
     heapq.heapify(heap)
@@ -167,10 +173,13 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
                         v["answered"].add(m.time_boot_ms)
                         if sent[1]:
                             latencies.append(t_arrival - sent[0])
+                            if m.time_boot_ms % episode_ms == 0:
+                                closing.append(t_arrival - sent[0])
                             seen.append(t_read - sent[0])
     ep.close()
-    lat, saw = np.array(latencies) * 1e3, np.array(seen) * 1e3
+    lat, saw, close = np.array(latencies) * 1e3, np.array(seen) * 1e3, np.array(closing) * 1e3
     return {"steps": steps, "drops": drops, "answered": int(lat.size),
+            "close_p50_ms": percentile(close, 50) if close.size else None,
             "p50_ms": percentile(lat, 50) if lat.size else None,
             "p99_ms": percentile(lat, 99) if lat.size else None,
             "p99_seen_ms": percentile(saw, 99) if saw.size else None}
@@ -180,12 +189,11 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
 
 
 def run_operators(n: int, endpoint: str, stop: threading.Event, mode: str = "peer") -> None:
-    from arbiter.flipteam.scenario import load
     from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
     from operator_sim.human import HumanModel
     from operator_sim.operator import OperatorNode
 
-    model = load("quadrotor-altitude").model
+    model = load_scenario(SCENARIO).model
     opts = ZenohOptions(mode=mode, connect=tuple(endpoint.split(",")))
     s = open_session(opts)
     nodes = [OperatorNode(HumanModel(model.p, model.K, seed=i), f"v{i}", opts) for i in range(1, n + 1)]
@@ -395,13 +403,14 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.repeat} round(s) of the sizes{'' if args.baseline is None else f', in each round this checkout (this) then {trees[1]} (base)'}; "
           "CPU in cores (arbiter: all of its threads; loop: the arbiter's loop thread); ms/veh-s: the arbiter's CPU per "
           "vehicle-second; latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles "
-          "process read it; load: the 1-minute load average at the start of the measurement; steal: the host's CPU "
+          f"process read it; close: p50 of the steps that close an episode (every vehicle's within one control period, "
+          f"each {load_scenario(SCENARIO).model.L * DT_MS / 1000:g} s); load: the 1-minute load average at the start of the measurement; steal: the host's CPU "
           "time taken by the hypervisor during it; taken: the emulated steal's share of its least-taken CPU; hiccup: the latest wake-up of a "
           "1 ms sleeper at real-time priority during the measurement (bench/hiccups.py: the host's own stalls)"
           + ("; router: the router's CPU" if args.router else ""))
     tree_col = f"{'tree':>5} " if args.baseline is not None else ""
     print(f"{'N':>4} {tree_col}{'arbiter':>8} {'loop':>5} {'ms/veh-s':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} "
-          f"{'drops':>6} {'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'refused':>8} {'failsafes':>9} {'load':>5} {'steal':>6}"
+          f"{'drops':>6} {'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'close':>6} {'refused':>8} {'failsafes':>9} {'load':>5} {'steal':>6}"
           f"{'':>1}{'taken':>6} {'hiccup':>7}" + (f" {'router':>7}" if args.router else ""))
     runs: dict = {}
     for _ in range(args.repeat):
@@ -416,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{c.get('vehicles', float('nan')):>9.2f} "
                       f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
                       f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} "
-                      f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['refused']:>8} "
+                      f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['close_p50_ms'] or float('nan'):>6.2f} {r['refused']:>8} "
                       f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}% {100 * r['taken']:>5.0f}% {r['hiccup_ms']:>7.1f}"
                       + (f" {c.get('router', float('nan')):>7.2f}" if args.router else "")
                       + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)

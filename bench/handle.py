@@ -16,6 +16,8 @@ counts the same events):
 
 - ``control step``: a telemetry sample that decides step k (its actions publish a decision),
   ``+forward`` when the setpoint goes out in the same call (no answer awaited) or ``awaiting``;
+- ``episode close``: the sample x_{L+1} that closes an episode (its terminal cost and summary);
+  without a reset it is also x_1 of the next and decides its step 1 in the same call;
 - ``telemetry``: a sample that is no control step (filter only, or a repeat);
 - ``intent``, ``setpoint``: the operator's Zenoh samples; ``other``: the rest (ticks, liveliness...).
 
@@ -37,7 +39,8 @@ import tempfile
 import time
 from pathlib import Path
 
-KINDS = ("control step +forward", "control step awaiting", "telemetry", "intent", "setpoint", "other")
+KINDS = ("control step +forward", "control step awaiting", "episode close", "telemetry", "intent", "setpoint",
+         "other")
 GOAL = "control step +forward"
 
 
@@ -46,7 +49,10 @@ def kind_of(record) -> str:
     tag = record.event.__struct_config__.tag
     if tag == "telemetry":
         types = [a.__struct_config__.tag for a in record.actions]
-        decided = any(a.__struct_config__.tag == "publish" and a.key.endswith("/decision") for a in record.actions)
+        published = [a.key.rsplit("/", 1)[-1] for a in record.actions if a.__struct_config__.tag == "publish"]
+        if "episode" in published:
+            return "episode close"
+        decided = "decision" in published
         if not decided:
             return "telemetry"
         return "control step +forward" if "forward" in types else "control step awaiting"

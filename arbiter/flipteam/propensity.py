@@ -120,10 +120,10 @@ def pooled(N, M, prior: float | None = None, prior_weight: float = 0.0) -> float
     ``prior`` where there is nothing to pool (no opportunity and w = 0). The arbiter starts each
     episode's eq. 25 estimate from it; the demo reports it for each level of the true p."""
     w = float(prior_weight)
-    n = np.sum(N) + w
+    n = float(np.add.reduce(N)) + w  # np.sum's own reduction, without its dispatch: once an episode per vehicle
     if not n > 0:
         return prior
-    return float(np.clip((np.sum(M) + w * (prior or 0.0)) / n, 0, 1))
+    return min(max((float(np.add.reduce(M)) + w * (prior or 0.0)) / n, 0.0), 1.0)  # np.clip's value, a float
 
 
 #: The log-odds shifts theta of the policy grid (see :class:`PolicyGrid`): 0 (the belief itself)

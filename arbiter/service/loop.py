@@ -257,9 +257,12 @@ class Service:
                 lane.mav.execute(a)
 
     def _publish(self) -> None:
-        """The wake-up's publications, in the order the cores made them."""
+        """The wake-up's publications, in the order the cores made them, then the episodes' log
+        lines: an episode's summary comes just before the next episode's first decision, which
+        must not wait for it to be decoded and written."""
         for core, a in self.outgoing:
             self.zen.publish(a.key, a.payload)
+        for core, a in self.outgoing:
             if self.progress and a.key == core.keys.episode:
                 e = P.decode(a.payload)
                 total = f"/{core.config.episodes}" if core.config.episodes else ""

@@ -131,3 +131,52 @@ def test_the_setpoint_goes_to_the_vehicle_before_the_steps_decision_is_published
     assert len(seen) >= 80 and {channel for channel, _, _ in seen} == {"decision", "state"}
     late = [(channel, step, last) for channel, step, last in seen if last != step]
     assert not late, late[:5]
+
+
+def test_an_episodes_log_line_waits_for_the_next_episodes_first_decision():
+    """With no reset, the sample that closes episode E is x_1 of episode E + 1 and decides its step
+    1 in the same call: the decision of (E + 1, 1) goes on Zenoh before the line that reports
+    episode E is decoded and written (the line came first before, in the decision's way). Seen from
+    the service's real links and its log, with a real plant in lockstep."""
+    import re
+    import threading
+
+    from arbiter.core import protocol as P
+    from arbiter.io.mavlink_link import MavlinkLink
+    from arbiter.service.loop import Lane, Service, _configure
+    from arbiter.tools.processes import Child, free_endpoint, free_port
+
+    from tests.support.stack import wait_until
+
+    udp, endpoint = free_port(), free_endpoint()
+    _, cores, zopts, _, _ = _configure(["--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint, "--quiet"])
+    decided = set()  # the (episode, k) of every decision published
+    lines = []  # (episode reported, whether (episode + 1, 1) had been decided by then)
+
+    class WatchedZenoh(ZenohLink):
+        def publish(self, key_expr, payload):
+            super().publish(key_expr, payload)
+            if key_expr.endswith("/decision"):
+                msg = P.decode(payload)
+                decided.add((msg.episode, msg.k))
+
+    def log(text):
+        m = re.match(r"episode (\d+):", text)
+        if m:
+            e = int(m.group(1))
+            lines.append((e, (e + 1, 1) in decided))
+
+    service = Service([Lane(cores[0], MavlinkLink(f"udpin:127.0.0.1:{udp}"))], WatchedZenoh(zopts, ["v1"]),
+                      log=log, progress=True)
+    stop = threading.Event()
+    loop = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    loop.start()
+    plant = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{udp}", "--clock", "lockstep", "--quiet"])
+    try:
+        wait_until(lambda: len(lines) >= 2 or not loop.is_alive(), 60.0, "two episodes reported")
+    finally:
+        stop.set()
+        plant.stop()
+        loop.join(10.0)
+    assert len(lines) >= 2
+    assert all(first for _, first in lines), lines
