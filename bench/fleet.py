@@ -75,7 +75,16 @@ def _arrival(ancillary) -> float | None:
     return None
 
 
-def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned: bool = False) -> dict:
+#: how the vehicles' first samples are placed (``--starts``): vehicle i's at i / n of ...
+STARTS = {
+    "period": "the control period (their control steps spread over the 100 ms)",
+    "aligned": "the sample period (every control step in the same 20 ms: a burst each control period)",
+    "episode": "the control period, and (i mod L) control periods later (the steps that close their "
+               "episodes spread over an episode too)",
+}
+
+
+def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, starts: str = "period") -> dict:
     """N simulated vehicles in one process (module docstring). A setpoint's latency is taken from
     the sample's send to the setpoint's arrival as the kernel stamped it (SO_TIMESTAMPNS), so that
     this process's own delay in getting to it (its other vehicles' work: N real vehicles would
@@ -103,17 +112,19 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, aligned:
     t_start = time.monotonic()
     t_measure = t_start + warmup
     t_end = t_measure + seconds
-    # Vehicle i starts at phase i / n of the control period (``--aligned``: of the sample period):
-    # independent vehicles' control steps fall anywhere in the 100 ms, not in the same 20 ms.
-    spread = (1 if aligned else per_step) * period
-    offset = [spread * i / n for i in range(n)]
+    # Vehicle i starts at i / n of the control period (STARTS): independent vehicles' control steps
+    # fall anywhere in the 100 ms, not in the same 20 ms; ``episode``: also (i mod L) control
+    # periods later, so that their episodes do not all close within the same control period.
+    L = load_scenario(SCENARIO).model.L
+    episode_ms = DT_MS * L
+    spread = period if starts == "aligned" else per_step * period
+    offset = [spread * i / n + (DT_MS / 1000.0 * (i % L) if starts == "episode" else 0.0) for i in range(n)]
     ticks = [0] * n
     latencies: list[float] = []  # sent -> arrival (kernel stamp)
     closing: list[float] = []  # the same, of the steps that close an episode (and open the next)
     seen: list[float] = []  # sent -> read by this process
     # Each arbiter core begins its first episode at its vehicle's first sample (ms 0) and, with no
     # reset, the next at the sample that closes one: the closing steps are those at ms = j L dt.
-    episode_ms = DT_MS * load_scenario(SCENARIO).model.L
     steps = drops = 0
     heap = [(t_start + offset[i], i) for i in range(n)]  # (due time of the next sample, vehicle)
     heapq.heapify(heap)
@@ -251,7 +262,7 @@ def _wait_listening(port: int, proc: subprocess.Popen, timeout: float) -> None:
 
 
 def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_rate: str = "telemetry",
-            aligned: bool = False, learn: bool = False, tree: str | None = None, router: bool = False,
+            start_at: str = "period", learn: bool = False, tree: str | None = None, router: bool = False,
             steal: float = 0.0, extra: tuple[str, ...] = ()) -> dict:
     base = free_ports(n)
     me = bench_command("fleet")
@@ -286,7 +297,7 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
         for j, log in enumerate(logs):
             log.wait_for("operator alive", share[j], 120)
         veh = _spawn([*me, "--mode", "vehicles", "--n", str(n), "--base-port", str(base),
-                      "--seconds", str(seconds), "--warmup", str(warmup), *(("--aligned",) if aligned else ())])
+                      "--seconds", str(seconds), "--warmup", str(warmup), "--starts", start_at])
         with stolen:  # from the warm-up on, so that the measured seconds start in its steady state
             time.sleep(warmup)
             procs = ([("arbiter", p) for p in arbs] + [("vehicles", veh), ("operators", ops)]
@@ -353,9 +364,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=float, default=5.0, help="seconds before measuring (default %(default)s)")
     ap.add_argument("--estimator-rate", choices=("telemetry", "control"), default="telemetry",
                     help="the arbiters' Kalman filter rate (default %(default)s)")
-    ap.add_argument("--aligned", action="store_true",
-                    help="every vehicle's control step in the same 20 ms of the 100 ms (a burst each "
-                         "control period; default: phases spread over the control period)")
+    ap.add_argument("--starts", default="period", metavar="S[,S...]",
+                    help="vehicle i's first sample at i/N of: " + "; ".join(f"{k}: {v}" for k, v in STARTS.items())
+                         + ". Several are run one after the other in every round (default %(default)s)")
+    ap.add_argument("--aligned", action="store_true", help="the same as --starts aligned")
     ap.add_argument("--arbiters", type=int, default=1,
                     help="arbiter processes sharing the fleet (vehicles partitioned; default %(default)s)")
     ap.add_argument("--learn", action="store_true",
@@ -375,13 +387,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="another checkout whose arbiter runs after this one's in every round (side by side)")
     args = ap.parse_args(argv)
     if args.mode == "vehicles":
-        print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup, args.aligned)))
+        print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup, args.starts)))
         return 0
     if args.mode == "operators":
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         run_operators(args.n, args.endpoint, stop, args.zenoh_mode)
         return 0
+    starts = ["aligned"] if args.aligned else args.starts.split(",")
+    if not set(starts) <= set(STARTS):
+        ap.error(f"--starts {args.starts}: each must be one of {', '.join(STARTS)}")
     try:
         steals = [float(v) for v in args.steal.split(",")]
     except ValueError:
@@ -399,12 +414,12 @@ def main(argv: list[str] | None = None) -> int:
     trees = [None] if args.baseline is None else [None, os.path.abspath(args.baseline)]
     print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
-          f"measured after {args.warmup:g} s; control phases {'aligned (a burst every 100 ms)' if args.aligned else 'spread over the 100 ms'}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, {'through a Zenoh router (all clients of it)' if args.router else 'operators connected to the arbiters as Zenoh peers'}, {' then '.join(str(Steal(f)) for f in steals)}, {'arbiter flags ' + ' '.join(args.arbiter_flag) + ', ' if args.arbiter_flag else ''}Kalman filter at the {args.estimator_rate} rate; "
+          f"measured after {args.warmup:g} s; vehicle i's first sample at i/N of {' then of '.join(STARTS[k] for k in starts)}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, {'through a Zenoh router (all clients of it)' if args.router else 'operators connected to the arbiters as Zenoh peers'}, {' then '.join(str(Steal(f)) for f in steals)}, {'arbiter flags ' + ' '.join(args.arbiter_flag) + ', ' if args.arbiter_flag else ''}Kalman filter at the {args.estimator_rate} rate; "
           f"{args.repeat} round(s) of the sizes{'' if args.baseline is None else f', in each round this checkout (this) then {trees[1]} (base)'}; "
           "CPU in cores (arbiter: all of its threads; loop: the arbiter's loop thread); ms/veh-s: the arbiter's CPU per "
           "vehicle-second; latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles "
-          f"process read it; close: p50 of the steps that close an episode (every vehicle's within one control period, "
-          f"each {load_scenario(SCENARIO).model.L * DT_MS / 1000:g} s); load: the 1-minute load average at the start of the measurement; steal: the host's CPU "
+          f"process read it; close: p50 of the steps that close an episode (each vehicle's every "
+          f"{load_scenario(SCENARIO).model.L * DT_MS / 1000:g} s); load: the 1-minute load average at the start of the measurement; steal: the host's CPU "
           "time taken by the hypervisor during it; taken: the emulated steal's share of its least-taken CPU; hiccup: the latest wake-up of a "
           "1 ms sleeper at real-time priority during the measurement (bench/hiccups.py: the host's own stalls)"
           + ("; router: the router's CPU" if args.router else ""))
@@ -415,10 +430,10 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict = {}
     for _ in range(args.repeat):
         for n in sizes:
-            for steal, tree in [(f, t) for f in steals for t in trees]:
-                r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, args.aligned,
+            for start, steal, tree in [(a, f, t) for a in starts for f in steals for t in trees]:
+                r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, start,
                             args.learn, tree, args.router, steal, tuple(args.arbiter_flag))
-                runs.setdefault((n, steal, tree), []).append(r)
+                runs.setdefault((n, start, steal, tree), []).append(r)
                 c = r["cpu"]
                 name = (f"{'this' if tree is None else 'base':>5} " if args.baseline is not None else "")
                 print(f"{n:>4} {name}{c.get('arbiter', float('nan')):>8.2f} {r['loop']:>5.2f} {r['cost_ms']:>8.2f} "
@@ -428,10 +443,12 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['close_p50_ms'] or float('nan'):>6.2f} {r['refused']:>8} "
                       f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}% {100 * r['taken']:>5.0f}% {r['hiccup_ms']:>7.1f}"
                       + (f" {c.get('router', float('nan')):>7.2f}" if args.router else "")
+                      + (f"  starts {start}" if len(starts) > 1 else "")
                       + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
     if args.repeat > 1:
-        for (n, steal, tree), rs in runs.items():
+        for (n, start, steal, tree), rs in runs.items():
             name = ("" if args.baseline is None else (" this" if tree is None else " base")) + \
+                   (f" starts {start}" if len(starts) > 1 else "") + \
                    (f" emulated steal {100 * steal:.0f} %" if any(steals) else "")
             print(f"N = {n}{name}: p99 {spread([r['p99_ms'] or float('nan') for r in rs], '{:.2f}', ' ms')}; "
                   f"drops {spread([r['drops'] for r in rs])}; "
