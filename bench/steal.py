@@ -82,11 +82,16 @@ class Steal:
         if not _may_use_fifo():
             raise PermissionError("emulated steal needs SCHED_FIFO (CAP_SYS_NICE: run as root)")
         cpus = sorted(os.sched_getaffinity(0))
-        for k, cpu in enumerate(cpus):
-            self._procs.append(spawn(
-                bench_command("steal", "--cpu", str(cpu), "--fraction", str(self.fraction),
-                              "--period-ms", str(self.period_ms), "--phase", str(k / len(cpus))),
-                stdout=subprocess.PIPE, text=True))
+        try:
+            for k, cpu in enumerate(cpus):
+                self._procs.append(spawn(
+                    bench_command("steal", "--cpu", str(cpu), "--fraction", str(self.fraction),
+                                  "--period-ms", str(self.period_ms), "--phase", str(k / len(cpus))),
+                    stdout=subprocess.PIPE, text=True))
+        except BaseException:  # no taker left spinning when the block never starts
+            for p in self._procs:
+                stop(p, timeout=5)
+            raise
         return self
 
     def __exit__(self, *exc) -> None:
