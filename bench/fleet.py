@@ -28,7 +28,7 @@ arbiter of another checkout (e.g. ``git worktree add /tmp/base COMMIT``) right a
 the same vehicles and operators driving both: side by side in one run, on the same host.
 
     .venv/bin/python -m bench.fleet [--vehicles 1,10,50,100,200] [--seconds 20] [--repeat 3] [--baseline DIR]
-                                    [--router] [--steal 0.2]
+                                    [--router] [--steal 0,0.1] [--starts period,episode]
 """
 
 from __future__ import annotations
@@ -116,6 +116,8 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, starts: 
     # fall anywhere in the 100 ms, not in the same 20 ms; ``episode``: also (i mod L) control
     # periods later, so that their episodes do not all close within the same control period.
     L = load_scenario(SCENARIO).model.L
+    # Each arbiter core begins its first episode at its vehicle's first sample (ms 0) and, with no
+    # reset, the next at the sample that closes one: the closing steps are those at ms = j L dt.
     episode_ms = DT_MS * L
     spread = period if starts == "aligned" else per_step * period
     offset = [spread * i / n + (DT_MS / 1000.0 * (i % L) if starts == "episode" else 0.0) for i in range(n)]
@@ -123,8 +125,6 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, starts: 
     latencies: list[float] = []  # sent -> arrival (kernel stamp)
     closing: list[float] = []  # the same, of the steps that close an episode (and open the next)
     seen: list[float] = []  # sent -> read by this process
-    # Each arbiter core begins its first episode at its vehicle's first sample (ms 0) and, with no
-    # reset, the next at the sample that closes one: the closing steps are those at ms = j L dt.
     steps = drops = 0
     heap = [(t_start + offset[i], i) for i in range(n)]  # (due time of the next sample, vehicle)
     heapq.heapify(heap)
