@@ -262,8 +262,8 @@ class Service:
         must not wait for it to be decoded and written."""
         for core, a in self.outgoing:
             self.zen.publish(a.key, a.payload)
-        for core, a in self.outgoing:
-            if self.progress and a.key == core.keys.episode:
+        for core, a in (self.outgoing if self.progress else ()):  # --quiet: no second pass
+            if a.key == core.keys.episode:
                 e = P.decode(a.payload)
                 total = f"/{core.config.episodes}" if core.config.episodes else ""
                 who = f"{e.vehicle} " if len(self.lanes) > 1 else ""

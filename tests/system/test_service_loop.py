@@ -87,15 +87,11 @@ def test_the_setpoint_goes_to_the_vehicle_before_the_steps_decision_is_published
     service's real links: when its Zenoh link is asked to publish the decision or the state of step
     (episode, k), its MAVLink link has already sent the setpoint of (episode, k) (with the
     publications first, the last one sent was the step before's)."""
-    import threading
-
     from arbiter.core import protocol as P
     from arbiter.core.events import Forward
     from arbiter.io.mavlink_link import MavlinkLink
     from arbiter.service.loop import Lane, Service, _configure
-    from arbiter.tools.processes import Child, free_endpoint, free_port
-
-    from tests.support.stack import wait_until
+    from arbiter.tools.processes import free_endpoint, free_port
 
     udp, endpoint = free_port(), free_endpoint()
     _, cores, zopts, _, _ = _configure(["--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint, "--quiet"])
@@ -118,16 +114,7 @@ def test_the_setpoint_goes_to_the_vehicle_before_the_steps_decision_is_published
 
     service = Service([Lane(cores[0], WatchedMavlink(f"udpin:127.0.0.1:{udp}"))], WatchedZenoh(zopts, ["v1"]),
                       progress=False)
-    stop = threading.Event()
-    loop = threading.Thread(target=service.run, args=(stop,), daemon=True)
-    loop.start()
-    plant = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{udp}", "--clock", "lockstep", "--quiet"])
-    try:
-        wait_until(lambda: len(seen) >= 80 or not loop.is_alive(), 60.0, "40 steps published")
-    finally:
-        stop.set()
-        plant.stop()
-        loop.join(10.0)
+    _fly_lockstep(service, udp, lambda: len(seen) >= 80, "40 steps published")
     assert len(seen) >= 80 and {channel for channel, _, _ in seen} == {"decision", "state"}
     late = [(channel, step, last) for channel, step, last in seen if last != step]
     assert not late, late[:5]
@@ -139,14 +126,11 @@ def test_an_episodes_log_line_waits_for_the_next_episodes_first_decision():
     episode E is decoded and written (the line came first before, in the decision's way). Seen from
     the service's real links and its log, with a real plant in lockstep."""
     import re
-    import threading
 
     from arbiter.core import protocol as P
     from arbiter.io.mavlink_link import MavlinkLink
     from arbiter.service.loop import Lane, Service, _configure
-    from arbiter.tools.processes import Child, free_endpoint, free_port
-
-    from tests.support.stack import wait_until
+    from arbiter.tools.processes import free_endpoint, free_port
 
     udp, endpoint = free_port(), free_endpoint()
     _, cores, zopts, _, _ = _configure(["--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint, "--quiet"])
@@ -168,15 +152,27 @@ def test_an_episodes_log_line_waits_for_the_next_episodes_first_decision():
 
     service = Service([Lane(cores[0], MavlinkLink(f"udpin:127.0.0.1:{udp}"))], WatchedZenoh(zopts, ["v1"]),
                       log=log, progress=True)
+    _fly_lockstep(service, udp, lambda: len(lines) >= 2, "two episodes reported")
+    assert len(lines) >= 2
+    assert all(first for _, first in lines), lines
+
+
+def _fly_lockstep(service, udp: int, done, what: str) -> None:
+    """Run ``service``'s loop on a thread against a real plant in lockstep on UDP port ``udp``
+    until ``done()`` (or the loop ends), within 60 s; then stop both."""
+    import threading
+
+    from arbiter.tools.processes import Child
+
+    from tests.support.stack import wait_until
+
     stop = threading.Event()
     loop = threading.Thread(target=service.run, args=(stop,), daemon=True)
     loop.start()
     plant = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{udp}", "--clock", "lockstep", "--quiet"])
     try:
-        wait_until(lambda: len(lines) >= 2 or not loop.is_alive(), 60.0, "two episodes reported")
+        wait_until(lambda: done() or not loop.is_alive(), 60.0, what)
     finally:
         stop.set()
         plant.stop()
         loop.join(10.0)
-    assert len(lines) >= 2
-    assert all(first for _, first in lines), lines
