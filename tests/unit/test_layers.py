@@ -1,7 +1,9 @@
 """The layers' import contracts (pyproject.toml, [tool.importlinter]; docs/architecture.md).
 
-The contracts are run by import-linter on the checkout, and once on a copy of it with one import
-that breaks a layer, to show that the check can fail.
+The contracts are run by import-linter on the checkout, and on copies of it, each with one
+import that breaks one contract, to show that every contract can fail: each layer's, and the
+sans-I/O one (core/ and flipteam/ import no socket, selector, clock, thread, event loop, Zenoh or
+pymavlink), once per module it forbids.
 """
 
 from __future__ import annotations
@@ -31,22 +33,81 @@ def test_the_checkout_keeps_every_contract():
     assert "BROKEN" not in r.stdout and " 0 broken" in r.stdout, r.stdout
 
 
-@pytest.mark.parametrize("module, line, contract", [
-    ("arbiter/core/estimation.py", "from ..io import tlog", "core, the sans-I/O arbiter, imports only flipteam"),
+#: One deliberately wrong import per contract of pyproject.toml (each contract's name, as far as
+#: lint-imports prints it on one line), and one per outside module the sans-I/O contract forbids.
+WRONG_IMPORTS = [
     ("arbiter/flipteam/cost.py", "from ..core import protocol", "flipteam, the mathematics, imports nothing"),
+    ("arbiter/evaluation/exact.py", "from ..core import protocol", "evaluation imports only flipteam"),
+    ("arbiter/core/estimation.py", "from ..io import tlog", "core, the sans-I/O arbiter, imports only flipteam"),
+    ("arbiter/io/tlog.py", "from ..service import replay", "io never imports the service"),
+    ("arbiter/service/replay.py", "from ..tools import processes", "the service never imports the tools"),
     ("plant_sim/dynamics.py", "from arbiter.service import loop", "the simulators use flipteam"),
+    ("plant_sim/dynamics.py", "from operator_sim import human", "the two simulators are independent"),
     ("arbiter/io/tlog.py", "from tests.support import models", "nothing outside tests/ and bench/"),
-])
-def test_a_wrong_import_breaks_its_contract(tmp_path, module, line, contract):
+]
+SANS_IO = "core and flipteam are sans-I/O"
+#: the sans-I/O contract: each outside module it forbids, imported once in core/ or flipteam/,
+#: in the forms an import takes (plain, from, a submodule, inside a function)
+SANS_IO_IMPORTS = [
+    ("arbiter/core/arbitration.py", "import socket", "socket"),
+    ("arbiter/core/events.py", "import select", "select"),
+    ("arbiter/core/protocol.py", "import selectors", "selectors"),
+    ("arbiter/core/estimation.py", "from time import monotonic", "time"),
+    ("arbiter/flipteam/cost.py", "import threading", "threading"),
+    ("arbiter/flipteam/model.py", "def _later():\n    import asyncio", "asyncio"),
+    ("arbiter/core/arbitration.py", "import zenoh", "zenoh"),
+    ("arbiter/flipteam/strategies.py", "from pymavlink.dialects.v20 import common", "pymavlink"),
+]
+CONTRACTS = 9  # in pyproject.toml; each has a wrong import above
+
+
+def _copy(tmp_path: Path) -> Path:
     for pkg in PACKAGES:
         shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__", "fixtures"))
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    target = tmp_path / module
+    return tmp_path
+
+
+def _broken_by(tmp_path: Path, module: str, line: str) -> str:
+    """lint-imports on a copy of the tree with ``line`` appended to ``module``: the part of its
+    report after "Broken contracts" (it must exit 1)."""
+    target = _copy(tmp_path) / module
     target.write_text(target.read_text() + f"\n{line}  # deliberately wrong\n")
     r = _lint(tmp_path)
     assert r.returncode == 1, r.stdout + r.stderr
-    broken = r.stdout.split("Broken contracts")[-1]
-    assert contract in broken and module.replace("/", ".").removesuffix(".py") in broken, r.stdout
+    assert "Broken contracts" in r.stdout, r.stdout
+    return r.stdout.split("Broken contracts")[-1]
+
+
+def test_every_contract_has_a_wrong_import_here():
+    """The list above covers every contract of pyproject.toml, the sans-I/O one included: a
+    contract added without its deliberate break fails here."""
+    import tomllib
+
+    names = [c["name"] for c in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]]
+    assert len(names) == CONTRACTS, names
+    for name in names:
+        assert sum(name.startswith(c) for _, _, c in WRONG_IMPORTS) + name.startswith(SANS_IO) == 1, name
+
+
+@pytest.mark.parametrize("module, line, contract", WRONG_IMPORTS, ids=[c for _, _, c in WRONG_IMPORTS])
+def test_a_wrong_import_breaks_its_contract(tmp_path, module, line, contract):
+    broken = _broken_by(tmp_path, module, line)
+    assert contract in broken and module.replace("/", ".").removesuffix(".py") in broken, broken
+
+
+@pytest.mark.parametrize("module, line, forbidden", SANS_IO_IMPORTS, ids=[m for _, _, m in SANS_IO_IMPORTS])
+def test_core_and_flipteam_import_no_socket_clock_thread_zenoh_or_mavlink(tmp_path, module, line, forbidden):
+    """docs/architecture.md: core/ is the sans-I/O arbiter (events in, actions out; the time is
+    the event's) and flipteam/ the mathematics below it. An import of a socket, a selector, the
+    clock, a thread, an event loop, Zenoh or pymavlink there breaks the sans-I/O contract, and
+    only it."""
+    broken = _broken_by(tmp_path, module, line)
+    assert SANS_IO in broken and module.replace("/", ".").removesuffix(".py") in broken, broken
+    layer = "arbiter.core" if module.startswith("arbiter/core/") else "arbiter.flipteam"
+    assert f"{layer} is not allowed to import {forbidden}:" in broken, broken
+    others = [c for _, _, c in WRONG_IMPORTS if c in broken]
+    assert not others, broken
 
 
 def test_no_class_is_over_250_lines_without_a_reason():
