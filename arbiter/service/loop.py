@@ -33,6 +33,8 @@ from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, fleet
 
 PROG = "flipteam arbiter"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+#: the flags that tune the learner, and their defaults: refused without --learn
+LEARN_FLAGS = {"explore": EXPLORATIONS[0], "forgetting": FORGETTING, "episode_forgetting": EPISODE_FORGETTING}
 
 
 def build_parser() -> OneLineParser:
@@ -54,12 +56,13 @@ def build_parser() -> OneLineParser:
     a("--learn", action="store_true",
       help="learn the operator: discounted counts, exploration, a grid of policies solved before the start "
            "(docs/mathematics.md, \"Learning the operator\")")
-    a("--explore", choices=EXPLORATIONS, default=EXPLORATIONS[0],
-      help="with --learn: the exploration rule (default %(default)s)")
-    a("--forgetting", type=positive, default=FORGETTING, metavar="G",
-      help="with --learn: the counts of an opportunity i opportunities ago weigh G^i, G in (0, 1] (default %(default)s)")
-    a("--episode-forgetting", type=positive, default=EPISODE_FORGETTING, metavar="GE",
-      help="with --learn: and those of an episode e episodes ago GE^e, GE in (0, 1] (default %(default)s)")
+    # default None: given without --learn they are refused (_configure), then take these defaults
+    a("--explore", choices=EXPLORATIONS,
+      help=f"with --learn: the exploration rule (default {EXPLORATIONS[0]})")
+    a("--forgetting", type=positive, metavar="G",
+      help=f"with --learn: the counts of an opportunity i opportunities ago weigh G^i, G in (0, 1] (default {FORGETTING})")
+    a("--episode-forgetting", type=positive, metavar="GE",
+      help=f"with --learn: and those of an episode e episodes ago GE^e, GE in (0, 1] (default {EPISODE_FORGETTING})")
     a("--autonomy", choices=("internal", "external"), default="internal",
       help="internal: w = W x_hat in the arbiter; external: setpoints on flipteam/<vehicle>/autonomy/setpoint")
     a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
@@ -98,6 +101,11 @@ def _configure(argv):
     from ..flipteam.scenario import loads, read_text
 
     args = build_parser().parse_args(argv)
+    learning = [f"--{n.replace('_', '-')}" for n in LEARN_FLAGS if getattr(args, n) is not None]
+    if learning and not args.learn:
+        raise ConfigError(f"{', '.join(learning)}: only with --learn (the learner is off without it)")
+    for n, default in LEARN_FLAGS.items():
+        setattr(args, n, default if getattr(args, n) is None else getattr(args, n))
     vehicles = fleet_vehicles(args, argv)
     try:
         label, text = read_text(args.scenario)
