@@ -14,6 +14,11 @@ BAD = [
     (["arbiter", "--fleet", "0"], "--fleet"),
     (["arbiter", "--lease-ms", "soon"], "--lease-ms"),
     (["arbiter", "--learn", "--episode-forgetting", "2"], "episode-forgetting: must lie in (0, 1]"),
+    # the learner's flags without --learn would tune nothing: refused, not silently ignored
+    (["arbiter", "--forgetting", "0.9"], "--forgetting: only with --learn"),
+    (["arbiter", "--explore", "greedy"], "--explore: only with --learn"),
+    (["arbiter", "--episode-forgetting", "0.99"], "--episode-forgetting: only with --learn"),
+    (["arbiter", "--explore=ucb", "--forgetting", "0.9"], "--explore, --forgetting: only with --learn"),
     (["demo", "--policy", "flipteam-optimal"], "--policy"),
     (["demo", "--episodes", "1"], "--episodes"),
     (["demo", "--seed", "-1"], "--seed"),
