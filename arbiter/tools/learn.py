@@ -95,6 +95,8 @@ def _main(argv: list[str], stop) -> int:
         raise ConfigError(f"--operator-drift: {exc}") from None
     truth = OperatorTruth(p0, drift)
     plots = Path(args.plots) if args.plots else None
+    if plots is not None and plots.exists() and not plots.is_dir():
+        raise ConfigError(f"--plots: {plots} is a file, not a directory")
     try:
         plots is None or plots.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

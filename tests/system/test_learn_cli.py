@@ -59,11 +59,36 @@ def test_learn_table_plots_and_progress(tmp_path):
     (("--episodes", "0"), "--episodes"),
     (("--explore", "random"), "--explore"),
     (("--scenario", "nowhere.toml"), "--scenario: nowhere.toml: no such file"),
+    # the Beta prior's pseudo-count must be a positive finite number (0 would be eq. 24 with no
+    # prior, where nothing is seen yet 0/0; nan and inf poison every estimate)
+    (("--prior-weight", "0"), "--prior-weight: must be a positive number, got 0"),
+    (("--prior-weight", "-1"), "--prior-weight: must be a positive number, got -1"),
+    (("--prior-weight", "nan"), "--prior-weight: must be a positive number, got nan"),
+    (("--prior-weight", "inf"), "--prior-weight: must be a positive number, got inf"),
+    (("--window", "0"), "argument --window: must be >= 1, got '0'"),
+    (("--seed", "-1"), "argument --seed: must be >= 0, got '-1'"),
+    (("--believed", "0.5,0.5"), "--believed: 2 values, the horizon L is 30"),
 ])
 def test_bad_learn_flags_get_one_line(argv, message):
     r = flipteam("learn", *argv, "--episodes", "5") if "--episodes" not in argv else flipteam("learn", *argv)
-    assert r.returncode == 2 and r.stdout == ""
+    _one_line(r, message)
+
+
+def _one_line(r, message):
+    """Exit 2, nothing on stdout, one line on stderr that names the problem (no traceback)."""
+    assert r.returncode == 2 and r.stdout == "", (r.returncode, r.stdout)
     assert len(r.stderr.strip().splitlines()) == 1 and message in r.stderr, r.stderr
+    assert r.stderr.startswith("flipteam learn: error: ") and "Traceback" not in r.stderr, r.stderr
+
+
+def test_plots_naming_a_file_gets_one_line(tmp_path):
+    f = tmp_path / "figures.png"
+    f.write_bytes(b"not a directory")
+    r = flipteam("learn", "--scenario", PRONE, "--episodes", "5", "--plots", str(f))
+    _one_line(r, f"--plots: {f} is a file, not a directory")
+    assert f.read_bytes() == b"not a directory"  # left as it was
+    r = flipteam("learn", "--scenario", PRONE, "--episodes", "5", "--plots", str(f / "under"))
+    _one_line(r, f"--plots: cannot create {f / 'under'}: Not a directory")
 
 
 @pytest.mark.parametrize("section, message", [
