@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -179,3 +180,57 @@ class GroundLink:
         """Lockstep: the setpoint for step ``time_boot_ms``; returns the next step's LOCAL_POSITION_NED."""
         self.send_setpoint(time_boot_ms, afz)
         return self.wait_type("LOCAL_POSITION_NED", timeout, time_boot_ms=time_boot_ms + self.dt_ms)
+
+
+# ---------------------------------------------------------------------------------------------
+# a datagram on its receiver's queue: loopback delivers in a softirq, which a loaded host may
+# defer to ksoftirqd, so a datagram is not always queued when ``sendto`` returns
+
+
+def receive_queue(sock) -> tuple[int, int]:
+    """A UDP socket's receive queue as the kernel counts it (SO_MEMINFO): the bytes it holds
+    (sk_rmem_alloc, every datagram's truesize) and the datagrams dropped for it (sk_drops),
+    cumulative."""
+    import struct
+
+    from arbiter.io.mavlink import SK_MEMINFO_DROPS, SO_MEMINFO
+
+    meminfo = struct.Struct("9I")
+    values = meminfo.unpack(sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, meminfo.size))
+    return values[0], values[SK_MEMINFO_DROPS]  # SK_MEMINFO_RMEM_ALLOC is 0
+
+
+def sendto_queued(sender, data: bytes, addr, receiver, may_drop: bool = False, timeout: float = 30.0) -> bool:
+    """Send ``data`` from ``sender`` to ``addr`` and return once the kernel has put it on
+    ``receiver``'s queue (True) or, with ``may_drop``, dropped it there for a full buffer (False).
+    Nobody may read ``receiver`` meanwhile (its queue only grows); AssertionError after
+    ``timeout`` s, as when the datagram went to another socket."""
+    held, drops = receive_queue(receiver)
+    sender.sendto(data, addr)
+    end = time.monotonic() + timeout
+    while True:
+        now_held, now_drops = receive_queue(receiver)
+        if now_held > held:
+            return True
+        if now_drops > drops:
+            assert may_drop, f"a datagram to {addr} was dropped: {receiver}'s buffer is full"
+            return False
+        if time.monotonic() > end:
+            raise AssertionError(f"a datagram to {addr} never reached {receiver}")
+        time.sleep(0.001)
+
+
+def drain(sock, timeout: float) -> int:
+    """Datagrams that arrived on the non-blocking ``sock`` within ``timeout`` s (waits for the
+    first one only), read and discarded."""
+    import select
+
+    n = 0
+    if select.select([sock], [], [], timeout)[0]:
+        while True:
+            try:
+                sock.recv(65536)
+            except BlockingIOError:
+                return n
+            n += 1
+    return n
