@@ -52,9 +52,9 @@ from .propensity import OperatorPropensity
 from .sources import Sources
 from .step import StepCycle
 from .vehicle_clock import Sample as Clock, VehicleClock
-from ..flipteam.policy import Policy
-from ..flipteam.propensity import PolicyGrid
 from ..flipteam.scenario import Scenario, episode_x1
+from ..flipteam.tables import model_data, model_of
+from .computed import Computations
 
 # Names of the core's interface, imported from here by the shells, the tools and the tests.
 __all__ = ["Action", "Arbiter", "ArbiterConfig", "ConfigurationError", "Event", "Forward", "Liveliness",
@@ -83,16 +83,23 @@ WAITING, RESETTING, STARTING, IDLE, AWAITING, LOST, DONE = Phase
 NEW, REPEAT, STALE, RESTARTED = Clock
 
 
+def reset_x1(compute: Computations, scenario: Scenario, seed: int, episode: int) -> list[float]:
+    """x_1 of ``episode`` for the vehicle's reset (a normal draw: the C library's exp and log)."""
+    return compute("x1", {"seed": seed, "episode": episode},
+                   lambda: episode_x1(scenario.x1_mean, scenario.x1_cov, seed, episode).tolist(), list)
+
+
 class Arbiter:
     """The arbitration core of one vehicle. ``handle(event)`` returns the actions to carry out;
     ``next_deadline()`` is when a :class:`Tick` is next needed; ``done`` once ``episodes`` ran."""
 
-    def __init__(self, scenario: Scenario, config: ArbiterConfig, sender: str, policy: Policy | None = None,
-                 grid: PolicyGrid | None = None):
-        """``policy`` (``config.policy`` of the model) and ``grid`` (the learner's, with ``config.learn``):
-        if already solved, as a fleet's vehicles share them (both immutable); solved here otherwise."""
+    def __init__(self, scenario: Scenario, config: ArbiterConfig, sender: str,
+                 compute: Computations | None = None):
+        """``compute``: where the tables (the model's LQR gains too) and draws come from (:mod:`.computed`)."""
         check(config, scenario)
-        self.scenario, self.model, self.config = scenario, scenario.model, config
+        self.compute = Computations() if compute is None else compute
+        self.scenario, self.config = scenario, config
+        self.model = self.compute("model", {}, lambda: model_data(scenario.model), model_of, shared=True)
         self.L = self.model.L
         self.keys = P.VehicleKeys(config.vehicle)
         self.inbox = P.Inbox(config.vehicle, max_age=config.max_age,
@@ -104,7 +111,7 @@ class Arbiter:
         self.clock = VehicleClock()
         self.sources = Sources(config.operator_timeout, config.autonomy, config.autonomy_timeout, config.u_limit,
                                self.model)
-        self.propensity = OperatorPropensity(self.model, config, policy, grid)
+        self.propensity = OperatorPropensity(self.model, config, self.compute)
         self.ledger = Ledger()
         self.counters = dict.fromkeys(COUNTERS, 0)
         self.cycle = StepCycle(self.model, config, self.sources, self.propensity, self.out, self.counters,
@@ -212,7 +219,7 @@ class Arbiter:
 
     def _send_reset(self, now: float, again: bool = False) -> None:
         episode = self.episode + (0 if again else 1)
-        x1 = episode_x1(self.scenario.x1_mean, self.scenario.x1_cov, self.config.seed, episode)
+        x1 = reset_x1(self.compute, self.scenario, self.config.seed, episode)
         self.out.emit(ResetVehicle(altitude=float(self.target + x1[0]), velocity=float(x1[1])))
         self.counters["resets"] += 1
         self.phase = RESETTING

@@ -14,13 +14,18 @@ I/O, no clock.
 
 The covariance of a linear filter does not depend on the measurements: from P = R after a
 restart, the gaps tau alone fix every later P and gain K. So each (covariance, tau) transition is
-computed once, by filterpy's ``predict``/``update`` (Joseph form), and kept in a
-:class:`CovarianceChain` shared by every estimator of the same noise model (a fleet's vehicles,
-every episode): :func:`covariance_chain`, a process-wide memo (``functools.lru_cache``) of the
-noise model, the one cache of this module. A sample then costs only the mean update
-x = F x + B u, x += K (z - x) in floats. The chain reaches filterpy's own fixed point bit for bit
-(after ~830 samples at 50 Hz), so the cache stays small; it is bounded anyway (cleared when full,
-which only costs recomputing). Same numbers as a KalmanFilter stepped in full, to rounding
+computed once and kept in a :class:`CovarianceChain` shared by every estimator of the same noise
+model (a fleet's vehicles, every episode): :func:`covariance_chain`, a process-wide memo
+(``functools.lru_cache``) of the noise model, the one cache of this module. A sample then costs
+only the mean update x = F x + B u, x += K (z - x) in floats. The chain reaches a fixed point
+(P' = P bit for bit, after ~830 samples at 50 Hz), so the cache stays small; it is bounded anyway
+(cleared when full, which only costs recomputing).
+
+The transition is filterpy's ``KalmanFilter.predict`` then ``update`` (Joseph form), written out
+for the 2x2 case in Python floats, each product and sum in a fixed order: numpy's matrix products
+go to BLAS, whose kernels differ between CPUs and builds in the last bits (FMA, SIMD order), and
+a recording made on one machine then did not replay on another. filterpy is the reference: the
+tests hold this chain to a filterpy ``KalmanFilter`` stepped in full on the same samples
 (tests/unit/test_estimation.py).
 """
 
@@ -30,33 +35,60 @@ import functools
 import math
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
-from ..flipteam.quadrotor import double_integrator, process_noise
+from ..flipteam.quadrotor import double_integrator
 
 __all__ = ["AltitudeEstimator", "CovarianceChain", "covariance_chain", "double_integrator"]
 
 
-def _inv2(S: np.ndarray) -> np.ndarray:
-    """The inverse of a 2x2 matrix in closed form (S = H P H' + R is symmetric positive definite)."""
-    a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
-    det = a * d - b * c
-    return np.array([[d, -b], [-c, a]]) / det
+def _mul(X, Y):
+    """The 2x2 product X Y, each entry ``X_i0 Y_0j + X_i1 Y_1j`` (two products, one sum)."""
+    return ((X[0][0] * Y[0][0] + X[0][1] * Y[1][0], X[0][0] * Y[0][1] + X[0][1] * Y[1][1]),
+            (X[1][0] * Y[0][0] + X[1][1] * Y[1][0], X[1][0] * Y[0][1] + X[1][1] * Y[1][1]))
+
+
+def _add(X, Y):
+    return ((X[0][0] + Y[0][0], X[0][1] + Y[0][1]), (X[1][0] + Y[1][0], X[1][1] + Y[1][1]))
+
+
+def _t(X):
+    return ((X[0][0], X[1][0]), (X[0][1], X[1][1]))
+
+
+def transition(P, tau: float, R, q: float):
+    """One predict-update of the covariance (filterpy's ``predict``, then ``update`` with H = I),
+    in floats: ``(P', F, B, K)``.
+
+    predict: ``P- = F P F' + Q`` with F, B of eq. 26 over tau and Q the continuous white
+    acceleration noise ``q [[tau^3/3, tau^2/2], [tau^2/2, tau]]`` (filterpy's
+    ``Q_continuous_white_noise``; powers as products: ``**`` is the C library's pow, not the
+    same on every platform); update: ``S = P- + R``, ``K = P- S^-1``, and the Joseph form
+    ``P' = (I - K) P- (I - K)' + K R K'``."""
+    F = ((1.0, tau), (0.0, 1.0))
+    B = (tau * tau / 2.0, tau)
+    if tau > 0:
+        t2 = tau * tau
+        Q = ((q * (t2 * tau / 3.0), q * (t2 / 2.0)), (q * (t2 / 2.0), q * tau))
+        P = _add(_mul(_mul(F, P), _t(F)), Q)
+    S = _add(P, R)
+    det = S[0][0] * S[1][1] - S[0][1] * S[1][0]
+    SI = ((S[1][1] / det, -S[0][1] / det), (-S[1][0] / det, S[0][0] / det))
+    K = _mul(P, SI)
+    I_K = ((1.0 - K[0][0], -K[0][1]), (-K[1][0], 1.0 - K[1][1]))
+    P = _add(_mul(_mul(I_K, P), _t(I_K)), _mul(_mul(K, R), _t(K)))
+    return P, F, B, K
 
 
 class CovarianceChain:
-    """The transitions (P, tau) -> (P', F, B, K), each computed once with a filterpy KalmanFilter.
-    A covariance is named by its bytes (``P.tobytes()``), so an estimator's name for its P stays
+    """The transitions (P, tau) -> (P', F, B, K) of :func:`transition`, each computed once. A
+    covariance is named by its bytes (``P.tobytes()``), so an estimator's name for its P stays
     valid when the cache is cleared. Deterministic: a memo of a pure function."""
 
     MAX_TRANSITIONS = 4096  # then cleared (irregular gaps), and filled again as they come
 
     def __init__(self, R: np.ndarray, q: float):
         self.R, self.q = R, q
-        self.kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=1)
-        self.kf.H = np.eye(2)
-        self.kf.R = R
-        self.kf.inv = _inv2  # filterpy's documented hook; numpy's general inverse was a third of update()
+        self._R = tuple(tuple(row) for row in R.tolist())
         self.start = R.tobytes()  # P after a restart
         self._next: dict[tuple[bytes, float], tuple] = {}
         self.computed = 0  # transitions computed (misses), for the tests
@@ -71,14 +103,8 @@ class CovarianceChain:
         if step is None:
             if len(self._next) >= self.MAX_TRANSITIONS:
                 self._next.clear()
-            kf = self.kf
-            kf.x, kf.P = np.zeros((2, 1)), self.matrix(P)
-            F, B = double_integrator(tau)
-            if tau > 0:
-                Q = process_noise(tau, self.q) if self.q > 0 else np.zeros((2, 2))
-                kf.predict(u=np.zeros((1, 1)), B=B, F=F, Q=Q)
-            kf.update(np.zeros(2))
-            step = self._next[(P, tau)] = (kf.P.tobytes(), F.tolist(), B[:, 0].tolist(), kf.K.tolist())
+            P1, F, B, K = transition(self.matrix(P).tolist(), tau, self._R, self.q)
+            step = self._next[(P, tau)] = (np.array(P1).tobytes(), F, B, K)
             self.computed += 1
         return step
 

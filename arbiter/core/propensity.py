@@ -7,42 +7,55 @@ policies solved before the first event, so that the event handler never solves."
 
 from __future__ import annotations
 
-from functools import partial
-
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import Policy
 from ..flipteam.propensity import (AdaptiveProfile, EpisodeCounts, PolicyGrid, SmoothedPropensity, decision_rule,
-                                   pooled, solver)
+                                   exploration_draw, pooled, solver)
 from ..flipteam.strategies import make_policy
-from ..flipteam.threshold import thresholds
+from ..flipteam.tables import grid_data, grid_of, policy_data, policy_of, thresholds_data, thresholds_of
+from .computed import Computations
 from .config import ArbiterConfig
 
 
 class OperatorPropensity:
-    """``counts`` (eq. 24), ``smoothed`` (eq. 25), ``policy`` (the adaptive one's when adaptive)."""
+    """``counts`` (eq. 24), ``smoothed`` (eq. 25), ``policy`` (the adaptive one's when adaptive).
 
-    def __init__(self, model: TeamModel, config: ArbiterConfig, policy: Policy | None = None,
-                 grid: PolicyGrid | None = None):
-        """``grid``: with ``config.learn``, the policy grid if already solved (a fleet shares
-        one: :func:`learning_grid`); solved here otherwise, before any event."""
+    Every table it decides with (the policy, the learner's grid, Theorem 2's thresholds) and the
+    learner's draws come from ``compute`` (:mod:`.computed`), so that a recording carries them."""
+
+    def __init__(self, model: TeamModel, config: ArbiterConfig, compute: Computations):
         self.model = model
         self.prior, self.prior_weight = config.prior, config.prior_weight
-        self.p_lower, self.p_upper = thresholds(model)
+        self.p_lower, self.p_upper = compute("thresholds", {}, lambda: thresholds_data(model), thresholds_of,
+                                             shared=True)
         self.alerting = False  # p_hat is below p_lower (alerted once when it fell)
         self.learning = config.learn
+        name = config.policy
+
+        def solve(believed: TeamModel) -> Policy:  # the adaptive policy's re-solve, at an episode's end
+            return compute("policy", {"policy": name, "p": believed.p.tolist()},
+                           lambda: policy_data(make_policy(name, believed)), lambda d: policy_of(believed, d))
+
+        def draw(rule: str, a: float, b: float, seed: int, episode: int, evidence: float) -> float:
+            return compute("draw", {"rule": rule, "a": a, "b": b, "seed": seed, "episode": episode,
+                                    "evidence": evidence},
+                           lambda: exploration_draw(rule, a, b, seed, episode, evidence), float)
+
         if config.learn:  # the believed profile is the Beta prior; counts discounted across episodes
             self.counts = EpisodeCounts(model.L, model.p, config.prior_weight, config.forgetting,
                                         config.episode_forgetting)
-            grid = grid if grid is not None else learning_grid(model, config)
+            grid = compute("grid", {"policy": name, "directions": config.learn_directions, "clip": config.clip},
+                           lambda: grid_data(learning_grid(model, config)), lambda d: grid_of(model, d), shared=True)
             self.adaptive = AdaptiveProfile(model, grid.solve, 1, self.counts, config.clip, grid=grid,
-                                            explore=config.explore, seed=config.seed)
+                                            explore=config.explore, seed=config.seed, draw=draw)
         else:
             self.counts = EpisodeCounts(model.L, config.prior, config.prior_weight)
-            self.adaptive = AdaptiveProfile(model, partial(make_policy, config.policy), config.adapt_every,
-                                            self.counts, config.clip) if config.adaptive else None
+            self.adaptive = AdaptiveProfile(model, solve, config.adapt_every, self.counts,
+                                            config.clip) if config.adaptive else None
         self.smoothed = SmoothedPropensity(config.smoothing, config.prior)
         if self.adaptive is None:
-            self._policy = policy if policy is not None else make_policy(config.policy, model)
+            self._policy = compute("policy", {"policy": name}, lambda: policy_data(make_policy(name, model)),
+                                   lambda d: policy_of(model, d), shared=True)
 
     @property
     def policy(self) -> Policy:

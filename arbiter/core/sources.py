@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import protocol as P
+from ..flipteam.arithmetic import matvec
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import Choice
 from ..flipteam.quadrotor import hold_acceleration
@@ -89,12 +90,12 @@ class AutonomySource:
     def __init__(self, mode: str, timeout: float, model: TeamModel):
         self.external = mode == "external"
         self.timeout = timeout  # s for an external setpoint
-        self.W = model.W
+        self.W = [W.tolist() for W in model.W]  # w = W_k x in floats (flipteam.arithmetic)
         self.t_heard: float | None = None
 
     def offer(self, step: PendingStep, now: float, expired: bool):
         if not self.external:
-            return (self.W[step.k - 1] @ step.x).tolist()  # numpy's product: recordings hold its bits
+            return matvec(self.W[step.k - 1], step.xs)  # not numpy's product: BLAS's bits vary by machine
         if "autonomy" in step.setpoints:
             return list(step.setpoints["autonomy"].u)
         if not expired and self.t_heard is not None and now - self.t_heard <= self.timeout:

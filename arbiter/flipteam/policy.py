@@ -69,8 +69,24 @@ class TheoremPolicy(Policy):
 
     def __init__(self, schedule: Schedule):
         self.schedule = schedule
-        self._H = np.array(schedule.regime_H, dtype=np.int8)
-        self._A = np.array(schedule.regime_A, dtype=np.int8)
+        self._set(schedule.regime_H, schedule.regime_A)
+
+    def _set(self, regime_H, regime_A) -> None:
+        self._H = np.array(regime_H, dtype=np.int8)
+        self._A = np.array(regime_A, dtype=np.int8)
+
+    @classmethod
+    def restored(cls, regime_H, regime_A) -> "TheoremPolicy":
+        """The policy of recorded regimes (codes per k under H and under A), not re-solved."""
+        policy = cls.__new__(cls)
+        policy.schedule = None
+        policy._set(regime_H, regime_A)
+        return policy
+
+    @property
+    def regimes(self) -> tuple[list[int], list[int]]:
+        """The regime codes per k under H and under A: all that the policy decides with."""
+        return self._H.tolist(), self._A.tolist()
 
     def decide_batch(self, k, X, is_H):
         return np.where(is_H, self._H[k - 1], self._A[k - 1]).astype(np.int8)
@@ -78,22 +94,43 @@ class TheoremPolicy(Policy):
 
 class TablePolicy(Policy):
     """Minimise the 2x2 cost-to-go tables Xi^H_{k+1}, Xi^A_{k+1} (eqs. 11-14) at the current x,
-    for given continuation values V^H_{k+1}, V^A_{k+1} (each a :class:`MinQuadratic`)."""
+    for given continuation values V^H_{k+1}, V^A_{k+1} (each a :class:`MinQuadratic`).
+
+    The policy is its ``forms``: for each step k, every quadratic form of the step side by side
+    as columns vec(P) (the pieces of V^H_{k+1}(Bt x), those of V^A_{k+1}(Ct x), then H_k and A_k),
+    with ``split[k-1]`` pieces of V^H. That is all a decision reads, so a recording carries it
+    (:mod:`.tables`) and replay decides with the very numbers the service decided with."""
 
     def __init__(self, model: TeamModel, V_H: tuple[MinQuadratic, ...], V_A: tuple[MinQuadratic, ...]):
-        self.model = model
         # V^H_{k+1}(Bt_k x) and V^A_{k+1}(Ct_k x) as functions of x_k, composed once.
-        self._via_H = [V_H[i + 1].compose(model.Bt[i]) for i in range(model.L)]
-        self._via_A = [V_A[i + 1].compose(model.Ct[i]) for i in range(model.L)]
-        # Every quadratic form of step k side by side (pieces of V^H, of V^A, then H_k and A_k),
-        # so that one product vec(x x') @ forms[k] evaluates them all.
-        self._forms = [np.hstack([self._via_H[i].flat, self._via_A[i].flat,
-                                  model.H[i].reshape(-1, 1), model.A[i].reshape(-1, 1)])
-                       for i in range(model.L)]
-        self._split = [len(self._via_H[i]) for i in range(model.L)]
+        via_H = [V_H[i + 1].compose(model.Bt[i]) for i in range(model.L)]
+        via_A = [V_A[i + 1].compose(model.Ct[i]) for i in range(model.L)]
+        forms = [np.hstack([via_H[i].flat, via_A[i].flat, model.H[i].reshape(-1, 1), model.A[i].reshape(-1, 1)])
+                 for i in range(model.L)]
+        self._set(model, forms, [len(v) for v in via_H])
+
+    def _set(self, model: TeamModel, forms: list[np.ndarray], split: list[int]) -> None:
+        self.model = model
+        self._forms = [np.ascontiguousarray(f, dtype=float) for f in forms]
+        self._split = [int(m) for m in split]
         # Where each group of columns starts (V^H pieces, V^A pieces, H_k, A_k): one
         # np.minimum.reduceat gives min V^H, min V^A, h and a of one state.
         self._groups = [np.array([0, m, f.shape[1] - 2, f.shape[1] - 1]) for m, f in zip(self._split, self._forms)]
+        # The rows of each step's forms, for :meth:`decide`'s element-wise sum.
+        self._rows = [tuple(f[r].copy() for r in range(f.shape[0])) for f in self._forms]
+        self._p = self.model.p.tolist()
+
+    @classmethod
+    def restored(cls, model: TeamModel, forms: list[np.ndarray], split: list[int]) -> "TablePolicy":
+        """The policy of recorded ``forms`` and ``split`` (see the class docstring), not re-solved."""
+        policy = cls.__new__(cls)
+        policy._set(model, forms, split)
+        return policy
+
+    @property
+    def forms(self) -> tuple[list[np.ndarray], list[int]]:
+        """``(forms, split)``: what the policy decides with (see the class docstring)."""
+        return self._forms, self._split
 
     @staticmethod
     def entries(vH, vA, h, a, p):
@@ -117,13 +154,26 @@ class TablePolicy(Policy):
         return np.where(is_H, code_H, table_A.argmin(axis=1)).astype(np.int8)
 
     def decide(self, k: int, x, authority: str) -> Choice:
-        """One state: the same :meth:`entries` on Python floats, without a batch's numpy overhead
-        (the live service's per-step call; the tests check it equals :meth:`decide_batch`)."""
+        """One state: the same :meth:`entries` on Python floats (the live service's per-step call;
+        the tests check it equals :meth:`decide_batch`).
+
+        Its arithmetic is the same on every machine: vec(x x') . vec(P) for all the step's forms
+        at once as a sum of rows, ``((xx_0 F_0 + xx_1 F_1) + ...)``, element-wise products and sums
+        in that order, each rounded once (IEEE 754). A matrix product (``@``) would go to BLAS,
+        whose kernels (SIMD width, FMA, the order of the sum) differ between CPUs and builds:
+        the same state then gave another last bit elsewhere, and a recording did not replay."""
         i = k - 1
-        x = np.asarray(x, dtype=float)
-        q = (x[:, None] * x).reshape(-1) @ self._forms[i]
-        vH, vA, h, a = np.minimum.reduceat(q, self._groups[i]).tolist()
-        table_H, table_A = self.entries(vH, vA, h, a, float(self.model.p[i]))
+        xs = [float(v) for v in x]
+        rows = self._rows[i]
+        q = None
+        r = 0
+        for a in xs:  # vec(x x') in outer_flat's order: x_a x_b, b fastest
+            for b in xs:
+                term = rows[r] * (a * b)
+                q = term if q is None else q + term
+                r += 1
+        vH, vA, h, a_ = np.minimum.reduceat(q, self._groups[i]).tolist()
+        table_H, table_A = self.entries(vH, vA, h, a_, self._p[i])
         if authority == "H":
             code = HANDOFF if table_H[1] < table_H[0] else RETAIN
         else:

@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from .arithmetic import mean, total
 from .names import EPISODE_FORGETTING, EXPLORATIONS, FORGETTING, GREEDY, OPTIMISTIC, THOMPSON, THOMPSON_FIRST, UCB  # noqa: F401 (re-exported)
 from .model import TeamModel
 from .policy import Policy
@@ -87,7 +88,7 @@ class EpisodeCounts:
     def effective(self) -> float:
         """Kish's effective number of pooled opportunities, ``(sum N_k)^2 / sum of squared weights``
         (the plain count for gamma = 1): what a Hoeffding bound on the pooled rate may use."""
-        n = float(self.N.sum())
+        n = total(self.N.tolist())
         return n * n / self.W2 if self.W2 > 0 else 0.0
 
     @property
@@ -101,18 +102,21 @@ class EpisodeCounts:
         """The pooled Beta posterior (a, b) of the rate at which called-for overrides are
         exercised: prior Beta(w mean(prior), w (1 - mean(prior))) updated by the (discounted)
         counts of every step, ``a = w prior_bar + sum M_k``, ``b = w (1 - prior_bar) + sum (N_k - M_k)``."""
-        w, bar = self.prior_weight, float(self.prior.mean())
-        m, n = float(self.M.sum()), float(self.N.sum())
+        # Sums in flipteam.arithmetic, not numpy's (their order, and so their last bit, varies by
+        # machine): the live learner's choice of a policy reads them.
+        w, bar = self.prior_weight, mean(self.prior.tolist())
+        m, n = total(self.M.tolist()), total(self.N.tolist())
         return w * bar + m, w * (1.0 - bar) + n - m
 
     def believed_rate(self) -> float:
         """The rate the prior profile predicts at the same opportunities, weighted alike:
         ``(w prior_bar + sum N_k prior_k) / (w + sum N_k)`` (the prior's mean where nothing was seen)."""
         w = self.prior_weight
-        n = float(self.N.sum()) + w
+        N, prior = self.N.tolist(), self.prior.tolist()
+        n = total(N) + w
         if not n > 0:
-            return float(self.prior.mean())
-        return (w * float(self.prior.mean()) + float(self.N @ self.prior)) / n
+            return mean(prior)
+        return (w * mean(prior) + total(a * b for a, b in zip(N, prior))) / n
 
 
 def pooled(N, M, prior: float | None = None, prior_weight: float = 0.0) -> float | None:
@@ -120,10 +124,11 @@ def pooled(N, M, prior: float | None = None, prior_weight: float = 0.0) -> float
     ``prior`` where there is nothing to pool (no opportunity and w = 0). The arbiter starts each
     episode's eq. 25 estimate from it; the demo reports it for each level of the true p."""
     w = float(prior_weight)
-    n = float(np.add.reduce(N)) + w  # np.sum's own reduction, without its dispatch: once an episode per vehicle
+    n = total(N.tolist() if isinstance(N, np.ndarray) else N) + w  # not numpy's sum: see EpisodeCounts.beta
     if not n > 0:
         return prior
-    return min(max((float(np.add.reduce(M)) + w * (prior or 0.0)) / n, 0.0), 1.0)  # np.clip's value, a float
+    m = total(M.tolist() if isinstance(M, np.ndarray) else M)
+    return min(max((m + w * (prior or 0.0)) / n, 0.0), 1.0)  # np.clip's value, a float
 
 
 #: The log-odds shifts theta of the policy grid (see :class:`PolicyGrid`): 0 (the belief itself)
@@ -180,6 +185,20 @@ class PolicyGrid:
         self.model, self.solve, self.clip = model, solve, clip
         self.models = [model if t == 0 else model.with_p(shifted(model.p, t, clip)) for t in self.thetas]
         self._policies: list[Policy | None] = [None] * len(self.thetas)
+        # The midpoints between neighbouring thetas as odds ratios, exp((theta_i + theta_{i+1}) / 2):
+        # :meth:`nearest` compares an odds ratio with them, in * and / only (no log at decision time).
+        self.odds_bounds = np.exp((self.thetas[:-1] + self.thetas[1:]) / 2).tolist()
+
+    @classmethod
+    def restored(cls, model: TeamModel, thetas, profiles, odds_bounds, policies: list[Policy], clip: float) -> "PolicyGrid":
+        """The grid of recorded data (the shifted profiles, the bounds and the solved policies),
+        not solved again: see :mod:`.tables`."""
+        grid = cls.__new__(cls)
+        grid.thetas, grid.model, grid.solve, grid.clip = np.asarray(thetas, dtype=float), model, None, clip
+        grid.models = [model.with_p(p) for p in profiles]
+        grid._policies = list(policies)
+        grid.odds_bounds = list(odds_bounds)
+        return grid
 
     def __len__(self) -> int:
         return len(self.thetas)
@@ -187,6 +206,14 @@ class PolicyGrid:
     def index(self, theta: float) -> int:
         """The grid point nearest theta (beyond the ends, the end)."""
         return int(np.argmin(np.abs(self.thetas - theta)))
+
+    def nearest(self, q: float, r: float) -> int:
+        """The grid point nearest the log-odds shift from rate r to rate q, ``logit q - logit r``
+        (:meth:`index` of it), found as the number of midpoints below the odds ratio
+        ``q (1 - r) / ((1 - q) r)``: the same point but at a midpoint itself (where it takes the
+        lower one, as :meth:`index` does), and the same bits on every machine."""
+        ratio = (q * (1.0 - r)) / ((1.0 - q) * r)
+        return sum(ratio > b for b in self.odds_bounds)
 
     def policy(self, i: int) -> Policy:
         if self._policies[i] is None:
@@ -246,20 +273,23 @@ class AdaptiveProfile:
 
     def __init__(self, model: TeamModel, solve: Callable[[TeamModel], Policy], every: int,
                  counts: EpisodeCounts, clip: float = 0.01, grid: PolicyGrid | None = None,
-                 explore: str = THOMPSON_FIRST, seed: int = 0):
+                 explore: str = THOMPSON_FIRST, seed: int = 0, draw: Callable[..., float] = exploration_draw):
+        """``draw``: :func:`exploration_draw` or what gives its values (the live arbiter's records
+        them: its Beta draw and quantile use the C library's log and exp)."""
         if every < 1:
             raise ValueError(f"episodes between re-solves: must be >= 1, got {every}")
         if explore not in EXPLORATIONS:
             raise ValueError(f"exploration: expected one of {', '.join(EXPLORATIONS)}, got {explore!r}")
         self.model, self.solve, self.every, self.counts, self.clip = model, solve, int(every), counts, clip
-        self.grid, self.explore, self.seed = grid, explore, int(seed)
+        self.grid, self.explore, self.seed, self.draw = grid, explore, int(seed), draw
         self.episodes = 0
         if grid is None:
             self.believed = self.learnt()
             self.policy = solve(self.believed)
         else:
             self.acted_on = self.p_hat  # the propensity the current episode's policy is chosen for
-            self._choose(0.0)
+            self.index = int(np.flatnonzero(grid.thetas == 0)[0])  # the belief itself
+            self.believed, self.policy = grid.models[self.index], grid.policy(self.index)
 
     # -- learning mode ------------------------------------------------------------------------
 
@@ -284,8 +314,11 @@ class AdaptiveProfile:
         """The estimated profile p_hat_k: the prior profile shifted by theta_hat."""
         return shifted(self.counts.prior, self.theta_hat, self.clip)
 
-    def _choose(self, theta: float) -> None:
-        self.index = self.grid.index(theta)  # type: ignore[union-attr]
+    def _choose(self, p: float) -> None:
+        """The grid's policy for the propensity p: the point nearest :meth:`theta_of` p."""
+        q = min(max(p, self.clip), 1 - self.clip)
+        r = min(max(self.counts.believed_rate(), self.clip), 1 - self.clip)
+        self.index = self.grid.nearest(q, r)  # type: ignore[union-attr]
         self.believed = self.grid.models[self.index]  # type: ignore[union-attr]
         self.policy = self.grid.policy(self.index)  # type: ignore[union-attr]
 
@@ -295,8 +328,8 @@ class AdaptiveProfile:
             return
         self.counts.new_episode()
         a, b = self.counts.beta()
-        self.acted_on = exploration_draw(self.explore, a, b, self.seed, episode, float(self.counts.N.sum()))
-        self._choose(self.theta_of(self.acted_on))
+        self.acted_on = float(self.draw(self.explore, a, b, self.seed, episode, total(self.counts.N.tolist())))
+        self._choose(self.acted_on)
 
     # -- both ---------------------------------------------------------------------------------
 

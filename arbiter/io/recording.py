@@ -3,14 +3,20 @@
 A recording is a directory:
 
 - ``events.jsonl``: line 1 a :class:`Header` (format, config, the scenario's TOML text, the
-  sender id), then one :class:`Record` per event the core consumed: the event and the actions it
-  caused, as JSON (msgspec: floats round-trip exactly, bytes as base64). Each line is flushed, so
-  a crash or kill -9 loses at most the line being written;
+  sender id, and the tables the core was built with: :mod:`arbiter.core.computed`), then one
+  :class:`Record` per event the core consumed: the event, the actions it caused, and what the
+  core computed meanwhile that no fixed formula gives alike on every machine (an adaptive
+  re-solve, the learner's draw, a reset's x_1), as JSON (msgspec: floats round-trip exactly,
+  bytes as base64). Each line is flushed, so a crash or kill -9 loses at most the line being
+  written;
 - ``mavlink.tlog``: every MAVLink frame sent and received (see :mod:`arbiter.io.tlog`).
 
-:func:`replay` rebuilds the core from the header, feeds it the recorded events and compares what
-it emits with the recorded actions, byte for byte: the same decisions, the same setpoints, the
-same publications. A recording whose last line was cut by a crash replays up to that line.
+:func:`replay` rebuilds the core from the header and its recorded tables, feeds it the recorded
+events and compares what it emits with the recorded actions, byte for byte: the same decisions,
+the same setpoints, the same publications, on any machine. With ``fresh``, it also solves every
+table again on the replaying machine and reports by how much the fresh one differs (a note: the
+replay itself uses the recorded tables). A recording whose last line was cut by a crash replays
+up to that line.
 """
 
 from __future__ import annotations
@@ -22,11 +28,16 @@ from pathlib import Path
 import msgspec
 
 from ..core.arbitration import Action, Arbiter, ArbiterConfig, Event
+from ..core.computed import Computed, Recorded, Unrecorded
 from ..core.config import ADDED_FIELDS, RETIRED_FIELDS
 from ..flipteam.scenario import loads
 
 FORMAT = "flipteam-recording"
-VERSION = 1
+#: 2: the tables and draws the core used are recorded (``Header.computed``, ``Record.computed``).
+#: Version 1 is still read (its header), but not replayed: it carried no tables, and the core's
+#: arithmetic was then the machine's.
+VERSION = 2
+READABLE = (1, 2)
 EVENTS = "events.jsonl"
 TLOG = "mavlink.tlog"
 
@@ -44,12 +55,14 @@ class Header(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=Tr
     sender: str
     started: float  # unix time
     argv: list[str] = []
+    computed: list[Computed] = []  # the tables the core was built with, in the order it asked
 
 
-class Record(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+class Record(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True, omit_defaults=True):
     i: int
     event: Event
     actions: list[Action]
+    computed: list[Computed] = []  # what the core computed while it handled the event
 
 
 _encoder = msgspec.json.Encoder()
@@ -70,8 +83,16 @@ def prepare(directory: str | Path) -> Path:
     return d
 
 
+def header(core: Arbiter, label: str, text: str, started: float, argv=()) -> Header:
+    """The header of a recording of ``core``, from the scenario's ``label`` and TOML ``text``:
+    with the tables the core was built with (taken from ``core.compute``)."""
+    return Header(format=FORMAT, version=VERSION, config=core.config, scenario_label=label, scenario_text=text,
+                  sender=core.outbox.sender, started=started, argv=list(argv), computed=core.compute.take())
+
+
 class EventLog:
-    """Writes ``events.jsonl``: the header, then one flushed line per event."""
+    """Writes ``events.jsonl``: the header, then one flushed line per event (:meth:`write`: the
+    event, its actions, and what the core computed meanwhile, ``core.compute.take()``)."""
 
     def __init__(self, directory: str | Path, header: Header):
         self.path = Path(directory) / EVENTS
@@ -86,8 +107,8 @@ class EventLog:
         self._f.write(_encoder.encode(obj) + b"\n")
         self._f.flush()
 
-    def write(self, event: Event, actions: list[Action]) -> None:
-        self._write(Record(i=self.records, event=event, actions=actions))
+    def write(self, event: Event, actions: list[Action], computed: list[Computed] = ()) -> None:
+        self._write(Record(i=self.records, event=event, actions=actions, computed=list(computed)))
         self.records += 1
 
     def close(self) -> None:
@@ -126,9 +147,9 @@ def read(directory: str | Path) -> tuple[Header, list[Record], str | None]:
         header = _decode_header(lines[0])
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
         raise RecordingError(f"{path}:1: not a recording header: {exc}") from None
-    if header.format != FORMAT or header.version != VERSION:
+    if header.format != FORMAT or header.version not in READABLE:
         raise RecordingError(f"{path}:1: format {header.format!r} version {header.version}, "
-                             f"this build reads {FORMAT!r} version {VERSION}")
+                             f"this build reads {FORMAT!r} versions {', '.join(map(str, READABLE))}")
     records, cut = [], None
     body = lines[1:]
     if body and body[-1] == b"":
@@ -147,8 +168,10 @@ def read(directory: str | Path) -> tuple[Header, list[Record], str | None]:
     return header, records, cut
 
 
-def build_core(header: Header) -> Arbiter:
-    return Arbiter(loads(header.scenario_label, header.scenario_text), header.config, header.sender)
+def build_core(header: Header, compute: Recorded) -> Arbiter:
+    """The core of the recording, built with its recorded tables (``header.computed``)."""
+    compute.load(header.computed)
+    return Arbiter(loads(header.scenario_label, header.scenario_text), header.config, header.sender, compute)
 
 
 @dataclass
@@ -158,6 +181,7 @@ class ReplayResult:
     difference: str | None  # None: identical
     cut: str | None
     seconds: float
+    fresh: dict[str, str] | None = None  # with fresh: per kind of table, how a fresh solve differs
 
 
 def _describe(action) -> str:
@@ -165,23 +189,46 @@ def _describe(action) -> str:
     return text if len(text) <= 400 else text[:400] + "..."
 
 
-def replay(directory: str | Path) -> ReplayResult:
-    """Feed the recording back into a fresh core; compare every action byte for byte."""
+def replay(directory: str | Path, fresh: bool = False) -> ReplayResult:
+    """Feed the recording back into a core built from its tables; compare every action byte for
+    byte. ``fresh``: also solve every recorded table again here and say how it differs."""
     header, records, cut = read(directory)
-    core = build_core(header)
+    if header.version != VERSION:
+        raise RecordingError(f"{Path(directory) / EVENTS}:1: version {header.version} recording: it holds no "
+                             f"solved tables, and its arithmetic was the recording machine's (BLAS), so it "
+                             f"cannot be replayed bit for bit; this build replays version {VERSION}")
+    compute = Recorded(fresh=fresh)
     t0 = time.perf_counter()
+
+    def result(n, actions, diff):
+        report = {kind: d.text() for kind, d in compute.fresh.items()} if fresh else None
+        return ReplayResult(n, actions, diff, cut, time.perf_counter() - t0, report)
+
+    try:
+        core = build_core(header, compute)
+    except Unrecorded as exc:
+        return result(0, 0, f"the header's tables: {exc}")
+    if compute.left():
+        return result(0, 0, f"the header holds {compute.left()} tables more than the core asked for")
     n_actions = 0
     for rec in records:
-        got = core.handle(rec.event)
+        compute.load(rec.computed)
+        where = f"record {rec.i} (line {rec.i + 2}, event {rec.event.__struct_config__.tag})"
+        try:
+            got = core.handle(rec.event)
+        except Unrecorded as exc:
+            return result(rec.i, n_actions, f"{where}: {exc}")
+        if compute.left():
+            return result(rec.i, n_actions, f"{where}: the record holds {compute.left()} computations "
+                                            f"the core did not ask for")
         want = rec.actions
         for j in range(max(len(got), len(want))):
             g = _encoder.encode(got[j]) if j < len(got) else None
             w = _encoder.encode(want[j]) if j < len(want) else None
             if g != w:
-                line = rec.i + 2
-                diff = (f"record {rec.i} (line {line}, event {rec.event.__struct_config__.tag}), action {j}: "
+                diff = (f"{where}, action {j}: "
                         f"recorded {_describe(want[j]) if w is not None else 'nothing'}; "
                         f"replay gave {_describe(got[j]) if g is not None else 'nothing'}")
-                return ReplayResult(rec.i, n_actions, diff, cut, time.perf_counter() - t0)
+                return result(rec.i, n_actions, diff)
             n_actions += 1
-    return ReplayResult(len(records), n_actions, None, cut, time.perf_counter() - t0)
+    return result(len(records), n_actions, None)

@@ -94,9 +94,8 @@ def build_parser() -> OneLineParser:
 def _configure(argv):
     from ..core import protocol as P
     from ..core.arbitration import Arbiter, ArbiterConfig, ConfigurationError
+    from ..core.computed import Computations
     from ..core.config import check
-    from ..core.propensity import learning_grid
-    from ..flipteam.strategies import make_policy
     from ..flipteam.model import ModelError
     from ..flipteam.scenario import loads, read_text
 
@@ -121,15 +120,15 @@ def _configure(argv):
         estimator_rate=args.estimator_rate)
     try:
         check(ArbiterConfig(**cfg), scenario)
-        policy = None if args.adaptive or args.learn else make_policy(args.policy, scenario.model)  # solved once for all
-        # --learn: the policy grid, solved here, before the first event, and shared by the fleet
-        grid = learning_grid(scenario.model, ArbiterConfig(**cfg)) if args.learn else None
+        # The tables (the policy, with --learn the grid, solved before the first event) are solved
+        # once for the fleet: its cores share the memo.
+        memo: dict = {}
         # In a fleet, vehicle i draws its x_1 from seed + i - 1: the vehicles are not clones; and
         # its diagnostics come i / N of a period after its first event, not all in one wake-up.
         n, period = len(vehicles), ArbiterConfig().diagnostics_period
         cores = [Arbiter(scenario, ArbiterConfig(vehicle=v, **{**cfg, "seed": args.seed + i,
                                                                 "diagnostics_phase": period * i / n}),
-                         P.new_sender_id("arbiter"), policy, grid) for i, v in enumerate(vehicles)]
+                         P.new_sender_id("arbiter"), Computations(memo)) for i, v in enumerate(vehicles)]
     except ConfigurationError as exc:
         raise ConfigError(str(exc)) from None
     zopts = zenoh_options(args, default_listen=[DEFAULT_LISTEN])
@@ -287,8 +286,9 @@ class Service:
         self.handle_times.append(dt)
         self.worst_handle = max(self.worst_handle, dt)
         self.events += 1
+        computed = lane.core.compute.take() if lane.core.compute.entries else ()
         if lane.recorder is not None:
-            lane.recorder.write(ev, actions)
+            lane.recorder.write(ev, actions, computed)
         self._execute(lane, actions)
         self.deadlines.set(lane.index, lane.core.next_deadline())
         if lane.core.done and not lane.finished:
@@ -421,9 +421,8 @@ def _main(argv, stop) -> int:
             d = None if root is None else (recording.prepare(root / core.keys.vehicle) if fleet else root)
             mav = MavlinkLink(url, args.system_id, key, None if d is None else str(d / recording.TLOG),
                               log=None if args.quiet else log, silence=args.telemetry_timeout)
-            recorder = None if d is None else recording.EventLog(d, recording.Header(
-                format=recording.FORMAT, version=recording.VERSION, config=core.config, scenario_label=label,
-                scenario_text=text, sender=core.outbox.sender, started=time.time(), argv=list(argv)))
+            recorder = None if d is None else recording.EventLog(
+                d, recording.header(core, label, text, time.time(), argv))
             lanes.append(Lane(core, mav, recorder))
     except (recording.RecordingError, ValueError) as exc:  # ConfigError is a ValueError
         for lane in lanes:

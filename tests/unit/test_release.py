@@ -122,16 +122,13 @@ def test_the_release_intent_on_the_wire():
 def test_a_recording_with_releases_replays_identically(tmp_path):
     loop = _loop()
     label, text = read_text("quadrotor-altitude")
-    recorder = recording.EventLog(tmp_path, recording.Header(
-        format=recording.FORMAT, version=recording.VERSION, config=loop.core.config,
-        scenario_label=label, scenario_text=text, sender="arbiter-test",
-        started=1.0e9))
+    recorder = recording.EventLog(tmp_path, recording.header(loop.core, label, text, 1.0e9))
     feed = loop.feed
 
     def recorded(ev):
         n = len(loop.actions)
         feed(ev)
-        recorder.write(ev, loop.actions[n:])
+        recorder.write(ev, loop.actions[n:], loop.core.compute.take())
 
     loop.feed = recorded
     loop.run()
