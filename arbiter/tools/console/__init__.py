@@ -46,8 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="address to serve the page on (default 127.0.0.1; another one exposes the controls: "
                          "a warning is printed)")
     ap.add_argument("--u-limit", type=positive, metavar="A",
-                    help="largest |vertical acceleration| the person may set, m/s^2 (default: the arbiter's "
-                         "default u_limit)")
+                    help="largest |vertical acceleration| the person may set, m/s^2, at most the arbiter's "
+                         "u_limit (default: that limit)")
     ap.add_argument("--page-timeout", type=positive, default=0.25, metavar="S",
                     help="a page silent this long is frozen: the person's authority ends (default 0.25 s, "
                          "the arbiter's default operator timeout)")
@@ -85,7 +85,12 @@ def _main(argv: list[str], stop: threading.Event) -> int:
     except (ValueError, OSError) as exc:
         raise ConfigError(f"--scenario: {str(exc).splitlines()[0]}") from None
     opts = zenoh_options(args, default_connect=[DEFAULT_CONNECT])
-    u_limit = ArbiterConfig().u_limit if args.u_limit is None else args.u_limit
+    limit = ArbiterConfig().u_limit
+    if args.u_limit is not None and args.u_limit > limit:
+        # The arbiter refuses an operator's setpoint beyond its own limit (step/over-limit): the
+        # page would let the person set accelerations that never reach the vehicle.
+        raise ConfigError(f"--u-limit: {args.u_limit:g} m/s^2 is above the arbiter's limit of {limit:g} m/s^2")
+    u_limit = limit if args.u_limit is None else args.u_limit
     sock = _bind(args.host, args.port)
 
     import uvicorn
@@ -146,8 +151,13 @@ def _main(argv: list[str], stop: threading.Event) -> int:
         sock.close()
     st = console.status()
     answers = sum(v["answers"] for v in st.get("vehicles", {}).values())
+    zenoh = {}
+    for lane in st.get("vehicles", {}).values():
+        for k, v in lane["zenoh_refused"].items():
+            zenoh[k] = zenoh.get(k, 0) + v
     log(f"{PROG}: {st['counters']['pages']} pages, {answers} decisions answered, "
-        f"refused {({k: v for k, v in st['refused'].items() if v}) or 0}")
+        f"refused {({k: v for k, v in st['refused'].items() if v}) or 0}, "
+        f"{st['counters'].get('dropped', 0)} page messages dropped, zenoh refused {zenoh or 0}")
     return 0
 
 

@@ -59,22 +59,53 @@ def build_app(console, origins: set[str]) -> Starlette:
             while True:
                 msg = await ws.receive()
                 if msg["type"] == "websocket.disconnect":
+                    if msg.get("code") == 1009:  # a frame over ws_max_size: uvicorn closed the socket
+                        console.refuse("oversize")
                     break
                 raw = msg.get("text")
                 if raw is None:
                     raw = msg.get("bytes") or b""
                 turn_to = console.receive(page, raw)
                 if turn_to is not None:
-                    console.select(page, turn_to, await _other_operator(turn_to))
+                    _turn(page, turn_to)
         except WebSocketDisconnect:
             pass
         finally:
             console.leave(page)
             sender.cancel()
+            if page.turning is not None:
+                page.turning.cancel()
+
+    def _turn(page, vehicle: str) -> None:
+        """Turn ``page`` to ``vehicle``, asking Zenoh first whether another operator holds it
+        (:func:`_other_operator`, up to 1 s in a thread of the default pool). One query at a time
+        per page, and not on the page's receive loop: a flood of selects would otherwise fill the
+        pool (every page's turns and joins wait behind it) or hold back the page's own inputs, its
+        heartbeat. A select while one is answered waits; a later one replaces it, and the one
+        replaced is counted (``superseded``): the person sees the vehicle they chose last."""
+        if page.turning is not None and not page.turning.done():
+            if page.wanted is not None:
+                console.refuse("superseded")
+            page.wanted = vehicle
+            return
+        page.turning = asyncio.create_task(_turning(page, vehicle))
+
+    async def _turning(page, vehicle: str | None) -> None:
+        while vehicle is not None:
+            other = await _other_operator(vehicle)
+            if page not in console.pages:
+                return  # the page went while Zenoh answered
+            console.select(page, vehicle, other)
+            vehicle, page.wanted = page.wanted, None
+            if vehicle == page.lane.vehicle:
+                vehicle = None
 
     async def _other_operator(vehicle: str) -> bool:
         """Whether another operator holds the vehicle, asked off the loop (a Zenoh query)."""
-        return console.lanes[vehicle].pilot is None and await asyncio.to_thread(console.other_operator, vehicle)
+        if console.lanes[vehicle].pilot is not None:
+            return False  # this console flies it: the page is read-only anyway, no query needed
+        with console.queries:
+            return await asyncio.to_thread(console.other_operator, vehicle)
 
     async def _send(page):
         try:

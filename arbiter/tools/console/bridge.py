@@ -3,8 +3,9 @@ and the browser (one WebSocket per page), and the rules between them.
 
 Zenoh side. One session; per vehicle (:class:`Lane`) subscribers on its ``state``, ``decision``,
 ``alert``, ``diagnostics`` and ``episode`` keys, each sample validated by a
-:class:`arbiter.core.protocol.Inbox` (refusals counted) and pushed to the pages that view that
-vehicle. While a page flies a vehicle (its *pilot*), an :class:`operator_sim.operator.OperatorNode`
+:class:`arbiter.core.protocol.Inbox`, then held to the vehicle's arbiter (:meth:`Lane.admit`: one
+sender, and an ``x_hat`` of the scenario's length; refusals counted) and pushed to the pages that
+view that vehicle. While a page flies a vehicle (its *pilot*), an :class:`operator_sim.operator.OperatorNode`
 answering with the person's inputs (:class:`.pilot.Person`) is attached to the session: it holds
 the vehicle's operator liveliness token and answers every decision on the Zenoh thread that
 delivers it, whatever the browser is doing. The token exists only while the pilot page is
@@ -40,6 +41,32 @@ from .pilot import REFUSALS, Input, Person, Select, parse
 
 SHOWN = (P.State, P.Decision, P.Alert, P.Diagnostics, P.Episode)
 QUEUE = 512  # messages waiting for one page; the oldest are dropped beyond (a page that lags)
+# The Zenoh side's own refusals, beyond the protocol Inbox's: a sample of another sender than the
+# vehicle's arbiter, and a state or decision whose x_hat is not the scenario's length.
+ZENOH_REFUSALS = ("foreign-sender", "x_hat-length")
+# Seconds without a sample of the arbiter the console shows before it adopts another one: the
+# arbiter publishes its state at every step (10 Hz) and diagnostics at 1 Hz, so this silence means
+# it is gone, and its restart (a new sender id) is shown after at most this long.
+ARBITER_SILENCE = 3.0
+LAPSED = "the page stopped answering: authority ended; reload to fly"
+
+
+class Queries:
+    """The Zenoh queries in flight (``with queries:`` around each; each holds a thread of the
+    default pool for up to 1 s) and the most there were at once, for /status."""
+
+    def __init__(self):
+        self.in_flight = self.peak = 0
+
+    def __enter__(self):
+        self.in_flight += 1  # on the event loop only: no lock
+        self.peak = max(self.peak, self.in_flight)
+
+    def __exit__(self, *exc):
+        self.in_flight -= 1
+
+    def status(self) -> dict[str, int]:
+        return {"in_flight": self.in_flight, "peak": self.peak}
 
 
 class Page:
@@ -50,6 +77,33 @@ class Page:
         self.role = "viewer"  # pilot | viewer | lapsed
         self.queue: deque[str] = deque(maxlen=QUEUE)
         self.ready = asyncio.Event()
+        # The page's turn to another vehicle being answered (app.py: one at a time per page), and
+        # the vehicle it asked for since, if any (the latest select wins).
+        self.turning: asyncio.Task | None = None
+        self.wanted: str | None = None
+
+
+class _ArbiterInbox(P.Inbox):
+    """The protocol's Inbox, then :meth:`Lane.admit`: only the vehicle's arbiter, with an x_hat of
+    the scenario's length. Given to the pilot's OperatorNode too, so that a forged decision is
+    neither shown nor answered. :meth:`receive` returns None for what ``admit`` refuses (counted
+    here under its reason): the OperatorNode ignores what is neither a Refusal nor a Decision,
+    without the log line per sample a Refusal gets (a forger's flood would fill stderr)."""
+
+    def __init__(self, lane: "Lane", kinds: tuple[type, ...]):
+        super().__init__(lane.vehicle, kinds=kinds)
+        self.lane = lane
+        self.refusals.update(dict.fromkeys(ZENOH_REFUSALS, 0))
+
+    def receive(self, raw: bytes, key_expr: str, now: float):
+        msg = super().receive(raw, key_expr, now)
+        if isinstance(msg, P.Refusal):
+            return msg
+        why = self.lane.admit(msg, now)
+        if why is None:
+            return msg
+        self.refusals[why] += 1
+        return None
 
 
 class _Answerer:
@@ -72,7 +126,12 @@ class Lane:
         self.vehicle = P.validate_vehicle(vehicle)
         self.keys = P.VehicleKeys(vehicle)
         self.person = Person(console.u_limit)
-        self.inbox = P.Inbox(vehicle, kinds=SHOWN)
+        self.inbox = _ArbiterInbox(self, SHOWN)
+        self._inbox_lock = threading.Lock()  # the five subscribers' callbacks may run on several Zenoh threads
+        self.arbiter: str | None = None  # the sender id of the arbiter shown (Lane.admit)
+        self._t_arbiter = 0.0  # when it was last heard (unix time)
+        self._pin_lock = threading.Lock()  # admit: the subscribers' threads and the pilot node's
+        self._told: set[str] = set()  # the refusal reasons already logged once
         self.pilot: Page | None = None
         self.node: OperatorNode | None = None
         self.answers = 0  # decisions answered by the nodes detached so far
@@ -99,6 +158,7 @@ class Lane:
         self.person.t_heard = time.monotonic()  # the page has the page_timeout to report
         self.pilot, page.role = page, "pilot"
         node = OperatorNode(_Answerer(self), self.vehicle, self.console.zopts, log=self.console.log)
+        node.inbox = _ArbiterInbox(self, node.inbox.kinds)  # a forged decision is not answered either
         node.attach(self.console.session)
         self.node = node
 
@@ -110,11 +170,54 @@ class Lane:
             self.node = None
         self.person.let_go()
 
+    def admit(self, msg: P.Message, now: float) -> str | None:
+        """None if ``msg`` (valid for the protocol) is the vehicle's arbiter's, else why not (one of
+        :data:`ZENOH_REFUSALS`).
+
+        The sender is pinned: the Inbox accepts any peer's well-formed messages, so without this
+        anyone on the Zenoh network could show the person decisions and states as the arbiter's,
+        and have the pilot's node answer them. The console shows the first sender with the
+        arbiter's role (``arbiter-<hex>``, :func:`arbiter.core.protocol.new_sender_id`) and refuses
+        every other while it is heard; after :data:`ARBITER_SILENCE` of its silence the next one
+        is adopted (an arbiter restarted draws a new id). A forger heard first is shown until it
+        falls silent: the router's access control (docs/security.md) is what keeps others off the
+        arbiter's keys; this keeps a stray or forged publisher from mixing into the arbiter's view.
+
+        x_hat: ``_applied`` multiplies it by the scenario's gain; of another length (a console
+        started with another --scenario than the arbiter's, or a forgery) it is refused here,
+        not raised on Zenoh's thread, where it cost the state after it."""
+        with self._pin_lock:
+            if msg.sender == self.arbiter:
+                self._t_arbiter = now
+            elif msg.sender.startswith("arbiter-") and (self.arbiter is None
+                                                         or now - self._t_arbiter > ARBITER_SILENCE):
+                previous, self.arbiter, self._t_arbiter = self.arbiter, msg.sender, now
+                self._say(f"console {self.vehicle}: showing arbiter {msg.sender}"
+                          + (f" ({previous} silent for {ARBITER_SILENCE:g} s)" if previous else ""))
+            else:
+                return self._refused("foreign-sender", f"{type(msg).__name__} from {msg.sender}, "
+                                     f"not the vehicle's arbiter {self.arbiter}")
+        if isinstance(msg, (P.State, P.Decision)) and len(msg.x_hat) != self.console.model.n:
+            return self._refused("x_hat-length", f"{type(msg).__name__} with an x_hat of length {len(msg.x_hat)}, "
+                                 f"the scenario's is {self.console.model.n} (is --scenario the arbiter's?)")
+        return None
+
+    def _refused(self, why: str, detail: str) -> str:
+        if why not in self._told:  # once per reason: the counts say how often (/status, the exit line)
+            self._told.add(why)
+            self._say(f"console {self.vehicle}: refused ({why}): {detail}")
+        return why
+
+    def _say(self, text: str) -> None:
+        if self.console.log is not None:
+            self.console.log(text)
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        msg = self.inbox.receive(sample.payload.to_bytes(), str(sample.key_expr), time.time())
-        if isinstance(msg, P.Refusal):
+        with self._inbox_lock:
+            msg = self.inbox.receive(sample.payload.to_bytes(), str(sample.key_expr), time.time())
+        if msg is None or isinstance(msg, P.Refusal):
             return  # counted by the inbox
         self.console.counters["samples"] += 1
         out = [{"type": msg.__struct_config__.tag, "vehicle": self.vehicle, "data": msgspec.to_builtins(msg)}]
@@ -156,7 +259,7 @@ class Lane:
         return {"pilot": self.pilot is not None, "answering": node is not None,
                 "answers": self.answers + (node.stats.decisions if node is not None else 0),
                 "intents": dict(node.stats.intents) if node is not None else {},
-                "zenoh_refused": {r: n for r, n in self.inbox.refusals.items() if n}}
+                "arbiter": self.arbiter, "zenoh_refused": {r: n for r, n in self.inbox.refusals.items() if n}}
 
 
 def checked(console, page: Page, raw: str | bytes) -> Input | str | None:
@@ -169,8 +272,8 @@ def checked(console, page: Page, raw: str | bytes) -> Input | str | None:
     elif isinstance(msg, Select):
         if msg.vehicle not in console.lanes:
             console.refuse("unknown-vehicle")
-        elif msg.vehicle != page.lane.vehicle:
-            return msg.vehicle
+        elif msg.vehicle != page.lane.vehicle or (page.turning is not None and not page.turning.done()):
+            return msg.vehicle  # (while a turn is answered, back to this vehicle too: the latest wins)
     else:
         return msg
     return None
@@ -188,6 +291,7 @@ class Console:
         self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
         self.counters = {"pages": 0, "samples": 0, "dropped": 0, "pilot_lapses": 0, "selections": 0}
         self.pages: set[Page] = set()
+        self.queries = Queries()
         self.loop: asyncio.AbstractEventLoop | None = None
         self.session: zenoh.Session | None = None
         self._lock = threading.Lock()  # pilots and nodes: the event loop and the watchdog
@@ -251,9 +355,12 @@ class Console:
             old = page.lane
             if old.pilot is page:
                 old.detach()  # turning to another vehicle lets go of this one
-            page.lane, page.role = lane, "viewer"
+            lapsed = page.role == "lapsed"
+            page.lane, page.role = lane, "lapsed" if lapsed else "viewer"
             why = ""
-            if lane.pilot is not None:
+            if lapsed:  # its person may have walked away: only a reload says someone is there again
+                why = LAPSED
+            elif lane.pilot is not None:
                 why = "read-only: another tab flies this vehicle"
             elif other_operator:
                 why = "read-only: another operator flies this vehicle"
@@ -311,9 +418,10 @@ class Console:
                              f"{self.page_timeout:g} s: authority ended")
                 loop = self.loop
                 if loop is not None:
-                    text = self.hello(page, "the page stopped answering: authority ended; reload to fly")
+                    text = self.hello(page, LAPSED)
                     loop.call_soon_threadsafe(self._to_page, page, text)
 
     def status(self) -> dict[str, Any]:
         return {"vehicles": {v: lane.status() for v, lane in self.lanes.items()}, "refused": dict(self.refused),
-                "counters": dict(self.counters), "pages": len(self.pages)}
+                "counters": dict(self.counters), "pages": len(self.pages), "queries": self.queries.status(),
+                "queued": max((len(p.queue) for p in list(self.pages)), default=0)}

@@ -34,8 +34,11 @@ import msgspec
 from arbiter.flipteam.authority import next_authority
 from operator_sim.human import Response
 
-# What the console counts as refused from a page (and never acts on).
-REFUSALS = ("malformed", "unknown-vehicle", "out-of-range", "foreign-origin", "read-only")
+# What the console counts as refused from a page (and never acts on): docs/console.md "Bad input".
+# ``oversize``: a frame over 16 * MAX_MESSAGE, and the WebSocket closed (1009); ``superseded``: a
+# select replaced by a later one while the page's turn to another vehicle was being answered.
+REFUSALS = ("malformed", "unknown-vehicle", "out-of-range", "foreign-origin", "read-only", "oversize",
+            "superseded")
 MAX_MESSAGE = 4096  # bytes of one page message: refused (malformed) beyond it
 
 

@@ -20,7 +20,7 @@ from arbiter.core import protocol as P
 from arbiter.core.events import Forward, Publish, Sample
 from arbiter.io.recording import EVENTS, read
 
-from .bridge import Page, checked
+from .bridge import Page, Queries, checked
 from .pilot import REFUSALS, Input
 
 SHOWN = {"state", "decision", "alert", "diagnostics", "episode"}
@@ -91,6 +91,7 @@ class Playback:
         self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
         self.counters = {"pages": 0, "selections": 0}
         self.pages: set[Page] = set()
+        self.queries = Queries()
         self.loop = None
 
     def open(self) -> None:
