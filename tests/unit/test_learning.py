@@ -14,8 +14,8 @@ from scipy.stats import beta as beta_dist
 from arbiter.core.arbitration import Arbiter, ArbiterConfig, ConfigurationError, Note
 from arbiter.evaluation.learning import LearnSettings, episode_draws, run_learning
 from arbiter.flipteam.model import ModelError
-from arbiter.flipteam.propensity import (EpisodeCounts, OperatorTruth, PolicyGrid, SmoothedPropensity,
-                                         exploration_draw, shifted, solver)
+from arbiter.flipteam.propensity import (AdaptiveProfile, EpisodeCounts, OperatorTruth, PolicyGrid,
+                                         SmoothedPropensity, exploration_draw, override_uniform, shifted, solver)
 from arbiter.flipteam.regime import Regime
 from arbiter.flipteam.scenario import load, loads
 from operator_sim.human import HumanModel
@@ -114,7 +114,9 @@ def test_exploration_rules():
     # thompson-first: Thompson's draw below 10 discounted opportunities, the mean from 10 on
     assert exploration_draw("thompson-first", a, b, 4, 1, evidence=9.99) == draws[0]
     assert exploration_draw("thompson-first", a, b, 4, 1, evidence=10.0) == pytest.approx(0.3)
-    assert draws == [exploration_draw("thompson", a, b, 4, e) for e in range(1, 4001)]  # seeded by episode
+    # seeded by the seed and the episode only, as docs/mathematics.md ("Exploration") writes the
+    # stream out: numpy's Beta draw from default_rng([seed, episode, 0]), computed here apart
+    assert draws == [float(np.random.default_rng([4, e, 0]).beta(a, b)) for e in range(1, 4001)]
     # The draws are Beta(a, b): mean a/(a+b) within 5 standard errors.
     assert abs(np.mean(draws) - 0.3) < 5 * math.sqrt(a * b / ((a + b) ** 2 * (a + b + 1)) / 4000)
     with pytest.raises(ValueError, match="exploration"):
@@ -200,6 +202,33 @@ def test_exploration_reaches_the_true_p_from_a_pessimistic_prior():
     n = float(c.N.sum())
     bias = settings.prior_weight * abs(0.2 - 0.9) / (settings.prior_weight + n)
     assert abs(ad.p_hat - 0.9) <= t_dev + bias, (ad.p_hat, t_dev, bias, c.effective)
+    # The bound holds for any seed; the seed is fixed, so the estimate is one number: pinned (a
+    # seed-fixed value of main's arithmetic, to 1e-9 relative: a change in the learner that moves
+    # it, even within the bound, goes red here and is re-pinned on purpose).
+    assert ad.p_hat == pytest.approx(0.8967711211900569, rel=1e-9)
+    assert c.effective == pytest.approx(87.12536119984946, rel=1e-9)
+
+
+def test_the_thompson_stream_is_not_the_operators():
+    """The learner's Thompson draw of episode e comes from ``default_rng([seed, e, 0])``, the
+    simulated operator's uniform of step k from ``[seed, e, k]`` with k >= 1 (docs/mathematics.md,
+    "Exploration"): on one seed the two are other streams, so what the learner acts on is not a
+    function of the outcomes it then observes. The learner here is fed by that operator."""
+    sc = load(PRONE)
+    m, seed, L = sc.model, 9, sc.model.L
+    counts = EpisodeCounts(L, m.p, 1.0, 0.98, 0.997)
+    grid = PolicyGrid(m, solver("theorem"))
+    ad = AdaptiveProfile(m, grid.solve, 1, counts, grid=grid, explore="thompson", seed=seed)
+    for e in range(1, 41):
+        ad.begin_episode(e)
+        a, b = counts.beta()  # the posterior the draw was made from (nothing observed since)
+        assert ad.acted_on == float(np.random.default_rng([seed, e, 0]).beta(a, b))
+        for k in range(1, L + 1):  # the operator's streams of this episode: none of them
+            assert ad.acted_on != float(np.random.default_rng([seed, e, k]).beta(a, b)), (e, k)
+            assert override_uniform(seed, e, k) == float(np.random.default_rng([seed, e, k]).random())
+        for k in range(1, L + 1, 3):  # some opportunities, decided by the operator's own draws
+            counts.observe(k, override_uniform(seed, e, k) < 0.9)
+    assert counts.N.sum() > 0 and 0 < counts.M.sum() < counts.N.sum()
 
 
 # ---------------------------------------------------------------- live = offline, replay
@@ -226,6 +255,28 @@ def test_live_learning_core_equals_the_offline_learner():
     acted = [float(re.search(r"acting on ([0-9.]+)", t).group(1)) for t in notes]
     np.testing.assert_allclose(acted, off.acted_on, atol=1e-6)  # the notes print 6 decimals
     assert len(set(np.round(acted, 3))) > 1  # Thompson draws, then the moving posterior mean
+
+
+def test_every_grid_point_is_solved_before_the_first_event():
+    """docs/mathematics.md ("Never block: a grid solved ahead"): live, every point of the learner's
+    grid is solved before the first event, so the event handler never solves. A core built with
+    learn on (no grid given: it builds its own, as ``core.propensity.learning_grid`` does for the
+    service) has all 49 points solved before it has seen an event; its solver, watched from then
+    on, is never called while it handles every event of several episodes whose Thompson draws
+    visit several grid points."""
+    config = ArbiterConfig(policy="optimal", episodes=8, reset_vehicle=True, seed=7, learn=True, explore="thompson")
+    loop = PureLoop(config, scenario=PRONE, human_seed=7, p_true=np.full(30, 0.9))
+    ad = loop.core.propensity.adaptive
+    grid = ad.grid
+    assert not loop.events and len(grid) == 49 and grid.solved == len(grid)
+    calls = []
+    grid.solve = lambda model, solve=grid.solve: calls.append(model) or solve(model)
+    visited = set()
+    while not loop.core.done:
+        loop.run(max_events=1)
+        visited.add(ad.index)
+    assert len(loop.core.results) == 8 and len(visited) > 2
+    assert calls == [], f"{len(calls)} grid points solved in the event handler"
 
 
 def test_learning_replays_bit_for_bit():
@@ -295,12 +346,16 @@ def test_a_propensity_that_rises_is_noticed_within_the_derived_bound():
     later = episode_draws(sc.x1_mean, sc.x1_cov, 30, seed, horizon, first=c + 1)
     B = _noticing_bound(before.learnt, later.x1, delta)
     assert B is not None, f"no bound within {horizon} episodes"
+    # docs/mathematics.md quotes this run: B(1e-4) = 79 and the first opportunity at episode 277
+    # (t = 27). Seed-fixed values of main's arithmetic, pinned: if they change, so must the doc.
+    assert B == 79
     E = c + B + 100  # two windows past the bound
     d = episode_draws(sc.x1_mean, sc.x1_cov, 30, seed, E)
     run = run_learning(sc.model, truth, d, seed)
     np.testing.assert_array_equal(run.learner[:c], before.learner)  # the same run up to the change
     after = np.flatnonzero(run.opportunities[c:])
     assert after.size and after[0] + 1 <= B, (after[:3], B)
+    assert c + after[0] + 1 == 277  # the first opportunity after the change, as the doc says
     worst = max(run.learner[s:s + 50].mean() / run.oracle[s:s + 50].mean() - 1 for s in range(c + B, E - 49))
     assert worst <= 0.05, (worst, B)
     stuck = run_learning(sc.model, truth, d, seed, LearnSettings(episode_forgetting=1.0), baselines=False)
