@@ -23,6 +23,7 @@ import pytest
 from arbiter.core.arbitration import MavlinkRefused
 from arbiter.io.mavlink import mavlink, split_frames
 from arbiter.tools.processes import Child, free_port, free_ports
+from tests.support.harness import drain as _drain
 from tests.support.stack import Stack, forwards, stats_line, wait_until
 
 SLOW = ("--response-delay", "0.02")  # ~50 steps/s in lockstep: the run lasts seconds, not one
@@ -33,19 +34,6 @@ def _stranger() -> socket.socket:
     s.bind(("127.0.0.1", 0))
     s.setblocking(False)
     return s
-
-
-def _drain(sock: socket.socket, timeout: float) -> int:
-    """Datagrams that arrived on ``sock`` within ``timeout`` s (waits for the first one only)."""
-    n = 0
-    if select.select([sock], [], [], timeout)[0]:
-        while True:
-            try:
-                sock.recv(65536)
-            except BlockingIOError:
-                return n
-            n += 1
-    return n
 
 
 def _captured(tlog) -> list[bytes]:

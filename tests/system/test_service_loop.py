@@ -176,3 +176,74 @@ def _fly_lockstep(service, udp: int, done, what: str) -> None:
         stop.set()
         plant.stop()
         loop.join(10.0)
+
+
+def test_a_sample_queued_while_the_loop_drains_always_gets_its_wake_up():
+    """The ``_wake_pending`` race (arbiter/io/zenoh_link.py), on the real service loop.
+
+    A Zenoh callback queues its sample, then writes a byte to the loop's wake pipe unless
+    ``_wake_pending`` says a byte is already on its way; the loop (``Service._loop``) reads the
+    pipe and only then drains the queue with ``ZenohLink.receive``, which clears the flag before
+    it drains. The hazard is a sample queued in the instant after the drain found the queue
+    empty: were the flag cleared after draining (or the pipe read after the drain), that
+    callback would see the flag still set, write no byte, and its sample would stay queued with
+    no byte in the pipe -- the loop drains only when a byte wakes it, so the sample waits for
+    the next one (an operator's answer missing its step), or forever if none comes.
+
+    Here producer threads deliver as the callbacks do (``_deliver``: queue, then wake), many at
+    once, against the real loop, its real pipe and epoll and a real Zenoh session, in rounds: a
+    round ends when the loop has taken every sample delivered so far. A stranded sample never
+    comes out, and its round never ends. Threads switch often (a short switch interval), so the
+    instants the hazard needs come up many times."""
+    import sys
+    import threading
+
+    from arbiter.service.loop import Lane, Service, _configure
+    from arbiter.io.mavlink_link import MavlinkLink
+    from arbiter.tools.processes import free_endpoint, free_port
+
+    from tests.support.stack import wait_until
+
+    class Counted(ZenohLink):
+        taken = 0
+
+        def receive(self):
+            events = super().receive()
+            self.taken += len(events)
+            return events
+
+    udp, endpoint = free_port(), free_endpoint()
+    _, cores, zopts, _, _ = _configure(["--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint, "--quiet"])
+    link = Counted(zopts, ["v1"])
+    service = Service([Lane(cores[0], MavlinkLink(f"udpin:127.0.0.1:{udp}"))], link, progress=False)
+    producers, per_round, rounds = 4, 3, 400
+    start = threading.Barrier(producers + 1)
+    stop = threading.Event()
+
+    def produce():
+        for _ in range(rounds):
+            start.wait()
+            for _ in range(per_round):
+                link._deliver("v1", Sample(now=link.clock(), key="flipteam/v1/operator/intent", payload=b"{}"))
+
+    switch = sys.getswitchinterval()
+    loop = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    loop.start()
+    threads = [threading.Thread(target=produce, daemon=True) for _ in range(producers)]
+    try:
+        wait_until(lambda: link.session is not None or not loop.is_alive(), 60, "the loop's Zenoh session")
+        sys.setswitchinterval(1e-6)
+        for t in threads:
+            t.start()
+        for r in range(1, rounds + 1):
+            start.wait(timeout=60)
+            wait_until(lambda: link.taken == r * producers * per_round or not loop.is_alive(), 30,
+                       f"round {r}: every sample delivered taken by the loop (taken {link.taken}, "
+                       f"{link.queue.qsize()} left queued)")
+            assert loop.is_alive()
+    finally:
+        sys.setswitchinterval(switch)
+        stop.set()
+        start.abort()
+        loop.join(10.0)
+    assert link.taken == rounds * producers * per_round and link.queue.empty()
