@@ -1,6 +1,7 @@
 """The evaluation: Monte Carlo against its loop reference and exact expectations; the CLI."""
 
 import json
+import math
 import re
 import subprocess
 import sys
@@ -187,16 +188,76 @@ RECORDED = [
     ("threshold-x.json", ("threshold", "--x", "1,-2", "--json")),
 ]
 
+#: How far the offline numbers may be from the recorded ones: relative 1e-12. They come from
+#: LAPACK and BLAS (the Riccati and Theorem 1 recursions over 30 steps, the Monte Carlo's
+#: vectorised costs), whose last bits differ between BLAS kernels and numpy builds; measured
+#: against these fixtures (docs/measurements.md, "The offline numbers on other machines"): at
+#: most 2.8e-14 (this CPU's default kernel), 7.7e-15 (OPENBLAS_CORETYPE=Prescott), 8.2e-15
+#: (numpy 1.26.0 / scipy 1.11.1). 1e-12 is 35 times the largest and still nine orders of magnitude
+#: below the smallest change a reader of these numbers would see (their fourth digit). Integers
+#: (counts, k) and every word must be exact; exact bytes are for replay (test_replay_anywhere.py).
+REL = 1e-12
+_NUMBER = re.compile(r"-?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?")
+
+
+def _same_json(got, want, where="$"):
+    """Equal structure and keys; floats within :data:`REL`; the rest exact."""
+    assert type(got) is type(want) or {type(got), type(want)} <= {int, float}, f"{where}: {got!r} against {want!r}"
+    if isinstance(want, dict):
+        assert list(got) == list(want), f"{where}: keys {list(got)} against {list(want)}"
+        for k in want:
+            _same_json(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list):
+        assert len(got) == len(want), f"{where}: {len(got)} items against {len(want)}"
+        for i, (g, w) in enumerate(zip(got, want)):
+            _same_json(g, w, f"{where}[{i}]")
+    elif isinstance(want, float) or isinstance(got, float):
+        assert math.isclose(got, want, rel_tol=REL, abs_tol=0.0), f"{where}: {got!r} against {want!r} (rel {REL})"
+    else:
+        assert got == want, f"{where}: {got!r} against {want!r}"
+
+
+def _same_text(got: str, want: str) -> None:
+    """The same words; each printed number within :data:`REL` or one unit of its last printed
+    digit (a value that moved by 1e-14 may round the other way when printed to 2 decimals)."""
+    words = lambda text: _NUMBER.split(text)
+    assert words(got) == words(want), "the words of the output differ"
+    for g, w in zip(_NUMBER.findall(got), _NUMBER.findall(want)):
+        if "." not in w and "e" not in w.lower():
+            assert g == w, f"{g} against {w}"
+            continue
+        decimals = len(w.split(".")[1].split("e")[0].split("E")[0]) if "." in w else 0
+        assert math.isclose(float(g), float(w), rel_tol=REL) or abs(float(g) - float(w)) <= 1.0001 * 10.0 ** -decimals, \
+            f"{g} against {w}"
+
 
 @pytest.mark.parametrize("name, args", RECORDED, ids=[name for name, _ in RECORDED])
-def test_cli_outputs_are_the_recorded_bytes(name, args):
+def test_cli_outputs_are_the_recorded_numbers(name, args):
     """Speed work changes no output: the numbers of solve, threshold and evaluate (every strategy,
-    the adaptive one's re-solves included) are byte for byte those recorded before it. The
-    table's one wall-clock figure ("Monte Carlo 0.53 s") is masked."""
+    the adaptive one's re-solves included) are those recorded before it, within :data:`REL`.
+    The table's one wall-clock figure ("Monte Carlo 0.53 s") is masked."""
     r = run(*args)
     assert r.returncode == 0, r.stderr
-    mask = lambda text: re.sub(r"Monte Carlo \d+\.\d+ s", "Monte Carlo * s", text)
-    assert mask(r.stdout) == mask((ROOT / "tests" / "fixtures" / "cli-outputs-0.1.0" / name).read_text())
+    recorded = (ROOT / "tests" / "fixtures" / "cli-outputs-0.1.0" / name).read_text()
+    if name.endswith(".json"):
+        _same_json(json.loads(r.stdout), json.loads(recorded))
+    else:
+        mask = lambda text: re.sub(r"Monte Carlo \d+\.\d+ s", "Monte Carlo * s", text)
+        _same_text(mask(r.stdout), mask(recorded))
+
+
+def test_the_offline_guard_fails_on_a_change_beyond_its_tolerance():
+    """The comparison itself: 1e-13 relative passes, 1e-11 fails; a word or a count that differs fails."""
+    _same_json({"J": [1.0, 2.5]}, {"J": [1.0 * (1 + 1e-13), 2.5]})
+    with pytest.raises(AssertionError):
+        _same_json({"J": [1.0 * (1 + 1e-11), 2.5]}, {"J": [1.0, 2.5]})
+    with pytest.raises(AssertionError):
+        _same_json({"switches": 3}, {"switches": 4})
+    _same_text("J 43.25 (3 switches)", "J 43.24 (3 switches)")
+    with pytest.raises(AssertionError):
+        _same_text("J 43.27 (3 switches)", "J 43.24 (3 switches)")
+    with pytest.raises(AssertionError):
+        _same_text("J 43.24 (4 switches)", "J 43.24 (3 switches)")
 
 
 @pytest.mark.parametrize("args, words", [
