@@ -1,26 +1,100 @@
 """The live system with a person's console: plant_sim and the arbiter on the wall clock (10 Hz),
-``flipteam console`` as the operator, and headless Chromium (Debian's, driven by Playwright)."""
+``flipteam console`` as the operator, and headless Chromium (Debian's, driven by Playwright); or
+the console alone before a simulated arbiter (a Zenoh session of the test's own) where a test
+must publish what no arbiter would."""
 
 from __future__ import annotations
 
+import base64
 import json
+import os
 import re
 import socket
+import threading
+import time
 import urllib.request
 from pathlib import Path
 
+from websockets.sync.client import connect
+
 from arbiter.core import protocol as P
 from arbiter.io.recording import read
+from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
 from arbiter.tools.processes import Child, free_port, free_ports
 
 from .stack import Stack, forwards, wait_until
 
-CHROMIUM = "/usr/bin/chromium"
+# FLIPTEAM_CHROMIUM: another browser binary (tests/system/test_console_browser_setup.py names a
+# missing one to see the browser tests fail with their one line).
+CHROMIUM = os.environ.get("FLIPTEAM_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
+INSTALL = "run `bash .ci/install-browser` (apt-get install chromium)"
+
+OWN = "own"  # ws(origin=OWN): the Origin header of the console's own page
 
 
-class ConsoleStack:
+class ConsoleProcess:
+    """``flipteam console`` connected to ``endpoint`` on a fresh loopback HTTP port, once it
+    prints its URL; its /status, and WebSockets to it as a page would open them."""
+
+    def __init__(self, endpoint: str, *console_args):
+        self.port = free_port(socket.SOCK_STREAM)
+        self.console = Child("console", ["console", "--connect", endpoint, "--port", str(self.port),
+                                         *console_args])
+        line = wait_until(lambda: next((ln for ln in self.console.lines if "open http://" in ln), None)
+                          if self.console.proc.poll() is None else self._died(), 60, "the console's URL")
+        self.url = re.search(r"http://\S+", line).group(0)
+        self.origin = self.url.rstrip("/")
+
+    def _died(self):
+        raise AssertionError(f"console exited {self.console.proc.returncode}: {self.console.tail(5)}")
+
+    def status(self) -> dict:
+        with urllib.request.urlopen(self.url + "status", timeout=10) as r:
+            return json.loads(r.read())
+
+    def lane(self, vehicle: str = "v1") -> dict:
+        """The console's status of one vehicle: pilot, answering, answers, intents."""
+        return self.status()["vehicles"][vehicle]
+
+    def ws(self, origin=OWN, query="", **kwargs):
+        """A WebSocket to the console, with the Origin header of its own page (``origin=None``: none)."""
+        return connect(self.url.replace("http://", "ws://") + "ws" + query,
+                       origin=self.origin if origin == OWN else origin, open_timeout=20, **kwargs)
+
+    def deaf_page(self, query: str = "") -> socket.socket:
+        """A page that never reads: a TCP socket with the kernel's smallest receive buffer (no
+        autotuning), the WebSocket handshake done by hand, then not one byte read. (A WebSocket
+        client's reader thread, even with max_queue=1, lets the kernel's autotuned buffers take
+        megabytes first.) The caller closes it."""
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        s.settimeout(20)
+        s.connect(("127.0.0.1", self.port))
+        key = base64.b64encode(os.urandom(16)).decode()
+        s.sendall((f"GET /ws{query} HTTP/1.1\r\nHost: 127.0.0.1:{self.port}\r\nUpgrade: websocket\r\n"
+                   f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                   f"Origin: {self.origin}\r\n\r\n").encode())
+        head = b""
+        while b"\r\n\r\n" not in head:
+            head += s.recv(1)  # byte by byte: nothing past the response's head is read
+        assert head.startswith(b"HTTP/1.1 101 "), head
+        return s
+
+    def stop(self):
+        self.console.stop()
+
+
+def hello(ws, timeout: float = 20) -> dict:
+    """The next ``hello`` the console sends the page (its role, and why)."""
+    while True:
+        m = json.loads(ws.recv(timeout=timeout))
+        if m["type"] == "hello":
+            return m
+
+
+class ConsoleStack(ConsoleProcess):
     """plant + arbiter (realtime, episodes for ever) + console on fresh loopback ports."""
 
     def __init__(self, tmp_path, *console_args, arbiter_args=("--policy", "theorem"), fleet: int | None = None):
@@ -33,28 +107,11 @@ class ConsoleStack:
             st.plant = Child(f"plant{i + 1}", ["plant", "--mavlink", f"udpout:127.0.0.1:{st.udp + i}",
                                                *st.plant_args])
             st.plants.append(st.plant)
-        self.port = free_port(socket.SOCK_STREAM)
-        self.console = Child("console", ["console", "--connect", self.stack.endpoint, "--port", str(self.port),
-                                         *fleet_args, *console_args])
-        line = wait_until(lambda: next((ln for ln in self.console.lines if "open http://" in ln), None)
-                          if self.console.proc.poll() is None else self._died(), 60, "the console's URL")
-        self.url = re.search(r"http://\S+", line).group(0)
-        self.origin = self.url.rstrip("/")
+        super().__init__(self.stack.endpoint, *fleet_args, *console_args)
         self.keys = P.VehicleKeys("v1")
         for v in self.vehicles:
             wait_until(lambda: (self._record(v) / "events.jsonl").exists() and forwards(self.records(v)), 60,
                        f"the arbiter forwarding setpoints to {v}")
-
-    def _died(self):
-        raise AssertionError(f"console exited {self.console.proc.returncode}: {self.console.tail(5)}")
-
-    def status(self) -> dict:
-        with urllib.request.urlopen(self.url + "status", timeout=10) as r:
-            return json.loads(r.read())
-
-    def lane(self, vehicle: str = "v1") -> dict:
-        """The console's status of one vehicle: pilot, answering, answers, intents."""
-        return self.status()["vehicles"][vehicle]
 
     @property
     def vehicles(self) -> list[str]:
@@ -71,6 +128,96 @@ class ConsoleStack:
         self.stack.stop()
 
 
+class SimArbiter:
+    """What the console sees of an arbiter, published by the test: a Zenoh peer session listening
+    on a fresh loopback port, to which the console connects. ``sender(role)``: an Outbox of a new
+    sender id (the first of the arbiter's role the console hears is the one it shows)."""
+
+    def __init__(self):
+        self.endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        self.session = open_session(ZenohOptions(mode="peer", listen=(self.endpoint,)))
+
+    @staticmethod
+    def sender(vehicle: str = "v1", role: str = "arbiter") -> P.Outbox:
+        return P.Outbox(vehicle, P.new_sender_id(role))
+
+    def put(self, outbox: P.Outbox, kind, **fields) -> P.Message:
+        """Publish a new message of ``outbox``'s, stamped now, on its key; returns it."""
+        msg = outbox.make(kind, stamp=time.time(), **fields)
+        self.session.put(outbox.key_of(msg), P.encode(msg))
+        return msg
+
+    def state(self, outbox: P.Outbox, k: int, episode: int = 1, x_hat=(0.0, 0.0)) -> P.Message:
+        return self.put(outbox, P.State, k=k, episode=episode, authority="A", x_hat=list(x_hat), t=0.1 * k)
+
+    def decision(self, outbox: P.Outbox, k: int, episode: int = 1, x_hat=(0.0, 0.0)) -> P.Message:
+        return self.put(outbox, P.Decision, k=k, episode=episode, pi_H=0, pi_A=0, regime="retain",
+                        authority="A", x_hat=list(x_hat))
+
+    def close(self):
+        close_session(self.session)
+
+
+class Reader:
+    """Every message the console sends one page, read on a thread of its own into ``messages``
+    (the decoded JSON, in order), so that a test can poll what the page was shown."""
+
+    def __init__(self, ws):
+        self.ws = ws
+        self.messages: list[dict] = []
+        self.closed = None  # the ConnectionClosed that ended the reading, if any
+        self._thread = threading.Thread(target=self._read, name="page-reader", daemon=True)
+        self._thread.start()
+
+    def _read(self):
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            for raw in self.ws:
+                self.messages.append(json.loads(raw))
+        except ConnectionClosed as exc:
+            self.closed = exc
+
+    def of(self, kind: str) -> list[dict]:
+        return [m for m in list(self.messages) if m["type"] == kind]
+
+    def hellos(self) -> list[dict]:
+        return self.of("hello")
+
+
+class NoBrowser:
+    """Stands for the browser, a context or a page when chromium or Playwright is missing: the
+    first use fails the test with one line saying how to get it (never a traceback, never a skip)."""
+
+    def __init__(self, why: str):
+        self.why = why
+
+    def __getattr__(self, name):
+        import pytest
+
+        pytest.fail(self.why, pytrace=False)
+
+
+def open_browser():
+    """``(playwright, browser)``: Debian's chromium driven by Playwright (imported here, not at a
+    test module's top, so that a failed Playwright install stops no other test's collection); or
+    ``(None, NoBrowser)`` saying what is missing and :data:`INSTALL`."""
+    if not Path(CHROMIUM).exists():
+        return None, NoBrowser(f"no chromium at {CHROMIUM}: {INSTALL}")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError as exc:
+        return None, NoBrowser(f"Playwright is missing ({exc}): pip install -e '.[test]', then {INSTALL}")
+    pw = sync_playwright().start()
+    try:
+        return pw, pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    except Exception as exc:  # noqa: BLE001 - whatever Playwright raises, the test says it in one line
+        pw.stop()
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        return None, NoBrowser(f"chromium at {CHROMIUM} does not start under Playwright ({first}): {INSTALL}")
+
+
 def launch_chromium(playwright):
-    assert Path(CHROMIUM).exists(), f"{CHROMIUM} is missing: run .ci/install-browser"
+    """Debian's chromium through ``playwright`` (bench/: a script, not a test)."""
+    assert Path(CHROMIUM).exists(), f"{CHROMIUM} is missing: {INSTALL}"
     return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

@@ -1,6 +1,7 @@
-"""``flipteam console`` without a browser: bad input over its WebSocket (malformed, unknown
-vehicle, out-of-range setpoint, another origin, a read-only page) is refused, counted and never
-forwarded, and the console keeps serving; bad command lines are one line and exit 2."""
+"""``flipteam console`` without a browser: bad input over its WebSocket (malformed, oversize,
+unknown vehicle, out-of-range setpoint, another origin, a read-only page, another operator on
+the vehicle) is refused, counted and never forwarded, and the console keeps serving; bad command
+lines are one line and exit 2."""
 
 from __future__ import annotations
 
@@ -9,49 +10,46 @@ import secrets
 import socket
 import subprocess
 import sys
+from contextlib import contextmanager
 
 import pytest
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
+from arbiter.core.config import ArbiterConfig
 from arbiter.tools.processes import Child, free_port
-from tests.support.console import ConsoleStack
+from tests.support.console import ConsoleProcess, ConsoleStack, hello
 from tests.support.processes import ROOT, one_line_error, stop
 from tests.support.stack import Stack, forwards, published, wait_until
 
 DEADLINE = 60.0
+# The arbiter's operator timeout, generous: these tests are not about it, and on a loaded 2-core
+# host the default 0.25 s races the console's answer.
+ARBITER = ("--policy", "theorem", "--operator-timeout", "2")
 
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     # A long page timeout: these pages are scripts that report only when the test says so.
-    cs = ConsoleStack(tmp_path_factory.mktemp("console-bad"), "--page-timeout", "30")
+    cs = ConsoleStack(tmp_path_factory.mktemp("console-bad"), "--page-timeout", "30", arbiter_args=ARBITER)
     try:
         yield cs
     finally:
         cs.stop()
 
 
-OWN = "own"
-
-
-def _ws(live, origin=OWN, query=""):
-    """A WebSocket to the console, with the Origin header of its own page (``origin=None``: none)."""
-    return connect(live.url.replace("http://", "ws://") + "ws" + query,
-                   origin=live.origin if origin == OWN else origin, open_timeout=20)
-
-
-def _hello(ws):
-    while True:
-        m = json.loads(ws.recv(timeout=20))
-        if m["type"] == "hello":
-            return m
+@contextmanager
+def _pilot(live, **kwargs):
+    """A WebSocket of the vehicle's pilot page, once no page of an earlier test is left."""
+    wait_until(lambda: not live.lane()["pilot"], DEADLINE, "no pilot page left from an earlier test")
+    with live.ws(**kwargs) as ws:
+        assert hello(ws)["role"] == "pilot"
+        yield ws
 
 
 def test_bad_page_messages_are_refused_counted_and_never_forwarded(live):
     mark = len(live.records())
-    with _ws(live) as ws:
-        assert _hello(ws)["role"] == "pilot"
+    with _pilot(live) as ws:
         bad = ["not json", "[]", '{"type":"input","hold":true}', '{"type":"input","hold":"yes","u":0}',
                '{"type":"input","hold":true,"u":0,"extra":1}', '{"type":"fly"}', '{"type":"input","hold":true,"u":NaN}',
                b"\xff\xfe\x00binary", "x" * 5000]
@@ -79,32 +77,91 @@ def test_bad_page_messages_are_refused_counted_and_never_forwarded(live):
 
 def test_a_page_of_another_origin_is_refused(live):
     before = live.status()["refused"]["foreign-origin"]
-    for origin in ("http://evil.example", f"http://127.0.0.1:{live.port + 1}", None):
+    # "null": the Origin of a sandboxed iframe, a data: or file: page
+    origins = ("http://evil.example", f"http://127.0.0.1:{live.port + 1}", "null", None)
+    for origin in origins:
         with pytest.raises(InvalidStatus) as exc:
-            _ws(live, origin=origin)
+            live.ws(origin=origin)
         assert exc.value.response.status_code == 403
-    assert live.status()["refused"]["foreign-origin"] == before + 3
+    assert live.status()["refused"]["foreign-origin"] == before + len(origins)
     assert not live.lane()["pilot"]  # none of them became the pilot
 
 
 def test_an_unknown_vehicle_is_refused(live):
     before = live.status()["refused"]["unknown-vehicle"]
     with pytest.raises(InvalidStatus):
-        _ws(live, query="?vehicle=v9")
+        live.ws(query="?vehicle=v9")
     assert live.status()["refused"]["unknown-vehicle"] == before + 1
 
 
 def test_a_second_page_is_read_only_and_its_inputs_are_refused(live):
     mark = len(live.records())
-    with _ws(live) as first, _ws(live) as second:
-        assert _hello(first)["role"] == "pilot"
-        hello = _hello(second)
-        assert hello["role"] == "viewer" and "read-only" in hello["why"]
+    with _pilot(live) as first, live.ws() as second:
+        h = hello(second)
+        assert h["role"] == "viewer" and "another tab" in h["why"]
         before = live.status()["refused"]["read-only"]
         second.send('{"type":"input","hold":true,"u":1.0}')
         wait_until(lambda: live.status()["refused"]["read-only"] == before + 1, DEADLINE, "the refusal counted")
         wait_until(lambda: len(forwards(live.records()[mark:])) >= 10, DEADLINE, "ten steps")
         assert all(f.source != "operator" for _, f in forwards(live.records()[mark:]))
+
+
+def test_a_valid_message_over_4_kib_is_malformed(live):
+    """Exactly a message the page sends (an input holding the key), valid JSON, padded past
+    MAX_MESSAGE (4 KiB) with whitespace: refused as malformed, never flown."""
+    mark = len(live.records())
+    big = '{"type":"input","hold":true,"u":0.5' + " " * 4096 + "}"
+    assert json.loads(big) == {"type": "input", "hold": True, "u": 0.5} and len(big) > 4096
+    with _pilot(live) as ws:
+        before = live.status()["refused"]
+        ws.send(big)
+        ws.send(big.encode())  # a binary frame of the same
+        ws.send('{"type":"input","hold":false,"u":1e9}')  # the marker after them: out-of-range
+        wait_until(lambda: live.status()["refused"]["out-of-range"] == before["out-of-range"] + 1, DEADLINE,
+                   "the marker refused")
+        assert live.status()["refused"]["malformed"] == before["malformed"] + 2
+        wait_until(lambda: len(forwards(live.records()[mark:])) >= 10, DEADLINE, "ten steps")
+        assert all(f.source != "operator" for _, f in forwards(live.records()[mark:]))
+
+
+def test_a_frame_over_64_kib_closes_the_socket_and_is_counted(live):
+    """A frame up to 64 KiB (16 * MAX_MESSAGE) is read and refused as malformed; one byte more
+    and the console closes the WebSocket (1009, message too big) and counts it ``oversize``."""
+    with _pilot(live) as ws:
+        before = live.status()["refused"]
+        ws.send("x" * (64 * 1024))
+        wait_until(lambda: live.status()["refused"]["malformed"] == before["malformed"] + 1, DEADLINE,
+                   "64 KiB read and refused")
+        ws.send("x" * (64 * 1024 + 1))
+        with pytest.raises(ConnectionClosed) as exc:
+            while True:
+                ws.recv(timeout=DEADLINE)
+        assert exc.value.rcvd is not None and exc.value.rcvd.code == 1009
+    wait_until(lambda: live.status()["refused"]["oversize"] == before["oversize"] + 1, DEADLINE, "oversize counted")
+    assert live.status()["refused"]["malformed"] == before["malformed"] + 1
+    with _pilot(live):  # the console still serves: its pilot page went with the socket
+        pass
+
+
+def test_a_second_console_is_read_only(live):
+    """Two operators on one vehicle: while this console's page flies v1 (its node holds the
+    vehicle's operator token), a second console's page is read-only and its inputs refused."""
+    mark = len(live.records())
+    other = ConsoleProcess(live.stack.endpoint, "--page-timeout", "30", "--mode", "client")
+    try:
+        with _pilot(live) as ws:
+            wait_until(lambda: live.lane()["answering"], DEADLINE, "the pilot's node answering")
+            with other.ws() as second:
+                h = hello(second)
+                assert h["role"] == "viewer" and "another operator" in h["why"], h
+                second.send('{"type":"input","hold":true,"u":1.0}')
+                wait_until(lambda: other.status()["refused"]["read-only"] == 1, DEADLINE, "the refusal counted")
+                assert not other.lane()["pilot"] and not other.lane()["answering"]
+            ws.send('{"type":"input","hold":false,"u":0}')
+            wait_until(lambda: len(forwards(live.records()[mark:])) >= 10, DEADLINE, "ten steps")
+            assert all(f.source != "operator" for _, f in forwards(live.records()[mark:]))
+    finally:
+        other.stop()
 
 
 def _console(*args, timeout=60):
@@ -119,6 +176,14 @@ def _console(*args, timeout=60):
     (["--connect", "tcp/nowhere"], "endpoint"),
     (["--recording", "/nonexistent/recording"], "--recording"),
     (["--fleet", "2", "--vehicle", "v1"], "--fleet"),
+    (["--u-limit", "0"], "--u-limit"),
+    (["--u-limit", "-1"], "--u-limit"),
+    (["--u-limit", "nan"], "--u-limit"),
+    (["--u-limit", "inf"], "--u-limit"),
+    (["--u-limit", f"{ArbiterConfig().u_limit * 1.25:g}"], "above the arbiter's limit"),
+    (["--page-timeout", "0"], "--page-timeout"),
+    (["--page-timeout", "nan"], "--page-timeout"),
+    (["--page-timeout", "inf"], "--page-timeout"),
 ])
 def test_bad_command_lines_are_one_line(args, fragment):
     r = _console(*args)
@@ -165,7 +230,7 @@ def test_with_the_routers_access_control_only_the_operator_role_flies(tmp_path):
             wait_until(lambda: any("open http://" in ln for ln in con.lines), DEADLINE, f"{user}'s console")
             url = f"ws://127.0.0.1:{port}/ws"
             with connect(url, origin=f"http://127.0.0.1:{port}", open_timeout=20) as ws:
-                assert _hello(ws)["role"] == "pilot"  # nobody else holds v1's token
+                assert hello(ws)["role"] == "pilot"  # nobody else holds v1's token
                 mark = len(st.records())
                 ws.send('{"type":"input","hold":true,"u":0.5}')
                 if user == "monitor":

@@ -3,7 +3,10 @@ the arbiter on the wall clock, ``flipteam console`` as the vehicle's operator, a
 
 What the person does is checked where it lands: in the arbiter's recording, the setpoints it
 forwarded to the vehicle (with their source) and its published diagnostics; never in the page's
-own text alone. Missing chromium or Playwright fails these tests (.ci/install-browser), never skips.
+own text alone. Missing chromium or Playwright fails each of these tests with one line saying how
+to get them (``bash .ci/install-browser``), never a traceback, never a skip; Playwright is imported
+only when the browser is opened (tests/support/console.py ``open_browser``), so that a failed
+install stops no other module's collection (tests/system/test_console_browser_setup.py).
 """
 
 from __future__ import annotations
@@ -11,10 +14,9 @@ from __future__ import annotations
 import socket
 
 import pytest
-from playwright.sync_api import sync_playwright
 
 from arbiter.tools.processes import Child, free_port
-from tests.support.console import ConsoleStack, launch_chromium
+from tests.support.console import ConsoleStack, NoBrowser, open_browser
 from tests.support.stack import Stack, forwards, notes, published, wait_until
 
 DEADLINE = 60.0
@@ -23,11 +25,35 @@ DEADLINE = 60.0
 # A page heartbeat every 50 ms; on this shared 2-core host a page can stall for a few hundred ms
 # under load, so the tests give it 1 s (the default, 0.25 s, is the arbiter's operator timeout).
 PAGE_TIMEOUT = ("--page-timeout", "1")
+# The arbiter's operator timeout, generous: the console answers each decision on Zenoh's thread,
+# and on a loaded 2-core host the default 0.25 s races that answer (a late one is a failsafe).
+# What these tests hold (authority lost with the page) goes by the token, not by this timeout.
+ARBITER = ("--policy", "theorem", "--operator-timeout", "2")
+# A script of the tab's own, before the page's: it keeps the WebSockets the page opens, so that a
+# test can send on the tab's own socket what the page's script would not (a tampered page).
+KEEP_SOCKETS = """(() => { const WS = window.WebSocket; window.__sockets = [];
+  window.WebSocket = function (...a) { const s = new WS(...a); window.__sockets.push(s); return s; };
+  window.WebSocket.prototype = WS.prototype; Object.assign(window.WebSocket, WS); })();"""
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    cs = ConsoleStack(tmp_path_factory.mktemp("console"), *PAGE_TIMEOUT)
+def browser():
+    """Debian's chromium; or a NoBrowser, which fails each test that uses it with one line."""
+    pw, b = open_browser()
+    try:
+        yield b
+    finally:
+        if pw is not None:
+            b.close()
+            pw.stop()
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory, browser):
+    if isinstance(browser, NoBrowser):
+        yield browser  # nothing started for tests that fail at once
+        return
+    cs = ConsoleStack(tmp_path_factory.mktemp("console"), *PAGE_TIMEOUT, arbiter_args=ARBITER)
     try:
         yield cs
     finally:
@@ -35,18 +61,24 @@ def live(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def browser():
-    with sync_playwright() as p:
-        b = launch_chromium(p)
-        try:
-            yield b
-        finally:
-            b.close()
+def fleet(tmp_path_factory, browser):
+    """The arbiter serving v1 and v2 (--fleet 2), a plant each, one console for both."""
+    if isinstance(browser, NoBrowser):
+        yield browser
+        return
+    cs = ConsoleStack(tmp_path_factory.mktemp("console-fleet"), *PAGE_TIMEOUT, arbiter_args=ARBITER, fleet=2)
+    try:
+        yield cs
+    finally:
+        cs.stop()
 
 
 @pytest.fixture
 def page(live, browser):
     """The pilot's page, once the console says it flies the vehicle; closed after the test."""
+    if isinstance(browser, NoBrowser):
+        yield browser
+        return
     ctx = browser.new_context()
     pg = ctx.new_page()
     wait_until(lambda: not live.lane()["pilot"], DEADLINE, "no pilot page left from an earlier test")
@@ -151,28 +183,51 @@ def test_a_frozen_page_ends_the_persons_authority(live, page):
     assert live.status()["counters"]["pilot_lapses"] == lapses + 1
     wait_until(lambda: "authority ended" in (page.text_content("#role") or ""), DEADLINE,
                "the thawed page saying its authority ended")
+    # ... and it stays read-only until it is reloaded: its Space flies nothing, ...
+    assert page.is_disabled("#hold")
+    mark = len(live.records())
+    page.keyboard.down("Space")
+    wait_until(lambda: len(_forwards_since(live, mark)) >= 10, DEADLINE, "ten steps")
+    assert not _operator_steps(live, mark) and not live.lane()["pilot"]
+    page.keyboard.up("Space")
+    # ... and a reload flies again.
+    page.reload()
+    wait_until(lambda: "you fly" in (page.text_content("#role") or ""), DEADLINE, "the reloaded page flying")
+    assert live.lane()["pilot"]
 
 
 def test_a_second_tab_is_read_only(live, page, browser):
     ctx = browser.new_context()
     try:
+        ctx.add_init_script(KEEP_SOCKETS)
         second = ctx.new_page()
         second.goto(live.url)
         wait_until(lambda: "read-only" in (second.text_content("#role") or ""), DEADLINE, "read-only")
         assert second.is_disabled("#hold")
+        refused = live.status()["refused"]["read-only"]
         mark = len(live.records())
         second.keyboard.down("Space")
         wait_until(lambda: len(_forwards_since(live, mark)) >= 10, DEADLINE, "ten steps")
         assert not _operator_steps(live, mark)  # the second tab's Space flies nothing
+        assert live.status()["refused"]["read-only"] == refused  # a read-only page sends no inputs
+        # The tab's own WebSocket sending inputs anyway (a tampered or stale script): refused, counted.
+        for _ in range(3):
+            second.evaluate("window.__sockets[0].send(JSON.stringify({type: 'input', hold: true, u: 1.0}))")
+        wait_until(lambda: live.status()["refused"]["read-only"] == refused + 3, DEADLINE,
+                   "the second tab's inputs refused as read-only")
+        mark = len(live.records())
+        wait_until(lambda: len(_forwards_since(live, mark)) >= 10, DEADLINE, "ten more steps")
+        assert not _operator_steps(live, mark)
         assert live.lane()["pilot"]  # the first page still is the pilot
     finally:
         ctx.close()
 
 
-def test_the_fleet_selector_turns_the_page_and_the_controls_to_another_vehicle(tmp_path, browser):
-    cs = ConsoleStack(tmp_path, *PAGE_TIMEOUT, fleet=2)
+def test_the_fleet_selector_turns_the_page_and_the_controls_to_another_vehicle(fleet, browser):
+    cs = fleet
     ctx = browser.new_context()
     try:
+        wait_until(lambda: not cs.lane("v1")["pilot"] and not cs.lane("v2")["pilot"], DEADLINE, "no pilot left")
         pg = ctx.new_page()
         pg.goto(cs.url)
         wait_until(lambda: "you fly" in (pg.text_content("#role") or ""), DEADLINE, "the pilot of v1")
@@ -191,7 +246,37 @@ def test_the_fleet_selector_turns_the_page_and_the_controls_to_another_vehicle(t
         assert not any(f.source == "operator" for _, f in forwards(cs.records("v1")[marks["v1"]:]))
     finally:
         ctx.close()
-        cs.stop()
+
+
+def test_a_lapsed_page_stays_read_only_until_reloaded(fleet, browser):
+    """A page that froze past --page-timeout lost its vehicle; turning it to another vehicle and
+    back does not make it a pilot again (its person may have walked away); a reload does."""
+    cs = fleet
+    ctx = browser.new_context()
+    try:
+        wait_until(lambda: not cs.lane("v1")["pilot"] and not cs.lane("v2")["pilot"], DEADLINE, "no pilot left")
+        pg = ctx.new_page()
+        pg.goto(cs.url)
+        wait_until(lambda: "you fly" in (pg.text_content("#role") or ""), DEADLINE, "the pilot of v1")
+        lapses = cs.status()["counters"]["pilot_lapses"]
+        pg.evaluate("setTimeout(() => { const end = Date.now() + 5000; while (Date.now() < end) {} }, 0)")
+        wait_until(lambda: cs.status()["counters"]["pilot_lapses"] == lapses + 1, DEADLINE, "the page lapsed")
+        wait_until(lambda: "reload" in (pg.text_content("#role") or ""), DEADLINE, "the thawed page saying reload")
+        for v in ("v2", "v1"):
+            pg.select_option("#vehicles", v)
+            wait_until(lambda: pg.text_content("#vehicle") == v, DEADLINE, f"the page turned to {v}")
+            assert "reload" in (pg.text_content("#role") or "") and pg.is_disabled("#hold")
+            mark = len(cs.records(v))
+            pg.keyboard.down("Space")
+            wait_until(lambda: len(forwards(cs.records(v)[mark:])) >= 10, DEADLINE, f"ten steps of {v}")
+            pg.keyboard.up("Space")
+            assert not any(f.source == "operator" for _, f in forwards(cs.records(v)[mark:]))
+            assert not cs.lane(v)["pilot"]
+        pg.reload()
+        wait_until(lambda: "you fly" in (pg.text_content("#role") or ""), DEADLINE, "the reloaded page flying")
+        assert cs.lane("v1")["pilot"]
+    finally:
+        ctx.close()
 
 
 def _scrub(pg, index):
@@ -199,6 +284,7 @@ def _scrub(pg, index):
 
 
 def test_a_recording_opens_scrubs_and_plays(tmp_path, browser):
+    ctx = browser.new_context()  # first: without a browser, nothing is started
     st = Stack(tmp_path, "--policy", "theorem", "--episodes", "2")
     try:
         assert st.wait_arbiter() == 0
@@ -206,7 +292,6 @@ def test_a_recording_opens_scrubs_and_plays(tmp_path, browser):
         st.stop()
     port = free_port(socket.SOCK_STREAM)
     con = Child("console", ["console", "--recording", str(st.record), "--port", str(port)])
-    ctx = browser.new_context()
     try:
         wait_until(lambda: any("open http://" in ln for ln in con.lines), DEADLINE, "the console's URL")
         pg = ctx.new_page()
