@@ -12,10 +12,12 @@ import socket
 import time
 from pathlib import Path
 
+import msgspec
+
 from arbiter.core import protocol as P
 from arbiter.core.arbitration import Forward, Note, Publish
 from arbiter.tools.processes import Child, free_port
-from arbiter.io.recording import read
+from arbiter.io import recording
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
 
 
@@ -36,6 +38,62 @@ def stats_line(child: Child, prog: str) -> dict:
     head = f"flipteam {prog}: stats "
     line = next(ln for ln in reversed(child.lines) if ln.startswith(head))
     return json.loads(line[len(head):])
+
+
+class RecordTail:
+    """A recording being written, read incrementally: each :meth:`records` call parses only the
+    complete lines appended since the last one (the file offset and the records parsed so far
+    are kept), so polling a growing ``events.jsonl`` costs what is new, not the whole file again.
+    A last line not yet ended by its newline (the recorder is writing it, or was killed while it
+    did) is left for the next call. What it returns is what ``recording.read(directory)[1]``
+    returns for the complete lines: the same validation (the header's format and version, each
+    record's index), the same :class:`~arbiter.io.recording.RecordingError` when there is no
+    recording (yet)."""
+
+    def __init__(self, directory) -> None:
+        self.directory = Path(directory)
+        self.path = self.directory / recording.EVENTS
+        self.offset = 0  # bytes of the file parsed: complete lines only
+        self.header: recording.Header | None = None
+        self._records: list[recording.Record] = []
+        self._identity: tuple[int, int] | None = None  # (st_dev, st_ino) of the file read
+
+    def records(self) -> list:
+        """Every record so far (a new list each call: the caller may keep or slice it)."""
+        try:
+            with open(self.path, "rb") as f:
+                st = os.fstat(f.fileno())
+                identity = (st.st_dev, st.st_ino)
+                if identity != self._identity or st.st_size < self.offset:  # another file now: start over
+                    self._identity, self.offset, self.header, self._records = identity, 0, None, []
+                f.seek(self.offset)
+                data = f.read()
+        except FileNotFoundError:
+            raise recording.RecordingError(f"{self.directory}: no recording here ({recording.EVENTS} not found)") from None
+        end = data.rfind(b"\n") + 1  # the complete lines; the rest waits for its newline
+        for line in data[:end].split(b"\n")[:-1]:
+            self._parse(line)
+        self.offset += end
+        return list(self._records)
+
+    def _parse(self, line: bytes) -> None:
+        where = f"{self.path}:{len(self._records) + (2 if self.header is not None else 1)}"
+        if self.header is None:
+            try:
+                header = recording._decode_header(line)
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                raise recording.RecordingError(f"{where}: not a recording header: {exc}") from None
+            if header.format != recording.FORMAT or header.version not in recording.READABLE:
+                raise recording.RecordingError(f"{where}: format {header.format!r} version {header.version}")
+            self.header = header
+            return
+        try:
+            rec = recording._record_decoder.decode(line)
+        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+            raise recording.RecordingError(f"{where}: corrupt record: {exc}") from None
+        if rec.i != len(self._records):
+            raise recording.RecordingError(f"{where}: record {rec.i} where {len(self._records)} was expected")
+        self._records.append(rec)
 
 
 class Stack:
@@ -61,6 +119,7 @@ class Stack:
         self.plant_args = ["--clock", clock, *plant_args]
         self.arbiter = self.operator = self.plant = None
         self.plants: list[Child] = []  # every plant started, the current one last
+        self._tails: dict[Path, RecordTail] = {}  # records(): one incremental reader per directory
         if start:
             self.start_arbiter()
             if operator:
@@ -112,7 +171,13 @@ class Stack:
                 c.stop()
 
     def records(self, record=None):
-        return read(record if record is not None else self.record)[1]
+        """The records of the arbiter's recording (``record``: another directory) so far, read
+        incrementally (:class:`RecordTail`): a test may poll it every 20 ms."""
+        d = Path(record if record is not None else self.record)
+        tail = self._tails.get(d)
+        if tail is None:
+            tail = self._tails[d] = RecordTail(d)
+        return tail.records()
 
     def stats(self) -> dict:
         return stats_line(self.arbiter, "arbiter")

@@ -11,12 +11,14 @@ fleet, a vehicle sending to another vehicle's link receives nothing from it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 import select
 import signal
 import socket
 import time
+from pathlib import Path
 
 import pytest
 
@@ -24,7 +26,7 @@ from arbiter.core.arbitration import MavlinkRefused
 from arbiter.io.mavlink import mavlink, split_frames
 from arbiter.tools.processes import Child, free_port, free_ports
 from tests.support.harness import drain as _drain
-from tests.support.stack import Stack, forwards, stats_line, wait_until
+from tests.support.stack import RecordTail, Stack, forwards, stats_line, wait_until
 
 SLOW = ("--response-delay", "0.02")  # ~50 steps/s in lockstep: the run lasts seconds, not one
 
@@ -137,38 +139,46 @@ def test_a_vehicle_restarted_on_a_new_port_is_found_again(tmp_path):
 
 def test_a_fleet_keeps_each_vehicles_address_apart(tmp_path):
     """Three vehicles of system 1: v1 and v2 on their own links, a third one (misconfigured)
-    sending to v1's link once v1 is flying. It receives nothing; v1 and v2 receive exactly their
-    own cores' setpoints."""
+    sending to v1's link once v1 is known. It receives nothing; v1 and v2 receive exactly their
+    own cores' setpoints. The run waits on the stray: the arbiter holds its first episodes for
+    the operators (``--await-operator``), which start only once v1's recording holds the stray's
+    refusal, so the refusal never races the stray's start-up against the end of the run; the
+    telemetry timeout is long enough that v1's 1 Hz heartbeats keep its address meanwhile on a
+    loaded host (a silent v1 would let the stray take its place)."""
     n, episodes = 2, 8
     base = free_ports(n)
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     rec = tmp_path / "fleet"
     arbiter = Child("arbiter", ["arbiter", "--fleet", str(n), "--mavlink", f"udpin:127.0.0.1:{base}",
-                                "--listen", endpoint, "--reset-vehicle", "--await-operator", "10",
-                                "--episodes", str(episodes), "--operator-timeout", "2", "--record", str(rec)])
+                                "--listen", endpoint, "--reset-vehicle", "--await-operator", "600",
+                                "--telemetry-timeout", "30", "--episodes", str(episodes),
+                                "--operator-timeout", "2", "--record", str(rec)])
     procs = [arbiter]
     try:
-        plants = []
-        for i in range(1, n + 1):
-            procs.append(Child(f"operator{i}", ["operator", "--vehicle", f"v{i}", "--connect", endpoint,
-                                                 "--seed", str(i), "--quiet", *SLOW]))
-            plants.append(Child(f"plant{i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i - 1}",
-                                              "--clock", "lockstep", "--setpoint-timeout", "5"]))
+        plants = [Child(f"plant{i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i - 1}",
+                                      "--clock", "lockstep", "--setpoint-timeout", "5"]) for i in range(1, n + 1)]
         procs += plants
         wait_until(lambda: sum("vehicle at" in ln for ln in arbiter.lines) == n, 60, "both vehicles found")
         stray = Child("plant3", ["plant", "--mavlink", f"udpout:127.0.0.1:{base}", "--clock", "lockstep"])
         procs.append(stray)
-        wait_until(lambda: any("system 1/1 on" in ln for ln in stray.lines), 30, "the stray vehicle up")
-        assert arbiter.proc.wait(120) == 0, arbiter.tail(5)
+        v1 = RecordTail(rec / "v1")
+        wait_until(lambda: _foreign_refusals(v1.records()) >= 1, 120, "the stray's refusal in v1's recording")
+        for i in range(1, n + 1):
+            procs.append(Child(f"operator{i}", ["operator", "--vehicle", f"v{i}", "--connect", endpoint,
+                                                 "--seed", str(i), "--quiet", *SLOW]))
+        assert arbiter.proc.wait(300) == 0, arbiter.tail(5)
     finally:
         for c in reversed(procs):
             c.stop()
     stats = {s["vehicle"]: s for s in (stats_line_all(arbiter))}
     assert stats_line(stray, "plant")["frames_received"] == 0  # nothing of v1's (nor v2's) reached it
-    assert stats["v1"]["refused"].get("mavlink/foreign-source", 0) >= 1, stats["v1"]  # it was heard, refused
+    refused = stats["v1"]["refused"].get("mavlink/foreign-source", 0)
+    assert refused >= 1 and refused == _foreign_refusals(v1.records()), stats["v1"]  # heard, refused, recorded
+    assert "mavlink/foreign-source" not in stats["v2"]["refused"], stats["v2"]
     for i, plant in enumerate(plants, start=1):
         p = stats_line(plant, "plant")
         assert p["setpoints_accepted"] == stats[f"v{i}"]["counters"]["steps"], (i, p, stats[f"v{i}"])
+    assert all(s["episodes"] == episodes for s in stats.values()), stats
 
 
 def stats_line_all(child: Child) -> list[dict]:
@@ -182,7 +192,49 @@ def stats_line_all(child: Child) -> list[dict]:
 # the other UDP endpoints: the simulated vehicle (udpin) and the fault proxy
 
 
+@contextlib.contextmanager
+def _one_cpu():
+    """The calling thread on one CPU meanwhile: loopback queues a datagram on the sending CPU's
+    backlog, so datagrams sent from one CPU reach their receivers in the order sent, whatever
+    the host's load (from two CPUs, one backlog may be served before the other)."""
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(before)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+class _Listener:
+    """The arbiter's side of a udpin vehicle: what reached its socket, counted (datagrams), and
+    whether the vehicle acknowledged ``command``."""
+
+    def __init__(self, sock, command: int):
+        self.sock, self.command, self.datagrams, self.acked = sock, command, 0, False
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+
+    def __call__(self, timeout: float) -> int:
+        """Read what arrives within ``timeout`` s (waits for the first datagram only); the count so far."""
+        if select.select([self.sock], [], [], timeout)[0]:
+            while True:
+                try:
+                    data = self.sock.recv(65536)
+                except BlockingIOError:
+                    break
+                self.datagrams += 1
+                for m in self._parser.parse_buffer(data) or ():
+                    self.acked |= m.get_type() == "COMMAND_ACK" and m.command == self.command
+        return self.datagrams
+
+
 def test_the_vehicle_in_udpin_answers_its_arbiter_only():
+    """The vehicle's peer is its arbiter (here the test's socket): a stranger's garbage and
+    heartbeats as the arbiter, 100 datagrams, get nothing and are each counted. The peer never
+    falls silent (PEER_SILENCE, 3 s) whatever the host's load: each of the stranger's datagrams
+    follows one of the arbiter's heartbeats, sent before it from the same CPU, so the vehicle
+    reads them in that order. At the end the arbiter's unsupported command is acknowledged to the
+    arbiter (so it is still the peer) once the vehicle has read every datagram sent before it."""
     from tests.support.harness import PlantProcess
 
     port = free_port()
@@ -193,21 +245,30 @@ def test_the_vehicle_in_udpin_answers_its_arbiter_only():
     stranger = _stranger()
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
     hb = enc.heartbeat_encode(18, 8, 0, 0, 4).pack(enc)
+    fence = 31999  # no command of the vehicle's: acknowledged MAV_RESULT_UNSUPPORTED
+    ask = enc.command_long_encode(1, 1, fence, 0, 0, 0, 0, 0, 0, 0, 0).pack(enc)
+    vehicle = ("127.0.0.1", port)
+    heard = _Listener(arbiter, fence)
     try:
-        wait_until(lambda: arbiter.sendto(hb, ("127.0.0.1", port)) and _drain(arbiter, 0.2), 30, "the vehicle")
-        sent = received = heard = 0
-        for i in range(100):  # garbage and heartbeats as the arbiter, from the stranger
-            stranger.sendto((b"\x00garbage", hb)[i % 2], ("127.0.0.1", port))
-            sent += 1
-            received += _drain(stranger, 0.02)
-            heard += _drain(arbiter, 0)
-        received += _drain(stranger, 1.0)
-        heard += _drain(arbiter, 1.0)
+        wait_until(lambda: arbiter.sendto(hb, vehicle) and heard(0.2), 30, "the vehicle")
+        sent = received = 0
+        with _one_cpu():
+            for i in range(100):  # garbage and heartbeats as the arbiter, from the stranger
+                arbiter.sendto(hb, vehicle)  # the vehicle reads its peer's heartbeat first
+                stranger.sendto((b"\x00garbage", hb)[i % 2], vehicle)
+                sent += 1
+                received += _drain(stranger, 0.02)
+                heard(0)
+            # the fence: sent after every stranger's datagram (and again until acknowledged)
+            wait_until(lambda: arbiter.sendto(ask, vehicle) and (heard(0.5), heard.acked)[1], 60,
+                       "the arbiter's command acknowledged to the arbiter")
+        wait_until(lambda: arbiter.sendto(hb, vehicle) and heard(0.5) > 10, 60, "the vehicle's telemetry")
+        received += _drain(stranger, 0.5)
     finally:
         plant.stop()
         arbiter.close()
         stranger.close()
-    assert received == 0 and heard > 10  # the vehicle's telemetry went to its arbiter only
+    assert received == 0 and heard.datagrams > 10  # the vehicle's telemetry went to its arbiter only
     assert plant.stats["foreign_source"] == sent and plant.stats["bad_frames"] == 0, plant.stats
 
 
@@ -310,3 +371,40 @@ def test_after_the_vehicles_silence_the_filter_is_lifted_and_a_new_port_is_heard
         for s in (vehicle, restarted, stranger):
             s.close()
         link.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# the tests' own reader of a recording being written (tests.support.stack.RecordTail): the tests
+# above poll the arbiter's events.jsonl every 20 ms while it grows
+
+
+def test_a_recording_being_written_is_read_incrementally(tmp_path, monkeypatch):
+    """A committed recording's events.jsonl written again in pieces that end mid-line: after each
+    piece, the records are those of ``recording.read`` for the complete lines, the line being
+    written is left for the next call, and each line is decoded once in all (not the whole file
+    at every poll)."""
+    from arbiter.io import recording
+
+    source = Path(__file__).resolve().parents[1] / "fixtures" / "recording-0.2.0"
+    data, want = (source / recording.EVENTS).read_bytes(), recording.read(source)[1]
+    decoded = []
+    real = recording._record_decoder
+
+    class Counting:
+        def decode(self, line):
+            decoded.append(line)
+            return real.decode(line)
+
+    monkeypatch.setattr(recording, "_record_decoder", Counting())
+    tail = RecordTail(tmp_path)
+    with pytest.raises(recording.RecordingError, match="no recording here"):
+        tail.records()
+    piece = 997  # no divisor of a line's length: most pieces end mid-line
+    with open(tmp_path / recording.EVENTS, "wb") as f:
+        for start in range(0, len(data), piece):
+            f.write(data[start:start + piece])
+            f.flush()
+            complete = max(0, data[:start + piece].count(b"\n") - 1)  # the header's line is not a record
+            assert tail.records() == want[:complete]
+    assert tail.records() == want and len(want) > 100
+    assert len(decoded) == len(want)  # each line once

@@ -4,7 +4,10 @@ and that never lets a stranger's datagram pass for the vehicle's (issue 14).
 Once the link has its vehicle, its socket is connected to it (``StrangerFilter``), so the kernel
 queues there only the vehicle's datagrams and ``MavlinkLink.receive`` reads them with ``recv``.
 But Linux keeps what the socket had queued before ``connect()``: those datagrams, anyone's, must
-still be judged by their sender. Real loopback sockets, a real link, in process.
+still be judged by their sender. Real loopback sockets, a real link, in process. Loopback does
+not always queue a datagram by the time ``sendto`` returns (a loaded host defers the delivery to
+ksoftirqd), so each send waits until the kernel has the datagram on its receiver's queue
+(``sendto_queued``): the link then reads exactly what the test sent.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from arbiter.core.arbitration import MavlinkRefused, Telemetry
 from arbiter.io.mavlink import LOCAL_POSITION_NED
 from arbiter.io.mavlink_link import MavlinkLink
 from arbiter.tools.processes import free_port
+from tests.support.harness import sendto_queued
 
 
 def _sample(altitude: float, ms: int) -> bytes:
@@ -54,9 +58,9 @@ def test_a_stranger_s_datagram_queued_before_the_link_connected_is_the_stranger_
     the first and connects to it; the stranger's, still queued, is one foreign-source refusal,
     not a sample; the vehicle's second is its sample."""
     link, vehicle, stranger, addr = wire
-    vehicle.sendto(_sample(10.0, 0), addr)  # loopback: in the receiver's queue when sendto returns
-    stranger.sendto(_sample(99.0, 20), addr)
-    vehicle.sendto(_sample(11.0, 20), addr)
+    sendto_queued(vehicle, _sample(10.0, 0), addr, link.sock)  # each on the link's queue, in order
+    sendto_queued(stranger, _sample(99.0, 20), addr, link.sock)
+    sendto_queued(vehicle, _sample(11.0, 20), addr, link.sock)
     events = _receive(link)
     assert link.filter.attached  # the socket is connected to the vehicle
     assert [e.altitude for e in events if isinstance(e, Telemetry)] == [10.0, 11.0]
@@ -67,11 +71,11 @@ def test_once_connected_only_the_vehicle_s_datagrams_are_read_and_the_stranger_s
     """After the link connected, a stranger's sample never reaches the socket the link reads
     without addresses; it is counted at the 1 Hz drain of the strangers' socket."""
     link, vehicle, stranger, addr = wire
-    vehicle.sendto(_sample(10.0, 0), addr)
+    sendto_queued(vehicle, _sample(10.0, 0), addr, link.sock)
     assert [e.altitude for e in _receive(link) if isinstance(e, Telemetry)] == [10.0]
     assert link.filter.attached
-    stranger.sendto(_sample(99.0, 20), addr)
-    vehicle.sendto(_sample(11.0, 20), addr)
+    sendto_queued(stranger, _sample(99.0, 20), addr, link.filter.others)  # the kernel sets it aside
+    sendto_queued(vehicle, _sample(11.0, 20), addr, link.sock)
     events = _receive(link)
     assert [e.altitude for e in events if isinstance(e, Telemetry)] == [11.0]
     assert _foreign(events) == 0
