@@ -290,9 +290,8 @@ def replay_side_by_side(dirs: list[str], rounds: int, events: int | None = None)
     from pathlib import Path
 
     from arbiter.core.arbitration import Arbiter, Forward, Note, Publish
-    from arbiter.core.propensity import learning_grid
+    from arbiter.core.computed import Computations
     from arbiter.flipteam.scenario import loads
-    from arbiter.flipteam.strategies import make_policy
     from arbiter.io import recording
 
     lines = ["fleet recordings replayed in their live order (core only, no I/O): per forwarded step"]
@@ -311,23 +310,23 @@ def replay_side_by_side(dirs: list[str], rounds: int, events: int | None = None)
                     counts["bytes published"] = counts.get("bytes published", 0) + (len(a.payload) if isinstance(a, Publish) else 0)
         merged.sort(key=lambda t: t[:3])
         sc = loads(heads[0].scenario_label, heads[0].scenario_text)
-        cfg = heads[0].config
-        grid = learning_grid(sc.model, cfg) if cfg.learn else None
-        policy = None if cfg.learn or cfg.adaptive else make_policy(cfg.policy, sc.model)
-        runs.append((d, sc, heads, [(i, e) for _, i, _, e in merged][:events], grid, policy, counts))
+        # the tables (policy, the learner's grid) solved once and shared by every core built
+        # below, as the service's fleet shares them (service/loop.py)
+        memo: dict = {}
+        runs.append((d, sc, heads, [(i, e) for _, i, _, e in merged][:events], memo, counts))
     gc.collect()
     gc.freeze()
     if events is not None:  # one pass, for an instruction count
         for run in runs:
-            cs = [Arbiter(run[1], h.config, h.sender, run[5], run[4]) for h in run[2]]
+            cs = [Arbiter(run[1], h.config, h.sender, Computations(run[4])) for h in run[2]]
             for i, e in run[3]:
                 cs[i].handle(e)
             lines.append(f"  {run[0]}: {len(run[3])} events fed, {sum(c.counters['forwarded'] for c in cs)} steps")
         return lines
 
     def cores(run):
-        _, sc, heads, _, grid, policy, _ = run
-        return [Arbiter(sc, h.config, h.sender, policy, grid) for h in heads]
+        _, sc, heads, _, memo, _ = run
+        return [Arbiter(sc, h.config, h.sender, Computations(memo)) for h in heads]
 
     for d, *_, counts in runs:
         n = counts.get("Forward", 1)

@@ -1,4 +1,4 @@
-"""State estimation for the live vehicle: a filterpy Kalman filter on the double integrator.
+"""State estimation for the live vehicle: a Kalman filter on the double integrator, held to filterpy's.
 
 The vehicle is the paper's 1-D quadrotor (eq. 26): state (altitude h [m, up], vertical velocity
 v [m/s, up]), input u the vertical acceleration [m/s^2, up], held constant between samples. The

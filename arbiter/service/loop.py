@@ -26,7 +26,7 @@ import threading
 import time
 
 from ..core import protocol as P
-from ..core.events import Note, Publish, Tick  # not core.arbitration: `--help` must not load filterpy/scipy
+from ..core.events import Note, Publish, Tick  # not core.arbitration: `--help` must not load scipy
 from ..flipteam.names import EPISODE_FORGETTING, EXPLORATIONS, FORGETTING, LivePolicy
 from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, fleet_vehicles, non_negative,
                       non_negative_int, positive, positive_int, run_command, zenoh_options)
