@@ -92,6 +92,10 @@ class TheoremPolicy(Policy):
         return np.where(is_H, self._H[k - 1], self._A[k - 1]).astype(np.int8)
 
 
+#: At most this many forms in a step, :meth:`TablePolicy.decide` sums in Python floats.
+_FEW_FORMS = 8
+
+
 class TablePolicy(Policy):
     """Minimise the 2x2 cost-to-go tables Xi^H_{k+1}, Xi^A_{k+1} (eqs. 11-14) at the current x,
     for given continuation values V^H_{k+1}, V^A_{k+1} (each a :class:`MinQuadratic`).
@@ -116,8 +120,13 @@ class TablePolicy(Policy):
         # Where each group of columns starts (V^H pieces, V^A pieces, H_k, A_k): one
         # np.minimum.reduceat gives min V^H, min V^A, h and a of one state.
         self._groups = [np.array([0, m, f.shape[1] - 2, f.shape[1] - 1]) for m, f in zip(self._split, self._forms)]
-        # The rows of each step's forms, for :meth:`decide`'s element-wise sum.
+        # The rows of each step's forms, for :meth:`decide`'s element-wise sum; and, where a step
+        # has few forms (StatePolicy: 4), its columns as Python floats, whose arithmetic there
+        # costs less than numpy's per-call overhead (the same operations in the same order: the
+        # same bits).
         self._rows = [tuple(f[r].copy() for r in range(f.shape[0])) for f in self._forms]
+        self._columns = [tuple(tuple(c) for c in f.T.tolist()) if f.shape[1] <= _FEW_FORMS else None
+                         for f in self._forms]
         self._p = self.model.p.tolist()
 
     @classmethod
@@ -164,15 +173,24 @@ class TablePolicy(Policy):
         the same state then gave another last bit elsewhere, and a recording did not replay."""
         i = k - 1
         xs = [float(v) for v in x]
-        rows = self._rows[i]
-        q = None
-        r = 0
-        for a in xs:  # vec(x x') in outer_flat's order: x_a x_b, b fastest
-            for b in xs:
-                term = rows[r] * (a * b)
-                q = term if q is None else q + term
-                r += 1
-        vH, vA, h, a_ = np.minimum.reduceat(q, self._groups[i]).tolist()
+        xx = [a * b for a in xs for b in xs]  # vec(x x') in outer_flat's order: x_a x_b, b fastest
+        columns = self._columns[i]
+        if columns is not None:  # few forms: each column's sum in floats, in the rows' order
+            q = []
+            for column in columns:
+                total = column[0] * xx[0]
+                for r in range(1, len(xx)):
+                    total = total + column[r] * xx[r]
+                q.append(total)
+            g = self._groups[i].tolist()
+            vH, vA = min(q[g[0]:g[1]]), min(q[g[1]:g[2]])
+            h, a_ = q[g[2]], q[g[3]]
+        else:
+            rows = self._rows[i]
+            q = rows[0] * xx[0]
+            for r in range(1, len(xx)):
+                q = q + rows[r] * xx[r]
+            vH, vA, h, a_ = np.minimum.reduceat(q, self._groups[i]).tolist()
         table_H, table_A = self.entries(vH, vA, h, a_, self._p[i])
         if authority == "H":
             code = HANDOFF if table_H[1] < table_H[0] else RETAIN
