@@ -64,14 +64,20 @@ def kind_of(record) -> str:
 
 def worker(directories: list[str], repeat: int, check: bool = True) -> dict:
     """Replay each recording ``repeat`` times through a fresh core; ``{kind: [ns, ...]}`` and where
-    ``arbiter`` was imported from. Only :mod:`arbiter.io.recording` is used, so that the core of
-    another revision can be timed by the same code. ``check``: the actions must be the recorded ones
+    ``arbiter`` was imported from. Only the recording's reader and ``build_core`` are used, so that
+    the core of another revision can be timed by the same code. ``check``: the actions must be the recorded ones
     (not under valgrind, whose floating point differs from the CPU's in the last bit: numpy's
     products use fused multiply-adds)."""
     import msgspec
 
     import arbiter
-    from arbiter.io.recording import build_core, read
+    from arbiter.io.recording import read
+    try:  # recording version 2: the core built with the recorded tables, replay in the service
+        from arbiter.core.computed import Recorded
+        from arbiter.service.replay import build_core
+    except ImportError:  # a revision before it (its recordings hold no tables; it reads no others)
+        from arbiter.io.recording import build_core
+        Recorded = None
 
     enc = msgspec.json.Encoder()
     times: dict[str, list[int]] = {k: [] for k in KINDS}
@@ -81,9 +87,12 @@ def worker(directories: list[str], repeat: int, check: bool = True) -> dict:
         kinds = [kind_of(r) for r in records]
         wanted = [[enc.encode(a) for a in r.actions] for r in records]
         for _ in range(repeat):
-            core = build_core(header)
+            compute = Recorded() if Recorded else None
+            core = build_core(header, compute) if compute else build_core(header)
             got = []
             for rec, kind in zip(records, kinds):
+                if compute:
+                    compute.load(rec.computed)  # the event's draws, if any (outside the timed call)
                 t0 = clock()
                 actions = core.handle(rec.event)
                 t1 = clock()

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import time
 
-from ..core.arbitration import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
+from ..core.events import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
 from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, PARSE_ERRORS,
                       SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, ConfigError, guard_stream_timestamps,
                       frame_spans, mavlink, mavutil, parse_datagram, parse_udp_url, peer_for, probe_bind,

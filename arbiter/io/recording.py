@@ -1,4 +1,4 @@
-"""Recordings and replay.
+"""Recordings: their format, the writer and the reader (replay is :mod:`arbiter.service.replay`).
 
 A recording is a directory:
 
@@ -11,26 +11,19 @@ A recording is a directory:
   written;
 - ``mavlink.tlog``: every MAVLink frame sent and received (see :mod:`arbiter.io.tlog`).
 
-:func:`replay` rebuilds the core from the header and its recorded tables, feeds it the recorded
-events and compares what it emits with the recorded actions, byte for byte: the same decisions,
-the same setpoints, the same publications, on any machine. With ``fresh``, it also solves every
-table again on the replaying machine and reports by how much the fresh one differs (a note: the
-replay itself uses the recorded tables). A recording whose last line was cut by a crash replays
-up to that line.
+:func:`read` gives the header and the records; a recording whose last line was cut by a crash
+reads up to that line.
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
 
-from ..core.arbitration import Action, Arbiter, ArbiterConfig, Event
-from ..core.computed import Computed, Recorded, Unrecorded
-from ..core.config import ADDED_FIELDS, RETIRED_FIELDS
-from ..flipteam.scenario import loads
+from ..core.computed import Computed
+from ..core.config import ADDED_FIELDS, RETIRED_FIELDS, ArbiterConfig
+from ..core.events import Action, Event
 
 FORMAT = "flipteam-recording"
 #: 2: the tables and draws the core used are recorded (``Header.computed``, ``Record.computed``).
@@ -83,8 +76,9 @@ def prepare(directory: str | Path) -> Path:
     return d
 
 
-def header(core: Arbiter, label: str, text: str, started: float, argv=()) -> Header:
-    """The header of a recording of ``core``, from the scenario's ``label`` and TOML ``text``:
+def header(core, label: str, text: str, started: float, argv=()) -> Header:
+    """The header of a recording of ``core`` (an :class:`arbiter.core.arbitration.Arbiter`), from
+    the scenario's ``label`` and TOML ``text``:
     with the tables the core was built with (taken from ``core.compute``)."""
     return Header(format=FORMAT, version=VERSION, config=core.config, scenario_label=label, scenario_text=text,
                   sender=core.outbox.sender, started=started, argv=list(argv), computed=core.compute.take())
@@ -168,67 +162,3 @@ def read(directory: str | Path) -> tuple[Header, list[Record], str | None]:
     return header, records, cut
 
 
-def build_core(header: Header, compute: Recorded) -> Arbiter:
-    """The core of the recording, built with its recorded tables (``header.computed``)."""
-    compute.load(header.computed)
-    return Arbiter(loads(header.scenario_label, header.scenario_text), header.config, header.sender, compute)
-
-
-@dataclass
-class ReplayResult:
-    records: int
-    actions: int
-    difference: str | None  # None: identical
-    cut: str | None
-    seconds: float
-    fresh: dict[str, str] | None = None  # with fresh: per kind of table, how a fresh solve differs
-
-
-def _describe(action) -> str:
-    text = _encoder.encode(action).decode()
-    return text if len(text) <= 400 else text[:400] + "..."
-
-
-def replay(directory: str | Path, fresh: bool = False) -> ReplayResult:
-    """Feed the recording back into a core built from its tables; compare every action byte for
-    byte. ``fresh``: also solve every recorded table again here and say how it differs."""
-    header, records, cut = read(directory)
-    if header.version != VERSION:
-        raise RecordingError(f"{Path(directory) / EVENTS}:1: version {header.version} recording: it holds no "
-                             f"solved tables, and its arithmetic was the recording machine's (BLAS), so it "
-                             f"cannot be replayed bit for bit; this build replays version {VERSION}")
-    compute = Recorded(fresh=fresh)
-    t0 = time.perf_counter()
-
-    def result(n, actions, diff):
-        report = {kind: d.text() for kind, d in compute.fresh.items()} if fresh else None
-        return ReplayResult(n, actions, diff, cut, time.perf_counter() - t0, report)
-
-    try:
-        core = build_core(header, compute)
-    except Unrecorded as exc:
-        return result(0, 0, f"the header's tables: {exc}")
-    if compute.left():
-        return result(0, 0, f"the header holds {compute.left()} tables more than the core asked for")
-    n_actions = 0
-    for rec in records:
-        compute.load(rec.computed)
-        where = f"record {rec.i} (line {rec.i + 2}, event {rec.event.__struct_config__.tag})"
-        try:
-            got = core.handle(rec.event)
-        except Unrecorded as exc:
-            return result(rec.i, n_actions, f"{where}: {exc}")
-        if compute.left():
-            return result(rec.i, n_actions, f"{where}: the record holds {compute.left()} computations "
-                                            f"the core did not ask for")
-        want = rec.actions
-        for j in range(max(len(got), len(want))):
-            g = _encoder.encode(got[j]) if j < len(got) else None
-            w = _encoder.encode(want[j]) if j < len(want) else None
-            if g != w:
-                diff = (f"{where}, action {j}: "
-                        f"recorded {_describe(want[j]) if w is not None else 'nothing'}; "
-                        f"replay gave {_describe(got[j]) if g is not None else 'nothing'}")
-                return result(rec.i, n_actions, diff)
-            n_actions += 1
-    return result(len(records), n_actions, None)

@@ -17,7 +17,7 @@ import time
 import zenoh
 
 from ..core import protocol as P
-from ..core.arbitration import Liveliness, Sample
+from ..core.events import Liveliness, Sample
 from .zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 
 

@@ -131,7 +131,7 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
             c.stop()
     seconds = time.monotonic() - t0
     from ..core import protocol as P
-    from ..core.arbitration import Publish
+    from ..core.events import Publish
     from ..io.recording import read
 
     _, records, _ = read(record)

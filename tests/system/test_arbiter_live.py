@@ -244,7 +244,8 @@ def test_one_arbiter_serves_a_fleet_each_vehicle_on_its_own_port_subtree_and_rec
     """``--fleet 3``: three lockstep vehicles on consecutive ports and three operators, one per
     Zenoh subtree, against one arbiter process; every vehicle flies its episodes, from its own
     x_1 draws, and each recording replays identical."""
-    from arbiter.io.recording import read, replay
+    from arbiter.io.recording import read
+    from arbiter.service.replay import replay
 
     n, episodes = 3, 4
     base = free_ports(n)

@@ -39,8 +39,9 @@ WRONG_IMPORTS = [
     ("arbiter/flipteam/cost.py", "from ..core import protocol", "flipteam, the mathematics, imports nothing"),
     ("arbiter/evaluation/exact.py", "from ..core import protocol", "evaluation imports only flipteam"),
     ("arbiter/core/estimation.py", "from ..io import tlog", "core, the sans-I/O arbiter, imports only flipteam"),
-    ("arbiter/io/tlog.py", "from ..service import replay", "io never imports the service"),
-    ("arbiter/service/replay.py", "from ..tools import processes", "the service never imports the tools"),
+    ("arbiter/io/tlog.py", "from ..core.arbitration import Arbiter", "io never imports the core's Arbiter"),
+    ("arbiter/service/replay.py", "from ..evaluation import exact", "the service never imports the tools or the evaluation"),
+    ("arbiter/io/tlog.py", "from ..service import replay", "arbiter's folders are layers"),
     ("plant_sim/dynamics.py", "from arbiter.service import loop", "the simulators use flipteam"),
     ("plant_sim/dynamics.py", "from operator_sim import human", "the two simulators are independent"),
     ("arbiter/io/tlog.py", "from tests.support import models", "nothing outside tests/ and bench/"),
@@ -58,7 +59,7 @@ SANS_IO_IMPORTS = [
     ("arbiter/core/arbitration.py", "import zenoh", "zenoh"),
     ("arbiter/flipteam/strategies.py", "from pymavlink.dialects.v20 import common", "pymavlink"),
 ]
-CONTRACTS = 9  # in pyproject.toml; each has a wrong import above
+CONTRACTS = 10  # in pyproject.toml; each has a wrong import above
 
 
 def _copy(tmp_path: Path) -> Path:
@@ -121,3 +122,14 @@ def test_no_class_is_over_250_lines_without_a_reason():
                 if "Long because" not in (ast.get_docstring(node) or ""):
                     long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
     assert not long, long
+
+
+def test_a_new_folder_under_arbiter_must_be_given_its_layer(tmp_path):
+    """The layers contract is exhaustive: a folder added under arbiter/ that it does not list
+    breaks it (so no new room is unconstrained), even one that imports nothing."""
+    root = _copy(tmp_path)
+    (root / "arbiter" / "newroom").mkdir()
+    (root / "arbiter" / "newroom" / "__init__.py").write_text('"""A room the contracts do not know."""\n')
+    r = _lint(root)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "arbiter's folders are layers" in r.stdout.split("Broken contracts")[-1] and "newroom" in r.stdout, r.stdout

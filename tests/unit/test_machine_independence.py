@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from arbiter.core.arbitration import ArbiterConfig
-from arbiter.io.recording import replay
+from arbiter.service.replay import replay
 from tests.support.guarded import MachineDependent, guard, guarded
 from tests.support.pure_loop import PureLoop
 

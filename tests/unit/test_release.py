@@ -13,6 +13,7 @@ from arbiter.evaluation.montecarlo import Draws, simulate
 from arbiter.flipteam.scenario import episode_x1, read_text
 from arbiter.flipteam.strategies import make_policy
 from arbiter.io import recording
+from arbiter.service.replay import replay
 from tests.support.pure_loop import PureLoop
 
 EPISODES = 12
@@ -134,7 +135,7 @@ def test_a_recording_with_releases_replays_identically(tmp_path):
     loop.run()
     recorder.close()
     assert loop.core.cycle.releases > 0
-    result = recording.replay(tmp_path)
+    result = replay(tmp_path)
     assert result.difference is None, result.difference
     assert result.records == len(loop.events)
 

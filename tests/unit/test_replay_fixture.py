@@ -17,7 +17,8 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from arbiter.io.recording import RecordingError, read, replay
+from arbiter.io.recording import RecordingError, read
+from arbiter.service.replay import replay
 
 FIXTURES = Path(__file__).parents[1] / "fixtures"
 FIXTURE = FIXTURES / "recording-0.2.0"
