@@ -164,6 +164,11 @@ def test_without_the_strangers_socket_the_link_refuses_and_counts_strangers_itse
     link.heartbeat()
     assert drain(vehicle, 30) == 1
     assert drain(stranger, 0.5) == 0
+    # no new bind at the vehicle's next datagrams, even one that would now succeed
+    link.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sendto_queued(vehicle, _sample(12.0, 40), at, link.sock)
+    assert [e.altitude for e in link.receive(1) if isinstance(e, Telemetry)] == [12.0]
+    assert not link.filter.attached and link.filter.others is None
 
 
 def test_the_strangers_socket_has_the_kernels_minimum_buffer_two_small_datagrams():
@@ -195,3 +200,58 @@ def test_the_strangers_socket_has_the_kernels_minimum_buffer_two_small_datagrams
         for s in (vehicle, stranger):
             s.close()
         link.close()
+
+
+def _strangers_socket(port: int) -> tuple[int, int]:
+    """The arbiter's strangers' socket on ``port`` as /proc/net/udp shows it (the link's own
+    socket is the connected one): the bytes it holds and the datagrams the kernel dropped for it."""
+    with open("/proc/net/udp") as f:
+        rows = [ln.split() for ln in f.readlines()[1:]]
+    local = f"0100007F:{port:04X}"
+    (row,) = [r for r in rows if r[1] == local and r[2] == "00000000:0000"]
+    return int(row[4].split(":")[1], 16), int(row[-1])
+
+
+def test_the_strangers_of_the_last_second_are_counted_at_exit(tmp_path):
+    """docs/security.md: the strangers' socket is read at 1 Hz *and once at exit*. The arbiter
+    (a real process) has its vehicle (the test's socket) and is stopped (SIGSTOP) while a
+    stranger's datagrams land on its strangers' socket: the kernel keeps what fits and drops the
+    rest, each seen in /proc/net/udp before the arbiter runs again; then SIGTERM and SIGCONT: the
+    loop ends at once, and the arbiter's stats count every one of them."""
+    import signal
+
+    from arbiter.tools.processes import Child
+    from tests.support.stack import stats_line, wait_until
+
+    port = free_port()
+    endpoint = f"tcp/{LOOPBACK}:{free_port(socket.SOCK_STREAM)}"
+    arbiter = Child("arbiter", ["arbiter", "--mavlink", f"udpin:{LOOPBACK}:{port}", "--listen", endpoint,
+                                "--telemetry-timeout", "600"])  # its vehicle never silent meanwhile
+    vehicle, stranger = _socket(), _socket()
+    at = (LOOPBACK, port)
+    stopped = False
+    try:
+        wait_until(lambda: vehicle.sendto(_sample(10.0), at) and any("vehicle at" in ln for ln in arbiter.lines),
+                   60, "the arbiter's vehicle")
+        wait_until(lambda: drain(vehicle, 0.5), 60, "the arbiter answering its vehicle")
+        arbiter.proc.send_signal(signal.SIGSTOP)
+        stopped = True
+        stranger.sendto(b"\x00garbage", at)
+        held, drops0 = wait_until(lambda: (q := _strangers_socket(port))[0] and q, 30, "the first datagram set aside")
+        n = 10
+        for _ in range(n - 1):
+            stranger.sendto(b"\x00garbage", at)
+        # each of them held (of one size: the first's) or dropped, before the arbiter reads one
+        wait_until(lambda: (q := _strangers_socket(port))[0] // held + q[1] - drops0 == n, 30,
+                   f"{n} datagrams set aside or dropped")
+        arbiter.proc.send_signal(signal.SIGTERM)
+        arbiter.proc.send_signal(signal.SIGCONT)
+        stopped = False
+        assert arbiter.proc.wait(60) == 0, arbiter.tail(5)
+    finally:
+        if stopped:
+            arbiter.proc.send_signal(signal.SIGCONT)
+        arbiter.stop()
+        vehicle.close()
+        stranger.close()
+    assert stats_line(arbiter, "arbiter")["refused"] == {"mavlink/foreign-source": n}
