@@ -62,9 +62,9 @@ def test_replay_is_bit_exact_and_reports_the_first_difference(demo, tmp_path):
     fwd = next(a for a in doc["actions"] if a["type"] == "forward")
     fwd["u"][0] += 1e-12
     (bad / EVENTS).write_text("\n".join(lines[:i] + [json.dumps(doc)] + lines[i + 1:]) + "\n")
-    r = flipteam("replay", str(bad))
+    r = flipteam("replay", "--no-fresh", str(bad))  # no fresh-solve notes: the difference alone
     assert r.returncode == 1
-    assert f"record {i - 1} (line {i + 1}" in r.stderr and r.stderr.count("\n") == 1
+    assert f"record {i - 1} (line {i + 1}" in r.stderr and r.stderr.count("\n") == 1, r.stderr
     # A recording cut by a crash mid-line replays up to the cut.
     cut = tmp_path / "cut"
     cut.mkdir()
