@@ -10,6 +10,7 @@ import secrets
 import socket
 import subprocess
 import sys
+import time
 from contextlib import contextmanager
 
 import pytest
@@ -133,10 +134,13 @@ def test_a_frame_over_64_kib_closes_the_socket_and_is_counted(live):
         wait_until(lambda: live.status()["refused"]["malformed"] == before["malformed"] + 1, DEADLINE,
                    "64 KiB read and refused")
         ws.send("x" * (64 * 1024 + 1))
-        with pytest.raises(ConnectionClosed) as exc:
-            while True:
+        closed, end = None, time.monotonic() + DEADLINE
+        while closed is None and time.monotonic() < end:  # the page's messages, then the close
+            try:
                 ws.recv(timeout=DEADLINE)
-        assert exc.value.rcvd is not None and exc.value.rcvd.code == 1009
+            except ConnectionClosed as exc:
+                closed = exc
+        assert closed is not None and closed.rcvd is not None and closed.rcvd.code == 1009, closed
     wait_until(lambda: live.status()["refused"]["oversize"] == before["oversize"] + 1, DEADLINE, "oversize counted")
     assert live.status()["refused"]["malformed"] == before["malformed"] + 1
     with _pilot(live):  # the console still serves: its pilot page went with the socket

@@ -178,7 +178,7 @@ def test_a_page_that_never_reads_has_its_messages_dropped_and_counted(sim, con):
                     sim.state(arb, k=1, episode=e)
                 return con.status()["counters"]["dropped"] > before
 
-            wait_until(flood, 4 * DEADLINE, "page messages dropped", poll=0)
+            wait_until(flood, 2 * DEADLINE, "page messages dropped", poll=0)
             assert con.status()["queued"] == QUEUE  # the deaf page's queue: full, not longer
             _shown(sim, con, page, "v2")  # the other page is served meanwhile
     finally:
