@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 from arbiter.core.arbitration import Publish, Sample
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from bench.common import HostLoad, conditions, percentile, spread
 from tests.support.console import ConsoleStack, launch_chromium
 from tests.support.stack import Stack, forwards, wait_until

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from arbiter.flipteam.names import LivePolicy
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.arbitration import RECENT_EPISODES
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
 from arbiter.tools.processes import Child, free_endpoint, free_port

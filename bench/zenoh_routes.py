@@ -33,7 +33,7 @@ from bench.common import HostLoad, conditions, spawn, spread, stop
 PUBLISHER = """
 import sys, time
 import zenoh
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.io.zenoh_session import ZenohOptions, open_session
 endpoint, n, total, rate = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
 s = open_session(ZenohOptions(mode="peer", connect=(endpoint,)))

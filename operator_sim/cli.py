@@ -53,7 +53,7 @@ def _configure(argv):
     """Parse and validate everything; return (node, duration, quiet) or raise ConfigError."""
     import numpy as np
 
-    from arbiter.core.protocol import validate_vehicle
+    from arbiter.wire.protocol import validate_vehicle
 
     from .human import HumanModel, validate_profile
     from .operator import OperatorNode, stderr_log

@@ -125,6 +125,6 @@ class HumanModel:
         return Response(intent=intent, pi_H=human, spontaneous=spontaneous, holds_authority=holds, u=u)
 
     def respond_to(self, decision) -> Response:
-        """:meth:`respond` to an :class:`arbiter.core.protocol.Decision`."""
+        """:meth:`respond` to an :class:`arbiter.wire.protocol.Decision`."""
         return self.respond(k=decision.k, episode=decision.episode, authority=decision.authority,
                             pi_H=decision.pi_H, pi_A=decision.pi_A, x_hat=decision.x_hat)

@@ -1,7 +1,7 @@
 """The Zenoh shell around :class:`operator_sim.human.HumanModel`.
 
 Subscribes to ``flipteam/<vehicle>/decision`` and ``.../state``; validates every sample with an
-:class:`arbiter.core.protocol.Inbox` (refusals are counted, never acted on); answers EVERY accepted
+:class:`arbiter.wire.protocol.Inbox` (refusals are counted, never acted on); answers EVERY accepted
 decision with an Intent for that step (``idle`` too, so a lockstep arbiter never waits for a
 timeout) and, when the human holds authority for the step, a Setpoint u = K_k x_hat on
 ``.../operator/setpoint``. The setpoint is put before the intent, but Zenoh does not order samples
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 
 from .human import HumanModel

@@ -41,7 +41,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Any
 
-from . import protocol as P
+from ..wire import protocol as P
 from .config import ArbiterConfig, ConfigurationError, check
 from .diagnostics import diagnostics
 from .episode import RECENT_EPISODES, Ledger

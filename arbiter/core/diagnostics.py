@@ -1,5 +1,5 @@
 """The 1 Hz diagnostics of the arbiter: sources fresh or stale, the selection, refusals, p_hat,
-counters. A view of the core's state, published as :class:`arbiter.core.protocol.Diagnostics`."""
+counters. A view of the core's state, published as :class:`arbiter.wire.protocol.Diagnostics`."""
 
 from __future__ import annotations
 

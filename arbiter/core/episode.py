@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections import deque
 
-from . import protocol as P
+from ..wire import protocol as P
 from ..flipteam.cost import stage_cost, terminal_cost
 from ..flipteam.model import TeamModel
 

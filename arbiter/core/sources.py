@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import protocol as P
+from ..wire import protocol as P
 from ..flipteam.arithmetic import matvec
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import Choice

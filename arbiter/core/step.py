@@ -21,7 +21,7 @@ from typing import Any
 
 import msgspec
 
-from . import protocol as P
+from ..wire import protocol as P
 from .config import ArbiterConfig
 from .episode import EpisodeAccount
 from .events import Forward, Outputs, Publish

@@ -9,7 +9,7 @@ all call :meth:`Policy.decide_batch` (``decide`` is the one-state wrapper).
 * :class:`OptimalPolicy`: the same tables with the exact value functions of :mod:`.optimum`.
 * :class:`AlwaysPolicy`, :class:`PerformanceThresholdPolicy`: the paper's baselines (Sec. V).
 
-A decision is a :class:`Choice` (not the wire message :class:`arbiter.core.protocol.Decision`):
+A decision is a :class:`Choice` (not the wire message :class:`arbiter.wire.protocol.Decision`):
 a :class:`.regime.Regime` and its action pair. Regimes are coded RETAIN = 0, OVERRIDE = 1,
 HANDOFF = 2; :data:`PI_H`, :data:`PI_A` map a code to the action pair. Ties go to the lower code:
 no switch when nothing is gained.

@@ -3,7 +3,7 @@
 One type for both the recursion (a regime per (k, alpha)) and the policies (a regime per state):
 an :class:`enum.IntEnum`, so that a batch of decisions is an int8 array of codes indexing
 :data:`PI_H` and :data:`PI_A`, while one regime prints as its name (``retain`` ...), as the wire
-message (:class:`arbiter.core.protocol.Decision`) and the reports spell it.
+message (:class:`arbiter.wire.protocol.Decision`) and the reports spell it.
 """
 
 from __future__ import annotations

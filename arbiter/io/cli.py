@@ -4,7 +4,7 @@ test tools): argparse types, the Zenoh flags, the one usage error and the ``main
 The promise it keeps: bad input ends in one line on stderr, ``<prog>: error: <message>``, and exit
 status 2; never a usage block, never a traceback. It lives in ``arbiter.io`` (not in the service)
 because plant_sim and operator_sim use it and may import only ``arbiter.flipteam``,
-``arbiter.core.protocol`` and ``arbiter.io``. It imports neither numpy nor zenoh at import: the
+``arbiter.wire.protocol`` and ``arbiter.io``. It imports neither numpy nor zenoh at import: the
 health probe must start fast.
 """
 
@@ -168,7 +168,7 @@ def zenoh_options(args, *, default_listen=(), default_connect=(), **fields):
 def fleet_vehicles(args, argv: list[str]) -> list[str]:
     """The vehicles a command serves: ``--vehicle``, or ``--fleet N`` (with ``--fleet-start S``)
     naming vS..vS+N-1, as ``flipteam arbiter --fleet`` names them; ConfigError for a bad name or both."""
-    from ..core.protocol import validate_vehicle  # here, not at import: --help stays light
+    from ..wire.protocol import validate_vehicle  # here, not at import: --help stays light
 
     try:
         validate_vehicle(args.vehicle)

@@ -16,7 +16,7 @@ import time
 
 import zenoh
 
-from ..core import protocol as P
+from ..wire import protocol as P
 from ..core.events import Liveliness, Sample
 from .zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 

@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 
-from ..core import protocol as P
+from ..wire import protocol as P
 from ..core.events import Note, Publish, Tick  # not core.arbitration: `--help` must not load scipy
 from ..flipteam.names import EPISODE_FORGETTING, EXPLORATIONS, FORGETTING, LivePolicy
 from ..io.cli import (ConfigError, OneLineParser, add_zenoh_flags, finite, fleet_vehicles, non_negative,
@@ -92,7 +92,7 @@ def build_parser() -> OneLineParser:
 
 
 def _configure(argv):
-    from ..core import protocol as P
+    from ..wire import protocol as P
     from ..core.arbitration import Arbiter, ArbiterConfig, ConfigurationError
     from ..core.computed import Computations
     from ..core.config import check

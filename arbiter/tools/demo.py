@@ -130,7 +130,7 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
         for c in reversed(children):
             c.stop()
     seconds = time.monotonic() - t0
-    from ..core import protocol as P
+    from ..wire import protocol as P
     from ..core.events import Publish
     from ..io.recording import read
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from websockets.sync.client import connect
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.io.recording import read
 from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
 from arbiter.tools.processes import Child, free_port, free_ports

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections import deque
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.arbitration import (Arbiter, ArbiterConfig, Forward, Liveliness, Publish, ResetAck,
                                  ResetVehicle, Sample, Telemetry, Tick)
 from arbiter.flipteam.scenario import load

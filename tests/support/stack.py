@@ -14,7 +14,7 @@ from pathlib import Path
 
 import msgspec
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.arbitration import Forward, Note, Publish
 from arbiter.tools.processes import Child, free_port
 from arbiter.io import recording

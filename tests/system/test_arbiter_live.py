@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.arbitration import Forward, Liveliness
 from arbiter.tools.processes import Child, free_port, free_ports
 from arbiter.io.recording import EVENTS

@@ -11,7 +11,7 @@ import itertools
 
 import pytest
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.tools.console.bridge import QUEUE
 from tests.support.console import ConsoleProcess, Reader, SimArbiter, hello
 from tests.support.stack import wait_until

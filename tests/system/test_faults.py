@@ -28,7 +28,7 @@ from tests.support.harness import GroundLink, PlantProcess
 from tests.support.processes import wait_for_router
 from tests.support.stack import Stack, client, forwards, notes, published, report, stats_line, wait_until
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 
 L = 30  # the paper's scenario: steps per episode
 #: An operator that answers 20 ms after each decision: lockstep at ~50 steps/s instead of ~500, so

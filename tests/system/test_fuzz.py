@@ -26,7 +26,7 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.arbitration import Arbiter, ArbiterConfig, Forward, Liveliness, MavlinkRefused, Sample, Telemetry
 from arbiter.tools.demo import free_port
 from arbiter.flipteam.scenario import load

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.flipteam.authority import next_authority
 from arbiter.flipteam.scenario import load
 from arbiter.io.zenoh_session import ZenohOptions, session

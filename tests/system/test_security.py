@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.arbitration import Sample
 from arbiter.tools.demo import Run, compare
 from arbiter.tools.health import probe

@@ -87,7 +87,7 @@ def test_the_setpoint_goes_to_the_vehicle_before_the_steps_decision_is_published
     service's real links: when its Zenoh link is asked to publish the decision or the state of step
     (episode, k), its MAVLink link has already sent the setpoint of (episode, k) (with the
     publications first, the last one sent was the step before's)."""
-    from arbiter.core import protocol as P
+    from arbiter.wire import protocol as P
     from arbiter.core.events import Forward
     from arbiter.io.mavlink_link import MavlinkLink
     from arbiter.service.loop import Lane, Service, _configure
@@ -127,7 +127,7 @@ def test_an_episodes_log_line_waits_for_the_next_episodes_first_decision():
     the service's real links and its log, with a real plant in lockstep."""
     import re
 
-    from arbiter.core import protocol as P
+    from arbiter.wire import protocol as P
     from arbiter.io.mavlink_link import MavlinkLink
     from arbiter.service.loop import Lane, Service, _configure
     from arbiter.tools.processes import free_endpoint, free_port

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.arbitration import (Arbiter, ArbiterConfig, ConfigurationError, Forward, Liveliness, Note,
                                       Publish, ResetAck, ResetVehicle, Sample, Telemetry, Tick)
 from arbiter.evaluation.montecarlo import Draws, simulate

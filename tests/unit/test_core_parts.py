@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.sources import PendingStep, Sources
 from arbiter.core.vehicle_clock import Sample, VehicleClock
 from arbiter.evaluation import strategies as evaluation_strategies

@@ -2,7 +2,7 @@
 
 The contracts are run by import-linter on the checkout, and on copies of it, each with one
 import that breaks one contract, to show that every contract can fail: each layer's, and the
-sans-I/O one (core/ and flipteam/ import no socket, selector, clock, thread, event loop, Zenoh or
+sans-I/O one (core/, wire/ and flipteam/ import no socket, selector, clock, thread, event loop, Zenoh or
 pymavlink), once per module it forbids.
 """
 
@@ -36,23 +36,23 @@ def test_the_checkout_keeps_every_contract():
 #: One deliberately wrong import per contract of pyproject.toml (each contract's name, as far as
 #: lint-imports prints it on one line), and one per outside module the sans-I/O contract forbids.
 WRONG_IMPORTS = [
-    ("arbiter/flipteam/cost.py", "from ..core import protocol", "flipteam, the mathematics, imports nothing"),
-    ("arbiter/evaluation/exact.py", "from ..core import protocol", "evaluation imports only flipteam"),
+    ("arbiter/flipteam/cost.py", "from ..wire import protocol", "flipteam, the mathematics, imports nothing"),
+    ("arbiter/evaluation/exact.py", "from ..core import events", "evaluation imports only flipteam"),
     ("arbiter/core/estimation.py", "from ..io import tlog", "core, the sans-I/O arbiter, imports only flipteam"),
     ("arbiter/io/tlog.py", "from ..core.arbitration import Arbiter", "io never imports the core's Arbiter"),
     ("arbiter/service/replay.py", "from ..evaluation import exact", "the service never imports the tools or the evaluation"),
     ("arbiter/io/tlog.py", "from ..service import replay", "arbiter's folders are layers"),
-    ("plant_sim/dynamics.py", "from arbiter.service import loop", "the simulators use flipteam"),
+    ("plant_sim/dynamics.py", "from arbiter.core import step", "the simulators use flipteam"),
     ("plant_sim/dynamics.py", "from operator_sim import human", "the two simulators are independent"),
     ("arbiter/io/tlog.py", "from tests.support import models", "nothing outside tests/ and bench/"),
 ]
-SANS_IO = "core and flipteam are sans-I/O"
-#: the sans-I/O contract: each outside module it forbids, imported once in core/ or flipteam/,
+SANS_IO = "core, wire and flipteam are sans-I/O"
+#: the sans-I/O contract: each outside module it forbids, imported once in core/, wire/ or flipteam/,
 #: in the forms an import takes (plain, from, a submodule, inside a function)
 SANS_IO_IMPORTS = [
     ("arbiter/core/arbitration.py", "import socket", "socket"),
     ("arbiter/core/events.py", "import select", "select"),
-    ("arbiter/core/protocol.py", "import selectors", "selectors"),
+    ("arbiter/wire/protocol.py", "import selectors", "selectors"),
     ("arbiter/core/estimation.py", "from time import monotonic", "time"),
     ("arbiter/flipteam/cost.py", "import threading", "threading"),
     ("arbiter/flipteam/model.py", "def _later():\n    import asyncio", "asyncio"),
@@ -105,7 +105,7 @@ def test_core_and_flipteam_import_no_socket_clock_thread_zenoh_or_mavlink(tmp_pa
     only it."""
     broken = _broken_by(tmp_path, module, line)
     assert SANS_IO in broken and module.replace("/", ".").removesuffix(".py") in broken, broken
-    layer = "arbiter.core" if module.startswith("arbiter/core/") else "arbiter.flipteam"
+    layer = ".".join(module.split("/")[:2])  # arbiter.core, arbiter.wire or arbiter.flipteam
     assert f"{layer} is not allowed to import {forbidden}:" in broken, broken
     others = [c for _, _, c in WRONG_IMPORTS if c in broken]
     assert not others, broken

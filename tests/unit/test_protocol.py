@@ -1,4 +1,4 @@
-"""arbiter.core.protocol: key expressions, payload round trips, every refusal reason, garbage never raises."""
+"""arbiter.wire.protocol: key expressions, payload round trips, every refusal reason, garbage never raises."""
 
 import json
 import math
@@ -7,7 +7,7 @@ import msgspec
 import pytest
 from hypothesis import given, strategies as st
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 
 NOW = 1_700_000_000.0
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.arbitration import ArbiterConfig, Forward, Note, Publish, Sample
 from arbiter.evaluation.montecarlo import Draws, simulate
 from arbiter.flipteam.scenario import episode_x1, read_text

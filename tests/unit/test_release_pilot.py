@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.tools.console.pilot import Input, Person, Select, parse
 
 OP = P.Outbox("v1", "arbiter-test")

@@ -3,7 +3,7 @@ and the browser (one WebSocket per page), and the rules between them.
 
 Zenoh side. One session; per vehicle (:class:`Lane`) subscribers on its ``state``, ``decision``,
 ``alert``, ``diagnostics`` and ``episode`` keys, each sample validated by a
-:class:`arbiter.core.protocol.Inbox`, then held to the vehicle's arbiter (:meth:`Lane.admit`: one
+:class:`arbiter.wire.protocol.Inbox`, then held to the vehicle's arbiter (:meth:`Lane.admit`: one
 sender, and an ``x_hat`` of the scenario's length; refusals counted) and pushed to the pages that
 view that vehicle. While a page flies a vehicle (its *pilot*), an :class:`operator_sim.operator.OperatorNode`
 answering with the person's inputs (:class:`.pilot.Person`) is attached to the session: it holds
@@ -33,7 +33,7 @@ from typing import Any
 import msgspec
 import zenoh
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 from operator_sim.operator import OperatorNode
 
@@ -177,7 +177,7 @@ class Lane:
         The sender is pinned: the Inbox accepts any peer's well-formed messages, so without this
         anyone on the Zenoh network could show the person decisions and states as the arbiter's,
         and have the pilot's node answer them. The console shows the first sender with the
-        arbiter's role (``arbiter-<hex>``, :func:`arbiter.core.protocol.new_sender_id`) and refuses
+        arbiter's role (``arbiter-<hex>``, :func:`arbiter.wire.protocol.new_sender_id`) and refuses
         every other while it is heard; after :data:`ARBITER_SILENCE` of its silence the next one
         is adopted (an arbiter restarted draws a new id). A forger heard first is shown until it
         falls silent: the router's access control (docs/security.md) is what keeps others off the

@@ -98,7 +98,7 @@ class Person:
         return self.t_heard is not None and now - self.t_heard <= timeout
 
     def respond_to(self, decision) -> Response:
-        """The answer of the person's current inputs to a :class:`arbiter.core.protocol.Decision`
+        """The answer of the person's current inputs to a :class:`arbiter.wire.protocol.Decision`
         (see the module docstring's table)."""
         under_H = decision.authority == "H"
         if under_H:

@@ -16,7 +16,7 @@ from typing import Any
 
 import msgspec
 
-from arbiter.core import protocol as P
+from arbiter.wire import protocol as P
 from arbiter.core.events import Forward, Publish, Sample
 from arbiter.io.recording import EVENTS, read
 
