@@ -36,9 +36,10 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from arbiter.io.cli import ConfigError
 from arbiter.io.mavlink import MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, TYPE_MASK_ACCELERATION, mavlink
 
-from .config import ConfigError, VehicleConfig
+from .config import VehicleConfig
 from .dynamics import AltitudeDynamics, HoldController, check_acceleration
 
 MODE_HOLD, MODE_OFFBOARD, MODE_FAILSAFE = 0, 1, 2

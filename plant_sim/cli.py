@@ -12,7 +12,7 @@ import json
 import signal
 import sys
 
-from arbiter.io.cli import OneLineParser, finite, non_negative, non_negative_int, positive, run_command
+from arbiter.io.cli import ConfigError, OneLineParser, finite, non_negative, non_negative_int, positive, run_command
 
 PROG = "flipteam plant"
 
@@ -77,7 +77,7 @@ def build_config(args):
     """VehicleConfig from parsed options; ConfigError/ScenarioError/KeyFileError if unusable."""
     from . import scenario
     from arbiter.io import signing
-    from .vehicle import ConfigError, VehicleConfig
+    from .config import VehicleConfig
 
     sc = scenario.load(args.scenario)
     if args.speed is not None and args.clock != "accelerated":
@@ -146,7 +146,7 @@ def _main(argv, _):
 def _serve(args, stop: _Stop) -> int:
     from .scenario import ScenarioError
     from arbiter.io.signing import KeyFileError
-    from .vehicle import ConfigError, Vehicle
+    from .vehicle import Vehicle
 
     def log(line: str) -> None:
         if not args.quiet:

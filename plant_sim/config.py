@@ -9,11 +9,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from arbiter.io.mavlink import MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, ConfigError
+from arbiter.io.cli import ConfigError
+from arbiter.io.mavlink import MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY
 
 from .dynamics import validate_accel_limit
 
-__all__ = ["CLOCKS", "ConfigError", "VehicleConfig"]
+__all__ = ["CLOCKS", "VehicleConfig"]
 
 #: realtime: sim time follows the wall clock; accelerated: ``speed`` times faster; lockstep: one
 #: step of dt per accepted setpoint (the controller sets the pace)

@@ -5,10 +5,13 @@ the vehicle decides (modes, failsafe, setpoint and reset validation, stepping on
 the pure :class:`~plant_sim.autopilot.Autopilot`, which this feeds with the frames addressed to
 it and the time, and whose answers it packs and sends. The exact contracts are in docs/wire.md.
 
-Everything received is validated before it is acted on; nothing received can raise out of the
-loop: undecodable bytes are counted (pymavlink's robust parser turns them into BAD_DATA), parser
-exceptions are caught narrowly and counted, and a datagram's unparsed tail is discarded (on UDP a
-datagram holds whole frames, so a tail is a truncated frame, never the start of the next one).
+Everything received is validated before it is acted on, by the arbiter's own reader
+(:class:`arbiter.io.mavlink_reader.FrameReader`: the address, the frames, the signature, under the
+same refusal names, stats ``refused``); nothing received can raise out of the loop: undecodable
+bytes are counted (pymavlink's robust parser turns them into BAD_DATA), parser exceptions are
+caught narrowly and counted, and a datagram's unparsed tail is discarded (on UDP a datagram holds
+whole frames, so a tail is a truncated frame, never the start of the next one). This keeps the
+socket and the vehicle's reactions: its handlers of the setpoint, the command and the rest.
 """
 
 from __future__ import annotations
@@ -19,18 +22,19 @@ import math
 import select
 import time
 
-from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, PARSE_ERRORS,
-                                POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION,
-                                guard_stream_timestamps, mavlink, mavutil, parse_datagram, parse_udp_url, peer_for,
-                                probe_bind, split_frames, udp_sender)
+from arbiter.io.cli import ConfigError
+from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, POSITION_TARGET_LOCAL_NED,
+                                SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, guard_stream_timestamps,
+                                mavlink, mavutil, parse_udp_url, peer_for, probe_bind, udp_sender)
+from arbiter.io.mavlink_reader import (BAD_FRAME, BAD_SIGNATURE, FOREIGN, FOREIGN_SOURCE, MOVED, PARSE_ERROR,
+                                       SOCKET_ERROR, TRUNCATED, UNSIGNED, FrameReader, Handler)
 from arbiter.io.signals import StopRequest
 from arbiter.io.tlog import TlogWriter
 
 from .autopilot import Ack, Autopilot, Echo, Heartbeat, Log, StatusText, Telemetry, TextRateLimit
-from .config import ConfigError, VehicleConfig
+from .config import VehicleConfig
 
-# ConfigError and VehicleConfig are imported from here by the CLI and others.
-__all__ = ["COMPONENT_ID", "ConfigError", "SYSTEM_ID", "Vehicle", "VehicleConfig"]
+__all__ = ["COMPONENT_ID", "REFUSED", "SYSTEM_ID", "Vehicle"]
 
 SYSTEM_ID = 1
 COMPONENT_ID = 1
@@ -42,6 +46,8 @@ PEER_SILENCE = 3.0  # s
 _HEARTBEAT_BASE_MODE = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
                         | mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 _I32 = (-(2**31), 2**31 - 1)
+#: the reader's refusals the vehicle counts (stats ``refused``; the reasons are the arbiter's)
+REFUSED = (BAD_FRAME, PARSE_ERROR, TRUNCATED, UNSIGNED, BAD_SIGNATURE, FOREIGN_SOURCE, SOCKET_ERROR)
 
 
 def _clamp_int(value: float, lo: int, hi: int) -> int:
@@ -65,12 +71,9 @@ class Vehicle:
         self._tlog: TlogWriter | None = None
         self._stop = StopRequest()
         self._texts = TextRateLimit()  # of the signing drops (the autopilot has its own)
-        self._counters = dict.fromkeys((
-            "frames_sent", "frames_received", "bad_frames", "parse_errors", "truncated_datagrams",
-            "socket_errors", "unknown_messages", "ignored_messages", "not_for_us", "unsigned_dropped",
-            "bad_signature_dropped", "foreign_source"), 0)
-        self._peer = None  # the arbiter's address (mavlink.Peer): the only one answered and heard
-        self._valid = False  # the datagram being handled held a valid (authentic) frame
+        self._counters = dict.fromkeys(("frames_sent", "unknown_messages", "ignored_messages", "not_for_us"), 0)
+        self._refused = dict.fromkeys(REFUSED, 0)
+        self._reader: FrameReader | None = None  # the arbiter's frames judged and read (open())
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -89,8 +92,18 @@ class Vehicle:
             raise
         # Answer the arbiter only (issue 14): udpout's destination, or in udpin the source of the
         # first valid frame, never pymavlink's udpin list of every address ever heard from.
-        self._peer = peer_for(cfg.mavlink, PEER_SILENCE)
-        self._inner_write = udp_sender(conn.port, self._peer)
+        peer = peer_for(cfg.mavlink, PEER_SILENCE)
+        self._inner_write = udp_sender(conn.port, peer)
+        # Anyone's frames (no source), the setpoints read straight from their frames on an
+        # unsigned link; only setpoints and commands must be authentic (the handlers ask), and
+        # the arbiter is the source of the first authentic frame, whatever it is (its heartbeat).
+        m = mavlink
+        table = {SET_POSITION_TARGET_LOCAL_NED.id: Handler(self._setpoint_message, SET_POSITION_TARGET_LOCAL_NED,
+                                                           self._setpoint_fields),
+                 m.MAVLINK_MSG_ID_COMMAND_LONG: Handler(self._command)}
+        self._reader = FrameReader(conn.mav, peer, table, signed=cfg.signing_key is not None, refuse=self._refuse,
+                                   authenticate=False, default=Handler(self._other), adopt="authentic",
+                                   tlog=self._tlog, stamp=False)
 
         def write(buf):  # pymavlink writes exactly one frame per call: count and record it here
             self._counters["frames_sent"] += 1
@@ -122,6 +135,8 @@ class Vehicle:
     def stats(self) -> dict:
         """Counters: frames, setpoints (accepted, rejected by reason, stale), failsafe, resets."""
         out = dict(self._counters)
+        out["frames_received"] = 0 if self._reader is None else self._reader.frames
+        out["refused"] = dict(self._refused)
         out.update(self.autopilot.stats())
         out["clock"] = self.cfg.clock
         return out
@@ -177,12 +192,12 @@ class Vehicle:
             try:
                 self._inner_write(data)
             except OSError:
-                self._counters["socket_errors"] += 1
+                self._refused[SOCKET_ERROR] += 1
 
     # ------------------------------------------------------------------ receive
 
     def _drain(self) -> None:
-        recvfrom, peer = self._conn.port.recvfrom, self._peer
+        recvfrom, read = self._conn.port.recvfrom, self._reader.read
         for _ in range(_DRAIN_LIMIT):
             try:
                 data, addr = recvfrom(65536)
@@ -191,72 +206,36 @@ class Vehicle:
             except ConnectionRefusedError:  # an ICMP error of an earlier send: not a datagram
                 continue
             except OSError:
-                self._counters["socket_errors"] += 1
+                self._refused[SOCKET_ERROR] += 1
                 return
-            now = time.monotonic()
-            if addr != peer.address and not peer.candidate(now):
-                self._counters["foreign_source"] += 1  # not parsed: O(1), nothing kept of it
-                continue
-            self._valid = False
-            self._handle_datagram(data)
-            if self._valid:
-                if peer.heard_from(addr, now) != addr:
-                    self._log(f"MAVLink arbiter at {addr[0]}:{addr[1]}")
+            verdict = read(data, addr, time.monotonic(), None)
+            if verdict == FOREIGN:
+                self._refused[FOREIGN_SOURCE] += 1  # not parsed: O(1), nothing kept of it
+            elif verdict == MOVED:
+                self._log(f"MAVLink arbiter at {addr[0]}:{addr[1]}")
 
-    def _handle_datagram(self, data: bytes) -> None:
-        # Unsigned: the setpoint frames straight from their bytes (FrameCodec), the rest through
-        # pymavlink, in frame order. Signed, or not whole frames: all through pymavlink.
-        frames = split_frames(data) if self.cfg.signing_key is None else None
-        if frames is None:
-            self._parse(data)
-            return
-        for msgid, frame in frames:
-            sp = SET_POSITION_TARGET_LOCAL_NED.read(frame) if msgid == SET_POSITION_TARGET_LOCAL_NED.id else None
-            if sp is None:
-                self._parse(frame)
-                continue
-            self._counters["frames_received"] += 1
-            self._valid = True  # its CRC checked, and the link is unsigned
-            if self._tlog is not None:
-                self._tlog.write(frame)
-            try:
-                if self._addressed(sp[2]):
-                    self._on_setpoint(sp[2])
-            except PARSE_ERRORS + (AttributeError,):  # as for a frame pymavlink decoded
-                self._counters["parse_errors"] += 1
+    # the reader's handlers (mavlink_reader.Handler), and its refusals
 
-    def _parse(self, data: bytes) -> None:
-        messages, parse_errors, truncated = parse_datagram(self._conn.mav, data)
-        self._counters["parse_errors"] += parse_errors
-        self._counters["truncated_datagrams"] += truncated
-        for m in messages:
-            try:
-                self._handle_message(m)
-            except PARSE_ERRORS + (AttributeError,):
-                # A decoded frame with unexpected content must not stop the vehicle.
-                self._counters["parse_errors"] += 1
+    def _refuse(self, reason: str, now: float, out) -> None:
+        self._refused[reason] += 1
 
-    def _handle_message(self, m) -> None:
-        mtype = m.get_type()
-        if mtype == "BAD_DATA":
-            self._counters["bad_frames"] += 1
-            return
-        self._counters["frames_received"] += 1
-        if self.cfg.signing_key is None or m.get_signed():
-            self._valid = True
-        if self._tlog is not None:
-            self._tlog.write(m.get_msgbuf())
-        if mtype.startswith("UNKNOWN_"):
+    def _setpoint_fields(self, system: int, component: int, values: tuple, now: float, out) -> None:
+        sp = SET_POSITION_TARGET_LOCAL_NED.named(values)  # its CRC checked, and the link is unsigned
+        if self._addressed(sp):
+            self._on_setpoint(sp)
+
+    def _setpoint_message(self, m, now: float, out) -> None:
+        if self._addressed(m) and self._authentic(m):
+            self._on_setpoint(m)
+
+    def _command(self, m, now: float, out) -> None:
+        if self._addressed(m) and self._authentic(m):
+            self._send(self.autopilot.on_command(time.monotonic(), m.command, (m.param1, m.param2, m.param3, m.param4),
+                                                 (m.get_srcSystem(), m.get_srcComponent())))
+
+    def _other(self, m, now: float, out) -> None:
+        if m.get_type().startswith("UNKNOWN_"):
             self._counters["unknown_messages"] += 1
-            return
-        if mtype == "SET_POSITION_TARGET_LOCAL_NED":
-            if self._addressed(m) and self._authentic(m):
-                self._on_setpoint(m)
-        elif mtype == "COMMAND_LONG":
-            if self._addressed(m) and self._authentic(m):
-                self._send(self.autopilot.on_command(
-                    time.monotonic(), m.command, (m.param1, m.param2, m.param3, m.param4),
-                    (m.get_srcSystem(), m.get_srcComponent())))
         else:
             self._counters["ignored_messages"] += 1
 
@@ -275,15 +254,12 @@ class Vehicle:
         return False
 
     def _authentic(self, m) -> bool:
-        if self.cfg.signing_key is None or m.get_signed():
+        reason = self._reader.verdict(m)  # bad-signature: wrong key, tampered, or replayed (timestamp not newer)
+        if reason is None:
             return True
-        if m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED:
-            reason = "bad_signature"  # wrong key, tampered, or replayed (timestamp not newer)
-        else:
-            reason = "unsigned"
-        self._counters[f"{reason}_dropped"] += 1
+        self._refused[reason] += 1
         if self._texts.allow(reason, time.monotonic()):
-            self._send([StatusText(mavlink.MAV_SEVERITY_WARNING, f"Dropped {reason.replace('_', ' ')} {m.get_type()[:24]}")])
+            self._send([StatusText(mavlink.MAV_SEVERITY_WARNING, f"Dropped {reason.replace('-', ' ')} {m.get_type()[:24]}")])
         return False
 
     # ------------------------------------------------------------------ send

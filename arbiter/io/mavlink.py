@@ -20,7 +20,7 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier by someon
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
-from .cli import ConfigError  # noqa: E402  (a bad URL or key is a configuration error)
+from .cli import ConfigError  # noqa: E402  (a bad URL is a configuration error; not re-exported)
 
 PARSE_ERRORS = (mavlink.MAVError, struct.error, ValueError, IndexError, KeyError, TypeError)
 
@@ -382,7 +382,11 @@ class FrameCodec:
         """``(system, component, fields)`` of an unsigned MAVLink 2 frame of this message whose
         CRC checks, ``fields`` a namedtuple; else None (then pymavlink decodes it, and judges it)."""
         got = self.read_at(frame, 0, len(frame))
-        return None if got is None else (got[0], got[1], self.fields._make(self._to_declared(got[2])))
+        return None if got is None else (got[0], got[1], self.named(got[2]))
+
+    def named(self, values: tuple):
+        """The ``fields`` namedtuple of values in the wire's order (:meth:`read_at`'s)."""
+        return self.fields._make(self._to_declared(values))
 
     def read_at(self, data: bytes, start: int, end: int) -> tuple | None:
         """``(system, component, values)`` of the frame ``data[start:end]`` (``end <= len(data)``:
@@ -401,6 +405,11 @@ class FrameCodec:
         else:
             values = self._struct.unpack(data[start + 10:start + 10 + length] + bytes(self.size - length))
         return data[start + 5], data[start + 6], values
+
+    def values_of(self, m) -> tuple:
+        """The values of a message of this type decoded by pymavlink, as :meth:`read_at` gives
+        them (the wire's order)."""
+        return tuple(getattr(m, f) for f in self.msg_class.ordered_fieldnames)
 
     def wire_index(self, field: str) -> int:
         """Where ``field`` is in the values of :meth:`read_at` (the wire's order: largest types first)."""

@@ -1,7 +1,8 @@
 """The arbiter's MAVLink shell (pymavlink, MAVLink 2 over UDP): frames in -> core events, core
 actions -> frames out. It validates the wire (frame, sender, field values) and the core validates
 the meaning; every refusal becomes a :class:`MavlinkRefused` event, so it is counted in the
-diagnostics and recorded.
+diagnostics and recorded. The datagrams are judged and read by :class:`~.mavlink_reader.FrameReader`,
+the vehicle's reader too; this keeps the socket and makes the events.
 
 Identity: the companion computer, the vehicle's system id, component 191
 (MAV_COMP_ID_ONBOARD_COMPUTER), HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER. It reads
@@ -25,20 +26,19 @@ import math
 import time
 
 from ..core.events import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
-from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, PARSE_ERRORS,
-                      SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, ConfigError, guard_stream_timestamps,
-                      frame_spans, mavlink, mavutil, parse_datagram, parse_udp_url, peer_for, probe_bind,
-                      StrangerFilter, udp_sender)
+from .cli import ConfigError
+from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY,
+                      SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, guard_stream_timestamps, mavlink, mavutil,
+                      parse_udp_url, peer_for, probe_bind, StrangerFilter, udp_sender)
+from .mavlink_reader import FOREIGN, FOREIGN_SOURCE, MOVED, SOCKET_ERROR, VALID, FrameReader, Handler
 from .tlog import TlogWriter
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 VEHICLE_COMPONENT = 1
 _DRAIN_LIMIT = 256  # datagrams per call, so the loop is never starved by a flood
-#: the messages the arbiter acts on (LOCAL_POSITION_NED, HEARTBEAT, COMMAND_ACK, STATUSTEXT); the
-#: others are recorded as received and not decoded
+#: the messages the arbiter acts on (LOCAL_POSITION_NED, HEARTBEAT, COMMAND_ACK, STATUSTEXT: the
+#: reader's table, MavlinkLink._handlers); the others are recorded as received and not decoded
 LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-DECODED = frozenset((LPN, mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
-                     mavlink.MAVLINK_MSG_ID_STATUSTEXT))
 #: where a sample's fields are in LOCAL_POSITION_NED's values as read from its frame
 _MS, _Z, _VZ = (LOCAL_POSITION_NED.wire_index(f) for f in ("time_boot_ms", "z", "vz"))
 
@@ -79,14 +79,31 @@ class MavlinkLink:
             conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda mav, i: True)
             guard_stream_timestamps(conn.mav)
         self.conn = conn
-        self.frames_in = 0
         self.frames_out = 0
-        self.frames_passed = 0  # not decoded: messages the arbiter does not use
         self.frames_foreign = 0  # datagrams refused unread: not from the vehicle's address
         # A listening link has the kernel set strangers aside once it has a vehicle (issue 14):
         # its socket connect()-ed to the vehicle, the others' datagrams on a second socket.
         self.filter = StrangerFilter(self.sock) if server else None
-        self._valid = False  # the datagram being read held a valid frame of the vehicle
+        # The vehicle's frames judged (address, source, signature) and read: mavlink_reader.
+        self.reader = FrameReader(conn.mav, self.peer, self._handlers(), signed=signing_key is not None,
+                                  refuse=self._refuse, source=(system_id, VEHICLE_COMPONENT), tlog=self.tlog)
+
+    def _handlers(self) -> dict:
+        m = mavlink
+        return {LPN: Handler(self._position_message, LOCAL_POSITION_NED, self._position),
+                m.MAVLINK_MSG_ID_HEARTBEAT: Handler(self._heartbeat),
+                m.MAVLINK_MSG_ID_COMMAND_ACK: Handler(self._ack),
+                m.MAVLINK_MSG_ID_STATUSTEXT: Handler(self._statustext)}
+
+    @property
+    def frames_in(self) -> int:
+        """Frames of the vehicle's read (decoded, or read straight from the datagram)."""
+        return self.reader.frames
+
+    @property
+    def frames_passed(self) -> int:
+        """Frames not decoded: messages the arbiter does not use (recorded as received)."""
+        return self.reader.passed
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -106,7 +123,7 @@ class MavlinkLink:
     def receive(self, limit: int = _DRAIN_LIMIT) -> list:
         """Events of the datagrams waiting on the socket, at most ``limit`` of them (non-blocking)."""
         events = []
-        sock, peer, f = self.sock, self.peer, self.filter
+        sock, peer, f, read = self.sock, self.peer, self.filter, self.reader.read
         foreign = 0  # strangers' datagrams do not count against ``limit``: drained in one call, not
         while limit > 0:  # one loop wake-up each (a flood's cost), at most _DRAIN_LIMIT of them
             try:
@@ -119,10 +136,13 @@ class MavlinkLink:
             except ConnectionRefusedError:  # an ICMP error of an earlier send: not a datagram
                 continue
             except OSError:
-                events.append(MavlinkRefused(now=self.clock(), reason="socket-error"))
+                events.append(MavlinkRefused(now=self.clock(), reason=SOCKET_ERROR))
                 break
             now = self.clock()
-            if self._judge(data, addr, now, events):
+            verdict = read(data, addr, now, events)  # _judge inlined: the path of every sample
+            if verdict == MOVED or verdict == VALID and f is not None and not f.attached:
+                self._heard(verdict, addr, now, events)
+            if verdict != FOREIGN:
                 limit -= 1
             else:  # a stranger: not parsed, nothing kept but the count
                 foreign += 1
@@ -130,7 +150,7 @@ class MavlinkLink:
                     break
         if foreign:  # one refusal of their number, as the kernel filter's drain gives
             self.frames_foreign += foreign
-            events.append(MavlinkRefused(now=self.clock(), reason="foreign-source", count=foreign))
+            events.append(MavlinkRefused(now=self.clock(), reason=FOREIGN_SOURCE, count=foreign))
         return events
 
     def strangers(self) -> list:
@@ -158,113 +178,63 @@ class MavlinkLink:
                 n += 1
         if n:
             self.frames_foreign += n
-            events.append(MavlinkRefused(now=now, reason="foreign-source", count=n))
+            events.append(MavlinkRefused(now=now, reason=FOREIGN_SOURCE, count=n))
 
     def _judge(self, data: bytes, addr: tuple, now: float, events: list) -> bool:
-        """The events of a datagram from ``addr`` onto ``events``; False, and nothing parsed, if
-        it is a stranger's."""
-        peer = self.peer
-        known = addr == peer.address
-        if not known and not peer.candidate(now):  # a vehicle talks, or spoke within the silence
-            return False
-        self._valid = False
-        self._datagram(data, now, events)
-        if not self._valid:
-            return True
-        if known:
-            peer.heard = now
-            attach = self.filter is not None and not self.filter.attached  # heard again after a silence
-        else:  # no vehicle yet, or it has been silent: this valid sender is the vehicle now
-            old = peer.heard_from(addr, now)
-            if self.log is not None:
-                self.log(f"MAVLink {self.url}: vehicle at {addr[0]}:{addr[1]}"
-                         + ("" if old is None else f" (was {old[0]}:{old[1]}, silent)"))
-            attach = self.filter is not None
-        if attach:
+        """The events of a datagram from ``addr`` onto ``events`` (the reader's); False, and
+        nothing parsed, if it is a stranger's."""
+        verdict = self.reader.read(data, addr, now, events)
+        if verdict == MOVED or verdict == VALID and self.filter is not None and not self.filter.attached:
+            self._heard(verdict, addr, now, events)
+        return verdict != FOREIGN
+
+    def _heard(self, verdict: int, addr: tuple, now: float, events: list) -> None:
+        """A valid datagram from a new address (the vehicle now), or from the vehicle after its
+        silence lifted the strangers' filter: (re)attach the filter to it."""
+        if verdict == MOVED and self.log is not None:
+            old = self.reader.previous
+            self.log(f"MAVLink {self.url}: vehicle at {addr[0]}:{addr[1]}"
+                     + ("" if old is None else f" (was {old[0]}:{old[1]}, silent)"))
+        if self.filter is not None:
             self._set_aside(self.filter.attach(addr), 0, now, events)
+
+    # the reader's handlers (mavlink_reader.Handler): the vehicle's frames, judged (source, signature)
+
+    @staticmethod
+    def _position(system: int, component: int, values: tuple, now: float, events: list) -> bool:
+        """The Telemetry event of one LOCAL_POSITION_NED, its values read from its frame (or
+        decoded by pymavlink: :meth:`_position_message`), or its refusal."""
+        z, vz = float(values[_Z]), float(values[_VZ])
+        if not (math.isfinite(z) and math.isfinite(vz)):
+            events.append(MavlinkRefused(now=now, reason="non-finite"))
+            return False
+        if abs(z) > MAX_ABS_ALTITUDE or abs(vz) > MAX_ABS_VELOCITY:
+            events.append(MavlinkRefused(now=now, reason="absurd"))
+            return False
+        events.append(Telemetry(now=now, time_boot_ms=int(values[_MS]), altitude=-z, velocity=-vz))
         return True
 
-    def _datagram(self, data: bytes, now: float, events: list) -> None:
-        """The events of one datagram's frames onto ``events``; ``self._valid`` set if one of
-        them was a valid frame of the vehicle (a Telemetry, VehicleHeartbeat or ResetAck)."""
-        spans = frame_spans(data)
-        if spans is None:  # not whole frames: pymavlink sorts the bytes out
-            events += self._decode(data, now)
-            spans = ()
-        tlog, unsigned = self.tlog, self.signing_key is None
-        for msgid, start, end in spans:  # in order: a reset's ACK comes before the next sample
-            if msgid not in DECODED:  # ALTITUDE and GLOBAL_POSITION_INT repeat the sample, echoes ...:
-                self.frames_passed += 1  # into the .tlog as received, not decoded
-                if tlog is not None:
-                    tlog.write(data[start:end], now, flush=False)
-            elif msgid == LPN and unsigned and (lpn := LOCAL_POSITION_NED.read_at(data, start, end)):
-                self.frames_in += 1
-                if tlog is not None:
-                    tlog.write(data[start:end], now, flush=False)
-                system, component, values = lpn
-                ev = self._telemetry(now, system, component, values[_MS], values[_Z], values[_VZ])
-                if ev is not None:
-                    events.append(ev)
-            else:
-                events += self._decode(data[start:end], now)
-        if tlog is not None:
-            tlog.flush()  # the datagram's frames in one write
+    def _position_message(self, m, now: float, events: list) -> bool:
+        return self._position(m.get_srcSystem(), m.get_srcComponent(), LOCAL_POSITION_NED.values_of(m), now, events)
 
-    def _decode(self, data: bytes, now: float) -> list:
-        """Events of the frames in ``data``, decoded by pymavlink."""
-        events = []
-        messages, errors, truncated = parse_datagram(self.conn.mav, data)
-        events += [MavlinkRefused(now=now, reason="parse-error")] * errors
-        events += [MavlinkRefused(now=now, reason="truncated")] * truncated
-        for m in messages:
-            try:
-                ev = self._event(m, now)
-            except PARSE_ERRORS + (AttributeError,):
-                ev = MavlinkRefused(now=now, reason="parse-error")
-            if ev is not None:
-                events.append(ev)
-        return events
+    def _heartbeat(self, m, now: float, events: list) -> bool:
+        events.append(VehicleHeartbeat(now=now, mode=int(m.custom_mode)))
+        return True
 
-    def _event(self, m, now: float):
-        mtype = m.get_type()
-        if mtype == "BAD_DATA":
-            return MavlinkRefused(now=now, reason="bad-frame")
-        self.frames_in += 1
-        if self.tlog is not None:
-            self.tlog.write(m.get_msgbuf(), now, flush=False)
-        if mtype == "LOCAL_POSITION_NED" and not (self.signing_key is not None and not m.get_signed()):
-            return self._telemetry(now, m.get_srcSystem(), m.get_srcComponent(), m.time_boot_ms, m.z, m.vz)
-        if m.get_srcSystem() != self.system_id:
-            return MavlinkRefused(now=now, reason="foreign-system")
-        if m.get_srcComponent() != VEHICLE_COMPONENT:
-            return None  # another component of our system (a camera, a GCS relay ...): not ours to judge
-        if self.signing_key is not None and not m.get_signed():
-            signed = m.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED
-            return MavlinkRefused(now=now, reason="bad-signature" if signed else "unsigned")
-        if mtype == "HEARTBEAT":
-            self._valid = True
-            return VehicleHeartbeat(now=now, mode=int(m.custom_mode))
-        if mtype == "COMMAND_ACK" and m.command == MAV_CMD_SIM_RESET:
-            self._valid = True
-            return ResetAck(now=now, accepted=m.result == mavlink.MAV_RESULT_ACCEPTED)
-        if mtype == "STATUSTEXT" and self.log is not None and m.severity <= mavlink.MAV_SEVERITY_WARNING:
+    def _ack(self, m, now: float, events: list) -> bool:
+        if m.command != MAV_CMD_SIM_RESET:
+            return False
+        events.append(ResetAck(now=now, accepted=m.result == mavlink.MAV_RESULT_ACCEPTED))
+        return True
+
+    def _statustext(self, m, now: float, events: list) -> bool:
+        if self.log is not None and m.severity <= mavlink.MAV_SEVERITY_WARNING:
             self.log(f"vehicle: {m.text}")
-        return None  # ALTITUDE and GLOBAL_POSITION_INT repeat the sample; echoes are in the tlog
+        return False
 
-    def _telemetry(self, now: float, system: int, component: int, time_boot_ms, z, vz):
-        """The Telemetry event of one LOCAL_POSITION_NED (decoded by pymavlink or by
-        ``LOCAL_POSITION_NED.read``), or the refusal; None for another component's."""
-        if system != self.system_id:
-            return MavlinkRefused(now=now, reason="foreign-system")
-        if component != VEHICLE_COMPONENT:
-            return None
-        z, vz = float(z), float(vz)
-        if not (math.isfinite(z) and math.isfinite(vz)):
-            return MavlinkRefused(now=now, reason="non-finite")
-        if abs(z) > MAX_ABS_ALTITUDE or abs(vz) > MAX_ABS_VELOCITY:
-            return MavlinkRefused(now=now, reason="absurd")
-        self._valid = True
-        return Telemetry(now=now, time_boot_ms=int(time_boot_ms), altitude=-z, velocity=-vz)
+    @staticmethod
+    def _refuse(reason: str, now: float, events: list) -> None:
+        events.append(MavlinkRefused(now=now, reason=reason))
 
     # ------------------------------------------------------------------ out
 

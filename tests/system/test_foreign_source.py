@@ -269,7 +269,7 @@ def test_the_vehicle_in_udpin_answers_its_arbiter_only():
         arbiter.close()
         stranger.close()
     assert received == 0 and heard.datagrams > 10  # the vehicle's telemetry went to its arbiter only
-    assert plant.stats["foreign_source"] == sent and plant.stats["bad_frames"] == 0, plant.stats
+    assert plant.stats["refused"]["foreign-source"] == sent and plant.stats["refused"]["bad-frame"] == 0, plant.stats
 
 
 def test_the_fault_proxy_answers_the_vehicle_and_the_ground_only():
@@ -294,7 +294,7 @@ def test_the_fault_proxy_answers_the_vehicle_and_the_ground_only():
         stats = proxy.stats()
     assert received == 0
     assert stats["to_ground"]["foreign"] == 20 and stats["to_vehicle"]["foreign"] == 20, stats
-    assert plant.stats["bad_frames"] == 0 and plant.stats["setpoints_accepted"] == 20, plant.stats
+    assert plant.stats["refused"]["bad-frame"] == 0 and plant.stats["setpoints_accepted"] == 20, plant.stats
 
 
 # ---------------------------------------------------------------------------------------------

@@ -139,5 +139,5 @@ def test_garbage_bad_crc_and_truncated_frames_never_stop_the_vehicle():
         assert link.wait_type("LOCAL_POSITION_NED", 3, time_boot_ms=300) is not None
     assert proc.returncode == 0
     st = proc.stats
-    assert st["bad_frames"] >= 3 and st["truncated_datagrams"] >= 2
+    assert st["refused"]["bad-frame"] >= 3 and st["refused"]["truncated"] >= 2
     assert st["setpoints_accepted"] == 3

@@ -60,7 +60,7 @@ def test_signed_vehicle_refuses_unsigned_and_badly_signed_frames(tmp_path):
         assert s is not None and s.get_signed() and s.time_boot_ms == 100
 
     st = plant.stats
-    assert st["unsigned_dropped"] == 2 and st["bad_signature_dropped"] == 1
+    assert st["refused"]["unsigned"] == 2 and st["refused"]["bad-signature"] == 1
     assert st["resets_accepted"] == 1 and st["setpoints_accepted"] == 1
     assert "0001020304" not in plant.stderr  # the key is never logged
 
@@ -83,4 +83,4 @@ def test_replayed_signed_frame_is_dropped(tmp_path):
         assert link.wait_type("LOCAL_POSITION_NED", 3, time_boot_ms=100) is not None
         link.conn.port.sendto(frame, link.vehicle_address)  # the same bytes again
         assert link.wait_text("Dropped bad signature", 3) is not None
-    assert plant.stats["bad_signature_dropped"] == 1 and plant.stats["setpoints_accepted"] == 1
+    assert plant.stats["refused"]["bad-signature"] == 1 and plant.stats["setpoints_accepted"] == 1

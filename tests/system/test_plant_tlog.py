@@ -56,7 +56,7 @@ def test_tlog_holds_every_frame_and_mavlogdump_reads_it(tmp_path, signed):
         assert link.wait_text("Setpoint rejected", 3) is not None
         link.wait(lambda m: False, 0.3)
     st = plant.stats
-    assert plant.returncode == 0 and st["bad_frames"] >= 1
+    assert plant.returncode == 0 and st["refused"]["bad-frame"] >= 1
 
     raw = tlog.read_bytes()
     (first_us,) = struct.unpack(">Q", raw[:8])

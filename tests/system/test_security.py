@@ -164,7 +164,7 @@ def test_signed_link_runs_and_forgeries_are_dropped_and_counted(tmp_path):
         forged.close()
         st.stop()
     plant, arbiter = stats_line(st.plant, "plant"), st.stats()
-    assert plant["unsigned_dropped"] == 3 and plant["bad_signature_dropped"] == 3, plant
+    assert plant["refused"]["unsigned"] == 3 and plant["refused"]["bad-signature"] == 3, plant
     assert plant["setpoints_rejected"]["type_mask"] == 1, plant
     assert plant["setpoints_accepted"] == arbiter["counters"]["steps"], (plant, arbiter)
     assert arbiter["refused"]["mavlink/unsigned"] == 3 and arbiter["refused"]["mavlink/bad-signature"] == 3, arbiter

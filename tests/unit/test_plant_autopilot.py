@@ -10,11 +10,12 @@ import math
 import numpy as np
 import pytest
 
+from arbiter.io.cli import ConfigError
 from arbiter.io.mavlink import MAV_CMD_SIM_RESET, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink
 from tests.support.telemetry import assert_units_and_signs
 from plant_sim.autopilot import (COPY_ANSWER_INTERVAL, MODE_FAILSAFE, MODE_HOLD, MODE_OFFBOARD, Ack, Autopilot, Echo,
                                  Heartbeat, Log, StatusText, Telemetry, check_reset, check_setpoint)
-from plant_sim.config import ConfigError, VehicleConfig
+from plant_sim.config import VehicleConfig
 from plant_sim.dynamics import AltitudeDynamics
 
 GROUND = (1, 191)  # who sends the commands (and gets the acks)
