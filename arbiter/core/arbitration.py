@@ -51,7 +51,7 @@ from .events import (Action, Event, Forward, Liveliness, MavlinkRefused, Note, O
 from .propensity import OperatorPropensity
 from .sources import Sources
 from .step import StepCycle
-from .vehicle_clock import Sample as Clock, VehicleClock
+from .vehicle_clock import Verdict, VehicleClock
 from ..flipteam.scenario import Scenario, episode_x1
 from ..flipteam.tables import model_data, model_of
 from .computed import Computations
@@ -80,7 +80,7 @@ class Phase(StrEnum):
 # The phases (and the clock's verdicts) by module name: an Enum member looked up on its class costs
 # ~0.1 us in Python 3.11, and one control step looked up some twenty (bench/handle.py).
 WAITING, RESETTING, STARTING, IDLE, AWAITING, LOST, DONE = Phase
-NEW, REPEAT, STALE, RESTARTED = Clock
+NEW, REPEAT, STALE, RESTARTED = Verdict
 
 
 def reset_x1(compute: Computations, scenario: Scenario, seed: int, episode: int) -> list[float]:

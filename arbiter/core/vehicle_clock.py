@@ -15,7 +15,9 @@ from __future__ import annotations
 from enum import Enum
 
 
-class Sample(Enum):
+class Verdict(Enum):
+    """The clock's verdict on one sample (not :class:`arbiter.core.events.Sample`, a Zenoh sample)."""
+
     NEW = "new"  # later than every sample so far: act on it
     REPEAT = "repeat"  # the last sample again (lockstep: the vehicle waits for our answer)
     STALE = "stale"  # earlier than the last: a late copy, or the first of a restarted vehicle
@@ -31,24 +33,24 @@ class VehicleClock:
         self.t_heard: float | None = None  # unix time of the last sample, whatever its verdict
         self.before_reset: int | None = None  # the last sample before an acknowledged reset, until one after it
 
-    def observe(self, ms: int) -> Sample:
+    def observe(self, ms: int) -> Verdict:
         """The verdict on a sample stamped ``ms``. NEW makes it the last sample; after RESTARTED
         the clock is restarted: observe the sample again to take it."""
         if self.before_reset is not None:
             if ms >= self.before_reset:
-                return Sample.STALE  # from before the reset: the new clock started at 0
+                return Verdict.STALE  # from before the reset: the new clock started at 0
             self.before_reset = None
         last = self.last_ms
         if last is not None and ms == last:
-            return Sample.REPEAT
+            return Verdict.REPEAT
         if last is not None and ms < last:
             if self.went_back is None or ms < self.went_back:
                 self.went_back = ms  # not acted on until the next sample tells
-                return Sample.STALE
+                return Verdict.STALE
             self.restart()
-            return Sample.RESTARTED
+            return Verdict.RESTARTED
         self.last_ms, self.went_back = ms, None
-        return Sample.NEW
+        return Verdict.NEW
 
     def restart(self, reset: bool = False) -> None:
         """Forget the vehicle's clock (it restarts at 0: a reset, lost telemetry, a restart);

@@ -9,10 +9,11 @@ import pytest
 
 from arbiter.wire import protocol as P
 from arbiter.core.sources import PendingStep, Sources
-from arbiter.core.vehicle_clock import Sample, VehicleClock
+from arbiter.core.vehicle_clock import Verdict, VehicleClock
 from arbiter.evaluation import strategies as evaluation_strategies
 from arbiter.flipteam.policy import Choice
-from arbiter.flipteam.propensity import AdaptiveProfile, EpisodeCounts, pooled
+from arbiter.flipteam.estimators import EpisodeCounts, pooled
+from arbiter.flipteam.learner import AdaptiveProfile
 from arbiter.flipteam.quadrotor import double_integrator, hold_acceleration
 from arbiter.flipteam.recursion import theorem1
 from arbiter.flipteam.regime import Regime
@@ -24,27 +25,27 @@ from plant_sim.dynamics import HoldController, transition_matrices
 
 def test_vehicle_clock_new_repeat_stale_restarted():
     clock = VehicleClock()
-    assert [clock.observe(ms) for ms in (0, 100, 100, 200)] == [Sample.NEW, Sample.NEW, Sample.REPEAT, Sample.NEW]
-    assert clock.observe(100) is Sample.STALE and clock.last_ms == 200  # a late copy: not acted on
-    assert clock.observe(300) is Sample.NEW and clock.went_back is None
-    assert clock.observe(0) is Sample.STALE  # restarted? the next sample tells
-    assert clock.observe(100) is Sample.RESTARTED and clock.last_ms is None
-    assert clock.observe(100) is Sample.NEW and clock.last_ms == 100
+    assert [clock.observe(ms) for ms in (0, 100, 100, 200)] == [Verdict.NEW, Verdict.NEW, Verdict.REPEAT, Verdict.NEW]
+    assert clock.observe(100) is Verdict.STALE and clock.last_ms == 200  # a late copy: not acted on
+    assert clock.observe(300) is Verdict.NEW and clock.went_back is None
+    assert clock.observe(0) is Verdict.STALE  # restarted? the next sample tells
+    assert clock.observe(100) is Verdict.RESTARTED and clock.last_ms is None
+    assert clock.observe(100) is Verdict.NEW and clock.last_ms == 100
 
 
 def test_vehicle_clock_after_a_reset_refuses_samples_from_before_it():
     clock = VehicleClock()
-    assert [clock.observe(ms) for ms in (0, 100, 3100)] == [Sample.NEW] * 3
+    assert [clock.observe(ms) for ms in (0, 100, 3100)] == [Verdict.NEW] * 3
     clock.restart(reset=True)  # the vehicle acknowledged a reset: its clock restarts at 0
-    assert clock.observe(3100) is Sample.STALE and clock.observe(3200) is Sample.STALE  # in flight
-    assert clock.observe(0) is Sample.NEW and clock.before_reset is None
-    assert clock.observe(3100) is Sample.NEW  # later on the new clock: its own sample
+    assert clock.observe(3100) is Verdict.STALE and clock.observe(3200) is Verdict.STALE  # in flight
+    assert clock.observe(0) is Verdict.NEW and clock.before_reset is None
+    assert clock.observe(3100) is Verdict.NEW  # later on the new clock: its own sample
     clock.restart()  # lost telemetry or a restart: no reset acknowledged, nothing refused
-    assert clock.observe(5000) is Sample.NEW
+    assert clock.observe(5000) is Verdict.NEW
     clock = VehicleClock()
     clock.observe(0)
     clock.restart(reset=True)  # a reset right after a sample stamped 0: the new 0 is taken
-    assert clock.observe(0) is Sample.NEW
+    assert clock.observe(0) is Verdict.NEW
 
 
 def _step(x=(1.0, -0.5)):
