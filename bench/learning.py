@@ -42,7 +42,8 @@ import time
 import numpy as np
 
 from arbiter.evaluation.learning import LearnSettings, episode_draws, run_learning
-from arbiter.flipteam.propensity import EXPLORATIONS, OperatorTruth
+from arbiter.flipteam.names import EXPLORATIONS
+from arbiter.flipteam.operator_truth import OperatorTruth
 from arbiter.flipteam.scenario import load
 from bench.common import ROOT, conditions
 

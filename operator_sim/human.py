@@ -4,7 +4,7 @@ Given the team decision (pi_H, pi_A) for step k under authority alpha_k (eqs. 3-
 
 - under A, regime ``override`` (1, 0): the human exercises the called-for override with its own
   TRUE propensity p_k of this episode (a Bernoulli(p_k) draw; p drifts across episodes if a drift
-  is given, :class:`arbiter.flipteam.propensity.OperatorTruth`): intent ``override`` (pi_H = 1) and authority
+  is given, :class:`arbiter.flipteam.operator_truth.OperatorTruth`): intent ``override`` (pi_H = 1) and authority
   passes to H for step k, or ``idle`` (pi_H = 0) and A keeps it;
 - under A, ``handoff`` (1, 1): the human accepts deterministically: ``override``, holds authority;
 - under A, ``retain`` ((0, 0) or (0, 1)): ``idle``, unless a spontaneous override fires
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from arbiter.flipteam.authority import next_authority
-from arbiter.flipteam.propensity import OperatorTruth, override_uniform
+from arbiter.flipteam.operator_truth import OperatorTruth, override_uniform
 
 
 @dataclass(frozen=True)

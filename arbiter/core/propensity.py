@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import Policy
-from ..flipteam.propensity import (AdaptiveProfile, EpisodeCounts, PolicyGrid, SmoothedPropensity, decision_rule,
-                                   exploration_draw, pooled, solver)
+from ..flipteam.estimators import EpisodeCounts, SmoothedPropensity, decision_rule, pooled
+from ..flipteam.learner import AdaptiveProfile, PolicyGrid, exploration_draw, solver
 from ..flipteam.strategies import make_policy
 from ..flipteam.tables import grid_data, grid_of, policy_data, policy_of, thresholds_data, thresholds_of
 from .computed import Computations

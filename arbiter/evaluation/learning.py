@@ -1,9 +1,9 @@
 """The learning arbiter offline: episodes in sequence, the learner against the oracle and the fixed
 belief on the same draws (``flipteam learn``, bench/learning.py).
 
-The learner is :class:`arbiter.flipteam.propensity.AdaptiveProfile` in learning mode, the live
+The learner is :class:`arbiter.flipteam.learner.AdaptiveProfile` in learning mode, the live
 ``--learn`` arbiter's own implementation: at each episode's start it picks a policy of a
-:class:`~arbiter.flipteam.propensity.PolicyGrid` from the discounted pooled posterior, flies one
+:class:`~arbiter.flipteam.learner.PolicyGrid` from the discounted pooled posterior, flies one
 episode, counts its opportunities and discounts. The *oracle* flies, in each episode, the optimum
 solved for that episode's true profile; the *fixed* belief flies the optimum of the believed
 model throughout. All three see the same x_1 and override uniforms (common random numbers): the
@@ -18,8 +18,10 @@ import numpy as np
 
 from ..flipteam.model import TeamModel
 from ..flipteam.names import EPISODE_FORGETTING, FORGETTING
-from ..flipteam.propensity import (THOMPSON_FIRST, AdaptiveProfile, EpisodeCounts, OperatorTruth, PolicyGrid,
-                                   override_uniform, solver)
+from ..flipteam.estimators import EpisodeCounts
+from ..flipteam.learner import AdaptiveProfile, PolicyGrid, solver
+from ..flipteam.names import THOMPSON_FIRST
+from ..flipteam.operator_truth import OperatorTruth, override_uniform
 from ..flipteam.scenario import episode_x1
 from .montecarlo import Draws, simulate
 

@@ -47,7 +47,7 @@ class Trajectories:
     stage: np.ndarray  # (N, L+1)
     is_H: np.ndarray  # (N, L+1)
     codes: np.ndarray  # (N, L) regime codes
-    opportunities: np.ndarray  # (N, L) override called for under A (see flipteam.propensity)
+    opportunities: np.ndarray  # (N, L) override called for under A (see flipteam.estimators)
     exercised: np.ndarray  # (N, L) the override draw came through
 
     @property

@@ -2,7 +2,7 @@
 
 The names, the start authority and the policy of each are :mod:`arbiter.flipteam.strategies`'
 (:class:`Strategy`, :func:`policy_for`); this module runs them on Monte Carlo draws, including
-``flipteam-adaptive`` (:class:`arbiter.flipteam.propensity.AdaptiveProfile` in batches).
+``flipteam-adaptive`` (:class:`arbiter.flipteam.learner.AdaptiveProfile` in batches).
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import numpy as np
 from ..flipteam.model import TeamModel
 from ..flipteam.optimum import solve_optimum
 from ..flipteam.policy import OptimalPolicy
-from ..flipteam.propensity import AdaptiveProfile, EpisodeCounts
+from ..flipteam.estimators import EpisodeCounts
+from ..flipteam.learner import AdaptiveProfile
 from ..flipteam.names import Strategy
 from ..flipteam.strategies import Solved, policy_for
 from .montecarlo import Draws, Trajectories, simulate

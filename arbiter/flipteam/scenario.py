@@ -5,7 +5,7 @@ A scenario file is a model file (keys ``E B C K W G_H G_A G_H_terminal G_A_termi
 plus optional metadata (``name``, ``dt``, ``description``) and a ``[task]`` table for the
 evaluation and the live vehicle (``x1_mean``, ``x1_cov``, ``target_altitude``), and an optional
 ``[operator]`` table, the simulated operator's TRUE propensity where it differs from the belief
-``p`` (``p``: a number or L values; ``drift``: a SPEC of :class:`.propensity.OperatorTruth`),
+``p`` (``p``: a number or L values; ``drift``: a SPEC of :class:`.operator_truth.OperatorTruth`),
 read by ``flipteam operator`` and the offline evaluation, never by the arbiter. A square cost
 matrix may be given as a number s, meaning s I. Unknown keys are errors: a typo must not silently
 fall back to a default.
@@ -25,7 +25,7 @@ import numpy as np
 
 from . import lqr
 from .model import ModelError, TeamModel, _as_steps, _check_cost
-from .propensity import OperatorTruth
+from .operator_truth import OperatorTruth
 
 MODEL_KEYS = {"E", "B", "C", "K", "W", "G_H", "G_A", "G_H_terminal", "G_A_terminal", "H", "A", "p",
               "horizon", "Q_H", "R_H", "Q_A", "R_A"}

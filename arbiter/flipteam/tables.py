@@ -127,14 +127,14 @@ def differences(recorded, fresh) -> Difference:
 # -- the learner's grid and Theorem 2's thresholds ----------------------------------------------
 
 def grid_data(grid) -> dict:
-    """A solved :class:`.propensity.PolicyGrid`: its thetas, odds bounds, each point's profile p
+    """A solved :class:`.learner.PolicyGrid`: its thetas, odds bounds, each point's profile p
     (the belief shifted in log-odds: exp and log) and policy."""
     return {"thetas": grid.thetas.tolist(), "clip": grid.clip, "odds_bounds": list(grid.odds_bounds),
             "p": [m.p.tolist() for m in grid.models], "policies": [policy_data(grid.policy(i)) for i in range(len(grid))]}
 
 
 def grid_of(model: TeamModel, data: dict):
-    from .propensity import PolicyGrid
+    from .learner import PolicyGrid
 
     models = [model.with_p(p) for p in data["p"]]
     policies = [policy_of(m, d) for m, d in zip(models, data["policies"])]

@@ -169,7 +169,7 @@ def offline(policy: str, scenario, seed: int, episodes: int):
 
 def p_hat_by_level(run: Run, p: np.ndarray) -> list[tuple[float, float | None, int]]:
     """Pooled p_hat (eq. 24) over the steps of each distinct true propensity: (p, p_hat, N)."""
-    from ..flipteam.propensity import pooled
+    from ..flipteam.estimators import pooled
 
     N = np.zeros(len(p), int)
     M = np.zeros(len(p), int)
@@ -302,7 +302,7 @@ def _main(argv: list[str], stop) -> int:
     learn = args.learn or args.operator_p is not None or args.operator_drift is not None
     arbiter_args, operator_args, truth = (), (), None
     if learn:
-        from ..flipteam.propensity import OperatorTruth
+        from ..flipteam.operator_truth import OperatorTruth
         from ..flipteam.scenario import drift_of
 
         try:

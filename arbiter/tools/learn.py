@@ -68,7 +68,7 @@ def _main(argv: list[str], stop) -> int:
 
     from ..evaluation.learning import LearnSettings, episode_draws, learning_figures, run_learning
     from ..flipteam.model import ModelError
-    from ..flipteam.propensity import OperatorTruth
+    from ..flipteam.operator_truth import OperatorTruth
     from ..flipteam.scenario import drift_of, load
     from ..flipteam.threshold import thresholds
 

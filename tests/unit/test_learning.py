@@ -14,8 +14,9 @@ from scipy.stats import beta as beta_dist
 from arbiter.core.arbitration import Arbiter, ArbiterConfig, ConfigurationError, Note
 from arbiter.evaluation.learning import LearnSettings, episode_draws, run_learning
 from arbiter.flipteam.model import ModelError
-from arbiter.flipteam.propensity import (AdaptiveProfile, EpisodeCounts, OperatorTruth, PolicyGrid,
-                                         SmoothedPropensity, exploration_draw, override_uniform, shifted, solver)
+from arbiter.flipteam.estimators import EpisodeCounts, SmoothedPropensity
+from arbiter.flipteam.learner import AdaptiveProfile, PolicyGrid, exploration_draw, shifted, solver
+from arbiter.flipteam.operator_truth import OperatorTruth, override_uniform
 from arbiter.flipteam.regime import Regime
 from arbiter.flipteam.scenario import load, loads
 from operator_sim.human import HumanModel

@@ -18,7 +18,8 @@ from arbiter.evaluation import montecarlo, strategies
 from arbiter.flipteam.model import ModelError, TeamModel
 from arbiter.flipteam.optimum import directions, solve_optimum
 from arbiter.flipteam.policy import OptimalPolicy
-from arbiter.flipteam.propensity import AdaptiveProfile, EpisodeCounts
+from arbiter.flipteam.estimators import EpisodeCounts
+from arbiter.flipteam.learner import AdaptiveProfile
 from arbiter.flipteam.scenario import load
 from arbiter.flipteam.value import MinQuadratic, outer_flat
 

@@ -6,7 +6,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from tests.support.models import random_model
 
-from arbiter.flipteam import propensity, threshold
+from arbiter.flipteam import estimators, threshold
 from arbiter.flipteam.scenario import load
 
 
@@ -37,7 +37,7 @@ def test_episode_counts_converge_to_true_p(p_true, seed):
     policy calls for one at step k in a random share of episodes. eq. 24 -> p_k (binomial bound)."""
     rng = np.random.default_rng(seed)
     p_true = np.array(p_true)
-    est = propensity.EpisodeCounts(len(p_true), prior=0.5)
+    est = estimators.EpisodeCounts(len(p_true), prior=0.5)
     episodes = 4000
     called = rng.random((episodes, len(p_true))) < 0.5
     exercised = rng.random((episodes, len(p_true))) < p_true
@@ -48,11 +48,11 @@ def test_episode_counts_converge_to_true_p(p_true, seed):
 
 
 def test_episode_counts_single_observations_and_prior():
-    est = propensity.EpisodeCounts(3, prior=[0.2, 0.5, 0.9], prior_weight=0.0)
+    est = estimators.EpisodeCounts(3, prior=[0.2, 0.5, 0.9], prior_weight=0.0)
     est.observe(1, True)
     est.observe(1, False)
     assert est.p_hat.tolist() == [0.5, 0.5, 0.9]  # eq. 24 where seen, the prior elsewhere
-    beta = propensity.EpisodeCounts(1, prior=0.5, prior_weight=2.0)
+    beta = estimators.EpisodeCounts(1, prior=0.5, prior_weight=2.0)
     beta.observe(1, True)
     assert beta.p_hat[0] == pytest.approx((1 + 1.0) / 3)
 
@@ -71,7 +71,7 @@ def smoothed_mean_moments(p: float, lam: float, p0: float, t0: int, n: int) -> t
 
 
 def smoothed_trace_mean(p: float, lam: float, rng, t0: int, n: int, p0: float = 0.5) -> float:
-    est = propensity.SmoothedPropensity(lam, p0=p0)
+    est = estimators.SmoothedPropensity(lam, p0=p0)
     outcomes = rng.random(t0 + n) < p
     return float(np.mean([est.update(b) for b in outcomes][t0:]))
 
@@ -104,10 +104,10 @@ def test_smoothed_estimate_spread_matches_its_derivation(p, lam):
 
 def test_smoothing_rejects_bad_lambda():
     with pytest.raises(ValueError, match="lambda"):
-        propensity.SmoothedPropensity(1.0)
+        estimators.SmoothedPropensity(1.0)
 
 
 def test_decision_rule():
-    assert propensity.decision_rule(0.7, 0.6, 0.6) == propensity.ANTICIPATE
-    assert propensity.decision_rule(0.5, 0.4, 0.6) == propensity.STATE_DEPENDENT
-    assert propensity.decision_rule(0.3, 0.6, 0.6) == propensity.ALERT
+    assert estimators.decision_rule(0.7, 0.6, 0.6) == estimators.ANTICIPATE
+    assert estimators.decision_rule(0.5, 0.4, 0.6) == estimators.STATE_DEPENDENT
+    assert estimators.decision_rule(0.3, 0.6, 0.6) == estimators.ALERT
