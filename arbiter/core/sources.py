@@ -73,6 +73,10 @@ class OperatorSource:
         self.tokens.discard(key)
         return "operator lost (liveliness token gone)" + (" while holding authority" if holding else "")
 
+    def expired(self, step: PendingStep, now: float) -> bool:
+        """Its answer to ``step`` can no longer come in time."""
+        return now >= step.t_decided + self.timeout
+
     def offer(self, step: PendingStep, now: float, expired: bool):
         return list(step.setpoints["operator"].u) if "operator" in step.setpoints else None
 
@@ -92,6 +96,10 @@ class AutonomySource:
         self.timeout = timeout  # s for an external setpoint
         self.W = [W.tolist() for W in model.W]  # w = W_k x in floats (flipteam.arithmetic)
         self.t_heard: float | None = None
+
+    def expired(self, step: PendingStep, now: float) -> bool:
+        """An external setpoint for ``step`` can no longer come in time."""
+        return now >= step.t_decided + self.timeout
 
     def offer(self, step: PendingStep, now: float, expired: bool):
         if not self.external:
@@ -122,7 +130,8 @@ class Selection(NamedTuple):
 
 
 class Sources:
-    """The three sources of one vehicle, the checks of a setpoint, and the selection."""
+    """The three sources of one vehicle, the checks of a setpoint, and the selection. The owner
+    of the operator's and autonomy's timeouts (``operator.timeout``, ``autonomy.timeout``)."""
 
     def __init__(self, operator_timeout: float, autonomy: str, autonomy_timeout: float, u_limit: float,
                  model: TeamModel):
@@ -145,11 +154,13 @@ class Sources:
         step.setpoints[sp.source] = sp
         return None
 
-    def select(self, step: PendingStep, human_holds: bool, now: float, autonomy_expired: bool) -> Selection | None:
+    def select(self, step: PendingStep, human_holds: bool, now: float, force: bool = False) -> Selection | None:
         """The setpoint of step k from the first usable source: the operator's when the human holds
-        authority, else autonomy's, else the hold; None while external autonomy may still answer."""
+        authority, else autonomy's, else the hold; None while external autonomy may still answer
+        (within its timeout, unless ``force``: the next step is due)."""
+        expired = force or self.autonomy.expired(step, now)
         for source in (self.operator,) if human_holds else (self.autonomy, self.hold):
-            u = source.offer(step, now, autonomy_expired)
+            u = source.offer(step, now, expired)
             if u is WAIT:
                 return None
             if u is not None:

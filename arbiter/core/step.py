@@ -148,9 +148,9 @@ class StepCycle:
     def resolve(self, now: float, force: bool = False) -> bool:
         """Finish the pending step if its answers are in, or can no longer come (timeouts,
         operator gone, or ``force``: the next step is due). True if it was finished."""
-        p, c = self.pending, self.config
-        op_gone = not self.sources.operator.alive
-        op_expired = force or op_gone or now >= p.t_decided + c.operator_timeout
+        p, sources = self.pending, self.sources
+        op_gone = not sources.operator.alive
+        op_expired = force or op_gone or sources.operator.expired(p, now)
         if p.intent is None and not op_expired:
             return False
         pi_H = p.intent.pi_H if p.intent is not None else 0
@@ -165,7 +165,7 @@ class StepCycle:
             failsafe = "operator setpoint missing"
         if failsafe is not None:
             next_H = False
-        sel = self.sources.select(p, next_H, now, force or now >= p.t_decided + c.autonomy_timeout)
+        sel = sources.select(p, next_H, now, force)
         if sel is None:
             return False  # external autonomy may still answer
         self.counters["held"] += sel.source == "hold"

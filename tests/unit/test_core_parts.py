@@ -74,7 +74,11 @@ def test_sources_select_by_authority_then_hold():
     assert held.source == "hold" and held.u == [hold_acceleration(1.0, -0.5)]
     external.autonomy.t_heard = 9.9
     assert external.select(step, False, 10.0, False) is None  # fresh: it may still answer
-    assert external.select(step, False, 10.0, True).source == "hold"  # its timeout is over
+    assert external.select(step, False, 10.0, True).source == "hold"  # forced: the next step is due
+    external.autonomy.t_heard = 10.1
+    assert external.select(step, False, 10.2, False) is None  # within its own timeout (0.25 s)
+    assert external.select(step, False, 10.25, False).source == "hold"  # its timeout is over
+    assert not internal.operator.expired(step, 10.2) and internal.operator.expired(step, 10.25)
     assert external.wait_limit() == internal.wait_limit() == 0.25
 
 
