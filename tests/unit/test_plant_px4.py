@@ -1,0 +1,210 @@
+"""Unit tests of plant_sim/px4.py, the PX4 v1.14 emulation: pure, with invented (sim) times."""
+
+import pytest
+
+from arbiter.io import autopilots as ap
+from arbiter.io.mavlink import SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink
+from plant_sim.px4 import LANDED, Px4
+
+GCS = (1, 191)
+ACK = mavlink.MAV_RESULT_ACCEPTED
+REJ = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+
+def sp(afz, mask=TYPE_MASK_ACCELERATION):
+    return SET_POSITION_TARGET_LOCAL_NED.fields(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0, 0, 0, 0,
+                                                0.0, 0.0, afz, 0, 0)
+
+
+def of(out, kind):
+    return [o for o in out if isinstance(o, kind)]
+
+
+def acks(out):
+    return [a.result for a in of(out, ap.CommandAck)]
+
+
+def texts(out):
+    return [t.text for t in of(out, ap.StatusText)]
+
+
+def stream(v, t0, t1, afz=0.0, rate=10.0):
+    """Setpoints at ``rate`` from t0 to t1, the clock ticking between them; returns everything sent."""
+    out, k = [], 0
+    while t0 + k / rate <= t1 + 1e-9:
+        t = t0 + k / rate
+        out += v.on_timer(t) + v.on_setpoint(t, sp(afz))
+        k += 1
+    return out
+
+
+def set_mode(v, now, name):
+    return v.on_command(now, mavlink.MAV_CMD_DO_SET_MODE, ap.set_mode_command(ap.PX4, name), GCS)
+
+
+def arm(v, now, action=1.0, force=0.0):
+    return v.on_command(now, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (action, force), GCS)
+
+
+def flying(**kw):
+    """Armed in OFFBOARD at 10 m, the stream running until t = 2 s."""
+    v = Px4(initial_altitude=10.0, **kw)
+    v.start(0.0)
+    stream(v, 0.0, 2.0)
+    assert acks(set_mode(v, 2.0, "OFFBOARD")) == [ACK] and v.mode == "OFFBOARD"
+    return v
+
+
+def test_starts_landed_disarmed_at_zero_in_posctl():
+    v = Px4()
+    out = v.start(0.0)
+    hb = of(out, ap.Heartbeat)[0]
+    assert (hb.autopilot, hb.type) == (12, ap.MAV_TYPE_QUADROTOR)
+    assert not ap.is_armed(hb.base_mode) and ap.mode_name(ap.PX4, hb.custom_mode) == "POSCTL"
+    assert of(out, ap.ExtendedSysState) == [ap.ExtendedSysState(LANDED)] and v.air.x[0] == 0.0
+
+
+def test_arming_sets_the_armed_bit():
+    v = Px4()
+    v.start(0.0)
+    out = arm(v, 0.1)
+    assert acks(out) == [ACK] and texts(out) == ["Armed by external command"]
+    assert ap.is_armed(v.heartbeat().base_mode)
+
+
+def test_offboard_needs_more_than_one_second_of_stream_above_2_hz():
+    v = Px4()
+    v.start(0.0)
+    assert acks(set_mode(v, 0.0, "OFFBOARD")) == [REJ]
+    stream(v, 0.0, 0.9)
+    assert acks(set_mode(v, 0.9, "OFFBOARD")) == [REJ]
+    stream(v, 1.0, 1.2)
+    assert acks(set_mode(v, 1.2, "OFFBOARD")) == [ACK] and v.mode == "OFFBOARD"
+
+
+def test_a_stream_below_2_hz_is_no_proof_of_life():
+    v = Px4()
+    v.start(0.0)
+    stream(v, 0.0, 3.0, rate=1.9)
+    assert acks(set_mode(v, 3.0 - 3.0 % (1 / 1.9), "OFFBOARD")) == [REJ]
+
+
+def test_arming_in_offboard_needs_the_stream_and_land_prevents_arming():
+    v = Px4()
+    v.start(0.0)
+    stream(v, 0.0, 1.5)
+    set_mode(v, 1.5, "OFFBOARD")
+    v.on_timer(3.0)  # stream gone
+    assert acks(arm(v, 3.0)) == [REJ]
+    w = Px4()
+    w.start(0.0)
+    set_mode(w, 0.0, "LAND")
+    assert acks(arm(w, 0.1)) == [REJ] and not w.armed
+
+
+def test_accepted_for_a_mode_it_did_not_enter():
+    v = Px4()
+    v.start(0.0)
+    packed = (1.0, float(ap.PX4_MODES["OFFBOARD"]), 0.0)  # the packed word: uint8 cast gives main mode 0
+    assert acks(v.on_command(0.0, mavlink.MAV_CMD_DO_SET_MODE, packed, GCS)) == [ACK]
+    assert v.mode == "POSCTL"
+
+
+def test_set_mode_message_takes_the_packed_mode():
+    v = Px4()
+    v.start(0.0)
+    out = v.on_set_mode(0.0, *ap.set_mode_message(ap.PX4, "HOLD"), GCS)
+    assert acks(out) == [ACK] and v.mode == "LOITER"
+
+
+def test_an_upward_acceleration_setpoint_takes_off_in_offboard():
+    v = Px4()
+    v.start(0.0)
+    stream(v, 0.0, 1.5)
+    set_mode(v, 1.5, "OFFBOARD")
+    assert acks(arm(v, 1.5)) == [ACK]
+    stream(v, 1.6, 2.0, afz=0.0)
+    assert v.air.x[0] == 0.0 and v.landed_state() == LANDED
+    stream(v, 2.1, 3.0, afz=-2.0)
+    assert v.air.x[0] > 0.3 and v.landed_state() != LANDED
+
+
+@pytest.mark.parametrize("action, mode", [(0, "POSCTL"), (1, "ALTCTL"), (5, "LOITER"), (4, "LAND")])
+def test_stream_lost_for_com_of_loss_t_gives_com_obl_rc_act_and_regained_gives_offboard(action, mode):
+    v = flying()
+    v.params.set("COM_OBL_RC_ACT", action)
+    v.on_timer(2.9)
+    assert v.mode == "OFFBOARD"  # 0.9 s < COM_OF_LOSS_T = 1 s
+    out = v.on_timer(3.2)
+    assert v.mode == mode and "Failsafe activated: no offboard" in texts(out)
+    stream(v, 3.3, 3.5)
+    assert v.mode == "OFFBOARD"
+
+
+def test_com_of_loss_t_sets_the_timeout():
+    v = flying()
+    v.params.set("COM_OF_LOSS_T", 2.5)
+    v.on_timer(4.3)
+    assert v.mode == "OFFBOARD"
+    v.on_timer(4.6)
+    assert v.mode == "POSCTL"
+
+
+def sticks(v, t0, throttle_from, throttle_to):
+    out = v.on_manual_control(t0, 0, 0, throttle_from, 0)
+    for k in range(1, 6):
+        out += v.on_manual_control(t0 + 0.02 * k, 0, 0, throttle_from + (throttle_to - throttle_from) * k / 5, 0)
+    return out
+
+
+def test_sticks_do_not_take_over_from_offboard_by_default():
+    v = flying()
+    out = sticks(v, 2.0, 500, 900)
+    assert v.mode == "OFFBOARD" and texts(out) == []
+
+
+def test_sticks_take_over_with_the_offboard_bit_of_com_rc_override():
+    v = flying()
+    v.params.set("COM_RC_OVERRIDE", 3)
+    out = sticks(v, 2.0, 500, 900)
+    assert v.mode == "POSCTL" and texts(out) == ["Pilot took over using sticks"]
+    assert ap.mode_name(ap.PX4, v.heartbeat().custom_mode) == "POSCTL"
+
+
+def test_a_slow_stick_move_is_not_a_takeover():
+    v = flying()
+    v.params.set("COM_RC_OVERRIDE", 3)
+    for k in range(50):  # 10 % of travel per second, below COM_RC_STICK_OV = 30 %/s
+        v.on_manual_control(2.0 + 0.02 * k, 0, 0, 500 + k, 0)
+    assert v.mode == "OFFBOARD"
+
+
+def test_the_mode_switch_always_changes_the_mode():
+    v = flying()
+    v.on_mode_switch(2.1, "ALTCTL")
+    assert v.mode == "ALTCTL"
+
+
+def test_disarming_in_the_air_is_refused_unless_forced():
+    v = flying()
+    assert acks(arm(v, 2.1, 0.0)) == [REJ] and v.armed
+    assert acks(arm(v, 2.1, 0.0, 21196)) == [ACK] and not v.armed
+
+
+def test_offboard_flies_the_setpoint_and_hold_holds():
+    v = flying()
+    stream(v, 2.1, 3.0, afz=-1.0)
+    assert v.air.x[1] > 0.5
+    v.on_set_mode(3.0, *ap.set_mode_message(ap.PX4, "HOLD"), GCS)
+    v.on_timer(20.0)
+    assert abs(v.air.x[1]) < 0.05
+
+
+def test_land_descends_and_disarms_at_touchdown():
+    v = Px4(initial_altitude=2.0)
+    v.start(0.0)
+    assert acks(v.on_command(0.0, mavlink.MAV_CMD_NAV_LAND, (), GCS)) == [ACK]
+    out = v.on_timer(1.0)
+    assert v.landed_state() == 4 and -0.8 < v.air.x[1] < 0.0
+    out = v.on_timer(10.0)
+    assert v.air.on_ground and not v.armed and "Landing detected" in texts(out)
