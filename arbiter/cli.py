@@ -38,9 +38,9 @@ def _vector(text: str):
 
 
 def _load(args):
-    from .flipteam import scenario
+    from .io.scenario_file import load
 
-    return scenario.load(args.model)
+    return load(args.model)
 
 
 def _state_arg(model, x, flag):

@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from arbiter.evaluation.strategies import STRATEGIES, Solved, policy_for
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from bench.common import conditions, percentile
 
 

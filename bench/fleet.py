@@ -48,7 +48,7 @@ import time
 
 import numpy as np
 
-from arbiter.flipteam.scenario import load as load_scenario
+from arbiter.io.scenario_file import load as load_scenario
 from arbiter.tools.processes import cpu_seconds, free_ports
 from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, stop, task_cpu_seconds
 from bench.hiccups import Hiccups

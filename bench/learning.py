@@ -44,7 +44,7 @@ import numpy as np
 from arbiter.evaluation.learning import LearnSettings, episode_draws, run_learning
 from arbiter.flipteam.names import EXPLORATIONS
 from arbiter.flipteam.operator_truth import OperatorTruth
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from bench.common import ROOT, conditions
 
 PRONE = str(ROOT / "tests" / "scenarios" / "override-prone.toml")

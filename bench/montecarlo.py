@@ -13,7 +13,7 @@ import subprocess
 import time
 
 from arbiter.evaluation import montecarlo, strategies
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from bench.common import ROOT, bench_command, conditions, median_time
 
 

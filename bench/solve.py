@@ -15,7 +15,7 @@ import argparse
 from arbiter.flipteam.optimum import solve_optimum
 from arbiter.flipteam.policy import OptimalPolicy, StatePolicy
 from arbiter.flipteam.recursion import theorem1
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from bench.common import conditions, median_time
 from bench.models import synthetic_model
 

@@ -64,7 +64,7 @@ def _configure(argv):
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
-    from arbiter.flipteam.scenario import load
+    from arbiter.io.scenario_file import load
 
     try:
         scenario = load(args.scenario)

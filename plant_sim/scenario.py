@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from arbiter.flipteam import scenario as project_scenario
+from arbiter.io import scenario_file as project_scenario
 
 
 class ScenarioError(ValueError):

@@ -68,7 +68,7 @@ def _check_cost(name: str, M: np.ndarray) -> None:
 
 @dataclass(frozen=True, eq=False)
 class TeamModel:
-    """Validated Flip-Team LQ model; build it with :meth:`from_arrays` or ``scenario.load``."""
+    """Validated Flip-Team LQ model; build it with :meth:`from_arrays` or ``scenario.loads``."""
 
     E: np.ndarray  # (L, n, n)
     B: np.ndarray  # (L, n, m)

@@ -10,16 +10,16 @@ read by ``flipteam operator`` and the offline evaluation, never by the arbiter. 
 matrix may be given as a number s, meaning s I. Unknown keys are errors: a typo must not silently
 fall back to a default.
 
-``load("quadrotor-altitude")`` reads the packaged scenario; ``load("path/to/file.toml")`` a file.
-Every problem raises :class:`ModelError` whose one-line message names the file and the field.
+:func:`loads` parses a scenario's text and :func:`from_dict` a parsed document: the mathematics
+reads no file (a packaged scenario or a file by path: :mod:`arbiter.io.scenario_file`). Every
+problem raises :class:`ModelError` whose one-line message names the file and the field.
 """
 
 from __future__ import annotations
 
 import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
+from pathlib import PurePath
 
 import numpy as np
 
@@ -88,31 +88,6 @@ def episode_x1(mean: np.ndarray, cov: np.ndarray, seed: int, episode: int) -> np
     ``default_rng([seed, episode])`` so that it does not depend on how many episodes run."""
     rng = np.random.default_rng([int(seed), int(episode)])
     return rng.multivariate_normal(np.asarray(mean, float), np.asarray(cov, float), method="cholesky")
-
-
-def packaged() -> list[str]:
-    """Names of the scenarios shipped with the package."""
-    files = resources.files("arbiter.scenarios")
-    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
-
-
-def read_text(source: str) -> tuple[str, str]:
-    """``(label, TOML text)`` of a packaged scenario name or a file path."""
-    if source in packaged():
-        return source, resources.files("arbiter.scenarios").joinpath(source + ".toml").read_text()
-    path = Path(source)
-    if not path.is_file():
-        known = ", ".join(packaged())
-        raise ModelError(f"{source}: no such file, and not a packaged scenario (known: {known})")
-    try:
-        return str(path), path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ModelError(f"{source}: cannot read: {exc}") from None
-
-
-def load(source: str) -> Scenario:
-    """Load a packaged scenario by name, or a model/scenario TOML file by path."""
-    return loads(*read_text(source))
 
 
 def loads(label: str, text: str) -> Scenario:
@@ -215,7 +190,7 @@ def from_dict(doc: dict, label: str = "<dict>") -> Scenario:
         if "p" not in operator:
             raise ModelError("operator.p: missing (the operator's true propensity)")
         operator = operator_truth(operator["p"], operator.get("drift"), model.L)
-    name = doc.get("name", Path(label).stem)
+    name = doc.get("name", PurePath(label).stem)
     if not isinstance(name, str):
         raise ModelError("name: must be a string")
     return Scenario(name=name, model=model, dt=None if dt is None else float(dt),

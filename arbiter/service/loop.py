@@ -97,7 +97,8 @@ def _configure(argv):
     from ..core.computed import Computations
     from ..core.config import check
     from ..flipteam.model import ModelError
-    from ..flipteam.scenario import loads, read_text
+    from ..flipteam.scenario import loads
+    from ..io.scenario_file import read_text
 
     args = build_parser().parse_args(argv)
     learning = [f"--{n.replace('_', '-')}" for n in LEARN_FLAGS if getattr(args, n) is not None]

@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str], stop) -> int:
     from ..flipteam.model import ModelError
-    from ..flipteam.scenario import load
+    from ..io.scenario_file import load
 
     args = build_parser().parse_args(argv)
     if args.episodes is not None and args.episodes < 2:

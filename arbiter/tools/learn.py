@@ -69,7 +69,8 @@ def _main(argv: list[str], stop) -> int:
     from ..evaluation.learning import LearnSettings, episode_draws, learning_figures, run_learning
     from ..flipteam.model import ModelError
     from ..flipteam.operator_truth import OperatorTruth
-    from ..flipteam.scenario import drift_of, load
+    from ..flipteam.scenario import drift_of
+    from ..io.scenario_file import load
     from ..flipteam.threshold import thresholds
 
     args = build_parser().parse_args(argv)

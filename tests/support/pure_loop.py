@@ -9,7 +9,7 @@ from collections import deque
 from arbiter.wire import protocol as P
 from arbiter.core.arbitration import (Arbiter, ArbiterConfig, Forward, Liveliness, Publish, ResetAck,
                                  ResetVehicle, Sample, Telemetry, Tick)
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from operator_sim.human import HumanModel
 from plant_sim.dynamics import AltitudeDynamics
 

@@ -147,7 +147,7 @@ def test_bad_zenoh_messages_are_refused_counted_and_never_acted_on(tmp_path):
     assert refused.get("zenoh/duplicate", 0) + refused.get("zenoh/out-of-order", 0) == 5
     # Nothing acted on: the episodes are those of the offline evaluation on the same draws.
     from arbiter.tools.demo import Run, compare
-    from arbiter.flipteam.scenario import load
+    from arbiter.io.scenario_file import load
 
     eps = [e for _, e in published(st.records(), "episode")]
     row = compare(Run("state", eps, 1.0, 1, st.record), load("quadrotor-altitude"), 2)

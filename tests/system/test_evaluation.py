@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 from arbiter.evaluation import exact, montecarlo, strategies
 from arbiter.flipteam.model import TeamModel
 from arbiter.flipteam.optimum import solve_optimum
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 
 
 @pytest.fixture(scope="module")

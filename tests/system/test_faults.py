@@ -391,7 +391,7 @@ def test_a_late_copy_of_a_sample_is_stale_not_a_vehicle_restart():
     """What the duplicate-reorder link above does to the core, without I/O: the sample of step 1
     arrives once more after that of step 2. It should be refused as stale and the episode go on."""
     from arbiter.core.arbitration import Arbiter, ArbiterConfig, Forward as Fwd
-    from arbiter.flipteam.scenario import load
+    from arbiter.io.scenario_file import load
 
     core = Arbiter(load("quadrotor-altitude"), ArbiterConfig(), "arbiter-test")
     now, out = 1.0e9, []

@@ -29,7 +29,7 @@ from hypothesis import strategies as st
 from arbiter.wire import protocol as P
 from arbiter.core.arbitration import Arbiter, ArbiterConfig, Forward, Liveliness, MavlinkRefused, Sample, Telemetry
 from arbiter.tools.demo import free_port
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY,
                                 POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram)
 from arbiter.io.mavlink_link import MavlinkLink

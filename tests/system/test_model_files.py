@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from arbiter.flipteam.model import ModelError
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 
 GOOD = """
 E = [[1.0, 0.1], [0.0, 1.0]]

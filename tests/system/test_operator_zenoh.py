@@ -16,7 +16,7 @@ import zenoh
 
 from arbiter.wire import protocol as P
 from arbiter.flipteam.authority import next_authority
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from arbiter.io.zenoh_session import ZenohOptions, session
 from arbiter.tools.processes import die_with_parent, free_port
 

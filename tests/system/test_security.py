@@ -29,7 +29,7 @@ from arbiter.wire import protocol as P
 from arbiter.core.arbitration import Sample
 from arbiter.tools.demo import Run, compare
 from arbiter.tools.health import probe
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from arbiter.io.mavlink import TYPE_MASK_ACCELERATION, mavlink
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
 from tests.support.processes import ROOT, free_endpoint, free_port, start_router, stop

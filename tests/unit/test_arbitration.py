@@ -12,7 +12,8 @@ from arbiter.wire import protocol as P
 from arbiter.core.arbitration import (Arbiter, ArbiterConfig, ConfigurationError, Forward, Liveliness, Note,
                                       Publish, ResetAck, ResetVehicle, Sample, Telemetry, Tick)
 from arbiter.evaluation.montecarlo import Draws, simulate
-from arbiter.flipteam.scenario import episode_x1, load
+from arbiter.flipteam.scenario import episode_x1
+from arbiter.io.scenario_file import load
 from arbiter.flipteam.names import LivePolicy
 from arbiter.flipteam.strategies import make_policy
 from tests.support.pure_loop import PureLoop

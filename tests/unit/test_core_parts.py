@@ -17,7 +17,7 @@ from arbiter.flipteam.learner import AdaptiveProfile
 from arbiter.flipteam.quadrotor import double_integrator, hold_acceleration
 from arbiter.flipteam.recursion import theorem1
 from arbiter.flipteam.regime import Regime
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from arbiter.flipteam.names import LivePolicy, Strategy
 from arbiter.flipteam.strategies import make_policy
 from plant_sim.dynamics import HoldController, transition_matrices

@@ -156,7 +156,7 @@ def test_single_state_decide_equals_the_batch_path_on_the_paper_scenario():
     """The same on the paper scenario, the live service's model: 2000 states drawn from the
     scenario's x_1 distribution and wider, every k = 1..30, both authorities, for the state and the
     optimal policies (default directions, as the service solves them)."""
-    from arbiter.flipteam.scenario import load
+    from arbiter.io.scenario_file import load
 
     sc = load("quadrotor-altitude")
     rng = np.random.default_rng(0)

@@ -18,7 +18,8 @@ from arbiter.flipteam.estimators import EpisodeCounts, SmoothedPropensity
 from arbiter.flipteam.learner import AdaptiveProfile, PolicyGrid, exploration_draw, shifted, solver
 from arbiter.flipteam.operator_truth import OperatorTruth, override_uniform
 from arbiter.flipteam.regime import Regime
-from arbiter.flipteam.scenario import load, loads
+from arbiter.flipteam.scenario import loads
+from arbiter.io.scenario_file import load
 from operator_sim.human import HumanModel
 from tests.support.pure_loop import PureLoop
 

@@ -54,7 +54,7 @@ def test_the_guard_refuses_a_matrix_product_on_a_recorded_table(monkeypatch):
     """The guard itself: ``@``, ``np.dot`` and a sum on what the recorded tables give are refused
     (so a step that used them would fail the tests above)."""
     from arbiter.flipteam import tables
-    from arbiter.flipteam.scenario import load
+    from arbiter.io.scenario_file import load
 
     data = tables.model_data(load("quadrotor-altitude").model)
     guard(monkeypatch)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from operator_sim.human import HumanModel, validate_profile
 
 SC = load("quadrotor-altitude")

@@ -20,7 +20,7 @@ from arbiter.flipteam.optimum import directions, solve_optimum
 from arbiter.flipteam.policy import OptimalPolicy
 from arbiter.flipteam.estimators import EpisodeCounts
 from arbiter.flipteam.learner import AdaptiveProfile
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 from arbiter.flipteam.value import MinQuadratic, outer_flat
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"

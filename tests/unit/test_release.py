@@ -10,7 +10,8 @@ import pytest
 from arbiter.wire import protocol as P
 from arbiter.core.arbitration import ArbiterConfig, Forward, Note, Publish, Sample
 from arbiter.evaluation.montecarlo import Draws, simulate
-from arbiter.flipteam.scenario import episode_x1, read_text
+from arbiter.flipteam.scenario import episode_x1
+from arbiter.io.scenario_file import read_text
 from arbiter.flipteam.strategies import make_policy
 from arbiter.io import recording
 from arbiter.service.replay import replay

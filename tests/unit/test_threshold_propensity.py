@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 from tests.support.models import random_model
 
 from arbiter.flipteam import estimators, threshold
-from arbiter.flipteam.scenario import load
+from arbiter.io.scenario_file import load
 
 
 @given(st.integers(0, 2**31), st.integers(1, 5), st.integers(0, 1000))

@@ -77,7 +77,7 @@ def _bind(host: str, port: int) -> socket.socket:
 def _main(argv: list[str], stop: threading.Event) -> int:
     args = build_parser().parse_args(argv)
     from ...core.config import ArbiterConfig
-    from ...flipteam.scenario import load
+    from ...io.scenario_file import load
 
     vehicles = fleet_vehicles(args, argv)
     try:
