@@ -1,11 +1,11 @@
 """The console's two sides: Zenoh (the arbiter's keys of each vehicle, and the operator's answers)
 and the browser (one WebSocket per page), and the rules between them.
 
-Zenoh side. One session; per vehicle (:class:`Lane`) subscribers on its ``state``, ``decision``,
-``alert``, ``diagnostics`` and ``episode`` keys, each sample validated by a
-:class:`arbiter.wire.protocol.Inbox`, then held to the vehicle's arbiter (:meth:`Lane.admit`: one
-sender, and an ``x_hat`` of the scenario's length; refusals counted) and pushed to the pages that
-view that vehicle. While a page flies a vehicle (its *pilot*), an :class:`operator_sim.operator.OperatorNode`
+Zenoh side. One session; per vehicle (:class:`ConsoleVehicle`) subscribers on its ``state``,
+``decision``, ``alert``, ``diagnostics`` and ``episode`` keys, each sample validated by a
+:class:`arbiter.wire.protocol.Inbox`, then held to the vehicle's arbiter
+(:meth:`ConsoleVehicle.admit`: one sender, and an ``x_hat`` of the scenario's length; refusals
+counted) and pushed to the pages that view that vehicle. While a page flies a vehicle (its *pilot*), an :class:`operator_sim.operator.OperatorNode`
 answering with the person's inputs (:class:`.pilot.Person`) is attached to the session: it holds
 the vehicle's operator liveliness token and answers every decision on the Zenoh thread that
 delivers it, whatever the browser is doing. The token exists only while the pilot page is
@@ -72,7 +72,7 @@ class Queries:
 class Page:
     """One WebSocket: the vehicle it views, its role there, its queue of outgoing messages."""
 
-    def __init__(self, ws, lane: "Lane"):
+    def __init__(self, ws, lane: "ConsoleVehicle"):
         self.ws, self.lane = ws, lane
         self.role = "viewer"  # pilot | viewer | lapsed
         self.queue: deque[str] = deque(maxlen=QUEUE)
@@ -84,13 +84,13 @@ class Page:
 
 
 class _ArbiterInbox(P.Inbox):
-    """The protocol's Inbox, then :meth:`Lane.admit`: only the vehicle's arbiter, with an x_hat of
+    """The protocol's Inbox, then :meth:`ConsoleVehicle.admit`: only the vehicle's arbiter, with an x_hat of
     the scenario's length. Given to the pilot's OperatorNode too, so that a forged decision is
     neither shown nor answered. :meth:`receive` returns None for what ``admit`` refuses (counted
     here under its reason): the OperatorNode ignores what is neither a Refusal nor a Decision,
     without the log line per sample a Refusal gets (a forger's flood would fill stderr)."""
 
-    def __init__(self, lane: "Lane", kinds: tuple[type, ...]):
+    def __init__(self, lane: "ConsoleVehicle", kinds: tuple[type, ...]):
         super().__init__(lane.vehicle, kinds=kinds)
         self.lane = lane
         self.refusals.update(dict.fromkeys(ZENOH_REFUSALS, 0))
@@ -109,7 +109,7 @@ class _ArbiterInbox(P.Inbox):
 class _Answerer:
     """What the OperatorNode calls for each decision: the person's answer, shown to the pages."""
 
-    def __init__(self, lane: "Lane"):
+    def __init__(self, lane: "ConsoleVehicle"):
         self.lane = lane
 
     def respond_to(self, decision):
@@ -118,8 +118,9 @@ class _Answerer:
         return r
 
 
-class Lane:
-    """One vehicle: its keys, its inbox, the person who may fly it and the node answering for them."""
+class ConsoleVehicle:
+    """The console's side of one vehicle: its keys, its inbox, the person who may fly it and the node
+    answering for them (held as ``lane`` and ``Console.lanes``)."""
 
     def __init__(self, console: "Console", vehicle: str):
         self.console = console
@@ -128,7 +129,7 @@ class Lane:
         self.person = Person(console.u_limit)
         self.inbox = _ArbiterInbox(self, SHOWN)
         self._inbox_lock = threading.Lock()  # the five subscribers' callbacks may run on several Zenoh threads
-        self.arbiter: str | None = None  # the sender id of the arbiter shown (Lane.admit)
+        self.arbiter: str | None = None  # the sender id of the arbiter shown (ConsoleVehicle.admit)
         self._t_arbiter = 0.0  # when it was last heard (unix time)
         self._pin_lock = threading.Lock()  # admit: the subscribers' threads and the pilot node's
         self._told: set[str] = set()  # the refusal reasons already logged once
@@ -286,7 +287,7 @@ class Console:
         self.model, self.target = model, float(target)
         self.u_limit, self.page_timeout = float(u_limit), float(page_timeout)
         self.log = log
-        self.lanes = {v: Lane(self, v) for v in vehicles}
+        self.lanes = {v: ConsoleVehicle(self, v) for v in vehicles}
         self.vehicles = list(self.lanes)
         self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
         self.counters = {"pages": 0, "samples": 0, "dropped": 0, "pilot_lapses": 0, "selections": 0}
@@ -317,7 +318,7 @@ class Console:
 
     # ------------------------------------------------------------------ pages
 
-    def push(self, lane: Lane, *messages: dict[str, Any]) -> None:
+    def push(self, lane: ConsoleVehicle, *messages: dict[str, Any]) -> None:
         """Queue messages to every page viewing ``lane``'s vehicle (from any thread)."""
         loop = self.loop
         if loop is None or not self.pages:
@@ -328,7 +329,7 @@ class Console:
         except RuntimeError:
             pass  # the loop is closing
 
-    def _fanout(self, lane: Lane, texts: list[str]) -> None:
+    def _fanout(self, lane: ConsoleVehicle, texts: list[str]) -> None:
         for page in list(self.pages):
             if page.lane is lane:
                 for t in texts:
@@ -348,9 +349,9 @@ class Console:
                            "role": page.role, "why": why, "u_limit": self.u_limit, "target": self.target,
                            "L": self.model.L, "page_timeout": self.page_timeout})
 
-    def _take(self, page: Page, lane: Lane, other_operator: bool) -> None:
+    def _take(self, page: Page, lane: ConsoleVehicle, other_operator: bool) -> None:
         """Put ``page`` on ``lane``: its pilot if the vehicle has no operator yet (``other_operator``:
-        the answer of :meth:`Lane.other_operator`, asked off the event loop), else read-only."""
+        the answer of :meth:`ConsoleVehicle.other_operator`, asked off the event loop), else read-only."""
         with self._lock:
             old = page.lane
             if old.pilot is page:
@@ -387,7 +388,7 @@ class Console:
 
     def receive(self, page: Page, raw: str | bytes) -> str | None:
         """Act on one page message; the vehicle the page asks to turn to, if any (the caller
-        asks :meth:`Lane.other_operator` off the event loop, then calls :meth:`select`)."""
+        asks :meth:`ConsoleVehicle.other_operator` off the event loop, then calls :meth:`select`)."""
         msg = checked(self, page, raw)
         if isinstance(msg, Input):
             if page.lane.pilot is not page:

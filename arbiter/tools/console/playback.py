@@ -67,7 +67,7 @@ def timeline(directory: Path) -> list[list[Any]]:
     return out
 
 
-class _Lane:
+class _RecordedVehicle:
     def __init__(self, vehicle: str, directory: Path):
         self.vehicle, self.directory = vehicle, directory
         self.pilot = None
@@ -85,7 +85,7 @@ class Playback:
     """The interface of :class:`.bridge.Console` that :mod:`.app` uses, over recordings."""
 
     def __init__(self, directory: str | Path, *, target: float, u_limit: float, L: int):
-        self.lanes = {v: _Lane(v, p) for v, p in vehicles_of(directory).items()}
+        self.lanes = {v: _RecordedVehicle(v, p) for v, p in vehicles_of(directory).items()}
         self.vehicles = list(self.lanes)
         self.target, self.u_limit, self.L = float(target), float(u_limit), L
         self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
