@@ -32,8 +32,11 @@ rest has a module each: the configuration (:mod:`.config`), events and actions (
 the control step k from decision to setpoint (:mod:`.step`), the setpoint sources and their
 selection (:mod:`.sources`), the telemetry clock
 (:mod:`.vehicle_clock`), the state estimate (:mod:`.estimation`), the episodes' account
-(:mod:`.episode`), the operator's propensity (:mod:`.propensity`). The core imports only
-:mod:`arbiter.flipteam` beside itself.
+(:mod:`.episode`), the operator's propensity (:mod:`.propensity`), the diagnostics' format
+(:mod:`.diagnostics`). The data flow one way: the Arbiter asks its parts, each returns what it
+decided (the step cycle its actions, in order), and the Arbiter carries it on; the parts keep
+their own counters and status, which the Arbiter reads. The core imports only
+:mod:`arbiter.flipteam` (and :mod:`arbiter.wire`) beside itself.
 """
 
 from __future__ import annotations
@@ -43,10 +46,10 @@ from typing import Any
 
 from ..wire import protocol as P
 from .config import ArbiterConfig, ConfigurationError, check
-from .diagnostics import diagnostics
-from .episode import RECENT_EPISODES, Ledger
+from .diagnostics import Snapshot, counters, freshness
+from .episode import RECENT_EPISODES
 from .estimation import AltitudeEstimator
-from .events import (Action, Event, Forward, Liveliness, MavlinkRefused, Note, Outputs, Publish, ResetAck,
+from .events import (Action, Event, Forward, Liveliness, MavlinkRefused, Note, Publish, ResetAck,
                      ResetVehicle, Sample, Telemetry, Tick, VehicleHeartbeat)
 from .propensity import OperatorPropensity
 from .sources import Sources
@@ -62,9 +65,8 @@ __all__ = ["Action", "Arbiter", "ArbiterConfig", "ConfigurationError", "Event", 
            "Telemetry", "Tick", "VehicleHeartbeat"]
 
 
-#: The core's counters, in the diagnostics' order (docs/arbiter.md, "Diagnostics").
-COUNTERS = ("telemetry", "telemetry_repeats", "steps", "forwarded", "resent", "held", "clipped", "decisions",
-            "alerts", "resets", "episodes_aborted")
+#: The Arbiter's counters (the others are the step cycle's, :data:`.step.STEP_COUNTERS`).
+ARBITER_COUNTERS = ("telemetry", "telemetry_repeats", "resets", "episodes_aborted")
 
 
 class Phase(StrEnum):
@@ -91,7 +93,8 @@ def reset_x1(compute: Computations, scenario: Scenario, seed: int, episode: int)
 
 class Arbiter:
     """The arbitration core of one vehicle. ``handle(event)`` returns the actions to carry out;
-    ``next_deadline()`` is when a :class:`Tick` is next needed; ``done`` once ``episodes`` ran."""
+    ``next_deadline()`` is when a :class:`Tick` is next needed; ``done`` once ``episodes`` ran.
+    The rest is read from the parts: ``cycle`` (its ``ledger``), ``propensity``, ``sources`` ..."""
 
     def __init__(self, scenario: Scenario, config: ArbiterConfig, sender: str,
                  compute: Computations | None = None):
@@ -105,17 +108,15 @@ class Arbiter:
         self.inbox = P.Inbox(config.vehicle, max_age=config.max_age,
                              future_tolerance=config.future_tolerance, kinds=(P.Intent, P.Setpoint))
         self.outbox = P.Outbox(config.vehicle, sender)
-        self.out = Outputs(self.outbox)
         self.target = scenario.target_altitude if config.target_altitude is None else config.target_altitude
         self.estimator = AltitudeEstimator(self.target, config.measurement_sigma, config.process_noise)
         self.clock = VehicleClock()
         self.sources = Sources(config.operator_timeout, config.autonomy, config.autonomy_timeout, config.u_limit,
                                self.model)
         self.propensity = OperatorPropensity(self.model, config, self.compute)
-        self.ledger = Ledger()
-        self.counters = dict.fromkeys(COUNTERS, 0)
-        self.cycle = StepCycle(self.model, config, self.sources, self.propensity, self.out, self.counters,
-                               int(round(scenario.dt * 1000)))
+        self.cycle = StepCycle(self.model, config, self.sources, self.propensity, self.outbox, scenario.dt)
+        self.own = dict.fromkeys(ARBITER_COUNTERS, 0)  # the Arbiter's counters
+        self.out: list[Action] = []  # the actions of the event being handled
         self.phase = WAITING
         self.vehicle_mode: int | None = None
         self.shell_stats: dict[str, Any] = {}
@@ -125,23 +126,19 @@ class Arbiter:
         self.t_reset: float | None = None  # the last reset command
         self.next_diagnostics: float | None = None
 
-    # What the shells, the tools and the tests read.
+    # What the shells, the tools and the tests read (the rest: the parts, directly).
     episode = property(lambda self: self.cycle.episode)
     k = property(lambda self: self.cycle.k)
     is_H = property(lambda self: self.cycle.is_H)
     pending = property(lambda self: self.cycle.pending)
     failsafes = property(lambda self: self.cycle.failsafes)
-    believed = property(lambda self: self.propensity.believed)
-    counts = property(lambda self: self.propensity.counts)
-    results = property(lambda self: self.ledger.results)
-    episodes_done = property(lambda self: self.ledger.episodes_done)
-    totals = property(lambda self: self.ledger.totals)
+    results = property(lambda self: self.cycle.ledger.results)
     done = property(lambda self: self.phase is DONE)
+    counters = property(lambda self: counters(self.own, self.cycle.counters))  # the diagnostics' order
 
     def handle(self, ev: Event) -> list[Action]:
         """Consume one event; return the actions it causes, in order."""
-        self.out.actions = []
-        now = ev.now
+        self.out, now = [], ev.now
         if self.t_first is None:
             self.t_first, self.next_diagnostics = now, now + self.config.diagnostics_phase
         if isinstance(ev, Telemetry):
@@ -159,11 +156,11 @@ class Arbiter:
         elif isinstance(ev, Tick):
             self.shell_stats = dict(ev.stats)
         self._on_time(now)
-        return self.out.actions
+        return self.out
 
     def next_deadline(self) -> float | None:
         """The earliest time at which the core wants a :class:`Tick` (each is checked in :meth:`_on_time`)."""
-        c, pending, due, earliest = self.config, self.pending, self._telemetry_due_since(), None
+        c, pending, due, earliest = self.config, self.cycle.pending, self._telemetry_due_since(), None
         for t in (self.next_diagnostics, self._resend_due(),
                   None if pending is None else pending.t_decided + self.sources.wait_limit(),
                   self.t_reset + c.reset_timeout if self.phase is RESETTING and self.t_reset is not None else None,
@@ -175,27 +172,29 @@ class Arbiter:
 
     def _on_time(self, now: float) -> None:
         """Whatever is due at ``now``, in this order (each sees what the previous did)."""
-        c = self.config
+        c, cycle, out = self.config, self.cycle, self.out
         if self.phase is WAITING and self.clock.t_heard is not None:
             if self.sources.operator.alive or c.await_operator <= 0 or now >= self.t_first + c.await_operator:
                 self._start_episode(now)
         elif self.phase is RESETTING and now >= self.t_reset + c.reset_timeout:
-            self.out.note("vehicle did not acknowledge the reset: sending it again")
+            out.append(Note(text="vehicle did not acknowledge the reset: sending it again"))
             self._send_reset(now, again=True)
-        if self.pending is not None and now >= self.pending.t_decided + self.sources.wait_limit():
+        if cycle.pending is not None and now >= cycle.pending.t_decided + self.sources.wait_limit():
             self._resolve(now)
         resend = self._resend_due()
         if resend is not None and now >= resend:
-            self.cycle.resend(now)
+            out.append(cycle.resend(now))
         due = self._telemetry_due_since()
         if due is not None and now - due > c.telemetry_timeout:
-            self.out.note(f"telemetry lost: no sample for {c.telemetry_timeout:g} s; forwarding "
-                          f"stopped (the vehicle's failsafe holds)")
+            out.append(Note(text=f"telemetry lost: no sample for {c.telemetry_timeout:g} s; forwarding "
+                                 f"stopped (the vehicle's failsafe holds)"))
             self._abort_episode("telemetry lost")
             self.phase = LOST
-            self.cycle.alert(now, "telemetry-lost")
+            out.append(cycle.alert(now, "telemetry-lost"))
         if self.next_diagnostics is not None and now >= self.next_diagnostics:
-            self.out.publish(P.Diagnostics, now, self.k, self.episode, fields=self.diagnostics(now))
+            key_expr, payload = self.outbox.encode(P.Diagnostics, k=cycle.k, episode=cycle.episode, stamp=now,
+                                                   fields=self.diagnostics(now))
+            out.append(Publish(key=key_expr, payload=payload))
             self.next_diagnostics = max(self.next_diagnostics + c.diagnostics_period, now)
 
     def _telemetry_due_since(self) -> float | None:
@@ -210,7 +209,7 @@ class Arbiter:
         return self.cycle.resend_due(self.clock.last_ms) if self.phase is IDLE else None
 
     def _start_episode(self, now: float) -> None:
-        if self.config.episodes is not None and self.episodes_done >= self.config.episodes:
+        if self.config.episodes is not None and self.cycle.ledger.episodes_done >= self.config.episodes:
             self.phase = DONE
         elif self.config.reset_vehicle:
             self._send_reset(now)
@@ -218,10 +217,10 @@ class Arbiter:
             self.phase = STARTING
 
     def _send_reset(self, now: float, again: bool = False) -> None:
-        episode = self.episode + (0 if again else 1)
+        episode = self.cycle.episode + (0 if again else 1)
         x1 = reset_x1(self.compute, self.scenario, self.config.seed, episode)
-        self.out.emit(ResetVehicle(altitude=float(self.target + x1[0]), velocity=float(x1[1])))
-        self.counters["resets"] += 1
+        self.out.append(ResetVehicle(altitude=float(self.target + x1[0]), velocity=float(x1[1])))
+        self.own["resets"] += 1
         self.phase = RESETTING
         self.t_reset = now
 
@@ -229,31 +228,29 @@ class Arbiter:
         if self.phase is not RESETTING:
             self._refuse("mavlink/unexpected-reset-ack")
         elif not ev.accepted:
-            self.out.note("vehicle denied the reset: stopping")
+            self.out.append(Note(text="vehicle denied the reset: stopping"))
             self.phase = DONE
         else:
             self.phase = STARTING
             self.clock.restart(reset=True)  # the vehicle's clock restarts at 0
 
     def _begin_episode(self, ms: int) -> None:
-        self.cycle.begin(ms)
-        if (note := self.propensity.episode_note(self.episode)) is not None:
-            self.out.note(note)
+        self.out += self.cycle.begin(ms)
         self.phase = IDLE
         if self.config.reset_vehicle:
             self.estimator.restart()
 
     def _abort_episode(self, why: str) -> None:
-        if self.phase in (IDLE, AWAITING) and self.k >= 1:
-            self.counters["episodes_aborted"] += 1
-            self.out.note(f"episode {self.episode} aborted at step {self.k}: {why}")
+        if self.phase in (IDLE, AWAITING) and self.cycle.k >= 1:
+            self.own["episodes_aborted"] += 1
+            self.out.append(Note(text=f"episode {self.cycle.episode} aborted at step {self.cycle.k}: {why}"))
         self.cycle.abort()
 
     def _on_telemetry(self, ev: Telemetry) -> None:
-        self.counters["telemetry"] += 1
-        now, ms = ev.now, ev.time_boot_ms
+        self.own["telemetry"] += 1
+        now, ms, cycle = ev.now, ev.time_boot_ms, self.cycle
         if self.phase is LOST:
-            self.out.note("telemetry restored")
+            self.out.append(Note(text="telemetry restored"))
             self.phase = WAITING
             self.clock.restart()
             self.estimator.restart()
@@ -263,16 +260,16 @@ class Arbiter:
         last_ms = self.clock.last_ms
         verdict = self.clock.observe(ms)
         if verdict is REPEAT:
-            self.counters["telemetry_repeats"] += 1
-            if self.phase is IDLE and self.cycle.repeat_unanswered(ms, now):
-                self.cycle.resend(now)  # the vehicle still waits at the step we answered
+            self.own["telemetry_repeats"] += 1
+            if self.phase is IDLE and cycle.repeat_unanswered(ms, now):
+                self.out.append(cycle.resend(now))  # the vehicle still waits at the step we answered
             return
         if verdict is STALE:  # a late copy (a reordering link) or a restarted vehicle: the next tells
             self._refuse("telemetry/stale")
             return
         if verdict is RESTARTED:
             self._refuse("telemetry/time-went-back")
-            self.out.note(f"vehicle clock went back ({last_ms} -> {ms} ms): vehicle restarted?")
+            self.out.append(Note(text=f"vehicle clock went back ({last_ms} -> {ms} ms): vehicle restarted?"))
             self._abort_episode("vehicle restarted")
             self.estimator.restart()
             self.phase = WAITING
@@ -284,24 +281,22 @@ class Arbiter:
             self._on_time(now)
         if self.phase is STARTING:
             self._begin_episode(ms)
-        elif self.phase is AWAITING and self.cycle.due(ms, ahead=1):
+        elif self.phase is AWAITING and cycle.due(ms, ahead=1):
             self._resolve(now, force=True)  # realtime: the next step is due, decide without them
-        control = self.phase is IDLE and self.cycle.due(ms)
+        control = self.phase is IDLE and cycle.due(ms)
         if control or self.config.estimator_rate == "telemetry" or not self.estimator.initialised:
-            x = self.estimator.take(ms, self.cycle.u_applied, ev.altitude, ev.velocity)
+            x = self.estimator.take(ms, cycle.u_applied, ev.altitude, ev.velocity)
             if control:
                 self._step(now, ms, x)
 
     def _step(self, now: float, ms: int, x) -> None:
         """Step k at x_hat_k; after step L, x_{L+1} closes the episode (and may open the next)."""
-        if self.k <= self.L:
-            self.cycle.decide(now, ms, x)
-            self.phase = AWAITING
-            self._resolve(now)
+        cycle = self.cycle
+        if cycle.k <= self.L:
+            self.out += cycle.decide(now, ms, x)  # and its setpoint, if no answer is awaited
+            self.phase = AWAITING if cycle.pending is not None else IDLE
             return
-        self.ledger.record(self.cycle.finish(now, x, self.keys.episode))
-        if self.propensity.episode_ended():
-            self.out.note(f"adaptive: re-solved on p_hat after {self.episodes_done} episodes")
+        self.out += cycle.finish(now, x)
         self._start_episode(now)
         if self.phase is STARTING:  # no reset: this sample is x_1 of the next episode too
             self._begin_episode(ms)
@@ -311,10 +306,8 @@ class Arbiter:
         if ev.key != self.keys.operator_alive:
             self._refuse("liveliness/unexpected-key")
             return
-        note = self.sources.operator.token(ev.key, ev.alive, self.is_H)
-        if note is not None:
-            self.out.note(note)
-        if not ev.alive and self.pending is not None:
+        self.out += self.sources.operator.token(ev.key, ev.alive, self.cycle.is_H)
+        if not ev.alive and self.cycle.pending is not None:
             self._resolve(ev.now)
 
     def _on_sample(self, ev: Sample) -> None:
@@ -328,12 +321,21 @@ class Arbiter:
             self._resolve(ev.now)
 
     def _resolve(self, now: float, force: bool = False) -> None:
-        if self.cycle.resolve(now, force):
+        actions = self.cycle.resolve(now, force)
+        if actions is not None:
+            self.out += actions
             self.phase = IDLE
 
     def _refuse(self, reason: str) -> None:
         self.refused[reason] = self.refused.get(reason, 0) + 1
 
     def diagnostics(self, now: float) -> dict[str, Any]:
-        """What the 1 Hz diagnostics carry (see :func:`.diagnostics.diagnostics`)."""
-        return diagnostics(self, now)
+        """The 1 Hz diagnostics' fields: a :class:`.diagnostics.Snapshot` of what each part says."""
+        c, k, propensity = self.config, min(max(self.cycle.k, 1), self.L), self.propensity
+        return Snapshot(
+            phase=self.phase, step=self.cycle.status(), sources=self.sources.status(now),
+            telemetry="lost" if self.phase is LOST else freshness(self.clock.t_heard, c.telemetry_timeout, now),
+            vehicle_mode=self.vehicle_mode, policy=c.policy + (" (adaptive)" if c.adaptive else ""),
+            p_hat=propensity.p_hat, bounds=propensity.bounds(k), rule=propensity.rule(k),
+            zenoh_refused=self.inbox.refusals, accepted=self.inbox.accepted, refused=self.refused,
+            counters=self.counters, shell=self.shell_stats).fields()

@@ -97,20 +97,3 @@ class Note(_Action, kw_only=True, frozen=True, tag="note"):
 
 Action = Union[Forward, Publish, ResetVehicle, Note]
 
-
-class Outputs:
-    """The actions of one event, in order, and the publications' envelope (:class:`P.Outbox`)."""
-
-    def __init__(self, outbox) -> None:
-        self.outbox = outbox
-        self.actions: list[Action] = []
-
-    def emit(self, action: Action) -> None:
-        self.actions.append(action)
-
-    def note(self, text: str) -> None:
-        self.emit(Note(text=text))
-
-    def publish(self, kind: type, now: float, k: int, episode: int, **fields) -> None:
-        key_expr, payload = self.outbox.encode(kind, k=max(k, 0), episode=episode, stamp=now, **fields)
-        self.emit(Publish(key=key_expr, payload=payload))

@@ -22,17 +22,14 @@ from typing import NamedTuple
 import numpy as np
 
 from ..wire import protocol as P
+from .diagnostics import freshness
+from .events import Note
 from ..flipteam.arithmetic import matvec
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import Choice
 from ..flipteam.quadrotor import hold_acceleration
 
 WAIT = object()  # a source that may still answer in time
-
-
-def freshness(t_heard: float | None, timeout: float, now: float) -> str:
-    """``never``, ``fresh`` (heard within ``timeout``) or ``stale``: a source in the diagnostics."""
-    return "never" if t_heard is None else ("fresh" if now - t_heard <= timeout else "stale")
 
 
 class PendingStep:
@@ -64,14 +61,14 @@ class OperatorSource:
     def alive(self) -> bool:
         return bool(self.tokens)
 
-    def token(self, key: str, alive: bool, holding: bool) -> str | None:
-        """Its liveliness token came (``alive``) or went; what to note in the log."""
+    def token(self, key: str, alive: bool, holding: bool) -> list[Note]:
+        """Its liveliness token came (``alive``) or went; the note for the log, if any."""
         if alive:
-            note = None if self.tokens else "operator alive"
+            notes = [] if self.tokens else [Note(text="operator alive")]
             self.tokens.add(key)
-            return note
+            return notes
         self.tokens.discard(key)
-        return "operator lost (liveliness token gone)" + (" while holding authority" if holding else "")
+        return [Note(text="operator lost (liveliness token gone)" + (" while holding authority" if holding else ""))]
 
     def expired(self, step: PendingStep, now: float) -> bool:
         """Its answer to ``step`` can no longer come in time."""
@@ -169,6 +166,10 @@ class Sources:
                     u = [float(np.clip(v, -self.u_limit, self.u_limit)) for v in u]
                 return Selection(u, source.name, clipped)
         raise AssertionError("the hold always answers")  # pragma: no cover
+
+    def status(self, now: float) -> dict[str, str]:
+        """The operator's and autonomy's freshness, for the diagnostics."""
+        return {"operator": self.operator.status(now), "autonomy": self.autonomy.status(now)}
 
     def wait_limit(self) -> float:
         """How long after a decision its answers may come: the operator's, and external autonomy's."""

@@ -13,18 +13,21 @@
    counted apart from failsafes (``releases``).
    The setpoint is :meth:`.sources.Sources.select`'s; the step is accounted for
    (eq. 5, eqs. 24-25, alerts) and forwarded.
+
+The data flow one way: the :class:`arbiter.core.arbitration.Arbiter` asks, the cycle returns what
+it decided (its actions, in order), and the Arbiter carries them on. The cycle keeps its own
+counters (:data:`STEP_COUNTERS`); the Arbiter reads them, never writes them.
 """
 
 from __future__ import annotations
-
-from typing import Any
 
 import msgspec
 
 from ..wire import protocol as P
 from .config import ArbiterConfig
-from .episode import EpisodeAccount
-from .events import Forward, Outputs, Publish
+from .diagnostics import StepStatus
+from .episode import EpisodeAccount, Ledger
+from .events import Action, Forward, Note, Publish
 from .propensity import OperatorPropensity
 from .sources import PendingStep, Sources
 from ..flipteam.authority import next_authority
@@ -32,16 +35,23 @@ from ..flipteam.model import TeamModel
 from ..flipteam.regime import Regime
 
 REGIME_LABELS = {r: r.label for r in Regime}  # the wire's names, looked up at every step
+#: The cycle's counters (the rest of the diagnostics' are the Arbiter's).
+STEP_COUNTERS = ("steps", "forwarded", "resent", "held", "clipped", "decisions", "alerts")
 
 
 class StepCycle:
     """The steps of the current episode: ``episode`` (1-based, 0 before the first), ``k``,
-    alpha_k (``is_H``), the ``pending`` step, and the last setpoint forwarded."""
+    alpha_k (``is_H``), the ``pending`` step, the last setpoint forwarded, and the ``ledger`` of
+    the episodes closed. Each method that
+    acts returns its actions; ``outbox`` (the vehicle's envelope: sender, seq) encodes them."""
 
     def __init__(self, model: TeamModel, config: ArbiterConfig, sources: Sources, propensity: OperatorPropensity,
-                 out: Outputs, counters: dict[str, Any], dt_ms: int):
-        self.model, self.config, self.sources, self.propensity = model, config, sources, propensity
-        self.out, self.counters, self.dt_ms = out, counters, dt_ms
+                 outbox: P.Outbox, dt: float):
+        self.model, self.sources, self.propensity, self.outbox = model, sources, propensity, outbox
+        self.dt_ms = int(round(dt * 1000))  # a whole number of ms (config.check)
+        self.policy_name, self.resend_after = config.policy, config.resend_after
+        self.counters = dict.fromkeys(STEP_COUNTERS, 0)
+        self.ledger = Ledger()  # the episodes closed
         self.episode = 0  # episodes started
         self.k = 0
         self.is_H = False
@@ -56,14 +66,20 @@ class StepCycle:
         self.failsafes = 0  # over the run
         self.releases = 0  # over the run: the person let go (Intent "release"), not a failsafe
 
-    def begin(self, ms: int) -> None:
-        """A new episode whose x_1 is the sample stamped ``ms``."""
+    def begin(self, ms: int) -> list[Action]:
+        """A new episode whose x_1 is the sample stamped ``ms``; with ``learn``, the learner's note."""
         self.episode += 1
         self.k = 1
         self.is_H = False
         self.t0_ms = ms
         self.account = EpisodeAccount(self.model)
         self.propensity.begin_episode(self.episode)
+        note = self.propensity.episode_note(self.episode)
+        return [] if note is None else [Note(text=note)]
+
+    def status(self) -> StepStatus:
+        return StepStatus(self.episode, self.k, "H" if self.is_H else "A", self.selected, self.failsafes,
+                          self.releases, self.ledger.episodes_done)
 
     def abort(self) -> None:
         self.pending = None
@@ -73,21 +89,24 @@ class StepCycle:
         """The sample stamped ``ms`` is that of step k + ``ahead`` or later."""
         return ms >= self.t0_ms + (self.k - 1 + ahead) * self.dt_ms
 
-    def publish(self, kind: type, now: float, **fields) -> None:
-        self.out.publish(kind, now, self.k, self.episode, **fields)
-
-    def alert(self, now: float, reason: str) -> None:
+    def alert(self, now: float, reason: str) -> Publish:
         p_lower, p_upper = self.propensity.bounds(min(max(self.k, 1), self.model.L))
         self.counters["alerts"] += 1
-        self.publish(P.Alert, now, reason=reason, p_hat=self.propensity.p_hat, p_lower=p_lower, p_upper=p_upper)
+        key_expr, payload = self.outbox.encode(P.Alert, k=self.k, episode=self.episode, stamp=now, reason=reason,
+                                               p_hat=self.propensity.p_hat, p_lower=p_lower, p_upper=p_upper)
+        return Publish(key=key_expr, payload=payload)
 
-    def finish(self, now: float, x, key: str) -> P.Episode:
-        """The episode closed at x_{L+1} (the terminal cost): its summary, published on ``key``."""
-        summary = self.out.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now,
-                                       policy=self.config.policy, p_hat=self.propensity.p_hat,
-                                       **self.account.close(x, self.is_H))
-        self.out.emit(Publish(key=key, payload=P.encode(summary)))
-        return summary
+    def finish(self, now: float, x) -> list[Action]:
+        """The episode closed at x_{L+1} (the terminal cost) and recorded in the ledger: its summary
+        to publish, and the adaptive policy's note if it was re-solved."""
+        summary = self.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now,
+                                   policy=self.policy_name, p_hat=self.propensity.p_hat,
+                                   **self.account.close(x, self.is_H))
+        self.ledger.record(summary)
+        actions: list[Action] = [Publish(key=self.outbox.keys.episode, payload=P.encode(summary))]
+        if self.propensity.episode_ended():
+            actions.append(Note(text=f"adaptive: re-solved on p_hat after {self.ledger.episodes_done} episodes"))
+        return actions
 
     def resend_due(self, last_ms: int | None) -> float | None:
         """When the last setpoint is to be sent again if the vehicle's last sample (``last_ms``) is
@@ -95,7 +114,7 @@ class StepCycle:
         lf = self.last_forward
         if lf is None or lf.time_boot_ms != last_ms or self.t_forward is None:
             return None
-        return (self.t_resent or self.t_forward) + self.config.resend_after
+        return (self.t_resent or self.t_forward) + self.resend_after
 
     def repeat_unanswered(self, ms: int, now: float) -> bool:
         """A repeat of the sample stamped ``ms`` asks for the setpoint again: it is the step we
@@ -103,17 +122,20 @@ class StepCycle:
         with a repeat, and a repeat answered at once with a copy would ping-pong on a duplicating
         link)."""
         lf = self.last_forward
-        return lf is not None and lf.time_boot_ms == ms and now - (self.t_resent or self.t_forward) >= self.config.resend_after
+        return lf is not None and lf.time_boot_ms == ms and now - (self.t_resent or self.t_forward) >= self.resend_after
 
-    def resend(self, now: float) -> None:
-        # Lockstep: a lost setpoint stalls the vehicle until its 1 Hz repeat, as long as its own
-        # setpoint timeout; the vehicle takes the copy only if it still waits at that step.
-        self.out.emit(msgspec.structs.replace(self.last_forward, resend=True))
+    def resend(self, now: float) -> Forward:
+        """The last setpoint again. Lockstep: a lost setpoint stalls the vehicle until its 1 Hz
+        repeat, as long as its own setpoint timeout; the vehicle takes the copy only if it still
+        waits at that step."""
         self.counters["resent"] += 1
         self.t_resent = now  # not t_forward: a resend does not make telemetry less overdue
+        return msgspec.structs.replace(self.last_forward, resend=True)
 
-    def decide(self, now: float, ms: int, x) -> None:
-        """Step k's decision at x_hat_k, published; its answers are then awaited."""
+    def decide(self, now: float, ms: int, x) -> list[Action]:
+        """Step k's decision at x_hat_k and the state, to publish; then its answers are awaited
+        (``pending``), unless none is to be (no operator, internal autonomy): then the step is
+        resolved at once, and its setpoint follows (:meth:`resolve`)."""
         authority = "H" if self.is_H else "A"
         k, episode = self.k, self.episode
         choice = self.propensity.policy.decide(k, x, authority)
@@ -121,15 +143,16 @@ class StepCycle:
         xs = x.tolist()
         # The decision first: the operator answers it, the state is for whoever watches. Both are
         # built from the core's own values, encoded once (P.Outbox.encode_decision).
-        outbox, emit = self.out.outbox, self.out.emit
+        outbox = self.outbox
         key_expr, payload = outbox.encode_decision(k, episode, now, choice.pi_H, choice.pi_A,
                                                    REGIME_LABELS[choice.regime], authority, xs,
-                                                   self.propensity.p_hat, self.config.policy)
-        emit(Publish(key=key_expr, payload=payload))
+                                                   self.propensity.p_hat, self.policy_name)
+        decision = Publish(key=key_expr, payload=payload)
         key_expr, payload = outbox.encode_state(k, episode, now, authority, xs, (ms - self.t0_ms) / 1000.0)
-        emit(Publish(key=key_expr, payload=payload))
         self.pending = PendingStep(k, x, choice, now, ms, xs)
-
+        actions = [decision, Publish(key=key_expr, payload=payload)]
+        resolved = self.resolve(now)
+        return actions if resolved is None else actions + resolved
     def answer(self, msg: P.Intent | P.Setpoint, now: float) -> str | None:
         """File an answer to the pending step; the refusal reason if it is not one."""
         p = self.pending
@@ -145,14 +168,15 @@ class StepCycle:
         p.intent = msg
         return None
 
-    def resolve(self, now: float, force: bool = False) -> bool:
+    def resolve(self, now: float, force: bool = False) -> list[Action] | None:
         """Finish the pending step if its answers are in, or can no longer come (timeouts,
-        operator gone, or ``force``: the next step is due). True if it was finished."""
+        operator gone, or ``force``: the next step is due): its actions (notes, alerts, then the
+        setpoint forwarded); None while it is not finished."""
         p, sources = self.pending, self.sources
         op_gone = not sources.operator.alive
         op_expired = force or op_gone or sources.operator.expired(p, now)
         if p.intent is None and not op_expired:
-            return False
+            return None
         pi_H = p.intent.pi_H if p.intent is not None else 0
         release = p.intent is not None and p.intent.intent == "release"  # only filed under H
         next_H = False if release else bool(next_authority(self.is_H, pi_H, p.choice.pi_A, bool(pi_H)))
@@ -161,32 +185,33 @@ class StepCycle:
             failsafe = "operator lost" if op_gone else "operator timeout"
         elif next_H and "operator" not in p.setpoints:
             if not op_expired:
-                return False
+                return None
             failsafe = "operator setpoint missing"
         if failsafe is not None:
             next_H = False
         sel = sources.select(p, next_H, now, force)
         if sel is None:
-            return False  # external autonomy may still answer
-        self.counters["held"] += sel.source == "hold"
-        self.counters["clipped"] += sel.clipped
-        self._account(now, p, pi_H, next_H, failsafe, release)
+            return None  # external autonomy may still answer
+        counters = self.counters
+        counters["held"] += sel.source == "hold"
+        counters["clipped"] += sel.clipped
+        actions = self._account(now, p, pi_H, next_H, failsafe, release)
         fwd = Forward(episode=self.episode, k=p.k, time_boot_ms=p.time_boot_ms, u=sel.u, source=sel.source)
-        self.out.emit(fwd)
-        self.counters["forwarded"] += 1
-        self.counters["steps"] += 1
+        actions.append(fwd)
+        counters["forwarded"] += 1
+        counters["steps"] += 1
         self.last_forward, self.t_forward, self.t_resent = fwd, now, None
         self.u_applied = sel.u[0]
         self.selected = sel.source
         self.is_H = next_H
         self.k += 1
         self.pending = None
-        return True
+        return actions
 
     def _account(self, now: float, p: PendingStep, pi_H: int, next_H: bool, failsafe: str | None,
-                 release: bool = False) -> None:
-        """Cost (eq. 5), metrics, propensity estimates (eqs. 24-25) and alerts of step k."""
-        a, choice, k = self.account, p.choice, p.k
+                 release: bool = False) -> list[Action]:
+        """Cost (eq. 5), metrics, propensity estimates (eqs. 24-25) of step k; its notes and alerts."""
+        a, choice, k, actions = self.account, p.choice, p.k, []
         # h is paid when the team policy calls for the human (pi_H = 1, attempted or not, as
         # offline) and when the human acts uncalled for (a spontaneous override); a release is
         # a handoff the person makes: both agents act, h and a (pi_H = pi_A = 1).
@@ -195,15 +220,17 @@ class StepCycle:
         if release:
             a.release_steps.append(k)
             self.releases += 1
-            self.out.note(f"RELEASE episode {self.episode} step {k}: the operator let go: authority to autonomy")
+            actions.append(Note(text=f"RELEASE episode {self.episode} step {k}: the operator let go: "
+                                     f"authority to autonomy"))
         if failsafe is not None:
             a.failsafes += 1
             self.failsafes += 1
-            self.out.note(f"FAILSAFE episode {self.episode} step {k}: {failsafe}: authority to autonomy")
-            self.alert(now, f"failsafe: {failsafe}")
+            actions.append(Note(text=f"FAILSAFE episode {self.episode} step {k}: {failsafe}: authority to autonomy"))
+            actions.append(self.alert(now, f"failsafe: {failsafe}"))
         if not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is not None:
             a.opportunity(k, bool(pi_H))
             if self.propensity.observe(k, bool(pi_H)):
-                self.alert(now, "p_hat below p_lower: do not rely on the operator's overrides")
+                actions.append(self.alert(now, "p_hat below p_lower: do not rely on the operator's overrides"))
         elif not self.is_H and choice.pi_H == 0 and pi_H == 1:
             a.spontaneous += 1
+        return actions

@@ -384,7 +384,7 @@ class Service:
 
 
 def summary(core) -> str:
-    n, t = core.episodes_done, core.totals
+    n, t = core.cycle.ledger.episodes_done, core.cycle.ledger.totals
     refused = core.diagnostics(time.time())["refused"]
     if not n:
         return f"no episode finished; refused {refused or 0}"
@@ -449,13 +449,13 @@ def _main(argv, stop) -> int:
         if not args.quiet:
             log((f"{core.keys.vehicle}: " if fleet else "") + summary(core))
         d = core.diagnostics(time.time())
-        print(f"{PROG}: stats " + json.dumps({"vehicle": core.keys.vehicle, "episodes": core.episodes_done,
+        print(f"{PROG}: stats " + json.dumps({"vehicle": core.keys.vehicle, "episodes": core.cycle.ledger.episodes_done,
                                                "failsafes": core.failsafes, "refused": d["refused"],
                                                "counters": d["counters"],
                                                "worst_handle_us": round(service.worst_handle * 1e6, 1)}),
               file=sys.stderr, flush=True)
-        if core.done and core.config.episodes is not None and core.episodes_done < core.config.episodes:
-            print(f"{PROG}: error: {core.keys.vehicle} stopped after {core.episodes_done} of "
+        if core.done and core.config.episodes is not None and core.cycle.ledger.episodes_done < core.config.episodes:
+            print(f"{PROG}: error: {core.keys.vehicle} stopped after {core.cycle.ledger.episodes_done} of "
                   f"{core.config.episodes} episodes (see the log above)", file=sys.stderr)
             failed = True
     return 1 if failed else 0

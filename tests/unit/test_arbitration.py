@@ -251,7 +251,7 @@ def test_counts_learn_the_true_profile_from_overrides():
     p = np.full(30, 0.3)
     loop = PureLoop(ArbiterConfig(policy="theorem", episodes=60, reset_vehicle=True), scenario=OVERRIDE_PRONE, p_true=p)
     loop.run()
-    c = loop.core.counts
+    c = loop.core.propensity.counts
     seen = c.N > 20
     assert seen.sum() >= 3
     # eq. 24 with a Beta(1) prior of 0.5: within 4 binomial standard errors of the true p
@@ -264,8 +264,8 @@ def test_adaptive_decides_on_the_learnt_profile():
                     scenario=OVERRIDE_PRONE, p_true=np.full(30, 0.3))
     loop.run()
     core = loop.core
-    np.testing.assert_array_equal(core.believed.p, np.clip(core.counts.p_hat, 0.01, 0.99))
-    assert core.counts.N.sum() > 0 and not np.allclose(core.believed.p, core.model.p)
+    np.testing.assert_array_equal(core.propensity.believed.p, np.clip(core.propensity.counts.p_hat, 0.01, 0.99))
+    assert core.propensity.counts.N.sum() > 0 and not np.allclose(core.propensity.believed.p, core.model.p)
     assert sum(isinstance(a, Note) and a.text.startswith("adaptive") for a in loop.actions) == 2
 
 

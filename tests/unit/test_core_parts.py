@@ -123,3 +123,35 @@ def test_the_vehicle_and_the_arbiter_share_eq_26_and_the_hold():
     hold = HoldController(limit=1e9)
     for h, v in ((10.5, 0.3), (9.0, -2.0)):
         assert hold((h, v), 10.0) == hold_acceleration(h - 10.0, v)
+
+
+def test_the_diagnostics_format_what_the_parts_say_and_import_no_other_core_module():
+    """core/diagnostics.py lays the payload out (its keys in their order: the recordings replay
+    them) from a Snapshot the Arbiter fills; it imports nothing of the core, so no circle."""
+    import ast
+    from pathlib import Path
+
+    from arbiter.core import diagnostics as D
+
+    tree = ast.parse(Path(D.__file__).read_text())
+    imported = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    imported += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    assert all(not m.startswith(("arbiter", ".")) and m for m in imported), imported
+    assert all(n.level == 0 for n in ast.walk(tree) if isinstance(n, ast.ImportFrom))
+    step = D.StepStatus(episode=2, k=3, authority="H", selected="operator", failsafes=1, releases=0, episodes_done=1)
+    snap = D.Snapshot(phase="awaiting", step=step, sources={"operator": "fresh", "autonomy": "internal"},
+                      telemetry="fresh", vehicle_mode=1, policy="optimal", p_hat=0.5, bounds=(0.1, 0.9),
+                      rule="state-dependent", zenoh_refused={"stale": 2, "malformed": 0}, accepted=7,
+                      refused={"step/not-awaited": 1}, counters=D.counters(
+                          {"telemetry": 9, "telemetry_repeats": 0, "resets": 1, "episodes_aborted": 0},
+                          {"steps": 4, "forwarded": 4, "resent": 0, "held": 0, "clipped": 0, "decisions": 5,
+                           "alerts": 1}), shell={})
+    fields = snap.fields()
+    assert list(fields) == ["phase", "episode", "k", "authority", "selected", "sources", "vehicle_mode", "policy",
+                            "p_hat", "p_lower", "p_upper", "rule", "refused", "accepted", "counters", "failsafes",
+                            "episodes_done", "shell"]
+    assert fields["sources"] == {"operator": "fresh", "autonomy": "internal", "telemetry": "fresh"}
+    assert fields["refused"] == {"zenoh/stale": 2, "step/not-awaited": 1}
+    assert list(fields["counters"]) == list(D.COUNTERS) and fields["counters"]["decisions"] == 5
+    released = D.Snapshot(**{**{f: getattr(snap, f) for f in D.Snapshot.__slots__}, "step": step._replace(releases=2)})
+    assert list(released.fields())[-1] == "releases" and released.fields()["releases"] == 2
