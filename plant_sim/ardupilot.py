@@ -118,7 +118,7 @@ class ArduCopter:
         return []
 
     def on_command(self, now: float, command: int, params, requester) -> list:
-        p = [float(x) for x in params] + [0.0] * 7
+        p = [float(x) if math.isfinite(float(x)) else 0.0 for x in params] + [0.0] * 7  # MAVSDK sends NaN for unused
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result, texts = self._arm(p[0], p[1])
         elif command == mavlink.MAV_CMD_DO_SET_MODE:

@@ -25,6 +25,21 @@ def _noise_pair(text: str) -> tuple[float, float]:
     return (values[0], values[1] if len(values) == 2 else 0.0)
 
 
+def _start(text: str) -> tuple[str, float | None]:
+    """``landed``, ``airborne`` or ``airborne:H`` (H > 0, m above home)."""
+    kind, sep, height = text.partition(":")
+    if kind == "landed" and not sep:
+        return ("landed", None)
+    if kind == "airborne":
+        if not sep:
+            return ("airborne", None)
+        h = finite(height)
+        if h <= 0:
+            raise argparse.ArgumentTypeError(f"the altitude must be > 0, got {height!r}")
+        return ("airborne", h)
+    raise argparse.ArgumentTypeError(f"expected landed, airborne or airborne:H, got {text!r}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description=(
         "Simulated MAVLink 2 vehicle: 1-D quadrotor altitude, the double integrator of the paper's "
@@ -70,6 +85,18 @@ def build_parser() -> argparse.ArgumentParser:
     a("--duration", type=positive, metavar="S", default=None,
       help="stop after this many wall-clock seconds (default: run until SIGINT/SIGTERM)")
     a("--quiet", action="store_true", help="print nothing but errors")
+    e = p.add_argument_group("autopilot emulation (docs/autopilots.md)")
+    e.add_argument("--autopilot", choices=("generic", "px4", "ardupilot"), default="generic",
+                   help="generic: the paper's vehicle (default); px4: PX4 v1.14; ardupilot: ArduPilot Copter "
+                        "(both realtime or accelerated only)")
+    e.add_argument("--start", type=_start, metavar="landed|airborne[:H]", default=None,
+                   help="px4/ardupilot: landed and disarmed at h = 0 (default), or armed and flying at H m "
+                        "(default: --initial-altitude's default)")
+    e.add_argument("--param", action="append", metavar="NAME=VALUE", default=[],
+                   help="px4/ardupilot: set an autopilot parameter at boot (repeatable), e.g. COM_OF_LOSS_T=2")
+    e.add_argument("--gcs", metavar="URL", default=None,
+                   help="px4/ardupilot: a second MAVLink link for a ground station (udpout:/udpin:HOST:PORT): "
+                        "its mode commands are the RC mode switch, its MANUAL_CONTROL the sticks")
     return p
 
 
@@ -83,6 +110,11 @@ def build_config(args):
     if args.speed is not None and args.clock != "accelerated":
         raise ConfigError("--speed needs --clock accelerated")
     target = sc.target_altitude
+    start, start_altitude = args.start if args.start is not None else (None, None)
+    initial_altitude = (args.initial_altitude if args.initial_altitude is not None
+                        else (target if target is not None else 10.0))
+    if start_altitude is not None:
+        initial_altitude = start_altitude
     key = None
     if args.signing_key is not None:
         key = signing.load_key(args.signing_key)
@@ -93,14 +125,14 @@ def build_config(args):
         mavlink=args.mavlink, dt=sc.dt, clock=args.clock,
         speed=args.speed if args.speed is not None else (10.0 if args.clock == "accelerated" else 1.0),
         rate=args.rate, accel_limit=args.accel_limit, setpoint_timeout=args.setpoint_timeout,
-        initial_altitude=(args.initial_altitude if args.initial_altitude is not None
-                          else (target if target is not None else 10.0)),
+        initial_altitude=initial_altitude,
         initial_velocity=args.initial_velocity,
         hold_altitude=args.hold_altitude if args.hold_altitude is not None else target,
         process_noise=args.process_noise, measurement_noise=args.measurement_noise,
         disturbance=args.disturbance, seed=args.seed, home_amsl=args.home_amsl,
         home_lat=args.home_lat, home_lon=args.home_lon, signing_key=key, tlog=args.tlog,
-        duration=args.duration, quiet=args.quiet)
+        duration=args.duration, quiet=args.quiet, autopilot=args.autopilot, start=start,
+        params=tuple(args.param), gcs=args.gcs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,6 +178,7 @@ def _main(argv, _):
 def _serve(args, stop: _Stop) -> int:
     from .scenario import ScenarioError
     from arbiter.io.signing import KeyFileError
+    from .emulated import EmulatedVehicle
     from .vehicle import Vehicle
 
     def log(line: str) -> None:
@@ -155,7 +188,7 @@ def _serve(args, stop: _Stop) -> int:
     vehicle = None
     try:
         cfg = build_config(args)
-        vehicle = Vehicle(cfg, log=log)
+        vehicle = (EmulatedVehicle if cfg.emulated else Vehicle)(cfg, log=log)
         vehicle.open()
     except (ConfigError, ScenarioError, KeyFileError) as e:
         if vehicle is not None:
@@ -163,7 +196,8 @@ def _serve(args, stop: _Stop) -> int:
         raise ConfigError(str(e).splitlines()[0]) from None  # one line, whichever of the three
     stop.vehicle = vehicle
     try:
-        log(f"system 1/1 on {cfg.mavlink}, clock {cfg.clock}"
+        log(f"system 1/1 on {cfg.mavlink}" + (f", {cfg.autopilot} ({cfg.start or 'landed'})" if cfg.emulated else "")
+            + (f", gcs {cfg.gcs}" if cfg.gcs else "") + f", clock {cfg.clock}"
             + (f" x{cfg.speed:g}" if cfg.clock == "accelerated" else "")
             + f", dt {cfg.dt:g} s, rate {cfg.rate:g} Hz, signing {'on' if cfg.signing_key else 'off'}")
         if not stop.requested:

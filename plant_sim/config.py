@@ -14,11 +14,16 @@ from arbiter.io.mavlink import MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY
 
 from .dynamics import validate_accel_limit
 
-__all__ = ["CLOCKS", "VehicleConfig"]
+__all__ = ["AUTOPILOTS", "CLOCKS", "STARTS", "VehicleConfig"]
 
 #: realtime: sim time follows the wall clock; accelerated: ``speed`` times faster; lockstep: one
 #: step of dt per accepted setpoint (the controller sets the pace)
 CLOCKS = ("realtime", "accelerated", "lockstep")
+#: generic: the paper's vehicle (its own dialect, docs/wire.md); px4, ardupilot: their autopilot,
+#: emulated (plant_sim/px4.py, plant_sim/ardupilot.py, shell plant_sim/emulated.py)
+AUTOPILOTS = ("generic", "px4", "ardupilot")
+#: px4/ardupilot: landed and disarmed at h = 0, or airborne (armed, flying) at initial_altitude
+STARTS = ("landed", "airborne")
 
 
 @dataclass
@@ -46,6 +51,15 @@ class VehicleConfig:
     tlog: str | None = None
     duration: float | None = None  # s of wall clock; None: forever
     quiet: bool = False
+    autopilot: str = "generic"
+    start: str | None = None  # px4/ardupilot: "landed" (default) or "airborne" at initial_altitude
+    params: tuple[str, ...] = ()  # px4/ardupilot: NAME=VALUE, in order (--param)
+    gcs: str | None = None  # px4/ardupilot: the ground station's (safety pilot's) MAVLink URL
+
+    @property
+    def emulated(self) -> bool:
+        """px4 or ardupilot: the autopilot emulations, not the generic vehicle."""
+        return self.autopilot != "generic"
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` (one line naming the field) unless every field is usable."""
@@ -55,6 +69,9 @@ class VehicleConfig:
 
         if self.clock not in CLOCKS:
             raise ConfigError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+        if self.autopilot not in AUTOPILOTS:
+            raise ConfigError(f"autopilot must be one of {', '.join(AUTOPILOTS)}, got {self.autopilot!r}")
+        self._validate_profile()
         positive("dt", self.dt)
         if abs(self.dt * 1000.0 - round(self.dt * 1000.0)) > 1e-9 or round(self.dt * 1000.0) < 1:
             # time_boot_ms = k * dt * 1000 must be an exact integer for every step k
@@ -91,3 +108,19 @@ class VehicleConfig:
             positive("duration", self.duration)
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ConfigError("signing key must be 32 bytes")
+
+    def _validate_profile(self) -> None:
+        if not self.emulated:
+            for flag, value in (("--start", self.start), ("--param", self.params), ("--gcs", self.gcs)):
+                if value:
+                    raise ConfigError(f"{flag} needs --autopilot px4 or ardupilot")
+            return
+        if self.clock == "lockstep":
+            raise ConfigError(f"--autopilot {self.autopilot} runs on --clock realtime or accelerated, "
+                              "not lockstep (a real autopilot does not wait for its setpoints)")
+        if self.start not in (None,) + STARTS:
+            raise ConfigError(f"start must be one of {', '.join(STARTS)}, got {self.start!r}")
+        if self.start == "airborne" and not (math.isfinite(self.initial_altitude) and self.initial_altitude > 0):
+            raise ConfigError(f"--start airborne needs an altitude > 0, got {self.initial_altitude!r}")
+        if self.gcs is not None and self.gcs == self.mavlink:
+            raise ConfigError(f"--gcs {self.gcs!r} is the --mavlink link; give the ground station its own")

@@ -181,7 +181,7 @@ class Px4:
 
     def on_command(self, now: float, command: int, params, requester) -> list:
         """COMMAND_LONG: ARM_DISARM (400), DO_SET_MODE (176), NAV_LAND (21); others UNSUPPORTED."""
-        p = [float(x) for x in params] + [0.0] * 7
+        p = [float(x) if math.isfinite(float(x)) else 0.0 for x in params] + [0.0] * 7  # MAVSDK sends NaN for unused
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result, texts = self._arm(now, p[0], p[1])
         elif command == mavlink.MAV_CMD_DO_SET_MODE:

@@ -312,12 +312,13 @@ def _open_tlog(path: str) -> TlogWriter:
         raise ConfigError(f"--tlog {path!r}: cannot write: {e.strerror or e}") from None
 
 
-def _connect(cfg: VehicleConfig):
-    """pymavlink's connection for ``cfg.mavlink``, signing set up; ConfigError with one line."""
+def _connect(cfg: VehicleConfig, url: str | None = None, flag: str = "--mavlink"):
+    """pymavlink's connection for ``url`` (default ``cfg.mavlink``), signing set up; ConfigError with one line."""
+    url = cfg.mavlink if url is None else url
     try:
-        conn = mavutil.mavlink_connection(cfg.mavlink, source_system=SYSTEM_ID, source_component=COMPONENT_ID)
+        conn = mavutil.mavlink_connection(url, source_system=SYSTEM_ID, source_component=COMPONENT_ID)
     except (OSError, ValueError) as e:
-        raise ConfigError(f"--mavlink {cfg.mavlink!r}: {getattr(e, 'strerror', None) or e}") from None
+        raise ConfigError(f"{flag} {url!r}: {getattr(e, 'strerror', None) or e}") from None
     if cfg.signing_key is not None:
         # Accept everything at the parser, then refuse unsigned/badly signed frames ourselves:
         # pymavlink would otherwise turn them into anonymous BAD_DATA and we could not tell a
