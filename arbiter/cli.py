@@ -19,7 +19,7 @@ from .io.cli import ConfigError, OneLineParser, floats, non_negative_int, positi
 # name -> (module, one line of help). numpy is imported only by the subcommands that need it, so
 # that ``flipteam health`` starts as fast as ``python -m arbiter.tools.health``.
 DELEGATED = {
-    "arbiter": ("arbiter.service.loop", "the arbitration service for one vehicle or a fleet"),
+    "arbiter": ("arbiter.service.command", "the arbitration service for one vehicle or a fleet"),
     "demo": ("arbiter.tools.demo", "vehicle, operator and arbiter on loopback, live beside offline"),
     "learn": ("arbiter.tools.learn", "the learning arbiter offline against the oracle and the fixed belief"),
     "replay": ("arbiter.service.replay", "replay a recording through the core, bit for bit"),

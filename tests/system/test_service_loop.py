@@ -90,7 +90,8 @@ def test_the_setpoint_goes_to_the_vehicle_before_the_steps_decision_is_published
     from arbiter.wire import protocol as P
     from arbiter.core.events import Forward
     from arbiter.io.mavlink_link import MavlinkLink
-    from arbiter.service.loop import Lane, Service, _configure
+    from arbiter.service.command import _configure
+    from arbiter.service.loop import Lane, Service
     from arbiter.tools.processes import free_endpoint, free_port
 
     udp, endpoint = free_port(), free_endpoint()
@@ -129,7 +130,8 @@ def test_an_episodes_log_line_waits_for_the_next_episodes_first_decision():
 
     from arbiter.wire import protocol as P
     from arbiter.io.mavlink_link import MavlinkLink
-    from arbiter.service.loop import Lane, Service, _configure
+    from arbiter.service.command import _configure
+    from arbiter.service.loop import Lane, Service
     from arbiter.tools.processes import free_endpoint, free_port
 
     udp, endpoint = free_port(), free_endpoint()
@@ -198,7 +200,8 @@ def test_a_sample_queued_while_the_loop_drains_always_gets_its_wake_up():
     import sys
     import threading
 
-    from arbiter.service.loop import Lane, Service, _configure
+    from arbiter.service.command import _configure
+    from arbiter.service.loop import Lane, Service
     from arbiter.io.mavlink_link import MavlinkLink
     from arbiter.tools.processes import free_endpoint, free_port
 
