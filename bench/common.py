@@ -3,7 +3,6 @@ conditions line, the host's steal, and child processes that never outlive the be
 
 from __future__ import annotations
 
-import contextlib
 import os
 import platform
 import signal
@@ -107,26 +106,12 @@ def bench_command(name: str, *args: str) -> list[str]:
 
 
 def spawn(argv: list[str], **kwargs) -> subprocess.Popen:
-    """Start a child in its own session (so :func:`stop` ends its whole group), from the repository
+    """Start a child in its own session (so :func:`arbiter.tools.processes.stop` ends its whole group), from the repository
     root (so ``-m bench.X`` and ``-m arbiter`` resolve), killed if the bench dies (SIGKILL included).
     ``kwargs`` go to Popen (stdout, stderr, cwd, ...); stdin is /dev/null."""
     kwargs.setdefault("cwd", ROOT)
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL, start_new_session=True,
                             preexec_fn=die_with_parent(signal.SIGKILL), **kwargs)
-
-
-def stop(proc: subprocess.Popen, timeout: float = 3.0, sig: int = signal.SIGTERM) -> int:
-    """``sig`` to the child's process group, SIGKILL after ``timeout`` s; the exit status."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, sig)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    return proc.returncode
 
 
 # ---------------------------------------------------------------------- what a figure was taken with

@@ -50,7 +50,8 @@ import numpy as np
 
 from arbiter.io.scenario_file import load as load_scenario
 from arbiter.tools.processes import cpu_seconds, free_ports
-from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, stop, task_cpu_seconds
+from arbiter.tools.processes import stop
+from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, task_cpu_seconds
 from bench.hiccups import Hiccups
 from bench.steal import DEFAULT_PERIOD_MS, Steal
 

@@ -30,7 +30,8 @@ import subprocess
 import sys
 import time
 
-from bench.common import bench_command, spawn, stop
+from arbiter.tools.processes import stop
+from bench.common import bench_command, spawn
 
 PERIOD_S = 0.001
 _FIFO_PRIORITY = 98  # below bench.steal's takers (99), above everything else

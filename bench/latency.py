@@ -56,7 +56,8 @@ import numpy as np
 
 from arbiter.io.cli import ConfigError, OneLineParser, non_negative, non_negative_int, positive, positive_int, run_command
 from arbiter.tools.processes import free_endpoint, free_port
-from bench.common import HostLoad, bench_command, checkout, percentile, session_cpu_seconds, spawn, stop, versions
+from arbiter.tools.processes import stop
+from bench.common import HostLoad, bench_command, checkout, percentile, session_cpu_seconds, spawn, versions
 from tests.support.harness import GroundLink, mavlink  # MAVLink 2, as the vehicle speaks
 
 PROG = "bench.latency"
@@ -173,7 +174,7 @@ class Harness:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.pid, signal.SIGTERM)  # all at once: they stop in parallel
         for _, p, _ in reversed(self._procs):
-            stop(p)
+            stop(p, timeout=3.0)
         self._procs.clear()
         self._sock.close()
         self._tmp.cleanup()

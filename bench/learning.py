@@ -210,7 +210,8 @@ def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int,
     import sys
 
     from arbiter.tools.processes import cpu_seconds, free_ports
-    from bench.common import HostLoad, bench_command, spawn, stop
+    from arbiter.tools.processes import stop
+    from bench.common import HostLoad, bench_command, spawn
     from bench.fleet import _Lines
 
     label = [h or "(none)" for h in halves]
@@ -256,7 +257,7 @@ def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int,
             res = {h: json.loads(vehs[h].communicate(timeout=seconds + 60)[0].strip().splitlines()[-1]) for h in order}
         finally:
             for p in procs:
-                stop(p)
+                stop(p, timeout=3.0)
         for h in (0, 1):
             rr = res[h]
             cores = (cpu1[h] - cpu0[h]) / span

@@ -31,7 +31,8 @@ import subprocess
 import sys
 import time
 
-from bench.common import bench_command, spawn, stop
+from arbiter.tools.processes import stop
+from bench.common import bench_command, spawn
 
 DEFAULT_PERIOD_MS = 20.0  # a hypervisor's slices are milliseconds: a few ms taken every tens of ms
 

@@ -14,7 +14,8 @@ import zenoh
 
 from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
 from arbiter.tools.processes import free_endpoint
-from bench.common import spawn, stop
+from arbiter.tools.processes import stop
+from bench.common import spawn
 
 SUBSCRIBER = """
 import sys, time
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             pub.undeclare()
     # Ended, not waited for: the subscriber's interpreter did not always exit after its sleep
     # (a hang in zenoh's shutdown), which left this bench waiting for ever.
-    stop(sub)
+    stop(sub, timeout=3.0)
     close_session(s)
     return 0
 

@@ -28,7 +28,8 @@ import time
 from arbiter.io.zenoh_link import ZenohLink
 from arbiter.io.zenoh_session import ZenohOptions
 from arbiter.tools.processes import free_endpoint
-from bench.common import HostLoad, conditions, spawn, spread, stop
+from arbiter.tools.processes import stop
+from bench.common import HostLoad, conditions, spawn, spread
 
 PUBLISHER = """
 import sys, time
@@ -73,7 +74,7 @@ def one(n: int, declared: bool, total: int, rate: float) -> tuple[float, int]:
             time.sleep(0.001)
         c1 = time.process_time()
     finally:
-        stop(pub)
+        stop(pub, timeout=3.0)
         link.close()
     return (1e6 * (c1 - c0) / counted if counted else float("nan")), got
 

@@ -17,7 +17,8 @@ import time
 
 from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
 from arbiter.tools.processes import free_endpoint
-from bench.common import bench_command, conditions, spawn, stop
+from arbiter.tools.processes import stop
+from bench.common import bench_command, conditions, spawn
 
 
 def subscriber(endpoint: str, lowlatency: bool) -> None:
@@ -47,7 +48,7 @@ def publisher(lowlatency: bool, seconds: float) -> tuple[int, float]:
         return puts, worst
     finally:
         proc.send_signal(signal.SIGCONT)
-        stop(proc, sig=signal.SIGKILL)
+        stop(proc, sig=signal.SIGKILL, timeout=3.0)
         close_session(s)
 
 

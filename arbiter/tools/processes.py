@@ -6,6 +6,7 @@ tests/ and bench/ import them from here.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import random
@@ -64,6 +65,40 @@ def die_with_parent(sig: int = signal.SIGTERM):
     return arm if sys.platform.startswith("linux") else None
 
 
+def stop(proc: subprocess.Popen, timeout: float = 10.0, sig: int = signal.SIGTERM, *, then: int = signal.SIGKILL,
+         read: bool = False) -> tuple[int | None, str | None]:
+    """End a child: ``sig``, ``timeout`` s for it to exit, then ``then`` (SIGKILL; SIGABRT makes a
+    child run with PYTHONFAULTHANDLER print its threads' stacks first) and wait for it. A child that
+    leads a process group of its own (started in a session of its own, as bench/common.py's
+    ``spawn`` does) is signalled as that group, so that what it started ends with it. The one way
+    the tools, the tests and the benchmarks stop a child.
+
+    Returns ``(exit status, stderr)``: the status None if it did not exit in time and ``then`` ended
+    it; with ``read`` its pipes are read meanwhile (``Popen.communicate``, so that a full pipe does
+    not hold it up) and stderr is what it wrote there, else None (its pipes are someone else's)."""
+    def send(s: int) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            if os.getpgid(proc.pid) == proc.pid != os.getpgrp():
+                os.killpg(proc.pid, s)
+            else:
+                proc.send_signal(s)
+
+    def wait(t: float | None) -> str | None:
+        if read:
+            return proc.communicate(timeout=t)[1]
+        proc.wait(t)
+        return None
+
+    if proc.poll() is None:
+        send(sig)
+    try:
+        err = wait(timeout)
+    except subprocess.TimeoutExpired:
+        send(then)
+        return None, wait(None)
+    return proc.returncode, err
+
+
 def stat_cpu_seconds(path: str) -> float | None:
     """CPU time (user + system) in a Linux ``/proc/.../stat`` file (a process's or a thread's),
     None once it has gone."""
@@ -101,17 +136,11 @@ class Child:
             if self.on_line is not None:
                 self.on_line(line)
 
-    def stop(self, timeout: float = 10.0) -> int:
-        """SIGTERM, SIGKILL after ``timeout`` s; the exit status."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+    def stop(self, timeout: float = 10.0) -> int | None:
+        """SIGTERM, SIGKILL after ``timeout`` s (:func:`stop`); the exit status, None if killed."""
+        rc, _ = stop(self.proc, timeout)
         self._reader.join(2.0)
-        return self.proc.returncode
+        return rc
 
     def cpu_seconds(self) -> float | None:
         return cpu_seconds(self.proc.pid)

@@ -1,5 +1,5 @@
 """Real processes on loopback for the router and docker tests: start, wait until a Zenoh router
-admits a session, SIGTERM, and check that nothing was left behind."""
+admits a session, stop (the tools' one way) and check that nothing was left behind."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, open_session
-from arbiter.tools.processes import die_with_parent, free_endpoint, free_port  # noqa: F401  (the tests take them from here)
+from arbiter.tools.processes import die_with_parent, free_endpoint, free_port, stop  # noqa: F401  (the tests take them from here)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -52,19 +52,12 @@ def descendants(pid: int) -> set[int]:
     return out
 
 
-def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int | None, str]:
-    """SIGTERM; return ``(exit status, stderr)``, status None if it had to be killed. Asserts that no
-    child process of it outlives it."""
+def stop_checked(proc: subprocess.Popen, timeout: float = 10.0, sig: int = signal.SIGTERM) -> tuple[int | None, str]:
+    """``sig`` (:func:`arbiter.tools.processes.stop`, SIGABRT after ``timeout`` s: PYTHONFAULTHANDLER
+    prints the threads' stacks); return ``(exit status, stderr)``, status None if it had to be
+    aborted. Asserts that no child process of it outlives it."""
     kids = descendants(proc.pid)
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        _, err = proc.communicate(timeout=timeout)
-        rc = proc.returncode
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGABRT)  # PYTHONFAULTHANDLER: the threads' stacks go to stderr
-        _, err = proc.communicate()
-        rc = None
+    rc, err = stop(proc, timeout, sig, then=signal.SIGABRT, read=True)
     orphans = [p for p in kids if Path(f"/proc/{p}").exists()]
     assert not orphans, f"left behind: {orphans}"
     return rc, err

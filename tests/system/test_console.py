@@ -20,7 +20,7 @@ from websockets.sync.client import connect
 from arbiter.core.config import ArbiterConfig
 from arbiter.tools.processes import Child, free_port
 from tests.support.console import ConsoleProcess, ConsoleStack, hello
-from tests.support.processes import ROOT, one_line_error, stop
+from tests.support.processes import ROOT, one_line_error, stop_checked
 from tests.support.stack import Stack, forwards, published, wait_until
 
 DEADLINE = 60.0
@@ -248,4 +248,4 @@ def test_with_the_routers_access_control_only_the_operator_role_flies(tmp_path):
         for _, _, con in consoles:
             con.stop()
         st.stop()
-        stop(router)
+        stop_checked(router)

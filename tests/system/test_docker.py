@@ -18,7 +18,7 @@ import pytest
 from pymavlink import mavutil
 
 from tests.support.tools import missing
-from tests.support.processes import ROOT, flipteam_command, free_port, one_line_error, start, stop, wait_for_router
+from tests.support.processes import ROOT, flipteam_command, free_port, one_line_error, start, stop_checked, wait_for_router
 
 DOCKER = ROOT / "docker"
 SERVICES = {"router", "arbiter", "plant", "operator"}
@@ -229,7 +229,7 @@ class Loopback:
 
 def stopped_cleanly(*procs):
     """SIGTERM each (last started first): exit 0 and no process left behind."""
-    results = [stop(p) for p in reversed(procs)][::-1]
+    results = [stop_checked(p) for p in reversed(procs)][::-1]
     assert all(rc == 0 for rc, _ in results), results
     return [err for _, err in results]
 

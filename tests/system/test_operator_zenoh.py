@@ -19,6 +19,7 @@ from arbiter.flipteam.authority import next_authority
 from arbiter.io.scenario_file import load
 from arbiter.io.zenoh_session import ZenohOptions, session
 from arbiter.tools.processes import die_with_parent, free_port
+from tests.support.processes import stop_checked
 
 SC = load("quadrotor-altitude")
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -28,19 +29,6 @@ def start_operator(*args: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONFAULTHANDLER="1")  # SIGABRT dumps the threads' stacks
     return subprocess.Popen([sys.executable, "-m", "operator_sim", *args], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=die_with_parent())
-
-
-def stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout=10.0):
-    """Signal the process and return (rc, stderr); kill -9 if it does not exit in time."""
-    if proc.poll() is None:
-        proc.send_signal(sig)
-    try:
-        _, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGABRT)
-        _, err = proc.communicate()
-        return None, err
-    return proc.returncode, err
 
 
 class DecisionPeer:
@@ -133,7 +121,7 @@ def test_override_rate_matches_true_propensity_and_setpoints():
         assert counts[0.7][1] == 611 and counts[0.3][1] == 180
         for p, (hits, n) in counts.items():
             assert within(hits, n, p), (p, hits, n)
-        rc, err = stop(proc)
+        rc, err = stop_checked(proc)
         assert rc == 0, err
         hits = counts[0.7][0] + counts[0.3][0]
         assert "791 decisions" in err and f"{hits} setpoints" in err, err
@@ -158,7 +146,7 @@ def test_handoff_and_idle_handling():
         # a step outside the scenario's horizon is still answered (idle), never left hanging
         i, sp = peer.decide(k=31, episode=1, authority="A", pi_H=1, pi_A=0, x_hat=x)
         assert (i.intent, sp) == ("idle", None)
-        rc, err = stop(proc, signal.SIGINT)
+        rc, err = stop_checked(proc, sig=signal.SIGINT)
         assert rc == 0, err
         assert "1 unanswerable" in err
 
@@ -176,7 +164,7 @@ def test_spontaneous_overrides_and_response_delay():
             else:
                 assert sp is None
         assert within(hits, n, 0.25), hits
-        rc, _ = stop(proc)
+        rc, _ = stop_checked(proc)
         assert rc == 0
 
 
@@ -199,7 +187,7 @@ def test_invalid_decisions_are_refused_and_counted():
         # to a refused one would come before the fence's (answer() checks that the next is it).
         i, _ = peer.decide(k=2, episode=0, authority="A", pi_H=0, pi_A=0)
         assert i.intent == "idle" and peer.intents.empty()
-        rc, err = stop(proc)
+        rc, err = stop_checked(proc)
         assert rc == 0, err
         line = err.strip().splitlines()[-1]
         assert "2 decisions" in line  # the good one and the fence
@@ -217,7 +205,7 @@ def test_kill_9_removes_liveliness_token():
 
 def test_sigterm_closes_and_removes_token():
     with operator_and_peer("--quiet") as (peer, proc):
-        rc, err = stop(proc)
+        rc, err = stop_checked(proc)
         assert rc == 0 and err == ""
         kind, _ = peer.alive.get(timeout=60)
         assert kind == zenoh.SampleKind.DELETE

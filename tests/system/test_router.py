@@ -10,7 +10,7 @@ import pytest
 
 from arbiter.tools.router import main
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, open_session, session
-from tests.support.processes import free_endpoint, one_line_error, start, start_router, stop
+from tests.support.processes import free_endpoint, one_line_error, start, start_router, stop_checked
 
 
 def put_until_received(sender, receiver, key, timeout=60.0) -> bytes:
@@ -39,7 +39,7 @@ def test_put_crosses_the_router_and_sigterm_exits_0():
         with session(opts) as a, session(opts) as b:
             assert put_until_received(a, b, "flipteam/v1/state") == b"hello"
     finally:
-        rc, err = stop(router)
+        rc, err = stop_checked(router)
     assert rc == 0, err
     assert f"listening on {ep}" in err and "stopped after" in err and "Traceback" not in err
 
@@ -51,14 +51,14 @@ def test_routers_chain_with_connect():
     try:
         b = start_router(["--listen", ep_b, "--connect", ep_a, "--quiet"], ep_b)
     except BaseException:
-        stop(a)
+        stop_checked(a)
         raise
     try:
         with session(ZenohOptions(mode="client", connect=(ep_a,))) as on_a, \
                 session(ZenohOptions(mode="client", connect=(ep_b,))) as on_b:
             put_until_received(on_b, on_a, "flipteam/v7/operator/intent")
     finally:
-        results = [stop(b), stop(a)]
+        results = [stop_checked(b), stop_checked(a)]
     assert [rc for rc, _ in results] == [0, 0] and all(err == "" for _, err in results), results
 
 
@@ -107,7 +107,7 @@ def test_users_and_acl(tmp_path):
             sub.undeclare()
         assert "flipteam/v1/decision" not in keys, keys
     finally:
-        rc, err = stop(router)
+        rc, err = stop_checked(router)
     assert rc == 0 and "(authenticated)" in err, err
     # ... and it was dropped at the router, which counted it.
     stats = json.loads(next(ln for ln in err.splitlines() if ln.startswith("flipteam router: stats "))

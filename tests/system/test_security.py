@@ -32,7 +32,7 @@ from arbiter.tools.health import probe
 from arbiter.io.scenario_file import load
 from arbiter.io.mavlink import TYPE_MASK_ACCELERATION, mavlink
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
-from tests.support.processes import ROOT, free_endpoint, free_port, start_router, stop
+from tests.support.processes import ROOT, free_endpoint, free_port, start_router, stop_checked
 from tests.support.spoof import spoofed
 from tests.support.stack import Refusals, Stack, published, stats_line, wait_until
 
@@ -285,7 +285,7 @@ def test_vehicles_are_apart_and_wrong_passwords_refused(tmp_path):
             for s in sessions.values():
                 close_session(s)
     finally:
-        rc, err = stop(router)
+        rc, err = stop_checked(router)
     assert rc == 0, err
     # Dropped at the router, and counted there (not merely late).
     assert _router_stats(err)["acl_denied_by"] == {"operator-v2 put (ingress) flipteam/v1/operator/intent": 1}, err
@@ -341,7 +341,7 @@ def test_only_the_operator_identity_commands_and_replays_are_refused(tmp_path):
     finally:
         if st is not None:
             st.stop()
-        rc, err = stop(router)
+        rc, err = stop_checked(router)
     assert st.arbiter.proc.returncode == 0, st.arbiter.tail()
     assert rc == 0, err
     assert not any(b"forged" in d for d in decisions)
