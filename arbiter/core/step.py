@@ -49,7 +49,7 @@ class StepCycle:
                  outbox: P.Outbox, dt: float):
         self.model, self.sources, self.propensity, self.outbox = model, sources, propensity, outbox
         self.dt_ms = int(round(dt * 1000))  # a whole number of ms (config.check)
-        self.policy_name, self.resend_after = config.policy, config.resend_after
+        self.policy_name, self.resend_after, self.episodes = config.policy, config.resend_after, config.episodes
         self.counters = dict.fromkeys(STEP_COUNTERS, 0)
         self.ledger = Ledger()  # the episodes closed
         self.episode = 0  # episodes started
@@ -98,12 +98,16 @@ class StepCycle:
 
     def finish(self, now: float, x) -> list[Action]:
         """The episode closed at x_{L+1} (the terminal cost) and recorded in the ledger: its summary
-        to publish, and the adaptive policy's note if it was re-solved."""
-        summary = self.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now,
-                                   policy=self.policy_name, p_hat=self.propensity.p_hat,
-                                   **self.account.close(x, self.is_H))
-        self.ledger.record(summary)
-        actions: list[Action] = [Publish(key=self.outbox.keys.episode, payload=P.encode(summary))]
+        to publish, its line for the log, and the adaptive policy's note if it was re-solved."""
+        e = self.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now,
+                             policy=self.policy_name, p_hat=self.propensity.p_hat, **self.account.close(x, self.is_H))
+        self.ledger.record(e)
+        total = f"/{self.episodes}" if self.episodes else ""
+        actions: list[Action] = [
+            Publish(key=self.outbox.keys.episode, payload=P.encode(e)),
+            Note(text=f"episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, "
+                      f"{100 * e.human_fraction:.0f} % human, p_hat = {e.p_hat:.3f}"
+                      + (f", {e.failsafes} failsafes" if e.failsafes else ""))]
         if self.propensity.episode_ended():
             actions.append(Note(text=f"adaptive: re-solved on p_hat after {self.ledger.episodes_done} episodes"))
         return actions

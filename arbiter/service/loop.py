@@ -23,7 +23,6 @@ import sys
 import threading
 import time
 
-from ..wire import protocol as P
 from ..core.events import Note, Publish, Tick  # not core.arbitration: `--help` must not load scipy
 
 PROG = "flipteam arbiter"
@@ -111,7 +110,8 @@ class Service:
         self.handle_times: list[float] = []
         self.events = 0
         self.worst_handle = 0.0
-        self.outgoing: list = []  # (core, Publish) of this wake-up, published at its end
+        self.outgoing: list = []  # the Publish actions of this wake-up, published at its end
+        self.notes: list[str] = []  # its log lines, written after them
         # Each core's next deadline, refreshed when that core has handled an event (only its own
         # events move it): the loop must not ask every core at every wake-up of a large fleet.
         self.deadlines = Deadlines()
@@ -136,34 +136,29 @@ class Service:
 
     def _execute(self, lane, actions) -> None:
         """The vehicle's actions at once, the publications once the wake-up's events (then its Ticks)
-        are handled (:meth:`_publish`): a step's setpoint goes to its vehicle before the step's
-        decision and state go on Zenoh, and before another vehicle's event of the same wake-up is
-        handled. The recording keeps the core's order (replay compares it); only the carrying out
-        is reordered."""
+        are handled, and the log lines after them (:meth:`_publish`): a step's setpoint goes to its
+        vehicle before the step's decision and state go on Zenoh, and before another vehicle's event
+        of the same wake-up is handled. The recording keeps the core's order (replay compares it);
+        only the carrying out is reordered."""
         for a in actions:
             if isinstance(a, Publish):
-                self.outgoing.append((lane.core, a))
+                self.outgoing.append(a)
             elif isinstance(a, Note):
                 if self.progress:
-                    self.log(a.text if len(self.lanes) == 1 else f"{lane.core.keys.vehicle}: {a.text}")
+                    self.notes.append(a.text if len(self.lanes) == 1 else f"{lane.core.keys.vehicle}: {a.text}")
             else:
                 lane.mav.execute(a)
 
     def _publish(self) -> None:
-        """The wake-up's publications, in the order the cores made them, then the episodes' log
-        lines: an episode's summary comes just before the next episode's first decision, which
-        must not wait for it to be decoded and written."""
-        for core, a in self.outgoing:
+        """The wake-up's publications, in the order the cores made them, then its log lines (the
+        cores' notes, an episode's line among them): an episode's summary comes just before the
+        next episode's first decision, which must not wait for the line to be written."""
+        for a in self.outgoing:
             self.zen.publish(a.key, a.payload)
-        for core, a in (self.outgoing if self.progress else ()):  # --quiet: no second pass
-            if a.key == core.keys.episode:
-                e = P.decode(a.payload)
-                total = f"/{core.config.episodes}" if core.config.episodes else ""
-                who = f"{e.vehicle} " if len(self.lanes) > 1 else ""
-                self.log(f"{who}episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, "
-                         f"{100 * e.human_fraction:.0f} % human, p_hat = {e.p_hat:.3f}"
-                         + (f", {e.failsafes} failsafes" if e.failsafes else ""))
         self.outgoing.clear()
+        for text in self.notes:
+            self.log(text)
+        self.notes.clear()
 
     def feed(self, lane, ev) -> None:
         t0 = time.perf_counter()
@@ -249,7 +244,7 @@ class Service:
                     events.sort(key=lambda pair: pair[1].now)  # stable: arrival order across the links
                 for lane, ev in events:
                     self.feed(lane, ev)
-                if self.outgoing:
+                if self.outgoing or self.notes:
                     self._publish()  # before the Ticks: a decision does not wait for the diagnostics
                 now = time.time()
                 due = self.deadlines.pop_due(now)

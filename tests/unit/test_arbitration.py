@@ -50,6 +50,20 @@ def test_without_reset_episodes_chain_on_the_same_vehicle():
     assert len(forwards) == 3 * loop.scenario.model.L  # sample L+1 is also x_1 of the next episode
 
 
+def test_each_episodes_log_line_is_the_cores_note_right_after_its_summary():
+    """The core says the episode's line (the service only writes it): the Note follows the
+    episode's publication, with its J, switches, share under H and p_hat as the summary has them."""
+    loop = PureLoop(ArbiterConfig(policy="state", episodes=2, reset_vehicle=True, seed=3))
+    res = loop.run()
+    published = [i for i, a in enumerate(loop.actions) if isinstance(a, Publish) and a.key == loop.keys.episode]
+    assert len(published) == 2
+    for i, e in zip(published, res):
+        note = loop.actions[i + 1]
+        assert isinstance(note, Note) and note.text == (
+            f"episode {e.episode}/2: J = {e.J:.3f}, {e.switches} switches, {100 * e.human_fraction:.0f} % human, "
+            f"p_hat = {e.p_hat:.3f}" + (f", {e.failsafes} failsafes" if e.failsafes else ""))
+
+
 def _drop_operator_when(loop: PureLoop, predicate):
     """Run until predicate(core) holds, then withdraw the operator's liveliness token."""
     while not predicate(loop.core):
