@@ -1,18 +1,23 @@
 """What the benchmarks share: the repository root, statistics and their formatting, the
-conditions line, the host's steal, and child processes that never outlive the bench."""
+conditions line, the host's steal, rounds alternated between the sides compared, and child
+processes that never outlive the bench: the stack (arbiter, operator, plant) on fresh loopback
+ports, a fleet's arbiter and vehicles, and groups of children stopped together."""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import platform
 import signal
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
-from arbiter.tools.processes import die_with_parent, stat_cpu_seconds
+from arbiter.tools.processes import Child, die_with_parent, free_endpoint, free_port, stat_cpu_seconds, stop
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -47,9 +52,50 @@ def spread(values, fmt: str = "{:.0f}", unit: str = "") -> str:
     return f"median {f(statistics.median(v))}{unit} ({f(v[0])}..{f(v[-1])}{unit} over {len(v)} runs)"
 
 
+def median_range(values, fmt: str = "{:.0f}", unit: str = "") -> str:
+    """``M (min..max)`` (``unit`` after the median): one figure over the rounds, ``-`` if none."""
+    v = sorted(values)
+    if not v:
+        return "-"
+    f = fmt.format
+    return f"{f(statistics.median(v))}{unit} ({f(v[0])}..{f(v[-1])})"
+
+
 def conditions() -> str:
     """The machine a figure was taken on: ``Linux x86_64, 2 cores, Python 3.12.3``."""
     return f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+# ---------------------------------------------------------------------- rounds
+
+
+def rounds_in_order(rounds: int, sides, order: str = "same"):
+    """``(round, [the sides in that round's order])`` for round 0 .. ``rounds - 1``: every side once a
+    round, so that the sides compared meet the same host. ``order``: ``same`` (A B, A B, ...),
+    ``reverse`` (A B, B A, ...: which goes first alternates) or ``rotate`` (A B C, B C A, C A B, ...:
+    each side takes each place in turn, so that a drift in the host's load falls on each alike)."""
+    sides = list(sides)
+    for rnd in range(rounds):
+        if order == "same":
+            yield rnd, list(sides)
+        elif order == "reverse":
+            yield rnd, sides[::-1] if rnd % 2 else list(sides)
+        elif order == "rotate":
+            shift = rnd % len(sides)
+            yield rnd, sides[shift:] + sides[:shift]
+        else:
+            raise ValueError(f"order {order!r}: same, reverse or rotate")
+
+
+def alternate(rounds: int, sides, run, order: str = "same") -> dict:
+    """``run(side, round)`` for every side in every round (:func:`rounds_in_order`), and each side's
+    results in round order: ``{side: [result of round 0, of round 1, ...]}`` (the sides hashable,
+    the dict in the order of ``sides``)."""
+    out: dict = {side: [] for side in sides}
+    for rnd, ordered in rounds_in_order(rounds, sides, order):
+        for side in ordered:
+            out[side].append(run(side, rnd))
+    return out
 
 
 # ---------------------------------------------------------------------- the host's steal
@@ -112,6 +158,157 @@ def spawn(argv: list[str], **kwargs) -> subprocess.Popen:
     kwargs.setdefault("cwd", ROOT)
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL, start_new_session=True,
                             preexec_fn=die_with_parent(signal.SIGKILL), **kwargs)
+
+
+def arbiter_command(*args: str) -> list[str]:
+    """The command line of ``flipteam ARGS`` as a child: ``python -m arbiter ARGS`` (run from a
+    checkout, see :func:`spawn`'s ``tree``, it is that checkout's)."""
+    return [sys.executable, "-m", "arbiter", *args]
+
+
+def spawn_piped(argv: list[str], tree: str | None = None) -> subprocess.Popen:
+    """:func:`spawn` with stdout and stderr pipes (text); ``tree``: a child of that other checkout
+    (run from it, its packages first on ``PYTHONPATH``)."""
+    kw = {} if tree is None else {"cwd": tree, "env": {**os.environ, "PYTHONPATH": tree}}
+    return spawn(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+class Lines:
+    """A process's stderr pipe, read on a thread (so the pipe never fills), searchable."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=lambda: self.lines.extend(ln.rstrip() for ln in proc.stderr), daemon=True)
+        self._t.start()
+
+    def wait_for(self, fragment: str, count: int, timeout: float) -> None:
+        """Until ``count`` lines contain ``fragment``; RuntimeError after ``timeout`` s."""
+        end = time.monotonic() + timeout
+        while sum(fragment in ln for ln in list(self.lines)) < count:
+            if time.monotonic() > end:
+                raise RuntimeError(f"waited {timeout:g} s for {count} x {fragment!r}: {self.lines[-3:]}")
+            time.sleep(0.05)
+
+    def join(self) -> list[str]:
+        """Every line, once the pipe has closed (at most 10 s)."""
+        self._t.join(10)
+        return self.lines
+
+
+class Processes:
+    """Children of :func:`spawn` (or any Popen) stopped together, also on error: ``with Processes()
+    as ps: p = ps.add(spawn(...))``. :meth:`stop` sends SIGTERM to every one still running at once
+    (they stop in parallel), then :func:`arbiter.tools.processes.stop` each, the last started first
+    (``timeout`` s, then SIGKILL)."""
+
+    def __init__(self, timeout: float = 3.0):
+        self.timeout = timeout
+        self.procs: list[subprocess.Popen] = []
+
+    def add(self, proc: subprocess.Popen) -> subprocess.Popen:
+        self.procs.append(proc)
+        return proc
+
+    def stop(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    if os.getpgid(p.pid) == p.pid:  # a session of its own (spawn): its whole group
+                        os.killpg(p.pid, signal.SIGTERM)
+                    else:
+                        p.terminate()
+        for p in reversed(self.procs):
+            stop(p, timeout=self.timeout)
+        self.procs.clear()
+
+    def __enter__(self) -> "Processes":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def start_fleet_arbiter(n: int, first: int, port: int, *flags: str, tree: str | None = None,
+                        timeout: float = 120.0) -> tuple[subprocess.Popen, Lines]:
+    """``flipteam arbiter --fleet N --fleet-start FIRST`` (vehicles v<first>..v<first + n - 1> on
+    udpin ports ``port``.., ``flags`` after: the Zenoh ones among them), of this checkout or of
+    ``tree``, and its stderr; returns once it has said it serves them (``timeout`` s)."""
+    proc = spawn_piped(arbiter_command("arbiter", "--fleet", str(n), "--fleet-start", str(first),
+                                       "--mavlink", f"udpin:127.0.0.1:{port}", *flags), tree)
+    lines = Lines(proc)
+    try:
+        lines.wait_for(f"{n} vehicles v{first}..v{first + n - 1}:", 1, timeout)
+    except RuntimeError:
+        stop(proc, timeout=3.0)
+        raise
+    return proc, lines
+
+
+def start_fleet_vehicles(n: int, base_port: int, seconds: float, warmup: float, *flags: str) -> subprocess.Popen:
+    """bench/fleet.py's vehicles mode: ``n`` simulated vehicles sending to udp ports ``base_port``..,
+    measuring for ``seconds`` after ``warmup``; :func:`fleet_vehicles_result` reads what they measured."""
+    return spawn_piped(bench_command("fleet", "--mode", "vehicles", "--n", str(n), "--base-port", str(base_port),
+                                     "--seconds", str(seconds), "--warmup", str(warmup), *flags))
+
+
+def fleet_vehicles_result(proc: subprocess.Popen, timeout: float) -> dict:
+    """The JSON the vehicles of :func:`start_fleet_vehicles` print when done (RuntimeError if they failed)."""
+    out, err = proc.communicate(timeout=timeout)
+    if proc.returncode != 0:
+        raise RuntimeError(f"vehicles exited {proc.returncode}: {err.strip().splitlines()[-1:]}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def start_fleet_operators(n: int, endpoints: str, mode: str = "peer", first: int = 1) -> subprocess.Popen:
+    """bench/fleet.py's operators mode: ``n`` simulated operators of vehicles v<first>.. in one
+    Zenoh session (``mode``, connected to the comma-separated ``endpoints``), until SIGTERM."""
+    return spawn(bench_command("fleet", "--mode", "operators", "--n", str(n), "--first", str(first),
+                               "--endpoint", endpoints, "--zenoh-mode", mode),
+                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+class Stack:
+    """The arbiter, and with :meth:`operator` and :meth:`plant` the simulated operator and vehicle,
+    as ``flipteam`` subcommands (:class:`arbiter.tools.processes.Child`: stderr kept in ``.lines``)
+    on fresh loopback ports: the arbiter's MAVLink udpin ``udp`` and Zenoh listener ``endpoint``.
+    ``with Stack(...) as st:`` stops them all at the end (:meth:`stop`)."""
+
+    def __init__(self, *arbiter_args: str):
+        self.udp, self.endpoint = free_port(), free_endpoint()
+        self.children: list[Child] = []
+        self.arbiter = self._start("arbiter", "--mavlink", f"udpin:127.0.0.1:{self.udp}", "--listen", self.endpoint,
+                                   *arbiter_args)
+
+    def _start(self, name: str, *argv: str) -> Child:
+        self.children.append(Child(name, [name, *argv]))
+        return self.children[-1]
+
+    def operator(self, *args: str) -> Child:
+        """``flipteam operator`` connected to the arbiter, ``args`` after."""
+        return self._start("operator", "--connect", self.endpoint, *args)
+
+    def plant(self, *args: str) -> Child:
+        """``flipteam plant`` sending to the arbiter's udp port, ``args`` after."""
+        return self._start("plant", "--mavlink", f"udpout:127.0.0.1:{self.udp}", *args)
+
+    def stop(self) -> None:
+        """Each child, the last started first (SIGTERM, SIGKILL after 10 s); one already stopped is
+        left as it is (so that a bench may stop one first, e.g. the arbiter)."""
+        for child in reversed(self.children):
+            child.stop()
+
+    def __enter__(self) -> "Stack":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def stats(lines: list[str], prog: str) -> dict:
+    """The JSON of the last ``flipteam PROG: stats {...}`` line (a process prints it at exit), {} if none."""
+    head = f"flipteam {prog}: stats "
+    line = next((ln for ln in reversed(lines) if ln.startswith(head)), None)
+    return json.loads(line[len(head):]) if line else {}
 
 
 # ---------------------------------------------------------------------- what a figure was taken with

@@ -17,7 +17,6 @@ read or dropped by the kernel: "uncounted" is the flood's datagrams the arbiter 
 from __future__ import annotations
 
 import argparse
-import json
 import socket
 import threading
 import time
@@ -25,8 +24,7 @@ from pathlib import Path
 import tempfile
 
 from arbiter.io.mavlink import mavlink
-from arbiter.tools.processes import Child, free_port
-from bench.common import HostLoad, conditions, spread
+from bench.common import HostLoad, Stack, conditions, spread, stats
 
 SOURCES = 50_000
 SETPOINT = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
@@ -115,13 +113,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="length of a round (default 20)")
     ap.add_argument("--rate", type=int, default=2500, help="flood datagrams per second (default 2500)")
     args = ap.parse_args(argv)
-    tmp = Path(tempfile.mkdtemp(prefix="flood-"))
-    port, tlog = free_port(), tmp / "plant.tlog"
-    arbiter = Child("arbiter", ["arbiter", "--mavlink", f"udpin:127.0.0.1:{port}", "--listen",
-                                f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--reset-vehicle"])
-    plant = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{port}", "--clock", "realtime",
-                            "--tlog", str(tlog)])
-    flood = Flood(("127.0.0.1", port), args.rate)
+    tlog = Path(tempfile.mkdtemp(prefix="flood-")) / "plant.tlog"
+    stack = Stack("--reset-vehicle")
+    arbiter = stack.arbiter
+    stack.plant("--clock", "realtime", "--tlog", str(tlog))
+    flood = Flood(("127.0.0.1", stack.udp), args.rate)
     flood.start()
     rows = {"quiet": [], "flood": []}
     drops0 = _rcvbuf_errors()
@@ -154,12 +150,9 @@ def main(argv: list[str] | None = None) -> int:
         flood.quit.set()
         flood.on.set()
         flood.join()
-        plant.stop()
-        arbiter.stop()
+        stack.stop()
     drops = None if drops0 is None else _rcvbuf_errors() - drops0
-    head = "flipteam arbiter: stats "
-    stats = next((json.loads(ln[len(head):]) for ln in reversed(arbiter.lines) if ln.startswith(head)), {})
-    refused = stats.get("refused", {})
+    refused = stats(arbiter.lines, "arbiter").get("refused", {})
     stray = flood.heard() + sum(r["stray"] for r in rows["flood"])
     print(f"conditions: {conditions()}; rounds of {args.seconds:g} s, flood {args.rate}/s from {SOURCES} "
           f"addresses of 127.10.0.0/16 (half garbage, half LOCAL_POSITION_NED of system 1)")

@@ -16,7 +16,6 @@ after the warm-up, zero unexplained drops. Not part of the tests.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
@@ -25,8 +24,7 @@ from arbiter.flipteam.names import LivePolicy
 from arbiter.wire import protocol as P
 from arbiter.core.arbitration import RECENT_EPISODES
 from arbiter.io.zenoh_session import ZenohOptions, ZenohSetupError, close_session, open_session
-from arbiter.tools.processes import Child, free_endpoint, free_port
-from bench.common import conditions, percentile
+from bench.common import Stack, conditions, percentile, stats
 
 SETTLE = 1.0  # s between the arbiter's exit and the vehicle's stop (loopback: microseconds needed)
 
@@ -40,12 +38,6 @@ def rss_kib(pid: int) -> int | None:
     except OSError:
         return None
     return None
-
-
-def stats_of(child: Child, prog: str) -> dict:
-    head = f"flipteam {prog}: stats "
-    line = next((ln for ln in reversed(child.lines) if ln.startswith(head)), None)
-    return json.loads(line[len(head):]) if line else {}
 
 
 def _session(endpoint: str, timeout: float = 30.0):
@@ -86,17 +78,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record", metavar="DIR", help="record the arbiter (grows ~1.5 kB per step on disk)")
     args = ap.parse_args(argv)
 
-    udp, endpoint = free_port(), free_endpoint()
     record = Path(args.record) if args.record else None
-    arbiter_argv = ["arbiter", "--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint, "--policy", args.policy,
-                    "--reset-vehicle", "--await-operator", "10", "--quiet"]
-    if record is not None:
-        arbiter_argv += ["--record", str(record)]
-    procs = {"arbiter": Child("arbiter", arbiter_argv)}
-    procs["operator"] = Child("operator", ["operator", "--connect", endpoint, "--quiet"])
-    procs["plant"] = Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{udp}", "--clock", args.clock])
+    stack = Stack("--policy", args.policy, "--reset-vehicle", "--await-operator", "10", "--quiet",
+                  *(("--record", str(record)) if record is not None else ()))
+    procs = {"arbiter": stack.arbiter, "operator": stack.operator("--quiet"), "plant": stack.plant("--clock", args.clock)}
     diags: list[dict] = []
-    session = _session(endpoint)
+    session = _session(stack.endpoint)
     sub = session.declare_subscriber("flipteam/v1/diagnostics",
                                      lambda s: diags.append(P.decode(s.payload.to_bytes()).fields))
     t0 = time.monotonic()
@@ -127,10 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         # forwarded step the vehicle did not take is a drop, not the shutdown.
         procs["arbiter"].stop()
         time.sleep(SETTLE)  # for the vehicle to read what is queued
-        for c in (procs["plant"], procs["operator"]):
-            c.stop()
+        stack.stop()  # the plant, then the operator
     seconds = time.monotonic() - t0
-    a, p = stats_of(procs["arbiter"], "arbiter"), stats_of(procs["plant"], "plant")
+    a, p = stats(procs["arbiter"].lines, "arbiter"), stats(procs["plant"].lines, "plant")
     c = a.get("counters", {})
     print(f"soak: {args.clock}, {args.policy} policy, {seconds / 60:.1f} min ({seconds:.0f} s), warm-up {args.warmup:g} s, "
           f"{conditions()}; record {'on' if record else 'off'}")

@@ -28,7 +28,7 @@ from arbiter.flipteam.names import LivePolicy
 from arbiter.core.arbitration import Forward, Sample, Telemetry
 from arbiter.io.recording import read
 from arbiter.tools.demo import run_live
-from bench.common import HostLoad, conditions
+from bench.common import HostLoad, alternate, conditions
 
 
 def measure(record: Path) -> dict:
@@ -90,13 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"conditions: {conditions()}; lockstep, loopback; {args.episodes} episodes x 30 steps of "
           f"quadrotor-altitude, {args.policy} policy, recording on; {args.repeat} runs"
           + (" per transport, alternated" if args.transport_ab else ""))
-    settings = [(True, "lowlatency"), (False, "batched")] if args.transport_ab else [(True, "")]
-    rows: dict = {label: [] for _, label in settings}
+    settings = {"lowlatency": True, "batched": False} if args.transport_ab else {"": True}  # label: lowlatency
     with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.repeat):
-            for lowlatency, label in settings:
-                rows[label].append(run_once(args, i, Path(tmp), lowlatency, label))
-    med = {label: report(rows[label], label) for _, label in settings}
+        rows = alternate(args.repeat, settings, lambda label, i: run_once(args, i, Path(tmp), settings[label], label))
+    med = {label: report(rs, label) for label, rs in rows.items()}
     if args.transport_ab:
         a, b = med["lowlatency"], med["batched"]
         print(f"ratio lowlatency / batched: steps/s {a['steps_per_s'] / b['steps_per_s']:.2f}, decision -> answer "
