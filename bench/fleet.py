@@ -49,9 +49,10 @@ import time
 import numpy as np
 
 from arbiter.io.scenario_file import load as load_scenario
-from arbiter.tools.processes import cpu_seconds, free_ports
-from arbiter.tools.processes import stop
-from bench.common import HostLoad, bench_command, conditions, percentile, spawn, spread, task_cpu_seconds
+from arbiter.tools.processes import cpu_seconds, free_ports, stop
+from bench.common import (HostLoad, Processes, alternate, arbiter_command, conditions, fleet_vehicles_result,
+                          percentile, spawn_piped, spread, start_fleet_arbiter, start_fleet_operators,
+                          start_fleet_vehicles, task_cpu_seconds)
 from bench.hiccups import Hiccups
 from bench.steal import DEFAULT_PERIOD_MS, Steal
 
@@ -200,7 +201,7 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, starts: 
 # ---------------------------------------------------------------------- operators mode
 
 
-def run_operators(n: int, endpoint: str, stop: threading.Event, mode: str = "peer") -> None:
+def run_operators(n: int, endpoint: str, stop: threading.Event, mode: str = "peer", first: int = 1) -> None:
     from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
     from operator_sim.human import HumanModel
     from operator_sim.operator import OperatorNode
@@ -208,7 +209,7 @@ def run_operators(n: int, endpoint: str, stop: threading.Event, mode: str = "pee
     model = load_scenario(SCENARIO).model
     opts = ZenohOptions(mode=mode, connect=tuple(endpoint.split(",")))
     s = open_session(opts)
-    nodes = [OperatorNode(HumanModel(model.p, model.K, seed=i), f"v{i}", opts) for i in range(1, n + 1)]
+    nodes = [OperatorNode(HumanModel(model.p, model.K, seed=i), f"v{i}", opts) for i in range(first, first + n)]
     try:
         for node in nodes:
             node.attach(s)
@@ -220,32 +221,6 @@ def run_operators(n: int, endpoint: str, stop: threading.Event, mode: str = "pee
 
 
 # ---------------------------------------------------------------------- orchestration
-
-
-def _spawn(argv: list[str], tree: str | None = None) -> subprocess.Popen:
-    """A child of this checkout, or (``tree``) of another: run from it, its packages first."""
-    kw = {} if tree is None else {"cwd": tree, "env": {**os.environ, "PYTHONPATH": tree}}
-    return spawn(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
-
-
-class _Lines:
-    """A process's stderr, read on a thread (so the pipe never fills), searchable."""
-
-    def __init__(self, proc: subprocess.Popen):
-        self.lines: list[str] = []
-        self._t = threading.Thread(target=lambda: self.lines.extend(ln.rstrip() for ln in proc.stderr), daemon=True)
-        self._t.start()
-
-    def wait_for(self, fragment: str, count: int, timeout: float) -> None:
-        end = time.monotonic() + timeout
-        while sum(fragment in ln for ln in list(self.lines)) < count:
-            if time.monotonic() > end:
-                raise RuntimeError(f"waited {timeout:g} s for {count} x {fragment!r}: {self.lines[-3:]}")
-            time.sleep(0.05)
-
-    def join(self) -> list[str]:
-        self._t.join(10)
-        return self.lines
 
 
 def _wait_listening(port: int, proc: subprocess.Popen, timeout: float) -> None:
@@ -266,19 +241,19 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
             start_at: str = "period", learn: bool = False, tree: str | None = None, router: bool = False,
             steal: float = 0.0, extra: tuple[str, ...] = ()) -> dict:
     base = free_ports(n)
-    me = bench_command("fleet")
     share = [n // arbiters + (j < n % arbiters) for j in range(arbiters)]  # vehicles per arbiter
     starts = [1 + sum(share[:j]) for j in range(arbiters)]
     tcp = free_ports(arbiters, socket.SOCK_STREAM)
     endpoints = [f"tcp/127.0.0.1:{tcp + j}" for j in range(arbiters)]
     arbs, logs = [], []
-    ops = rtr = None
+    rtr = None
     stolen = Steal(steal)
+    group = Processes(timeout=60)  # the arbiters print their stats at exit
     try:
         if router:
             # the deployment's shape (docker/compose.yaml): a router, the arbiters and the operators
             # its clients; the router is this checkout's whichever arbiter runs
-            rtr = _spawn([sys.executable, "-m", "arbiter", "router", "--listen", endpoints[0], "--quiet"])
+            rtr = spawn_piped(arbiter_command("router", "--listen", endpoints[0], "--quiet"))
             _wait_listening(tcp, rtr, 60)
             zenoh = [("--mode", "client", "--connect", endpoints[0])] * arbiters
             ops_endpoints, ops_mode = endpoints[0], "client"
@@ -286,19 +261,14 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
             zenoh = [("--listen", ep) for ep in endpoints]
             ops_endpoints, ops_mode = ",".join(endpoints), "peer"
         for j in range(arbiters):
-            arbs.append(_spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(share[j]),
-                                "--fleet-start", str(starts[j]), "--mavlink", f"udpin:127.0.0.1:{base + starts[j] - 1}",
-                                *zenoh[j], "--estimator-rate", estimator_rate,
-                                *(("--learn",) if learn else ()), *extra], tree))
-            logs.append(_Lines(arbs[-1]))
-        for j, log in enumerate(logs):
-            log.wait_for(f"{share[j]} vehicles v{starts[j]}..v{starts[j] + share[j] - 1}:", 1, 120)
-        ops = _spawn([*me, "--mode", "operators", "--n", str(n), "--endpoint", ops_endpoints,
-                      "--zenoh-mode", ops_mode])
+            a, log = start_fleet_arbiter(share[j], starts[j], base + starts[j] - 1, *zenoh[j], "--estimator-rate",
+                                         estimator_rate, *(("--learn",) if learn else ()), *extra, tree=tree)
+            arbs.append(group.add(a))
+            logs.append(log)
+        ops = group.add(start_fleet_operators(n, ops_endpoints, ops_mode))
         for j, log in enumerate(logs):
             log.wait_for("operator alive", share[j], 120)
-        veh = _spawn([*me, "--mode", "vehicles", "--n", str(n), "--base-port", str(base),
-                      "--seconds", str(seconds), "--warmup", str(warmup), "--starts", start_at])
+        veh = group.add(start_fleet_vehicles(n, base, seconds, warmup, "--starts", start_at))
         with stolen:  # from the warm-up on, so that the measured seconds start in its steady state
             time.sleep(warmup)
             procs = ([("arbiter", p) for p in arbs] + [("vehicles", veh), ("operators", ops)]
@@ -312,21 +282,12 @@ def one_run(n: int, seconds: float, warmup: float, arbiters: int = 1, estimator_
             cpu1 = [cpu_seconds(p.pid) for _, p in procs]
             loop1 = [task_cpu_seconds(p.pid) for p in arbs]
             span = time.monotonic() - t0
-            out, err = veh.communicate(timeout=seconds + 60)
-        if veh.returncode != 0:
-            raise RuntimeError(f"vehicles exited {veh.returncode}: {err.strip().splitlines()[-1:]}")
-        res = json.loads(out.strip().splitlines()[-1])
+            res = fleet_vehicles_result(veh, seconds + 60)
     finally:
-        for p in [ops, *arbs]:
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-    for p in arbs:
-        p.wait(60)
-    if rtr is not None:
-        stop(rtr, timeout=10)
+        group.stop()
+        if rtr is not None:
+            stop(rtr, timeout=10)
     arb_err = "\n".join(line for log in logs for line in log.join())
-    if ops is not None:
-        ops.communicate(timeout=60)
     stats = [json.loads(line.split("stats ", 1)[1]) for line in arb_err.splitlines() if " stats " in line]
     res["cpu"] = {}
     for (name, _), a, b in zip(procs, cpu0, cpu1):
@@ -357,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mode", choices=("bench", "vehicles", "operators"), default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--first", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--base-port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", help=argparse.SUPPRESS)
     ap.add_argument("--zenoh-mode", default="peer", help=argparse.SUPPRESS)
@@ -393,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.mode == "operators":
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        run_operators(args.n, args.endpoint, stop, args.zenoh_mode)
+        run_operators(args.n, args.endpoint, stop, args.zenoh_mode, args.first)
         return 0
     starts = ["aligned"] if args.aligned else args.starts.split(",")
     if not set(starts) <= set(STARTS):
@@ -428,24 +390,26 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'N':>4} {tree_col}{'arbiter':>8} {'loop':>5} {'ms/veh-s':>8} {'vehicles':>9} {'operators':>10} {'steps':>7} "
           f"{'drops':>6} {'p50 ms':>7} {'p99 ms':>7} {'(seen)':>7} {'close':>6} {'refused':>8} {'failsafes':>9} {'load':>5} {'steal':>6}"
           f"{'':>1}{'taken':>6} {'hiccup':>7}" + (f" {'router':>7}" if args.router else ""))
-    runs: dict = {}
-    for _ in range(args.repeat):
-        for n in sizes:
-            for start, steal, tree in [(a, f, t) for a in starts for f in steals for t in trees]:
-                r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, start,
-                            args.learn, tree, args.router, steal, tuple(args.arbiter_flag))
-                runs.setdefault((n, start, steal, tree), []).append(r)
-                c = r["cpu"]
-                name = (f"{'this' if tree is None else 'base':>5} " if args.baseline is not None else "")
-                print(f"{n:>4} {name}{c.get('arbiter', float('nan')):>8.2f} {r['loop']:>5.2f} {r['cost_ms']:>8.2f} "
-                      f"{c.get('vehicles', float('nan')):>9.2f} "
-                      f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
-                      f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} "
-                      f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['close_p50_ms'] or float('nan'):>6.2f} {r['refused']:>8} "
-                      f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}% {100 * r['taken']:>5.0f}% {r['hiccup_ms']:>7.1f}"
-                      + (f" {c.get('router', float('nan')):>7.2f}" if args.router else "")
-                      + (f"  starts {start}" if len(starts) > 1 else "")
-                      + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
+
+    def run(side, _) -> dict:
+        n, start, steal, tree = side
+        r = one_run(n, args.seconds, args.warmup, args.arbiters, args.estimator_rate, start,
+                    args.learn, tree, args.router, steal, tuple(args.arbiter_flag))
+        c = r["cpu"]
+        name = (f"{'this' if tree is None else 'base':>5} " if args.baseline is not None else "")
+        print(f"{n:>4} {name}{c.get('arbiter', float('nan')):>8.2f} {r['loop']:>5.2f} {r['cost_ms']:>8.2f} "
+              f"{c.get('vehicles', float('nan')):>9.2f} "
+              f"{c.get('operators', float('nan')):>10.2f} {r['steps']:>7} {r['drops']:>6} "
+              f"{r['p50_ms'] or float('nan'):>7.2f} {r['p99_ms'] or float('nan'):>7.2f} "
+              f"{r['p99_seen_ms'] or float('nan'):>7.2f} {r['close_p50_ms'] or float('nan'):>6.2f} {r['refused']:>8} "
+              f"{r['failsafes']:>9} {r['load']:>5.2f} {100 * r['steal']:>5.0f}% {100 * r['taken']:>5.0f}% {r['hiccup_ms']:>7.1f}"
+              + (f" {c.get('router', float('nan')):>7.2f}" if args.router else "")
+              + (f"  starts {start}" if len(starts) > 1 else "")
+              + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
+        return r
+
+    # every round: each size, and for each the starts, the steals and the trees in turn
+    runs = alternate(args.repeat, [(n, a, f, t) for n in sizes for a in starts for f in steals for t in trees], run)
     if args.repeat > 1:
         for (n, start, steal, tree), rs in runs.items():
             name = ("" if args.baseline is None else (" this" if tree is None else " base")) + \

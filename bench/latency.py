@@ -35,7 +35,6 @@ udpin port the vehicle should send to.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import functools
 import json
@@ -56,8 +55,8 @@ import numpy as np
 
 from arbiter.io.cli import ConfigError, OneLineParser, non_negative, non_negative_int, positive, positive_int, run_command
 from arbiter.tools.processes import free_endpoint, free_port
-from arbiter.tools.processes import stop
-from bench.common import HostLoad, bench_command, checkout, percentile, session_cpu_seconds, spawn, versions
+from bench.common import (HostLoad, Processes, arbiter_command, bench_command, checkout, median_range, percentile,
+                          rounds_in_order, session_cpu_seconds, spawn, versions)
 from tests.support.harness import GroundLink, mavlink  # MAVLink 2, as the vehicle speaks
 
 PROG = "bench.latency"
@@ -115,6 +114,7 @@ class Harness:
         self._seq = 0
         self._next_heartbeat = 0.0
         self._procs: list[tuple[str, subprocess.Popen, Path]] = []
+        self._group = Processes(timeout=3.0)
         self._refused: list[tuple[str, str]] = []  # (process, text its output must not contain)
         self._tmp = tempfile.TemporaryDirectory(prefix="flipteam-latency-")
         self.tmp = Path(self._tmp.name)
@@ -137,7 +137,7 @@ class Harness:
         from the repository root unless ``cwd`` is given."""
         log = self.tmp / f"{name}.log"
         with open(log, "wb") as out:
-            p = spawn(argv, stdout=out, stderr=subprocess.STDOUT, **kwargs)
+            p = self._group.add(spawn(argv, stdout=out, stderr=subprocess.STDOUT, **kwargs))
         self._procs.append((name, p, log))
         return p
 
@@ -168,13 +168,9 @@ class Harness:
                 raise BenchError(f"{name} exited with status {p.returncode}: {tail[0]}")
 
     def close(self) -> None:
-        """SIGTERM each process group, SIGKILL what is left after 3 s; then remove the logs."""
-        for _, p, _ in reversed(self._procs):
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGTERM)  # all at once: they stop in parallel
-        for _, p, _ in reversed(self._procs):
-            stop(p, timeout=3.0)
+        """SIGTERM each process group (all at once: they stop in parallel), SIGKILL what is left after
+        3 s; then remove the logs."""
+        self._group.stop()
         self._procs.clear()
         self._sock.close()
         self._tmp.cleanup()
@@ -298,8 +294,8 @@ def _arbiter(h: Harness, *extra: str, tree: str | None = None) -> tuple[int, str
     """The arbiter of this checkout, or of the checkout ``tree`` (``--baseline``: ``python -m
     arbiter`` run there imports that tree's package first)."""
     vehicle_side, endpoint = free_port(), free_endpoint()
-    h.spawn("arbiter", [sys.executable, "-m", "arbiter", "arbiter", "--mavlink", f"udpin:127.0.0.1:{vehicle_side}",
-                        "--listen", endpoint, "--quiet", *extra], cwd=tree)
+    h.spawn("arbiter", arbiter_command("arbiter", "--mavlink", f"udpin:127.0.0.1:{vehicle_side}",
+                                       "--listen", endpoint, "--quiet", *extra), cwd=tree)
     return vehicle_side, endpoint
 
 
@@ -314,7 +310,7 @@ def arbiter_operator(h: Harness, tree: str | None = None) -> int:
     """The arbiter with the simulated operator connected over Zenoh: every step also waits for
     the operator's answer to the decision (a Zenoh round trip to another process)."""
     port, endpoint = _arbiter(h, "--await-operator", "30", tree=tree)
-    h.spawn("operator", [sys.executable, "-m", "arbiter", "operator", "--connect", endpoint, "--quiet"], cwd=tree)
+    h.spawn("operator", arbiter_command("operator", "--connect", endpoint, "--quiet"), cwd=tree)
     return port
 
 
@@ -364,14 +360,6 @@ def conditions(args, names: list[str]) -> str:
             f"{'kernel receive stamp (SO_TIMESTAMPNS)' if KERNEL_STAMPS else 'receipt by the bench'}")
 
 
-def _over_rounds(values: list[float], fmt: str = "{:.0f}") -> str:
-    """``median (min..max)`` of one figure over the rounds."""
-    if not values:
-        return "-"
-    f = fmt.format
-    return f"{f(statistics.median(values))} ({f(min(values))}..{f(max(values))})"
-
-
 class Summary:
     """The rounds' results by system, and the figures of issue 17's goals drawn from them."""
 
@@ -392,10 +380,10 @@ class Summary:
         lines = [f"{'system':<17} {'p50 us':>17} {'p99 us':>19} {'+p50 us':>17} {'+p99 us':>19} {'lost':>5} "
                  f"{'CPU %':>15}"]
         for name, rounds in self.by_system.items():
-            added = [_over_rounds(self.figure(name, q, "floor")) if has_floor else "-" for q in (50, 99)]
-            lines.append(f"{name:<17} {_over_rounds(self.figure(name, 50)):>17} {_over_rounds(self.figure(name, 99)):>19} "
+            added = [median_range(self.figure(name, q, "floor")) if has_floor else "-" for q in (50, 99)]
+            lines.append(f"{name:<17} {median_range(self.figure(name, 50)):>17} {median_range(self.figure(name, 99)):>19} "
                          f"{added[0]:>17} {added[1]:>19} {sum(r.lost for r in rounds.values()):5d} "
-                         f"{_over_rounds([100 * r.cpu for r in rounds.values()], '{:.1f}'):>15}")
+                         f"{median_range([100 * r.cpu for r in rounds.values()], '{:.1f}'):>15}")
         lines.append("median over the rounds (min..max); +: added over the floor in the same round; "
                      "CPU: the system's own processes (the companion's included), % of one core")
         return "\n".join(lines)
@@ -418,8 +406,8 @@ class Summary:
         for tree in ("", "base:"):
             if {f"{tree}arbiter", f"{tree}arbiter+operator"} <= have:
                 lines.append(f"{tree or 'this: '}operator round trip (arbiter+operator less arbiter, same round): "
-                             f"p50 {_over_rounds(self.figure(f'{tree}arbiter+operator', 50, f'{tree}arbiter'))} us, "
-                             f"p99 {_over_rounds(self.figure(f'{tree}arbiter+operator', 99, f'{tree}arbiter'))} us")
+                             f"p50 {median_range(self.figure(f'{tree}arbiter+operator', 50, f'{tree}arbiter'))} us, "
+                             f"p99 {median_range(self.figure(f'{tree}arbiter+operator', 99, f'{tree}arbiter'))} us")
         for name in ("arbiter", "arbiter+operator"):
             if {name, f"base:{name}"} <= have:
                 this, base = self.figure(name, 50), self.figure(f"base:{name}", 50)
@@ -430,9 +418,9 @@ class Summary:
 
     def host(self) -> str:
         rs = [r for rounds in self.by_system.values() for r in rounds.values()]
-        return (f"host over the measured samples: steal {_over_rounds([100 * r.steal for r in rs])} %, "
-                f"busy {_over_rounds([100 * r.busy for r in rs])} %, "
-                f"load average {_over_rounds([r.load for r in rs], '{:.2f}')} "
+        return (f"host over the measured samples: steal {median_range([100 * r.steal for r in rs])} %, "
+                f"busy {median_range([100 * r.busy for r in rs])} %, "
+                f"load average {median_range([r.load for r in rs], '{:.2f}')} "
                 f"(median (min..max) over the {len(rs)} measurements)")
 
 
@@ -500,12 +488,11 @@ def _main(argv: list[str], _) -> int:
     try:
         if any(n.startswith("mavproxy") for n in names):
             _mavproxy_script()
-        for rnd in range(1, args.rounds + 1):
-            shift = (rnd - 1) % len(names)
-            for position, name in enumerate(names[shift:] + names[:shift], 1):
-                r = measure(name, systems[name], args, rnd, position)
+        for rnd, order in rounds_in_order(args.rounds, names, "rotate"):
+            for position, name in enumerate(order, 1):
+                r = measure(name, systems[name], args, rnd + 1, position)
                 results.append(r)
-                print(f"round {rnd} {name:<17} p50 {r.percentile(50):7.1f} us, p99 {r.percentile(99):7.1f} us, "
+                print(f"round {rnd + 1} {name:<17} p50 {r.percentile(50):7.1f} us, p99 {r.percentile(99):7.1f} us, "
                       f"lost {r.lost}, CPU {100 * r.cpu:.1f} %; steal {100 * r.steal:.0f} %, busy {100 * r.busy:.0f} %, load {r.load:.2f}",
                       flush=True)
     except BenchError as e:
