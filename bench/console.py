@@ -26,7 +26,7 @@ import numpy as np
 
 from arbiter.core.arbitration import Publish, Sample
 from arbiter.wire import protocol as P
-from bench.common import HostLoad, conditions, percentile, spread
+from bench.common import HostLoad, alternate, conditions, percentile, spread
 from tests.support.console import ConsoleStack, launch_chromium
 from tests.support.stack import Stack, forwards, wait_until
 
@@ -122,32 +122,32 @@ def main(argv: list[str] | None = None) -> int:
     print(f"conditions: {conditions()}; plant + arbiter realtime 10 Hz on loopback, Zenoh peer over TCP; "
           f"{args.seconds:g} s per run, {args.repeat} runs each, alternated; console with one headless "
           f"chromium page, Space held for the middle third")
-    res = {"console": ([], []), "operator": ([], [])}
-    cpus, lags = [], ([], [])
-    with sync_playwright() as pw:
-        for i in range(args.repeat):
-            with HostLoad() as h:
+
+    def run(side: str, i: int) -> dict:
+        with HostLoad() as h:
+            if side == "console":
                 lat, cpu, human, lag = run_console(args.seconds, pw)
-            res["console"][0].append(np.median(lat) * 1e3)
-            res["console"][1].append(percentile(lat, 99) * 1e3)
-            cpus.append(100 * cpu)
-            lags[0].append(np.median(lag) * 1e3)
-            lags[1].append(percentile(lag, 99) * 1e3)
-            print(f"  run {i} console : {lat.size} steps recorded, p50 {res['console'][0][-1]:.2f} ms, "
-                  f"p99 {res['console'][1][-1]:.2f} ms; console CPU {cpus[-1]:.1f} % of a core; "
-                  f"{human} steps flown by the person; state on the page {lags[0][-1]:.1f} ms after the "
-                  f"arbiter stamped it (p99 {lags[1][-1]:.1f} ms, {lag.size} states); {h}")
-            with HostLoad() as h:
+            else:
                 lat = run_operator(args.seconds)
-            res["operator"][0].append(np.median(lat) * 1e3)
-            res["operator"][1].append(percentile(lat, 99) * 1e3)
-            print(f"  run {i} operator: {lat.size} steps recorded, p50 {res['operator'][0][-1]:.2f} ms, "
-                  f"p99 {res['operator'][1][-1]:.2f} ms; {h}")
-    for name, (p50, p99) in res.items():
-        print(f"{name:8}: decision -> intent p50 {spread(p50, '{:.2f}', ' ms')}, p99 {spread(p99, '{:.2f}', ' ms')}")
-    print(f"console CPU at 10 Hz with one page: {spread(cpus, '{:.1f}', ' %')} of one core")
-    print(f"arbiter's state stamp -> the page's handler: p50 {spread(lags[0], '{:.1f}', ' ms')}, "
-          f"p99 {spread(lags[1], '{:.1f}', ' ms')}")
+        r = {"p50": np.median(lat) * 1e3, "p99": percentile(lat, 99) * 1e3}
+        if side == "console":
+            r.update(cpu=100 * cpu, lag50=np.median(lag) * 1e3, lag99=percentile(lag, 99) * 1e3)
+            print(f"  run {i} console : {lat.size} steps recorded, p50 {r['p50']:.2f} ms, "
+                  f"p99 {r['p99']:.2f} ms; console CPU {r['cpu']:.1f} % of a core; "
+                  f"{human} steps flown by the person; state on the page {r['lag50']:.1f} ms after the "
+                  f"arbiter stamped it (p99 {r['lag99']:.1f} ms, {lag.size} states); {h}")
+        else:
+            print(f"  run {i} operator: {lat.size} steps recorded, p50 {r['p50']:.2f} ms, p99 {r['p99']:.2f} ms; {h}")
+        return r
+
+    with sync_playwright() as pw:
+        res = alternate(args.repeat, ("console", "operator"), run)
+    for name, rs in res.items():
+        print(f"{name:8}: decision -> intent p50 {spread([r['p50'] for r in rs], '{:.2f}', ' ms')}, "
+              f"p99 {spread([r['p99'] for r in rs], '{:.2f}', ' ms')}")
+    print(f"console CPU at 10 Hz with one page: {spread([r['cpu'] for r in res['console']], '{:.1f}', ' %')} of one core")
+    print(f"arbiter's state stamp -> the page's handler: p50 {spread([r['lag50'] for r in res['console']], '{:.1f}', ' ms')}, "
+          f"p99 {spread([r['lag99'] for r in res['console']], '{:.1f}', ' ms')}")
     if args.fleet:
         with sync_playwright() as pw, HostLoad() as h:
             cpu, turns, arbiter = run_fleet(args.seconds, args.fleet, pw)
