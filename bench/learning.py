@@ -45,7 +45,7 @@ from arbiter.evaluation.learning import LearnSettings, episode_draws, run_learni
 from arbiter.flipteam.names import EXPLORATIONS
 from arbiter.flipteam.operator_truth import OperatorTruth
 from arbiter.io.scenario_file import load
-from bench.common import ROOT, conditions
+from bench.common import ROOT, conditions, median_range, rounds_in_order
 
 PRONE = str(ROOT / "tests" / "scenarios" / "override-prone.toml")
 BELIEVED, TRUE = (0.2, 0.5, 0.7), (0.2, 0.5, 0.9)
@@ -178,41 +178,17 @@ def handle_times(episodes: int = 20) -> list[str]:
     return lines
 
 
-def run_operators(first: int, n: int, endpoint: str) -> None:
-    """N operator_sim human models of vehicles v<first>..: bench/fleet.py's operators mode, from any first vehicle."""
-    import threading
-
-    from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
-    from operator_sim.human import HumanModel
-    from operator_sim.operator import OperatorNode
-
-    model = load("quadrotor-altitude").model
-    opts = ZenohOptions(mode="peer", connect=(endpoint,))
-    s = open_session(opts)
-    nodes = [OperatorNode(HumanModel(model.p, model.K, seed=i), f"v{i}", opts) for i in range(first, first + n)]
-    try:
-        for node in nodes:
-            node.attach(s)
-        threading.Event().wait()
-    finally:
-        close_session(s)
-
-
 def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int,
                        halves: tuple[str, str] = ("", "--learn")) -> list[str]:
     """Two arbiters at once, vehicles v1..vN with the flags ``halves[0]`` (default: learning off)
     and v(N+1)..v2N with ``halves[1]`` (default ``--learn``); see the module docstring. The same
     flags on both halves (an A/A run) show how much the halves differ by chance."""
-    import json
     import shlex
     import socket
-    import subprocess
-    import sys
 
     from arbiter.tools.processes import cpu_seconds, free_ports
-    from arbiter.tools.processes import stop
-    from bench.common import HostLoad, bench_command, spawn
-    from bench.fleet import _Lines
+    from bench.common import (HostLoad, Processes, fleet_vehicles_result, start_fleet_arbiter, start_fleet_operators,
+                              start_fleet_vehicles)
 
     label = [h or "(none)" for h in halves]
     lines = [f"fleet side by side: two arbiter processes at the same time, {n} vehicles each, flags A {label[0]!r}, "
@@ -222,31 +198,20 @@ def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int,
              f"{'round':>5} {'half':>4} {'cores':>6} {'CPU us/step':>11} {'steps':>6} {'drops':>6} {'p50 ms':>7} "
              f"{'p99 ms':>7}  host"]
     per: dict[int, list] = {0: [], 1: []}
-    for r in range(rounds):
-        order = (0, 1) if r % 2 == 0 else (1, 0)  # which half starts first alternates
-        procs, arbs, vehs = [], {}, {}
-        try:
+    for r, order in rounds_in_order(rounds, (0, 1), "reverse"):  # which half starts first alternates
+        arbs, vehs = {}, {}
+        with Processes() as procs:
             for h in order:
                 first = 1 + n * h
                 base = free_ports(n)
                 ep = f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM)}"
-                a = spawn([sys.executable, "-m", "arbiter", "arbiter", "--fleet", str(n), "--fleet-start", str(first),
-                           "--mavlink", f"udpin:127.0.0.1:{base}", "--listen", ep, *shlex.split(halves[h])],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                procs.append(a)
-                log = _Lines(a)
-                log.wait_for(f"{n} vehicles v{first}..", 1, 180)
-                ops = spawn(bench_command("learning", "--mode", "operators", "--first", str(first), "--n", str(n),
-                                          "--endpoint", ep), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-                procs.append(ops)
+                a, log = start_fleet_arbiter(n, first, base, "--listen", ep, *shlex.split(halves[h]), timeout=180)
+                procs.add(a)
+                procs.add(start_fleet_operators(n, ep, first=first))
                 log.wait_for("operator alive", n, 120)
                 arbs[h], vehs[h] = a, base
             for h in order:  # both fleets' vehicles start together
-                v = spawn(bench_command("fleet", "--mode", "vehicles", "--n", str(n), "--base-port", str(vehs[h]),
-                                        "--seconds", str(seconds), "--warmup", str(warmup)),
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                procs.append(v)
-                vehs[h] = v
+                vehs[h] = procs.add(start_fleet_vehicles(n, vehs[h], seconds, warmup))
             time.sleep(warmup)
             cpu0 = {h: cpu_seconds(arbs[h].pid) for h in order}
             t0 = time.monotonic()
@@ -254,10 +219,7 @@ def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int,
                 time.sleep(seconds * 0.95)
             cpu1 = {h: cpu_seconds(arbs[h].pid) for h in order}
             span = time.monotonic() - t0
-            res = {h: json.loads(vehs[h].communicate(timeout=seconds + 60)[0].strip().splitlines()[-1]) for h in order}
-        finally:
-            for p in procs:
-                stop(p, timeout=3.0)
+            res = {h: fleet_vehicles_result(vehs[h], seconds + 60) for h in order}
         for h in (0, 1):
             rr = res[h]
             cores = (cpu1[h] - cpu0[h]) / span
@@ -267,13 +229,12 @@ def fleet_side_by_side(n: int, seconds: float, warmup: float, rounds: int,
                          f"{rr['p50_ms']:>7.2f} {rr['p99_ms']:>7.2f}  {host}, load {os.getloadavg()[0]:.1f}")
     for h in (0, 1):
         us, p99, drops = zip(*per[h])
-        lines.append(f"{'AB'[h]} {label[h]!r}: CPU per step median {np.median(us):.1f} us ({min(us):.1f}..{max(us):.1f}), "
-                     f"p99 median {np.median(p99):.2f} ms ({min(p99):.2f}..{max(p99):.2f}), drops {sum(drops)} "
-                     f"over {rounds} rounds")
+        lines.append(f"{'AB'[h]} {label[h]!r}: CPU per step median {median_range(us, '{:.1f}', ' us')}, "
+                     f"p99 median {median_range(p99, '{:.2f}', ' ms')}, drops {sum(drops)} over {rounds} rounds")
     cpu = [b[0] / a[0] for a, b in zip(per[0], per[1])]
     tail = [b[1] / a[1] for a, b in zip(per[0], per[1])]
-    lines.append(f"B / A in the same round: CPU per step median {np.median(cpu):.3f} ({min(cpu):.3f}..{max(cpu):.3f}); "
-                 f"p99 median {np.median(tail):.2f} ({min(tail):.2f}..{max(tail):.2f}), B's p99 higher in "
+    lines.append(f"B / A in the same round: CPU per step median {median_range(cpu, '{:.3f}')}; "
+                 f"p99 median {median_range(tail, '{:.2f}')}, B's p99 higher in "
                  f"{sum(t > 1 for t in tail)} of {rounds} rounds")
     return lines
 
@@ -335,8 +296,8 @@ def replay_side_by_side(dirs: list[str], rounds: int, events: int | None = None)
         lines.append(f"  {d} (learn {runs[[r[0] for r in runs].index(d)][2][0].config.learn}): {n} steps; "
                      + ", ".join(f"{k} {v / n:.3f}" for k, v in sorted(counts.items()) if k != "Forward"))
     cpu: dict[str, list[float]] = {r[0]: [] for r in runs}
-    for rnd in range(rounds):
-        for run in (runs if rnd % 2 == 0 else runs[::-1]):
+    for _, ordered in rounds_in_order(rounds, runs, "reverse"):
+        for run in ordered:
             cs = cores(run)
             handles = [c.handle for c in cs]
             t0 = time.process_time()
@@ -376,14 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=float, default=5.0, help="--only fleet: seconds before (default %(default)s)")
     ap.add_argument("--a-flags", default="", help="--only fleet: arbiter flags of half A (default: none)")
     ap.add_argument("--b-flags", default="--learn", help="--only fleet: arbiter flags of half B (default %(default)s)")
-    ap.add_argument("--mode", choices=("bench", "operators"), default="bench", help=argparse.SUPPRESS)
-    ap.add_argument("--first", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--endpoint", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.mode == "operators":
-        run_operators(args.first, args.n, args.endpoint)
-        return 0
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.only == "fleet":
         print(f"bench.learning: {conditions()}", flush=True)
