@@ -10,7 +10,6 @@ module of the core.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 #: The core's counters, in the diagnostics' order (each part counts its own: the Arbiter and the
@@ -44,9 +43,9 @@ class StepStatus(NamedTuple):
     episodes_done: int  # closed (an aborted episode is not)
 
 
-@dataclass(frozen=True, slots=True)
-class Snapshot:
-    """The arbiter's state at one time, as its parts give it."""
+class Snapshot(NamedTuple):
+    """The arbiter's state at one time, as its parts give it (a tuple: a frozen dataclass of these
+    fields took 4.4 us to build, a NamedTuple takes a fraction of it)."""
 
     phase: str
     step: StepStatus

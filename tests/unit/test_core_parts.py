@@ -153,5 +153,5 @@ def test_the_diagnostics_format_what_the_parts_say_and_import_no_other_core_modu
     assert fields["sources"] == {"operator": "fresh", "autonomy": "internal", "telemetry": "fresh"}
     assert fields["refused"] == {"zenoh/stale": 2, "step/not-awaited": 1}
     assert list(fields["counters"]) == list(D.COUNTERS) and fields["counters"]["decisions"] == 5
-    released = D.Snapshot(**{**{f: getattr(snap, f) for f in D.Snapshot.__slots__}, "step": step._replace(releases=2)})
+    released = snap._replace(step=step._replace(releases=2))
     assert list(released.fields())[-1] == "releases" and released.fields()["releases"] == 2
