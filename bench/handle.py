@@ -109,24 +109,16 @@ def worker(directories: list[str], repeat: int, check: bool = True) -> dict:
 
 def record(directory: Path, operator: bool, episodes: int) -> Path:
     """One recording of ``flipteam arbiter`` with the simulated vehicle (and operator): see the docstring."""
-    from arbiter.tools.processes import Child, free_endpoint, free_port
+    from bench.common import Stack
 
-    udp, endpoint = free_port(), free_endpoint()
     args = ["--await-operator", "10", "--operator-timeout", "2"] if operator else []
-    children = [Child("arbiter", ["arbiter", "--mavlink", f"udpin:127.0.0.1:{udp}", "--listen", endpoint,
-                                  "--episodes", str(episodes), "--reset-vehicle", "--record", str(directory),
-                                  "--quiet", *args])]
-    try:
+    with Stack("--episodes", str(episodes), "--reset-vehicle", "--record", str(directory), "--quiet", *args) as st:
         if operator:
-            children.append(Child("operator", ["operator", "--connect", endpoint, "--quiet"]))
-        clock = ["--clock", "lockstep", "--setpoint-timeout", "5"] if operator else ["--clock", "realtime"]
-        children.append(Child("plant", ["plant", "--mavlink", f"udpout:127.0.0.1:{udp}", "--quiet", *clock]))
-        rc = children[0].proc.wait(120 + 10 * episodes)
+            st.operator("--quiet")
+        st.plant("--quiet", *(["--clock", "lockstep", "--setpoint-timeout", "5"] if operator else ["--clock", "realtime"]))
+        rc = st.arbiter.proc.wait(120 + 10 * episodes)
         if rc != 0:
-            raise SystemExit(f"bench.handle: the arbiter exited {rc} while recording: {children[0].tail()}")
-    finally:
-        for c in reversed(children):
-            c.stop()
+            raise SystemExit(f"bench.handle: the arbiter exited {rc} while recording: {st.arbiter.tail()}")
     return directory
 
 
@@ -230,7 +222,7 @@ def _bench(args) -> int:
     import shutil
     import statistics
 
-    from bench.common import HostLoad, conditions, percentile, spread
+    from bench.common import HostLoad, conditions, percentile, rounds_in_order, spread
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-handle-"))
     sides: list[tuple[str, Path | None]] = [("this tree", None)]
@@ -248,8 +240,8 @@ def _bench(args) -> int:
         figures = {name: {k: {q: [] for q in (50, 90, 99)} for k in KINDS} for name, _ in sides}
         counts: dict[str, int] = {}
         with HostLoad() as host:
-            for _ in range(args.rounds):
-                for name, tree in sides:  # alternated: A B A B ...
+            for _, ordered in rounds_in_order(args.rounds, sides):  # alternated: A B A B ...
+                for name, tree in ordered:
                     out = run_worker(tree, older[name], args.repeat)
                     for k, t in out["times"].items():
                         counts[k] = len(t) // args.repeat
