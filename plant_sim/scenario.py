@@ -1,5 +1,5 @@
 """What the vehicle takes from a scenario: the step ``dt`` and the task's target altitude,
-through the project's one loader, ``arbiter.flipteam.scenario.load`` (which validates the file)."""
+through the project's one loader, ``arbiter.io.scenario_file.load`` (which validates the file)."""
 
 from __future__ import annotations
 

@@ -34,7 +34,7 @@ class EpisodeAccount:
         self.switches += next_H != is_H
 
     def opportunity(self, k: int, exercised: bool) -> None:
-        """An override opportunity at step k (see :mod:`arbiter.flipteam.propensity`) and its outcome."""
+        """An override opportunity at step k (see :mod:`arbiter.flipteam.estimators`) and its outcome."""
         self.opportunity_steps.append(k)
         if exercised:
             self.override_steps.append(k)

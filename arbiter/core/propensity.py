@@ -1,6 +1,6 @@
 """The live operator's override propensity (paper Sec. IV-B): p_hat across episodes (eq. 24) and
 within one (eq. 25), the alert of the decision rule (p_hat below Theorem 2's p_lower_k), and the
-adaptive policy, solved on the learnt profile: :class:`arbiter.flipteam.propensity.AdaptiveProfile`,
+adaptive policy, solved on the learnt profile: :class:`arbiter.flipteam.learner.AdaptiveProfile`,
 the offline ``flipteam-adaptive``'s own implementation; or, with ``learn``, the same class in its
 learning mode (``flipteam learn``'s learner): discounted counts, exploration, and a grid of
 policies solved before the first event, so that the event handler never solves."""
