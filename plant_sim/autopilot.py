@@ -2,8 +2,8 @@
 
 No socket, no clock read, no pymavlink I/O. Every input is a method call carrying ``now`` (the
 shell's monotonic wall clock, s), and every call returns what to send, in order, as plain
-records (:class:`Heartbeat`, :class:`Telemetry`, :class:`Echo`, :class:`Ack`,
-:class:`StatusText`) that the shell (:mod:`plant_sim.vehicle`) packs into MAVLink frames, and
+records (:class:`Heartbeat`, :class:`Telemetry`, :class:`Echo`, :class:`~arbiter.io.autopilots.CommandAck`,
+:class:`~arbiter.io.autopilots.StatusText`) that the shell (:mod:`plant_sim.vehicle`) packs into MAVLink frames, and
 :class:`Log` lines for the operator. The shell decides nothing: it receives, addresses and
 authenticates frames, reads its clock, and sends what it is told. The tests drive this machine
 with invented times (tests/unit/test_plant_autopilot.py).
@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from arbiter.io.autopilots import CommandAck, StatusText  # the records every profile sends, one definition
 from arbiter.io.cli import ConfigError
 from arbiter.io.mavlink import MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY, TYPE_MASK_ACCELERATION, mavlink
 
@@ -81,18 +82,6 @@ class Echo(NamedTuple):
     afx: float
     afy: float
     afz: float
-
-
-class Ack(NamedTuple):
-    command: int
-    result: int
-    target_system: int
-    target_component: int
-
-
-class StatusText(NamedTuple):
-    severity: int
-    text: str
 
 
 class Log(NamedTuple):
@@ -264,12 +253,12 @@ class Autopilot:
         self.counters["commands_received"] += 1
         if command != MAV_CMD_SIM_RESET:
             self.counters["commands_unsupported"] += 1
-            return [Ack(command, mavlink.MAV_RESULT_UNSUPPORTED, *requester)]
+            return [CommandAck(command, mavlink.MAV_RESULT_UNSUPPORTED, *requester)]
         h, v, seed, hold = (float(p) for p in params)
         problem = check_reset(h, v, seed, hold)
         if problem is not None:
             self.counters["resets_denied"] += 1
-            return [Ack(command, mavlink.MAV_RESULT_DENIED, *requester),
+            return [CommandAck(command, mavlink.MAV_RESULT_DENIED, *requester),
                     StatusText(mavlink.MAV_SEVERITY_WARNING, f"Reset denied: bad {problem}")]
         if not math.isnan(hold):
             self._hold_altitude = hold
@@ -278,7 +267,7 @@ class Autopilot:
         self._reset_state(now)
         self.counters["resets_accepted"] += 1
         self.counters["resets"] += 1
-        return [Ack(command, mavlink.MAV_RESULT_ACCEPTED, *requester),
+        return [CommandAck(command, mavlink.MAV_RESULT_ACCEPTED, *requester),
                 Log(f"reset: altitude {h:g} m, velocity {v:g} m/s" + ("" if keep_noise else f", seed {int(seed)}")),
                 self._telemetry()]
 

@@ -30,8 +30,9 @@ from arbiter.io.mavlink_reader import (BAD_FRAME, BAD_SIGNATURE, FOREIGN, FOREIG
                                        SOCKET_ERROR, TRUNCATED, UNSIGNED, FrameReader, Handler)
 from arbiter.io.signals import StopRequest
 from arbiter.io.tlog import TlogWriter
+from arbiter.io.autopilots import CommandAck, StatusText
 
-from .autopilot import Ack, Autopilot, Echo, Heartbeat, Log, StatusText, Telemetry, TextRateLimit
+from .autopilot import Autopilot, Echo, Heartbeat, Log, Telemetry, TextRateLimit
 from .config import VehicleConfig
 
 __all__ = ["COMPONENT_ID", "REFUSED", "SYSTEM_ID", "Vehicle"]
@@ -288,7 +289,7 @@ def _pack(mav, o) -> None:
     elif isinstance(o, Heartbeat):
         mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
                            _HEARTBEAT_BASE_MODE, o.custom_mode, o.system_status)
-    elif isinstance(o, Ack):
+    elif isinstance(o, CommandAck):
         mav.command_ack_send(o.command, o.result, 0, 0, o.target_system, o.target_component)
     else:
         raise TypeError(f"unknown autopilot output {o!r}")

@@ -13,8 +13,9 @@ import pytest
 from arbiter.io.cli import ConfigError
 from arbiter.io.mavlink import MAV_CMD_SIM_RESET, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink
 from tests.support.telemetry import assert_units_and_signs
-from plant_sim.autopilot import (COPY_ANSWER_INTERVAL, MODE_FAILSAFE, MODE_HOLD, MODE_OFFBOARD, Ack, Autopilot, Echo,
-                                 Heartbeat, Log, StatusText, Telemetry, check_reset, check_setpoint)
+from arbiter.io.autopilots import CommandAck, StatusText
+from plant_sim.autopilot import (COPY_ANSWER_INTERVAL, MODE_FAILSAFE, MODE_HOLD, MODE_OFFBOARD, Autopilot, Echo,
+                                 Heartbeat, Log, Telemetry, check_reset, check_setpoint)
 from plant_sim.config import VehicleConfig
 from plant_sim.dynamics import AltitudeDynamics
 
@@ -60,7 +61,7 @@ def test_start_sends_a_heartbeat_and_the_first_sample_and_waits_in_hold():
 def test_paper_descent_matches_the_pure_dynamics_bit_for_bit():
     ap = autopilot()
     out = reset(ap, 0.0, 11.0, 1.0, hold=10.0)
-    assert out[0] == Ack(MAV_CMD_SIM_RESET, mavlink.MAV_RESULT_ACCEPTED, *GROUND)
+    assert out[0] == CommandAck(MAV_CMD_SIM_RESET, mavlink.MAV_RESULT_ACCEPTED, *GROUND)
     s = of(out, Telemetry)[-1]
     assert s.time_boot_ms == 0
     ref = AltitudeDynamics(0.1, (11.0, 1.0))
@@ -133,10 +134,10 @@ def test_reset_restarts_time_and_noise_and_refuses_absurd_states():
     for (h, v, seed), problem in (((math.nan, 0.0, math.nan), "altitude"), ((11.0, math.inf, math.nan), "velocity"),
                                   ((1e9, 0.0, math.nan), "altitude"), ((11.0, 0.0, 1.5), "seed")):
         out = reset(ap, 0.0, h, v, seed=seed)
-        assert out == [Ack(MAV_CMD_SIM_RESET, mavlink.MAV_RESULT_DENIED, *GROUND),
+        assert out == [CommandAck(MAV_CMD_SIM_RESET, mavlink.MAV_RESULT_DENIED, *GROUND),
                        StatusText(mavlink.MAV_SEVERITY_WARNING, f"Reset denied: bad {problem}")]
     assert ap.on_command(0.0, mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0), GROUND) == [
-        Ack(mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_RESULT_UNSUPPORTED, *GROUND)]
+        CommandAck(mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_RESULT_UNSUPPORTED, *GROUND)]
     # a denied reset leaves the vehicle where it was: time continues from the last episode
     assert of(ap.on_setpoint(0.0, sp(500, 0.0)), Telemetry)[0].time_boot_ms == 600
     st = ap.stats()
