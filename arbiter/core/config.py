@@ -20,7 +20,8 @@ RETIRED_FIELDS = frozenset({"adapt_directions"})
 #: code before them: a recording whose configuration lacks one replays with that value, not with
 #: today's default. ``episode_forgetting`` (gamma_e): before it the counts were discounted per
 #: opportunity only, i.e. gamma_e = 1.
-ADDED_FIELDS = {"episode_forgetting": 1.0}
+#: ``autopilot`` and ``engage`` (issue 25): before them the arbiter flew only the generic vehicle.
+ADDED_FIELDS = {"episode_forgetting": 1.0, "autopilot": "generic", "engage": "auto"}
 
 
 class ConfigurationError(ValueError):
@@ -68,6 +69,11 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # (all at once, a fleet's diagnostics made one long wake-up of the service every second)
     diagnostics_phase: float = 0.0
     max_age: float = 2.0  # s: older Zenoh messages are stale
+    # The vehicle's autopilot (issue 25): auto takes it from HEARTBEAT (generic until one says px4 or
+    # ardupilot); engage auto requests OFFBOARD/GUIDED itself, manual waits for the pilot's switch
+    # (:mod:`.engagement`). The generic vehicle is flown as before them.
+    autopilot: Literal["auto", "generic", "px4", "ardupilot"] = "auto"
+    engage: Literal["auto", "manual"] = "auto"
     future_tolerance: float = 0.5  # s
 
 

@@ -23,8 +23,35 @@ class Telemetry(_Event, kw_only=True, frozen=True, tag="telemetry"):
     velocity: float
 
 
-class VehicleHeartbeat(_Event, kw_only=True, frozen=True, tag="heartbeat"):
-    mode: int  # plant_sim custom_mode: 0 hold, 1 offboard, 2 failsafe
+class VehicleHeartbeat(_Event, kw_only=True, frozen=True, tag="heartbeat", omit_defaults=True):
+    """HEARTBEAT of the vehicle. ``mode``: its custom_mode (plant_sim generic: 0 hold, 1 offboard,
+    2 failsafe). A PX4 or ArduPilot vehicle's also carries its ``autopilot``, the armed bit and the
+    mode's name as pymavlink names it (``OFFBOARD``, ``POSCTL``, ``GUIDED`` ...); the generic
+    defaults are not written, so a generic vehicle's event is encoded as before them."""
+
+    mode: int
+    autopilot: str = "generic"  # generic | px4 | ardupilot
+    armed: bool = False
+    mode_name: str = ""
+
+
+class LandedState(_Event, kw_only=True, frozen=True, tag="landed-state"):
+    """EXTENDED_SYS_STATE of a PX4 or ArduPilot vehicle: MAV_LANDED_STATE (1 on ground, 2 in air ...)."""
+
+    state: int
+
+
+class StatusText(_Event, kw_only=True, frozen=True, tag="statustext"):
+    """STATUSTEXT of a PX4 or ArduPilot vehicle (PX4's "Pilot took over using sticks")."""
+
+    text: str
+
+
+class CommandAck(_Event, kw_only=True, frozen=True, tag="command-ack"):
+    """COMMAND_ACK of a PX4 or ArduPilot vehicle: the command and its MAV_RESULT."""
+
+    command: int
+    result: int
 
 
 class ResetAck(_Event, kw_only=True, frozen=True, tag="reset-ack"):
@@ -57,7 +84,8 @@ class Tick(_Event, kw_only=True, frozen=True, tag="tick"):
     stats: dict[str, Any] = {}
 
 
-Event = Union[Telemetry, VehicleHeartbeat, ResetAck, MavlinkRefused, Sample, Liveliness, Tick]
+Event = Union[Telemetry, VehicleHeartbeat, ResetAck, MavlinkRefused, Sample, Liveliness, Tick, LandedState,
+              StatusText, CommandAck]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -95,5 +123,22 @@ class Note(_Action, kw_only=True, frozen=True, tag="note"):
     text: str
 
 
-Action = Union[Forward, Publish, ResetVehicle, Note]
+class ModeRequest(_Action, kw_only=True, frozen=True, tag="mode-request"):
+    """MAV_CMD_DO_SET_MODE to the mode ``name`` (OFFBOARD, GUIDED), in ``autopilot``'s encoding."""
+
+    autopilot: str
+    name: str
+
+
+class ArmRequest(_Action, kw_only=True, frozen=True, tag="arm-request"):
+    """COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (400), param1 = 1."""
+
+
+class TakeoffRequest(_Action, kw_only=True, frozen=True, tag="takeoff-request"):
+    """MAV_CMD_NAV_TAKEOFF (22) to ``altitude`` m (ArduPilot, in GUIDED)."""
+
+    altitude: float
+
+
+Action = Union[Forward, Publish, ResetVehicle, Note, ModeRequest, ArmRequest, TakeoffRequest]
 

@@ -8,7 +8,11 @@ Identity: the companion computer, the vehicle's system id, component 191
 (MAV_COMP_ID_ONBOARD_COMPUTER), HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER. It reads
 LOCAL_POSITION_NED (the last of each telemetry triple, see docs/wire.md), HEARTBEAT and COMMAND_ACK
 of the vehicle (component 1), and sends SET_POSITION_TARGET_LOCAL_NED (acceleration only,
-type_mask 3135, afz = -u: NED z is down) and the simulator's reset (COMMAND_LONG 31010).
+type_mask 3135, afz = -u: NED z is down) and the simulator's reset (COMMAND_LONG 31010). A PX4 or
+ArduPilot vehicle (issue 25, told by HEARTBEAT's autopilot): its HEARTBEAT's armed bit and mode name,
+EXTENDED_SYS_STATE's landed state, STATUSTEXT and COMMAND_ACK become events too, and the core's
+ModeRequest, ArmRequest and TakeoffRequest go out as DO_SET_MODE (the autopilot's encoding, see
+:mod:`.autopilots`), ARM_DISARM and NAV_TAKEOFF. A generic vehicle's events are today's.
 
 Its vehicle (issue 14): one address, :class:`~.mavlink.Peer` -- the source of the first valid
 frame, moved only after the telemetry timeout's silence. Everything is sent there and only there;
@@ -25,7 +29,9 @@ from __future__ import annotations
 import math
 import time
 
-from ..core.events import Forward, MavlinkRefused, ResetAck, ResetVehicle, Telemetry, VehicleHeartbeat
+from ..core.events import (ArmRequest, CommandAck, Forward, LandedState, MavlinkRefused, ModeRequest, ResetAck,
+                           ResetVehicle, StatusText, TakeoffRequest, Telemetry, VehicleHeartbeat)
+from .autopilots import GENERIC, autopilot_of, is_armed, mode_name, set_mode_command
 from .cli import ConfigError
 from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY,
                       SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, guard_stream_timestamps, mavlink, mavutil,
@@ -80,6 +86,7 @@ class MavlinkLink:
             guard_stream_timestamps(conn.mav)
         self.conn = conn
         self.frames_out = 0
+        self.autopilot = GENERIC  # the vehicle's, from its last HEARTBEAT (issue 25)
         self.frames_foreign = 0  # datagrams refused unread: not from the vehicle's address
         # A listening link has the kernel set strangers aside once it has a vehicle (issue 14):
         # its socket connect()-ed to the vehicle, the others' datagrams on a second socket.
@@ -93,7 +100,8 @@ class MavlinkLink:
         return {LPN: Handler(self._position_message, LOCAL_POSITION_NED, self._position),
                 m.MAVLINK_MSG_ID_HEARTBEAT: Handler(self._heartbeat),
                 m.MAVLINK_MSG_ID_COMMAND_ACK: Handler(self._ack),
-                m.MAVLINK_MSG_ID_STATUSTEXT: Handler(self._statustext)}
+                m.MAVLINK_MSG_ID_STATUSTEXT: Handler(self._statustext),
+                m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: Handler(self._landed)}
 
     @property
     def frames_in(self) -> int:
@@ -218,19 +226,40 @@ class MavlinkLink:
         return self._position(m.get_srcSystem(), m.get_srcComponent(), LOCAL_POSITION_NED.values_of(m), now, events)
 
     def _heartbeat(self, m, now: float, events: list) -> bool:
-        events.append(VehicleHeartbeat(now=now, mode=int(m.custom_mode)))
+        """A generic vehicle's HEARTBEAT is its custom_mode only (as before issue 25); a PX4 or
+        ArduPilot vehicle's carries its autopilot, the armed bit and the mode's pymavlink name."""
+        custom = int(m.custom_mode)
+        self.autopilot = kind = autopilot_of(m.autopilot)
+        if kind == GENERIC:
+            events.append(VehicleHeartbeat(now=now, mode=custom))
+        else:
+            name = mode_name(kind, custom)
+            events.append(VehicleHeartbeat(now=now, mode=custom, autopilot=kind, armed=is_armed(m.base_mode),
+                                           mode_name=f"custom {custom}" if name is None else name))
         return True
 
     def _ack(self, m, now: float, events: list) -> bool:
-        if m.command != MAV_CMD_SIM_RESET:
+        if m.command == MAV_CMD_SIM_RESET:
+            events.append(ResetAck(now=now, accepted=m.result == mavlink.MAV_RESULT_ACCEPTED))
+            return True
+        if self.autopilot == GENERIC:
             return False
-        events.append(ResetAck(now=now, accepted=m.result == mavlink.MAV_RESULT_ACCEPTED))
+        events.append(CommandAck(now=now, command=int(m.command), result=int(m.result)))
         return True
 
     def _statustext(self, m, now: float, events: list) -> bool:
         if self.log is not None and m.severity <= mavlink.MAV_SEVERITY_WARNING:
             self.log(f"vehicle: {m.text}")
-        return False
+        if self.autopilot == GENERIC:
+            return False
+        events.append(StatusText(now=now, text=str(m.text)))
+        return True
+
+    def _landed(self, m, now: float, events: list) -> bool:
+        if self.autopilot == GENERIC:
+            return False
+        events.append(LandedState(now=now, state=int(m.landed_state)))
+        return True
 
     @staticmethod
     def _refuse(reason: str, now: float, events: list) -> None:
@@ -247,6 +276,15 @@ class MavlinkLink:
         elif isinstance(action, ResetVehicle):
             mav.command_long_send(self.system_id, VEHICLE_COMPONENT, MAV_CMD_SIM_RESET, 0,
                                   action.altitude, action.velocity, math.nan, math.nan, 0, 0, 0)
+        elif isinstance(action, ModeRequest):  # in the autopilot's own encoding (autopilots.py)
+            mav.command_long_send(self.system_id, VEHICLE_COMPONENT, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                  *set_mode_command(action.autopilot, action.name))
+        elif isinstance(action, ArmRequest):
+            mav.command_long_send(self.system_id, VEHICLE_COMPONENT, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                  1, 0, 0, 0, 0, 0, 0)
+        elif isinstance(action, TakeoffRequest):
+            mav.command_long_send(self.system_id, VEHICLE_COMPONENT, mavlink.MAV_CMD_NAV_TAKEOFF, 0,
+                                  0, 0, 0, math.nan, math.nan, math.nan, action.altitude)
         else:
             raise TypeError(f"not a MAVLink action: {type(action).__name__}")
         self.frames_out += 1

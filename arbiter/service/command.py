@@ -51,6 +51,12 @@ def build_parser() -> OneLineParser:
       help=f"with --learn: and those of an episode e episodes ago GE^e, GE in (0, 1] (default {EPISODE_FORGETTING})")
     a("--autonomy", choices=("internal", "external"), default="internal",
       help="internal: w = W x_hat in the arbiter; external: setpoints on flipteam/<vehicle>/autonomy/setpoint")
+    a("--autopilot", choices=("auto", "generic", "px4", "ardupilot"), default="auto",
+      help="the vehicle's autopilot: auto takes it from HEARTBEAT (generic until one says px4 or ardupilot; "
+           "docs/autopilots.md)")
+    a("--engage", choices=("auto", "manual"), default="auto",
+      help="px4/ardupilot: auto requests OFFBOARD/GUIDED once armed, airborne and after 1 s of setpoints; "
+           "manual waits for the pilot or a ground station to switch (default auto)")
     a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
     a("--system-id", type=int, default=1, help="the vehicle's MAVLink system id (default 1)")
     a("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters)")
@@ -104,7 +110,7 @@ def _configure(argv):
         autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,
-        estimator_rate=args.estimator_rate)
+        estimator_rate=args.estimator_rate, autopilot=args.autopilot, engage=args.engage)
     try:
         check(ArbiterConfig(**cfg), scenario)
         # The tables (the policy, with --learn the grid, solved before the first event) are solved
