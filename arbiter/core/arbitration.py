@@ -21,7 +21,7 @@ One control step k (the vehicle's telemetry sample at ``t0 + (k-1) dt``):
    a failsafe. No usable source: a hold setpoint;
 4. forward u_k to the vehicle for its step (lockstep: the vehicle then advances); count the
    stage cost; update p_hat: eq. 25 within the episode, eq. 24 counts across episodes, on
-   override opportunities only (see :mod:`arbiter.flipteam.propensity`); alert when p_hat
+   override opportunities only (see :mod:`arbiter.flipteam.estimators`); alert when p_hat
    drops below p_lower_k (Theorem 2, the paper's decision rule).
 
 After step L the next sample is x_{L+1}: the terminal cost closes the episode, which is published;
@@ -46,11 +46,12 @@ from typing import Any
 
 from ..wire import protocol as P
 from .config import ArbiterConfig, ConfigurationError, check
-from .diagnostics import Snapshot, counters, freshness
+from .diagnostics import counters, snapshot
 from .episode import RECENT_EPISODES
 from .estimation import AltitudeEstimator
-from .events import (Action, Event, Forward, Liveliness, MavlinkRefused, Note, Publish, ResetAck,
-                     ResetVehicle, Sample, Telemetry, Tick, VehicleHeartbeat)
+from .events import (Action, CommandAck, Event, Forward, LandedState, Liveliness, MavlinkRefused, Note, Publish,
+                     ResetAck, ResetVehicle, Sample, StatusText, Telemetry, Tick, VehicleHeartbeat)
+from .offboard import Offboard
 from .propensity import OperatorPropensity
 from .sources import Sources
 from .step import StepCycle
@@ -91,6 +92,11 @@ def reset_x1(compute: Computations, scenario: Scenario, seed: int, episode: int)
                    lambda: episode_x1(scenario.x1_mean, scenario.x1_cov, seed, episode).tolist(), list)
 
 
+def resend_due(a: Arbiter) -> float | None:
+    """When the Arbiter ``a``'s last setpoint is to be sent again (the vehicle has not moved on since)."""
+    return a.cycle.resend_due(a.clock.last_ms) if a.phase is IDLE else None
+
+
 class Arbiter:
     """The arbitration core of one vehicle. ``handle(event)`` returns the actions to carry out;
     ``next_deadline()`` is when a :class:`Tick` is next needed; ``done`` once ``episodes`` ran.
@@ -115,10 +121,12 @@ class Arbiter:
                                self.model)
         self.propensity = OperatorPropensity(self.model, config, self.compute)
         self.cycle = StepCycle(self.model, config, self.sources, self.propensity, self.outbox, scenario.dt)
+        # PX4/ArduPilot (issue 25): the offboard manager, wired; inert on the generic vehicle
+        self.offboard = self.cycle.offboard = Offboard(config.autopilot, config.engage, self.cycle.alert,
+                                                       self.cycle.dt_ms, config.u_limit, self.sources.autonomy.W)
         self.own = dict.fromkeys(ARBITER_COUNTERS, 0)  # the Arbiter's counters
         self.out: list[Action] = []  # the actions of the event being handled
         self.phase = WAITING
-        self.vehicle_mode: int | None = None
         self.shell_stats: dict[str, Any] = {}
         self.refused: dict[str, int] = {}
         # Deadlines run from these unix times (and from the cycle's t_forward, t_resent).
@@ -149,23 +157,27 @@ class Arbiter:
             self._on_liveliness(ev)
         elif isinstance(ev, ResetAck):
             self._on_reset_ack(ev)
-        elif isinstance(ev, VehicleHeartbeat):
-            self.vehicle_mode = ev.mode
+        elif isinstance(ev, (VehicleHeartbeat, LandedState, StatusText, CommandAck)):
+            self.out += self.offboard.on_event(ev)  # HEARTBEAT's mode: offboard.vehicle_mode
         elif isinstance(ev, MavlinkRefused):
             self.refused[key] = self.refused.get(key := f"mavlink/{ev.reason}", 0) + ev.count
         elif isinstance(ev, Tick):
             self.shell_stats = dict(ev.stats)
+            self.out += self.offboard.on_timer(now)
         self._on_time(now)
+        if self.offboard.active:  # every setpoint sent is the stream the autopilot watches
+            self.out += self.offboard.sent(now, self.out)
         return self.out
 
     def next_deadline(self) -> float | None:
         """The earliest time at which the core wants a :class:`Tick` (each is checked in :meth:`_on_time`)."""
         c, pending, due, earliest = self.config, self.cycle.pending, self._telemetry_due_since(), None
-        for t in (self.next_diagnostics, self._resend_due(),
+        for t in (self.next_diagnostics, resend_due(self),
                   None if pending is None else pending.t_decided + self.sources.wait_limit(),
                   self.t_reset + c.reset_timeout if self.phase is RESETTING and self.t_reset is not None else None,
                   self.t_first + c.await_operator if self.phase is WAITING and self.t_first is not None
-                  and c.await_operator > 0 else None, None if due is None else due + c.telemetry_timeout):
+                  and c.await_operator > 0 else None, None if due is None else due + c.telemetry_timeout,
+                  self.offboard.next_deadline()):
             if t is not None and (earliest is None or t < earliest):  # min() of a generator cost twice this
                 earliest = t
         return earliest
@@ -181,7 +193,7 @@ class Arbiter:
             self._send_reset(now, again=True)
         if cycle.pending is not None and now >= cycle.pending.t_decided + self.sources.wait_limit():
             self._resolve(now)
-        resend = self._resend_due()
+        resend = resend_due(self)
         if resend is not None and now >= resend:
             out.append(cycle.resend(now))
         due = self._telemetry_due_since()
@@ -203,10 +215,6 @@ class Arbiter:
         if (self.phase is not IDLE and self.phase is not STARTING) or due is None:
             return None
         return max(due, due if t_forward is None else t_forward, due if t_reset is None else t_reset)
-
-    def _resend_due(self) -> float | None:
-        """When the last setpoint is to be sent again (the vehicle has not moved on since)."""
-        return self.cycle.resend_due(self.clock.last_ms) if self.phase is IDLE else None
 
     def _start_episode(self, now: float) -> None:
         if self.config.episodes is not None and self.cycle.ledger.episodes_done >= self.config.episodes:
@@ -277,6 +285,12 @@ class Arbiter:
             if self.phase is RESETTING:
                 return
             self.clock.observe(ms)  # the first sample of the restarted vehicle's clock
+        if self.offboard.active and not self.offboard.flying:  # no arbitrated step (.offboard)
+            if self.phase is not WAITING and self.phase is not DONE:
+                self._abort_episode(f"the vehicle is not engaged ({self.offboard.engagement.status})")
+                self.phase = WAITING
+            self.out += self.offboard.stream(self.cycle, self.estimator, ev)
+            return
         if self.phase is WAITING:
             self._on_time(now)
         if self.phase is STARTING:
@@ -331,11 +345,4 @@ class Arbiter:
 
     def diagnostics(self, now: float) -> dict[str, Any]:
         """The 1 Hz diagnostics' fields: a :class:`.diagnostics.Snapshot` of what each part says."""
-        c, k, propensity = self.config, min(max(self.cycle.k, 1), self.L), self.propensity
-        return Snapshot(
-            phase=self.phase, step=self.cycle.status(), sources=self.sources.status(now),
-            telemetry="lost" if self.phase is LOST else freshness(self.clock.t_heard, c.telemetry_timeout, now),
-            vehicle_mode=self.vehicle_mode, policy=c.policy + (" (adaptive)" if c.adaptive else ""),
-            p_hat=propensity.p_hat, bounds=propensity.bounds(k), rule=propensity.rule(k),
-            zenoh_refused=self.inbox.refusals, accepted=self.inbox.accepted, refused=self.refused,
-            counters=self.counters, shell=self.shell_stats).fields()
+        return snapshot(self, now, self.phase is LOST)

@@ -23,6 +23,18 @@ def freshness(t_heard: float | None, timeout: float, now: float) -> str:
     return "never" if t_heard is None else ("fresh" if now - t_heard <= timeout else "stale")
 
 
+def snapshot(a, now: float, lost: bool) -> dict[str, Any]:
+    """The diagnostics' fields of the :class:`arbiter.core.arbitration.Arbiter` ``a`` (``lost``: its telemetry)."""
+    c, k, propensity = a.config, min(max(a.cycle.k, 1), a.L), a.propensity
+    return Snapshot(
+        phase=a.phase, step=a.cycle.status(), sources=a.sources.status(now),
+        telemetry="lost" if lost else freshness(a.clock.t_heard, c.telemetry_timeout, now),
+        vehicle_mode=a.offboard.vehicle_mode, policy=c.policy + (" (adaptive)" if c.adaptive else ""),
+        p_hat=propensity.p_hat, bounds=propensity.bounds(k), rule=propensity.rule(k),
+        zenoh_refused=a.inbox.refusals, accepted=a.inbox.accepted, refused=a.refused,
+        counters=a.counters, shell=a.shell_stats).fields()
+
+
 def counters(*parts: dict[str, int]) -> dict[str, int]:
     """The parts' counters (each counts its own names) as one, in the diagnostics' order."""
     merged: dict[str, int] = {}

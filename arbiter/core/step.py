@@ -65,12 +65,17 @@ class StepCycle:
         self.u_applied = 0.0  # the input the vehicle flies until the next setpoint (the filter's u)
         self.failsafes = 0  # over the run
         self.releases = 0  # over the run: the person let go (Intent "release"), not a failsafe
+        # A PX4/ArduPilot vehicle's offboard manager (.offboard.Offboard, set by the Arbiter): while its
+        # pilot holds, authority H with source "pilot" (``by_pilot``); None: the generic vehicle.
+        self.offboard = None
+        self.by_pilot = False
+        self.takeovers = 0  # over the run: the pilot's takeovers seen at a step
 
     def begin(self, ms: int) -> list[Action]:
         """A new episode whose x_1 is the sample stamped ``ms``; with ``learn``, the learner's note."""
         self.episode += 1
         self.k = 1
-        self.is_H = False
+        self.is_H = self.by_pilot  # a new episode under the pilot starts under H (False: the generic vehicle)
         self.t0_ms = ms
         self.account = EpisodeAccount(self.model)
         self.propensity.begin_episode(self.episode)
@@ -140,6 +145,8 @@ class StepCycle:
         """Step k's decision at x_hat_k and the state, to publish; then its answers are awaited
         (``pending``), unless none is to be (no operator, internal autonomy): then the step is
         resolved at once, and its setpoint follows (:meth:`resolve`)."""
+        if self.offboard is not None:
+            self._pilot(self.offboard.pilot_holds)
         authority = "H" if self.is_H else "A"
         k, episode = self.k, self.episode
         choice = self.propensity.policy.decide(k, x, authority)
@@ -152,11 +159,25 @@ class StepCycle:
                                                    REGIME_LABELS[choice.regime], authority, xs,
                                                    self.propensity.p_hat, self.policy_name)
         decision = Publish(key=key_expr, payload=payload)
-        key_expr, payload = outbox.encode_state(k, episode, now, authority, xs, (ms - self.t0_ms) / 1000.0)
+        key_expr, payload = outbox.encode_state(k, episode, now, authority, xs, (ms - self.t0_ms) / 1000.0,
+                                                *(("pilot",) if self.by_pilot else ()))
         self.pending = PendingStep(k, x, choice, now, ms, xs)
         actions = [decision, Publish(key=key_expr, payload=payload)]
         resolved = self.resolve(now)
         return actions if resolved is None else actions + resolved
+
+    def _pilot(self, holds: bool) -> None:
+        """The safety pilot's authority at this step: alpha_k = H from the first step after its takeover
+        (a spontaneous override), A again from the first step after its switch back."""
+        if holds and not self.by_pilot:
+            self.takeovers += 1
+            self.account.spontaneous += not self.is_H
+            self.account.switches += not self.is_H
+            self.is_H = self.by_pilot = True
+        elif not holds and self.by_pilot:
+            self.is_H = self.by_pilot = False
+            self.account.switches += 1
+
     def answer(self, msg: P.Intent | P.Setpoint, now: float) -> str | None:
         """File an answer to the pending step; the refusal reason if it is not one."""
         p = self.pending
@@ -181,19 +202,22 @@ class StepCycle:
         op_expired = force or op_gone or sources.operator.expired(p, now)
         if p.intent is None and not op_expired:
             return None
-        pi_H = p.intent.pi_H if p.intent is not None else 0
-        release = p.intent is not None and p.intent.intent == "release"  # only filed under H
-        next_H = False if release else bool(next_authority(self.is_H, pi_H, p.choice.pi_A, bool(pi_H)))
         failsafe = None
-        if p.intent is None and self.is_H:
-            failsafe = "operator lost" if op_gone else "operator timeout"
-        elif next_H and "operator" not in p.setpoints:
-            if not op_expired:
-                return None
-            failsafe = "operator setpoint missing"
-        if failsafe is not None:
-            next_H = False
-        sel = sources.select(p, next_H, now, force)
+        if self.by_pilot:  # the pilot holds: the console cannot take (R11), autonomy's setpoint at x_hat
+            pi_H, release, next_H = 1, False, True  # is the bumpless stream for the switch back
+        else:
+            pi_H = p.intent.pi_H if p.intent is not None else 0
+            release = p.intent is not None and p.intent.intent == "release"  # only filed under H
+            next_H = False if release else bool(next_authority(self.is_H, pi_H, p.choice.pi_A, bool(pi_H)))
+            if p.intent is None and self.is_H:
+                failsafe = "operator lost" if op_gone else "operator timeout"
+            elif next_H and "operator" not in p.setpoints:
+                if not op_expired:
+                    return None
+                failsafe = "operator setpoint missing"
+            if failsafe is not None:
+                next_H = False
+        sel = sources.select(p, next_H and not self.by_pilot, now, force)
         if sel is None:
             return None  # external autonomy may still answer
         counters = self.counters
@@ -205,8 +229,8 @@ class StepCycle:
         counters["forwarded"] += 1
         counters["steps"] += 1
         self.last_forward, self.t_forward, self.t_resent = fwd, now, None
-        self.u_applied = sel.u[0]
-        self.selected = sel.source
+        self.u_applied = 0.0 if self.by_pilot else sel.u[0]  # the pilot flies, not our setpoint
+        self.selected = "pilot" if self.by_pilot else sel.source
         self.is_H = next_H
         self.k += 1
         self.pending = None

@@ -176,11 +176,14 @@ class _Message(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=
 
 
 class State(_Message, kw_only=True, frozen=True, tag="state"):
-    """The arbiter's estimate at step k: authority alpha_k, state estimate x_hat, sim time t [s]."""
+    """The arbiter's estimate at step k: authority alpha_k, state estimate x_hat, sim time t [s].
+    ``source`` ``pilot``: the authority H is the safety pilot's (a PX4 or ArduPilot vehicle's mode
+    changed by the RC, issue 25 section 3); absent otherwise (not encoded: today's payload)."""
 
     authority: Authority
     x_hat: Vector
     t: Finite
+    source: Literal["pilot"] | msgspec.UnsetType = msgspec.UNSET
 
 
 class Decision(_Message, kw_only=True, frozen=True, tag="decision"):
@@ -390,11 +393,11 @@ class Outbox:
         return self.keys.decision, _encoder.encode(msg)
 
     def encode_state(self, k: int, episode: int, stamp: float, authority: str, x_hat: list[float],
-                     t: float) -> tuple[str, bytes]:
+                     t: float, source=msgspec.UNSET) -> tuple[str, bytes]:
         """``(key expression, payload)`` of the step's :class:`State` (see above)."""
         self.seq += 1
         msg = State(vehicle=self.vehicle, sender=self.sender, seq=self.seq, k=k, episode=episode,
-                    stamp=float(stamp), authority=authority, x_hat=x_hat, t=t)
+                    stamp=float(stamp), authority=authority, x_hat=x_hat, t=t, source=source)
         return self.keys.state, _encoder.encode(msg)
 
     def key_of(self, msg: Message) -> str:

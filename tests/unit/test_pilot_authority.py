@@ -1,0 +1,132 @@
+"""The offboard manager wired into the core (issue 25 sections 2-4): a PX4 vehicle's HEARTBEATs, landed
+state and telemetry fed to the Arbiter as events. It engages after arm + airborne + 1 s of stream; a
+takeover mode change gives authority H, source ``pilot``, at the next step, and no ModeRequest while the
+pilot holds; the pilot's switch back gives A at the next step; a recording of it replays identically."""
+
+from __future__ import annotations
+
+from arbiter.core.arbitration import Arbiter, ArbiterConfig, Forward, Publish, Telemetry, Tick
+from arbiter.core.events import LandedState, ModeRequest, StatusText, VehicleHeartbeat
+from arbiter.io import recording
+from arbiter.io.autopilots import custom_mode
+from arbiter.io.scenario_file import load, read_text
+from arbiter.service.replay import replay
+from arbiter.wire import protocol as P
+
+T0 = 1.0e9
+
+
+def heartbeat(now, mode, armed=True):
+    return VehicleHeartbeat(now=now, mode=custom_mode("px4", mode), autopilot="px4", armed=armed, mode_name=mode)
+
+
+def flight(takeover_at=4.0, handback_at=6.0, end=8.0, text=False):
+    """The events of a PX4 flight: on the ground disarmed, armed and airborne at 1 s, the arbiter's OFFBOARD
+    confirmed by the HEARTBEAT after its request, the pilot's POSCTL at ``takeover_at`` (its STATUSTEXT
+    with ``text``), its switch back to OFFBOARD at ``handback_at``; telemetry at 10 Hz, HEARTBEAT at 1 Hz."""
+    events = [heartbeat(T0, "POSCTL", armed=False), LandedState(now=T0 + 0.001, state=1)]
+    for i in range(1, int(end * 10)):
+        t = T0 + i * 0.1
+        events.append(Telemetry(now=t, time_boot_ms=i * 100, altitude=10.0, velocity=0.0))
+        if i % 10 == 5:
+            s = i // 10 + 0.5
+            mode = "POSCTL" if s < 2 or takeover_at <= s < handback_at else "OFFBOARD"
+            events.append(heartbeat(t + 0.01, mode, armed=s >= 1))
+            if s >= 1:
+                events.append(LandedState(now=t + 0.02, state=2))
+        if text and abs(i * 0.1 - takeover_at + 0.2) < 1e-9:
+            events.append(StatusText(now=t + 0.03, text="Pilot took over using sticks"))
+        events.append(Tick(now=t + 0.05))
+    return events
+
+
+def run(events, config=None, recorder=None):
+    core = Arbiter(load("quadrotor-altitude"), config or ArbiterConfig(autopilot="auto", engage="auto"), "arbiter-test")
+    timeline = []
+    for ev in events:
+        out = core.handle(ev)
+        if recorder is not None:
+            recorder.write(ev, out, core.compute.take())
+        timeline.append((ev, out))
+    return core, timeline
+
+
+def states(timeline):
+    return [(ev.now, P.decode(a.payload)) for ev, out in timeline for a in out
+            if isinstance(a, Publish) and a.key.endswith("/state")]
+
+
+def mode_requests(timeline):
+    return [(ev.now, a) for ev, out in timeline for a in out if isinstance(a, ModeRequest)]
+
+
+def test_engages_after_arm_airborne_and_a_second_of_stream():
+    core, timeline = run(flight())
+    requests = mode_requests(timeline)
+    assert requests and requests[0][1] == ModeRequest(autopilot="px4", name="OFFBOARD")
+    assert requests[0][0] >= T0 + 1.5  # armed and in air at 1.5 s; the stream ran since 0.1 s
+    first_stream = min(ev.now for ev, out in timeline for a in out if isinstance(a, Forward))
+    assert requests[0][0] - first_stream >= 1.0
+    st = states(timeline)
+    assert st and st[0][0] > T0 + 2.5  # no arbitrated step before the HEARTBEAT confirmed OFFBOARD (2.5 s)
+
+
+def test_takeover_gives_pilot_authority_at_the_next_step_and_the_hand_back_autonomy():
+    core, timeline = run(flight())
+    st = states(timeline)
+    takeover, handback = T0 + 4.51, T0 + 6.51  # the HEARTBEATs that show POSCTL, then OFFBOARD
+    before = [s for t, s in st if t < takeover]
+    held = [s for t, s in st if takeover < t < handback]
+    after = [s for t, s in st if t > handback]
+    assert before and all(s.authority == "A" and s.source is msgspec_unset() for s in before)
+    assert held and all(s.authority == "H" and s.source == "pilot" for s in held)
+    assert held[0].k == before[-1].k + 1  # the very next step
+    assert after and after[0].authority == "A" and after[0].source is msgspec_unset()
+    assert after[0].k == held[-1].k + 1
+    # no mode request while the pilot holds
+    assert not [t for t, _ in mode_requests(timeline) if takeover <= t < handback]
+    # the bumpless stream: a setpoint forwarded at each of the pilot's steps
+    assert [a for ev, out in timeline for a in out if isinstance(a, Forward) and takeover < ev.now < handback]
+    assert core.cycle.takeovers == 1 and core.offboard.engagement.handbacks == 1
+    assert sum(e.spontaneous for e in core.results) + core.cycle.account.spontaneous == 1
+
+
+def test_a_statustext_takeover_is_seen_before_the_heartbeat():
+    core, timeline = run(flight(text=True))
+    held = [t for t, s in states(timeline) if s.source == "pilot"]
+    assert held and held[0] < T0 + 4.51
+
+
+def test_the_console_cannot_take_from_the_pilot():
+    core, timeline = run(flight(end=5.0))
+    assert core.offboard.pilot_holds and not core.offboard.operator_may_take()
+
+
+def test_a_generic_heartbeat_changes_nothing():
+    events = [VehicleHeartbeat(now=T0, mode=0)] + [Telemetry(now=T0 + i * 0.1, time_boot_ms=i * 100, altitude=10.0,
+                                                             velocity=0.0) for i in range(1, 30)]
+    _, a = run(events)
+    _, b = run([Tick(now=T0)] + events[1:])  # the same first event's time, the same diagnostics
+    def steps(timeline):  # the diagnostics differ: they say vehicle_mode 0
+        return [[x for x in out if not (isinstance(x, Publish) and x.key.endswith("/diagnostics"))] for _, out in timeline]
+
+    assert steps(a) == steps(b)
+
+
+def test_the_pilots_flight_replays_identically(tmp_path):
+    label, text = read_text("quadrotor-altitude")
+    core = Arbiter(load("quadrotor-altitude"), ArbiterConfig(autopilot="px4"), "arbiter-test")
+    recorder = recording.EventLog(tmp_path, recording.header(core, label, text, T0))
+    events = flight()
+    for ev in events:
+        recorder.write(ev, core.handle(ev), core.compute.take())
+    recorder.close()
+    result = replay(tmp_path)
+    assert result.difference is None, result.difference
+    assert result.records == len(events)
+
+
+def msgspec_unset():
+    import msgspec
+
+    return msgspec.UNSET
