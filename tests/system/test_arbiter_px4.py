@@ -1,6 +1,6 @@
 """The arbiter flies the emulated PX4 (issue 25 §3), realtime, real processes over loopback UDP:
 ``flipteam plant --autopilot px4 --start airborne:1 --gcs ...`` and ``flipteam arbiter --autopilot px4
---engage auto``. The vehicle starts armed and airborne in POSCTL: held (R9 c), the arbiter streams and
+--engage auto`` (and ``--autopilot auto``, from HEARTBEAT). The vehicle starts armed and airborne in POSCTL: held (R9 c), the arbiter streams and
 requests nothing; the ground station (the safety pilot's mode switch, on --gcs) switches to OFFBOARD:
 engaged, autonomy flies (authority A); then to POSCTL: the pilot's takeover, authority H source
 ``pilot`` in the arbiter's recorded ``state``, and not one OFFBOARD request while the pilot holds; then
@@ -13,6 +13,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+import pytest
 
 from arbiter.core.events import ModeRequest, Publish, VehicleHeartbeat
 from arbiter.io.recording import read
@@ -35,11 +37,12 @@ def beats(gcs: Endpoint, n: int) -> None:
         assert gcs.wait_type("HEARTBEAT", DEADLINE)
 
 
-def test_the_pilots_takeover_and_hand_back_on_px4(tmp_path):
+@pytest.mark.parametrize("autopilot", ["px4", "auto"])
+def test_the_pilots_takeover_and_hand_back_on_px4(tmp_path, autopilot):
     port, gcs_port, zport = free_port(), free_port(), free_port()
     rec = tmp_path / "rec"
     err = tempfile.TemporaryFile(mode="w+")
-    arbiter = subprocess.Popen([sys.executable, "-m", "arbiter", "arbiter", "--autopilot", "px4", "--engage", "auto",
+    arbiter = subprocess.Popen([sys.executable, "-m", "arbiter", "arbiter", "--autopilot", autopilot, "--engage", "auto",
                                 "--mavlink", f"udpin:127.0.0.1:{port}", "--listen", f"tcp/127.0.0.1:{zport}",
                                 "--record", str(rec)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
     gcs = Endpoint(gcs_port, 190)
@@ -74,8 +77,10 @@ def test_the_pilots_takeover_and_hand_back_on_px4(tmp_path):
     t_handback = next(t for t, m in modes if m == "OFFBOARD" and t > t_takeover)
     states = [(r.event.now, P.decode(a.payload)) for r in records for a in r.actions
               if isinstance(a, Publish) and a.key.endswith("/state")]
-    assert states[0][0] >= engaged[0]  # no arbitrated step before engagement
-    before = [s for t, s in states if t < t_takeover]
+    # no arbitrated step before engagement (with --autopilot auto: once a HEARTBEAT said px4; before it
+    # the vehicle is taken as generic, and PX4 ignores setpoints outside OFFBOARD)
+    assert not [t for t, _ in states if (autopilot == "px4" or t > modes[0][0]) and t < engaged[0]]
+    before = [s for t, s in states if engaged[0] < t < t_takeover]
     held = [s for t, s in states if t_takeover < t < t_handback]
     after = [s for t, s in states if t > t_handback]
     assert before and all(s.authority == "A" for s in before)
