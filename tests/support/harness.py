@@ -25,7 +25,7 @@ from pathlib import Path
 # MAVLink 2 pymavlink (``mavlink``, ``mavutil``: the tests import them from here) and the wire's facts
 from arbiter.io.mavlink import MAV_CMD_SIM_RESET, TYPE_MASK_ACCELERATION, mavlink, mavutil  # noqa: F401
 
-from arbiter.tools.processes import free_port  # noqa: F401  (the plant tests take it from here)
+from arbiter.tools.processes import free_port, stop  # noqa: F401  (the plant tests take free_port from here)
 
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -61,13 +61,7 @@ class PlantProcess:
         """Signal the vehicle, wait for it (kill if it does not stop), collect stderr and stats."""
         if self.proc is None:
             return self.returncode
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop(self.proc, timeout, sig)  # the one way to stop a child (arbiter/tools/processes.py)
         self.returncode = self.proc.returncode
         self._err.seek(0)
         self.stderr = self._err.read()
