@@ -18,11 +18,10 @@ from pathlib import Path
 from websockets.sync.client import connect
 
 from arbiter.wire import protocol as P
-from arbiter.io.recording import read
 from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
 from arbiter.tools.processes import Child, free_port, free_ports
 
-from .stack import Stack, forwards, wait_until
+from .stack import RecordTail, Stack, forwards, wait_until
 
 # FLIPTEAM_CHROMIUM: another browser binary (tests/system/test_console_browser_setup.py names a
 # missing one to see the browser tests fail with their one line).
@@ -109,6 +108,9 @@ class ConsoleStack(ConsoleProcess):
             st.plants.append(st.plant)
         super().__init__(self.stack.endpoint, *fleet_args, *console_args)
         self.keys = P.VehicleKeys("v1")
+        # Each vehicle's recording read incrementally; a header still being written reads as no
+        # records yet (not as an empty recording: the arbiter creates the file, then writes it).
+        self._tails = {v: RecordTail(self._record(v)) for v in self.vehicles}
         for v in self.vehicles:
             wait_until(lambda: (self._record(v) / "events.jsonl").exists() and forwards(self.records(v)), 60,
                        f"the arbiter forwarding setpoints to {v}")
@@ -121,7 +123,7 @@ class ConsoleStack(ConsoleProcess):
         return self.stack.record if self.fleet is None else self.stack.record / vehicle
 
     def records(self, vehicle: str = "v1"):
-        return read(self._record(vehicle))[1]
+        return self._tails[vehicle].records()
 
     def stop(self):
         self.console.stop()
