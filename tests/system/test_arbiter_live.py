@@ -217,8 +217,20 @@ def _gone(pid: int) -> bool:
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_demo_stops_everything_when_interrupted_or_killed(sig):
-    """Ctrl-C: the demo stops its three processes and exits 130; kill -9: they die with it."""
-    demo = Child("demo", ["demo", "--episodes", "500", "--policy", "theorem"])
+    """Ctrl-C: the demo stops its three processes and exits 130; kill -9: they die with it.
+
+    The demo is started as a terminal's foreground job is, with SIGINT at its default: a suite run
+    as a background job (``bash .ci/run &``) has SIGINT ignored, which every child inherits through
+    exec, and a Python started so never turns SIGINT into KeyboardInterrupt; a blocked SIGINT is
+    inherited too. A handler set here for the fork is reset to the default by exec, and SIGINT is
+    unblocked for it."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    try:
+        demo = Child("demo", ["demo", "--episodes", "500", "--policy", "theorem"])
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        signal.signal(signal.SIGINT, previous)
     try:
         # Mid-run: its first progress line (50 of 500 episodes), its three processes up.
         wait_until(lambda: any("theorem: 50/500 episodes" in ln for ln in demo.lines) or demo.proc.poll() is not None,
@@ -227,7 +239,7 @@ def test_demo_stops_everything_when_interrupted_or_killed(sig):
         assert demo.proc.poll() is None and len(kids) == 3, (kids, demo.tail())
         demo.proc.send_signal(sig)
         rc = demo.proc.wait(60)
-        assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL)
+        assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL), (rc, demo.tail(12))
         wait_until(lambda: all(_gone(k) for k in kids), 60, "the demo's processes gone")
     finally:
         if demo.proc.poll() is None:
