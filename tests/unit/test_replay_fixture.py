@@ -7,9 +7,10 @@ the core's own arithmetic gives the same bits everywhere (arbiter.flipteam.arith
 - tests/fixtures/recording-learn-0.2.0: `flipteam demo --learn --operator-p 0.9 --episodes 12
   --seed 4 --policy state --record` (the learner's grid in the header, its Thompson draws in the
   records);
-- tests/fixtures/recording-0.1.0 and recording-learn-0.1.0, version 1, made before the tables
-  were recorded: their headers are still read (a retired and an added configuration field), but
-  they are refused for replay with one line saying why.
+- tests/fixtures/version-1-headers: the header lines of two version-1 recordings (made before the
+  tables were recorded, at 2955a47; their records are not kept: they replay only on the machine
+  kind that made them): a header is still read (a retired and an added configuration field), and
+  a version-1 recording is refused for replay with one line saying why.
 """
 
 from pathlib import Path
@@ -23,7 +24,22 @@ from arbiter.service.replay import replay
 FIXTURES = Path(__file__).parents[1] / "fixtures"
 FIXTURE = FIXTURES / "recording-0.2.0"
 LEARN_FIXTURE = FIXTURES / "recording-learn-0.2.0"
-V1, LEARN_V1 = FIXTURES / "recording-0.1.0", FIXTURES / "recording-learn-0.1.0"
+HEADERS_V1 = FIXTURES / "version-1-headers"
+
+
+@pytest.fixture
+def V1(tmp_path):
+    """A version-1 recording: its header (tests/fixtures/version-1-headers/optimal.json) alone."""
+    (tmp_path / "events.jsonl").write_bytes((HEADERS_V1 / "optimal.json").read_bytes())
+    return tmp_path
+
+
+@pytest.fixture
+def LEARN_V1(tmp_path_factory):
+    """A version-1 learning recording: its header alone."""
+    d = tmp_path_factory.mktemp("learn-v1")
+    (d / "events.jsonl").write_bytes((HEADERS_V1 / "learn.json").read_bytes())
+    return d
 
 
 def test_the_0_2_0_recording_replays_identically():
@@ -110,18 +126,18 @@ def test_a_record_whose_computation_was_tampered_with_is_a_difference(tmp_path):
     assert result.difference is not None and "the core asked for x1" in result.difference, result.difference
 
 
-def test_a_version_1_recording_is_refused_for_replay_with_the_reason():
+def test_a_version_1_recording_is_refused_for_replay_with_the_reason(V1):
     with pytest.raises(RecordingError, match="version 1 recording: it holds no solved tables"):
         replay(V1)
 
 
-def test_the_retired_config_field_is_read_and_ignored():
+def test_the_retired_config_field_is_read_and_ignored(V1):
     assert b'"adapt_directions"' in (V1 / "events.jsonl").read_bytes().split(b"\n")[0]
     header, _, _ = read(V1)
     assert not hasattr(header.config, "adapt_directions") and header.config.policy == "optimal"
 
 
-def test_a_recording_made_before_the_per_episode_discount_reads_it_as_one():
+def test_a_recording_made_before_the_per_episode_discount_reads_it_as_one(LEARN_V1):
     """Made at 2955a47, before ``episode_forgetting`` existed: its configuration lacks the
     field, and it is read with gamma_e = 1 (arbiter.core.config.ADDED_FIELDS), not today's default."""
     header, _, _ = read(LEARN_V1)
@@ -129,11 +145,10 @@ def test_a_recording_made_before_the_per_episode_discount_reads_it_as_one():
     assert b'"episode_forgetting"' not in (LEARN_V1 / "events.jsonl").read_bytes().split(b"\n")[0]
 
 
-def test_a_new_recording_keeps_its_own_episode_forgetting(tmp_path):
+def test_a_new_recording_keeps_its_own_episode_forgetting(tmp_path, LEARN_V1):
     """The added field's old value applies only where the field is missing."""
-    lines = (LEARN_V1 / "events.jsonl").read_bytes().split(b"\n", 1)
-    doc = msgspec.json.decode(lines[0])
+    doc = msgspec.json.decode((LEARN_V1 / "events.jsonl").read_bytes().split(b"\n", 1)[0])
     doc["config"]["episode_forgetting"] = 0.5
-    (tmp_path / "events.jsonl").write_bytes(msgspec.json.encode(doc) + b"\n" + lines[1])
+    (tmp_path / "events.jsonl").write_bytes(msgspec.json.encode(doc) + b"\n")
     header, _, _ = read(tmp_path)
     assert header.config.episode_forgetting == 0.5
