@@ -252,7 +252,7 @@ def replay_side_by_side(dirs: list[str], rounds: int, events: int | None = None)
     import pstats
     from pathlib import Path
 
-    from arbiter.core.arbitration import Arbiter, Forward, Note, Publish
+    from arbiter.core.arbitration import Arbiter, Publish
     from arbiter.core.computed import Computations
     from arbiter.flipteam.scenario import loads
     from arbiter.io import recording

@@ -48,8 +48,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _profile(values, L: int, flag: str):
-    import numpy as np
-
     from ..flipteam.model import ModelError
     from ..flipteam.scenario import operator_truth
 

@@ -13,7 +13,7 @@ import pytest
 
 from arbiter.core.events import MavlinkRefused, Telemetry
 from arbiter.io import mavlink_reader as R
-from arbiter.io.mavlink import LOCAL_POSITION_NED, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink
+from arbiter.io.mavlink import TYPE_MASK_ACCELERATION, mavlink
 from arbiter.io.mavlink_link import MavlinkLink
 from plant_sim.config import VehicleConfig
 from plant_sim.vehicle import REFUSED, Vehicle
