@@ -97,6 +97,28 @@ def resend_due(a: Arbiter) -> float | None:
     return a.cycle.resend_due(a.clock.last_ms) if a.phase is IDLE else None
 
 
+def next_deadline(a: Arbiter) -> float | None:
+    """:meth:`Arbiter.next_deadline`: the earliest of the parts' deadlines."""
+    c, pending, due, earliest = a.config, a.cycle.pending, telemetry_due_since(a), None
+    for t in (a.next_diagnostics, resend_due(a),
+              None if pending is None else pending.t_decided + a.sources.wait_limit(),
+              a.t_reset + c.reset_timeout if a.phase is RESETTING and a.t_reset is not None else None,
+              a.t_first + c.await_operator if a.phase is WAITING and a.t_first is not None
+              and c.await_operator > 0 else None, None if due is None else due + c.telemetry_timeout,
+              a.offboard.next_deadline()):
+        if t is not None and (earliest is None or t < earliest):  # min() of a generator cost twice this
+            earliest = t
+    return earliest
+
+
+def telemetry_due_since(a: Arbiter) -> float | None:
+    """Since when a telemetry sample has been due (None: none is due now): the latest of three times."""
+    due, t_forward, t_reset = a.clock.t_heard, a.cycle.t_forward, a.t_reset  # no generator: every event
+    if (a.phase is not IDLE and a.phase is not STARTING) or due is None:
+        return None
+    return max(due, due if t_forward is None else t_forward, due if t_reset is None else t_reset)
+
+
 class Arbiter:
     """The arbitration core of one vehicle. ``handle(event)`` returns the actions to carry out;
     ``next_deadline()`` is when a :class:`Tick` is next needed; ``done`` once ``episodes`` ran.
@@ -171,16 +193,7 @@ class Arbiter:
 
     def next_deadline(self) -> float | None:
         """The earliest time at which the core wants a :class:`Tick` (each is checked in :meth:`_on_time`)."""
-        c, pending, due, earliest = self.config, self.cycle.pending, self._telemetry_due_since(), None
-        for t in (self.next_diagnostics, resend_due(self),
-                  None if pending is None else pending.t_decided + self.sources.wait_limit(),
-                  self.t_reset + c.reset_timeout if self.phase is RESETTING and self.t_reset is not None else None,
-                  self.t_first + c.await_operator if self.phase is WAITING and self.t_first is not None
-                  and c.await_operator > 0 else None, None if due is None else due + c.telemetry_timeout,
-                  self.offboard.next_deadline()):
-            if t is not None and (earliest is None or t < earliest):  # min() of a generator cost twice this
-                earliest = t
-        return earliest
+        return next_deadline(self)
 
     def _on_time(self, now: float) -> None:
         """Whatever is due at ``now``, in this order (each sees what the previous did)."""
@@ -196,7 +209,7 @@ class Arbiter:
         resend = resend_due(self)
         if resend is not None and now >= resend:
             out.append(cycle.resend(now))
-        due = self._telemetry_due_since()
+        due = telemetry_due_since(self)
         if due is not None and now - due > c.telemetry_timeout:
             out.append(Note(text=f"telemetry lost: no sample for {c.telemetry_timeout:g} s; forwarding "
                                  f"stopped (the vehicle's failsafe holds)"))
@@ -208,13 +221,6 @@ class Arbiter:
                                                    fields=self.diagnostics(now))
             out.append(Publish(key=key_expr, payload=payload))
             self.next_diagnostics = max(self.next_diagnostics + c.diagnostics_period, now)
-
-    def _telemetry_due_since(self) -> float | None:
-        """Since when a telemetry sample has been due (None: none is due now): the latest of three times."""
-        due, t_forward, t_reset = self.clock.t_heard, self.cycle.t_forward, self.t_reset  # no generator: every event
-        if (self.phase is not IDLE and self.phase is not STARTING) or due is None:
-            return None
-        return max(due, due if t_forward is None else t_forward, due if t_reset is None else t_reset)
 
     def _start_episode(self, now: float) -> None:
         if self.config.episodes is not None and self.cycle.ledger.episodes_done >= self.config.episodes:
@@ -297,9 +303,13 @@ class Arbiter:
             self._begin_episode(ms)
         elif self.phase is AWAITING and cycle.due(ms, ahead=1):
             self._resolve(now, force=True)  # realtime: the next step is due, decide without them
+        u = cycle.u_applied  # flown until the vehicle has this sample's answer
+        while self.phase is IDLE and cycle.due(ms) and ms > cycle.t_k() and self.estimator.initialised \
+                and self.config.estimator_rate == "telemetry":  # a step's x_hat is at t_k, on the grid
+            self._step(now, cycle.t_k(), self.estimator.predict_to(cycle.t_k(), u))
         control = self.phase is IDLE and cycle.due(ms)
         if control or self.config.estimator_rate == "telemetry" or not self.estimator.initialised:
-            x = self.estimator.take(ms, cycle.u_applied, ev.altitude, ev.velocity)
+            x = self.estimator.take(ms, u, ev.altitude, ev.velocity)
             if control:
                 self._step(now, ms, x)
 

@@ -55,21 +55,25 @@ def _t(X):
     return ((X[0][0], X[1][0]), (X[0][1], X[1][1]))
 
 
-def transition(P, tau: float, R, q: float):
-    """One predict-update of the covariance (filterpy's ``predict``, then ``update`` with H = I),
-    in floats: ``(P', F, B, K)``.
-
-    predict: ``P- = F P F' + Q`` with F, B of eq. 26 over tau and Q the continuous white
-    acceleration noise ``q [[tau^3/3, tau^2/2], [tau^2/2, tau]]`` (filterpy's
-    ``Q_continuous_white_noise``; powers as products: ``**`` is the C library's pow, not the
-    same on every platform); update: ``S = P- + R``, ``K = P- S^-1``, and the Joseph form
-    ``P' = (I - K) P- (I - K)' + K R K'``."""
+def predict(P, tau: float, q: float):
+    """The prior over tau (filterpy's ``predict``), in floats: ``(P-, F, B)`` with ``P- = F P F' + Q``,
+    F, B of eq. 26 and Q the continuous white acceleration noise ``q [[tau^3/3, tau^2/2], [tau^2/2, tau]]``
+    (filterpy's ``Q_continuous_white_noise``; powers as products: ``**`` is the C library's pow, not
+    the same on every platform). tau = 0 leaves P as it is."""
     F = ((1.0, tau), (0.0, 1.0))
     B = (tau * tau / 2.0, tau)
     if tau > 0:
         t2 = tau * tau
         Q = ((q * (t2 * tau / 3.0), q * (t2 / 2.0)), (q * (t2 / 2.0), q * tau))
         P = _add(_mul(_mul(F, P), _t(F)), Q)
+    return P, F, B
+
+
+def transition(P, tau: float, R, q: float):
+    """One predict-update of the covariance (:func:`predict`, then filterpy's ``update`` with H = I),
+    in floats: ``(P', F, B, K)``; update: ``S = P- + R``, ``K = P- S^-1``, and the Joseph form
+    ``P' = (I - K) P- (I - K)' + K R K'``."""
+    P, F, B = predict(P, tau, q)
     S = _add(P, R)
     det = S[0][0] * S[1][1] - S[0][1] * S[1][0]
     SI = ((S[1][1] / det, -S[0][1] / det), (-S[1][0] / det, S[0][0] / det))
@@ -105,6 +109,17 @@ class CovarianceChain:
                 self._next.clear()
             P1, F, B, K = transition(self.matrix(P).tolist(), tau, self._R, self.q)
             step = self._next[(P, tau)] = (np.array(P1).tobytes(), F, B, K)
+            self.computed += 1
+        return step
+
+    def prediction(self, P: bytes, tau: float) -> tuple:
+        """``(P-, F, B)``: predict over tau > 0 from P, no update (a step's grid time between two samples)."""
+        step = self._next.get((P, -tau))  # -tau: keys of their own beside the transitions' (tau >= 0)
+        if step is None:
+            if len(self._next) >= self.MAX_TRANSITIONS:
+                self._next.clear()
+            P1, F, B = predict(self.matrix(P).tolist(), tau, self.q)
+            step = self._next[(P, -tau)] = (np.array(P1).tobytes(), F, B)
             self.computed += 1
         return step
 
@@ -168,6 +183,18 @@ class AltitudeEstimator:
         tau = 0.0 if self.last_ms is None else (ms - self.last_ms) / 1000.0
         self.last_ms = ms
         return self.step(tau, u, altitude, velocity)
+
+    def predict_to(self, ms: int, u: float) -> np.ndarray:
+        """The estimate at boot time ``ms`` (a step's grid time t_k, after the last sample taken and
+        before the next): predicted over the gap under the input u the vehicle flies (eq. 26), no
+        update; the next :meth:`take` goes on from ``ms``. x_hat."""
+        tau = (ms - self.last_ms) / 1000.0
+        if tau > 0:
+            self._P, F, B = self.chain.prediction(self._P, tau)
+            x0, x1 = self._x
+            self._x = (F[0][0] * x0 + F[0][1] * x1 + B[0] * u, F[1][0] * x0 + F[1][1] * x1 + B[1] * u)
+            self.last_ms = ms
+        return self.x_hat
 
     @property
     def x_hat(self) -> np.ndarray:

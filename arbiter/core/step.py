@@ -94,6 +94,11 @@ class StepCycle:
         """The sample stamped ``ms`` is that of step k + ``ahead`` or later."""
         return ms >= self.t0_ms + (self.k - 1 + ahead) * self.dt_ms
 
+    def t_k(self) -> int:
+        """Step k's time on the arbiter's grid, t_k = t_1 + (k - 1) dt, in the vehicle's boot ms
+        (integers: exact in a replay)."""
+        return self.t0_ms + (self.k - 1) * self.dt_ms
+
     def alert(self, now: float, reason: str) -> Publish:
         p_lower, p_upper = self.propensity.bounds(min(max(self.k, 1), self.model.L))
         self.counters["alerts"] += 1

@@ -373,3 +373,83 @@ def test_a_copy_of_a_sample_from_before_the_reset_is_not_the_next_episodes_x1():
     firsts = [a for a in loop.actions if isinstance(a, Forward) and a.k == 1]
     assert [(f.episode, f.time_boot_ms) for f in firsts] == [(1, 0), (2, 0), (3, 0)]
     assert loop.core.counters["steps"] == 3 * loop.scenario.model.L
+
+
+def _grid_run(period_ms: int, phase_ms: int, jitter_ms: int, seed: int = 4):
+    """Realtime telemetry at its own rate, phase and jitter (a real autopilot's LOCAL_POSITION_NED),
+    10 Hz control, no operator: every sample, the forwards and the published states."""
+    from plant_sim.dynamics import AltitudeDynamics
+
+    rng = np.random.default_rng(seed)
+    core, _ = _core(episodes=1)
+    dyn = AltitudeDynamics(0.001, (11.0, 0.5))
+    samples, forwards, states, u, ms = [], [], [], 0.0, phase_ms
+    while not core.done and ms < 10_000:
+        h, v = dyn.x
+        h, v = float(h + rng.normal(0, 0.01)), float(v + rng.normal(0, 0.01))
+        samples.append((ms, h, v))
+        for a in core.handle(Telemetry(now=100.0 + ms / 1000, time_boot_ms=ms, altitude=h, velocity=v)):
+            if isinstance(a, Forward):
+                forwards.append(a)
+                u = a.u[0]
+            elif isinstance(a, Publish) and a.key == core.keys.state:
+                states.append(P.decode(a.payload))
+        gap = period_ms + (int(rng.integers(-jitter_ms, jitter_ms + 1)) if jitter_ms else 0)
+        for _ in range(gap):
+            dyn.step(u)
+        ms += gap
+    return core, samples, forwards, states
+
+
+@pytest.mark.parametrize("period_ms, phase_ms, jitter_ms", [(33, 7, 0), (20, 13, 3), (250, 40, 30)],
+                         ids=["30Hz", "50Hz-jitter", "4Hz"])
+def test_each_step_is_on_the_grid_with_the_estimate_at_its_grid_time(period_ms, phase_ms, jitter_ms):
+    """Issue 25 section 2: step k is at t_k = t_1 + (k - 1) dt whatever the telemetry's rate and
+    phase, and its x_hat is the Kalman filter's at t_k: filterpy's filter, fed the same samples,
+    predicted to t_k under the input the vehicle flew, updated at each sample."""
+    from filterpy.common import Q_continuous_white_noise
+    from filterpy.kalman import KalmanFilter
+
+    from arbiter.core.estimation import double_integrator
+
+    core, samples, forwards, states = _grid_run(period_ms, phase_ms, jitter_ms)
+    L, dt_ms, t1 = core.L, 100, samples[0][0]
+    assert [s.t for s in states] == [(k - 1) * dt_ms / 1000 for k in range(1, L + 2)][:len(states)]
+    assert len(states) == L and [f.k for f in forwards] == list(range(1, L + 1))
+    assert [f.time_boot_ms for f in forwards] == [t1 + (k - 1) * dt_ms for k in range(1, L + 1)]
+    cfg = core.config
+    kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=1)
+    kf.H, kf.R = np.eye(2), np.diag(np.square(cfg.measurement_sigma))
+    target, q = core.target, cfg.process_noise
+
+    def predict(tau_ms, u):
+        if tau_ms > 0:
+            F, B = double_integrator(tau_ms / 1000)
+            kf.predict(u=np.array([[u]]), B=B, F=F, Q=Q_continuous_white_noise(2, tau_ms / 1000, q))
+
+    def check(k):
+        np.testing.assert_allclose(states[k - 1].x_hat, kf.x[:, 0], rtol=0, atol=1e-9, err_msg=f"step {k}")
+
+    setpoint = {f.k: f.u[0] for f in forwards}
+    k, t_last, u = 1, None, 0.0
+    for ms, h, v in samples:
+        decided = []  # the steps this sample answered: the vehicle flies u until then
+        while t_last is not None and k <= L and t1 + (k - 1) * dt_ms < ms:  # grid times between samples
+            predict(t1 + (k - 1) * dt_ms - t_last, u)
+            t_last = t1 + (k - 1) * dt_ms
+            check(k)
+            decided.append(k)
+            k += 1
+        if t_last is None:
+            kf.x, kf.P = np.array([[h - target], [v]]), kf.R.copy()
+        else:
+            predict(ms - t_last, u)
+            kf.update(np.array([h - target, v]))
+        t_last = ms
+        if k <= L and t1 + (k - 1) * dt_ms == ms:  # a sample at the grid time: its own estimate
+            check(k)
+            decided.append(k)
+            k += 1
+        if decided:
+            u = setpoint[decided[-1]]
+    assert k == L + 1

@@ -100,3 +100,33 @@ def test_a_cleared_cache_leaves_the_other_estimators_of_the_chain_exact(monkeypa
         kf.update(np.array([h - TARGET, v]))
         worst = max(worst, float(np.max(np.abs(x - kf.x[:, 0]))))
     assert worst < 1e-12, worst
+
+
+def test_a_prediction_to_a_grid_time_between_samples_is_filterpys_predict():
+    """predict_to(t_k): filterpy's predict over the gap to t_k (no update); the next sample goes on
+    from t_k (predict over the rest of the gap, then update), so the estimate after it is the same
+    as filterpy's filter given the same prediction points."""
+    rng = np.random.default_rng(3)
+    est, kf = AltitudeEstimator(TARGET, SIGMA, Q), full_filter()
+    ms, u = 0, 0.0
+    for n in range(400):
+        h, v = TARGET + rng.normal(0, 1), rng.normal(0, 1)
+        z = np.array([h - TARGET, v])
+        if n == 0:
+            est.take(ms, u, h, v)
+            kf.x, kf.P = z.reshape(2, 1), kf.R.copy()
+        else:
+            gap = int(rng.integers(5, 60))
+            cut = int(rng.integers(1, gap))  # the grid time t_k inside the gap
+            x_k = est.predict_to(ms + cut, u)
+            F, B = double_integrator(cut / 1000.0)
+            kf.predict(u=np.array([[u]]), B=B, F=F, Q=Q_continuous_white_noise(2, cut / 1000.0, Q))
+            assert np.max(np.abs(x_k - kf.x[:, 0])) < 1e-12 and np.max(np.abs(est.P - kf.P)) < 1e-15, n
+            ms += gap
+            x = est.take(ms, u, h, v)
+            tau = (gap - cut) / 1000.0
+            F, B = double_integrator(tau)
+            kf.predict(u=np.array([[u]]), B=B, F=F, Q=Q_continuous_white_noise(2, tau, Q))
+            kf.update(z)
+            assert np.max(np.abs(x - kf.x[:, 0])) < 1e-12 and np.max(np.abs(est.P - kf.P)) < 1e-15, n
+        u = float(rng.normal(0, 2))
