@@ -164,7 +164,23 @@ class TablePolicy(Policy):
 
     def decide(self, k: int, x, authority: str) -> Choice:
         """One state: the same :meth:`entries` on Python floats (the live service's per-step call;
-        the tests check it equals :meth:`decide_batch`).
+        the tests check it equals :meth:`decide_batch`). The quantities are :meth:`quantities`'."""
+        table_H, table_A = self.entries(*self.quantities(k, x), self._p[k - 1])
+        if authority == "H":
+            code = HANDOFF if table_H[1] < table_H[0] else RETAIN
+        else:
+            # The first minimum, as min(range(3), key=table_A.__getitem__) finds it, without its
+            # per-call cost: ties go to the lower code.
+            code = 0
+            if table_A[1] < table_A[code]:
+                code = 1
+            if table_A[2] < table_A[code]:
+                code = 2
+        return Choice.of(code)
+
+    def quantities(self, k: int, x) -> tuple[float, float, float, float]:
+        """``(V^H_{k+1}(Bt x), V^A_{k+1}(Ct x), h_k(x), a_k(x))`` at one state, in Python floats
+        (what :meth:`decide` and :mod:`.person`'s value of attention read).
 
         Its arithmetic is the same on every machine: vec(x x') . vec(P) for all the step's forms
         at once as a sum of rows, ``((xx_0 F_0 + xx_1 F_1) + ...)``, element-wise products and sums
@@ -183,26 +199,13 @@ class TablePolicy(Policy):
                     total = total + column[r] * xx[r]
                 q.append(total)
             g = self._groups[i].tolist()
-            vH, vA = min(q[g[0]:g[1]]), min(q[g[1]:g[2]])
-            h, a_ = q[g[2]], q[g[3]]
-        else:
-            rows = self._rows[i]
-            q = rows[0] * xx[0]
-            for r in range(1, len(xx)):
-                q = q + rows[r] * xx[r]
-            vH, vA, h, a_ = np.minimum.reduceat(q, self._groups[i]).tolist()
-        table_H, table_A = self.entries(vH, vA, h, a_, self._p[i])
-        if authority == "H":
-            code = HANDOFF if table_H[1] < table_H[0] else RETAIN
-        else:
-            # The first minimum, as min(range(3), key=table_A.__getitem__) finds it, without its
-            # per-call cost: ties go to the lower code.
-            code = 0
-            if table_A[1] < table_A[code]:
-                code = 1
-            if table_A[2] < table_A[code]:
-                code = 2
-        return Choice.of(code)
+            return min(q[g[0]:g[1]]), min(q[g[1]:g[2]]), q[g[2]], q[g[3]]
+        rows = self._rows[i]
+        q = rows[0] * xx[0]
+        for r in range(1, len(xx)):
+            q = q + rows[r] * xx[r]
+        vH, vA, h, a_ = np.minimum.reduceat(q, self._groups[i]).tolist()
+        return vH, vA, h, a_
 
 
 class StatePolicy(TablePolicy):
