@@ -13,6 +13,7 @@ Key expressions (one subtree per vehicle, see :class:`VehicleKeys`)::
     flipteam/<vehicle>/autonomy/setpoint   Setpoint(source="autonomy")
     flipteam/<vehicle>/operator/alive      liveliness token of the operator
     flipteam/<vehicle>/arbiter/alive       liveliness token of the arbiter
+    flipteam/<vehicle>/person              Person       person   -> arbiters (one copy per vehicle)
 
 Payloads are JSON objects. Every message carries the header ``kind`` (the message type, the tag),
 ``schema`` (= :data:`SCHEMA_VERSION`), ``vehicle``, ``sender``, ``seq``, ``k``, ``episode`` and
@@ -84,7 +85,7 @@ def validate_vehicle(vehicle: str) -> str:
 
 
 CHANNELS = ("state", "decision", "alert", "diagnostics", "episode",
-            "operator/intent", "operator/setpoint", "autonomy/setpoint")
+            "operator/intent", "operator/setpoint", "autonomy/setpoint", "person")
 LIVELINESS = ("operator/alive", "arbiter/alive")
 
 
@@ -134,6 +135,7 @@ class VehicleKeys:
     autonomy_setpoint = functools.cached_property(lambda self: key(self.vehicle, "autonomy/setpoint"))
     operator_alive = functools.cached_property(lambda self: key(self.vehicle, "operator/alive"))
     arbiter_alive = functools.cached_property(lambda self: key(self.vehicle, "arbiter/alive"))
+    person = functools.cached_property(lambda self: key(self.vehicle, "person"))
 
     @functools.cached_property
     def input_subscriptions(self) -> tuple[str, ...]:
@@ -199,6 +201,11 @@ class Decision(_Message, kw_only=True, frozen=True, tag="decision"):
     x_hat: Vector
     p_hat: Probability | None = None
     policy: Text = ""
+    # The value of the person's attention at this vehicle's step k (issue 26 section 3: what a
+    # takeover now saves against autonomy, larger = worth more), which a person answering a
+    # fleet ranks the vehicles' calls by (:class:`Person`). Absent (UNSET, not encoded) when the
+    # arbiter publishes none: today's payload, byte for byte.
+    attention: Finite | msgspec.UnsetType = msgspec.UNSET
 
     def __post_init__(self) -> None:
         expected = regime_of(self.authority, self.pi_H, self.pi_A)
@@ -274,11 +281,92 @@ class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
     release_steps: Steps | msgspec.UnsetType = msgspec.UNSET
 
 
-Message = Union[State, Decision, Intent, Setpoint, Alert, Diagnostics, Episode]
+class Request(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """One vehicle's call for the person, pending in a :class:`Person`: its arbiter's decisions
+    call for the human (regime ``override`` or ``handoff`` under A) and the person has not taken
+    it. ``since``: the person's unix time of the first call of this unbroken run of calls (what
+    "the oldest" means); ``value``: the latest ``attention`` of the vehicle's decisions, null when
+    its arbiter publishes none."""
+
+    vehicle: VehicleId
+    since: Annotated[float, msgspec.Meta(ge=0.0, le=1e11)]
+    value: Finite | None = None
+
+
+Fleet = Annotated[list[VehicleId], msgspec.Meta(min_length=1, max_length=1024)]
+
+
+class Person(_Message, kw_only=True, frozen=True, tag="person"):
+    """The state of the one person who answers a fleet's vehicles (issue 26), published by that
+    person on ``flipteam/<v>/person`` for every vehicle v of ``fleet`` (the header's ``vehicle``
+    is v, ``k`` and ``episode`` are v's last decision the person heard), at every change and at
+    least once a second, so that the fleet's arbiters, in one process or many, share it.
+
+    - ``activity``: ``flying`` (the person holds authority H on ``holding``), ``switching`` (the
+      person let go of ``attending`` and the attention is on its way to ``switch_to``, where it
+      can take authority from ``switch_until`` on) or ``free``;
+    - ``holding``: the one vehicle on which the person holds H, or null: never two (a person has
+      one pair of hands), which the schema itself cannot express otherwise;
+    - ``attending``: where the person's attention is: ``holding`` when flying, the vehicle left
+      when switching, the last vehicle flown when free (null before the first);
+    - ``switch_until``: while switching, and while free within ``switch_time`` of the last hold's
+      end, the unix time before which the person cannot take a vehicle other than ``attending``;
+    - ``switch_time``: S [s], the person's attention switch (``flipteam operator --switch-time``);
+    - ``pending``: the calls waiting for the person, in the order the person answers them
+      (``rule``): the first is the one the person goes to next (``switch_to`` when switching);
+    - ``rule``: ``value-then-oldest``: the calls with a ``value`` first, the largest first, then
+      those without, the oldest ``since`` first; ties by the vehicle's place in ``fleet``.
+
+    A person flying v leaves it for another vehicle w only by a ``release`` Intent on v, then
+    waits ``switch_time``. Busy elsewhere, for vehicle v: :meth:`busy_elsewhere`."""
+
+    person: VehicleId
+    fleet: Fleet
+    activity: Literal["free", "flying", "switching"]
+    holding: VehicleId | None = None
+    attending: VehicleId | None = None
+    switch_to: VehicleId | None = None
+    switch_until: Annotated[float, msgspec.Meta(ge=0.0, le=1e11)] | None = None
+    switch_time: Annotated[float, msgspec.Meta(ge=0.0, le=1e6)] = 0.0
+    pending: Annotated[list[Request], msgspec.Meta(max_length=1024)] = []
+    rule: Literal["value-then-oldest"] = "value-then-oldest"
+
+    def __post_init__(self) -> None:
+        fleet = set(self.fleet)
+        if len(fleet) != len(self.fleet):
+            raise ValueError("fleet lists a vehicle twice")
+        named = [self.vehicle, self.holding, self.attending, self.switch_to] + [r.vehicle for r in self.pending]
+        stranger = next((v for v in named if v is not None and v not in fleet), None)
+        if stranger is not None:
+            raise ValueError(f"vehicle {stranger!r} is not in the person's fleet")
+        waiting = [r.vehicle for r in self.pending]
+        if len(set(waiting)) != len(waiting):
+            raise ValueError("pending lists a vehicle twice")
+        flying, switching = self.activity == "flying", self.activity == "switching"
+        if flying != (self.holding is not None) or switching != (self.switch_to is not None):
+            raise ValueError(f"activity {self.activity!r} contradicts holding {self.holding!r} "
+                             f"and switch_to {self.switch_to!r}")
+        if flying and (self.attending != self.holding or self.switch_until is not None
+                       or self.holding in waiting):
+            raise ValueError("flying: attending is the vehicle held, no switch, and its call is not pending")
+        if switching and (self.attending is None or self.attending == self.switch_to
+                          or self.switch_until is None or waiting[:1] != [self.switch_to]):
+            raise ValueError("switching: from the vehicle attended to the first pending call, until switch_until")
+        if self.switch_until is not None and self.attending is None:
+            raise ValueError("switch_until without a vehicle attended")
+
+    def busy_elsewhere(self, vehicle: str) -> bool:
+        """Whether the person cannot come to ``vehicle`` now: flying another one, or switching to
+        another one (the context "busy elsewhere" of a person-aware policy; "free" otherwise)."""
+        return ((self.holding is not None and self.holding != vehicle)
+                or (self.switch_to is not None and self.switch_to != vehicle))
+
+
+Message = Union[State, Decision, Intent, Setpoint, Alert, Diagnostics, Episode, Person]
 CHANNEL_KIND: dict[str, type] = {
     "state": State, "decision": Decision, "alert": Alert, "diagnostics": Diagnostics,
     "episode": Episode, "operator/intent": Intent, "operator/setpoint": Setpoint,
-    "autonomy/setpoint": Setpoint}
+    "autonomy/setpoint": Setpoint, "person": Person}
 """The one message type each channel carries."""
 
 

@@ -278,3 +278,105 @@ def test_an_arbiters_declared_input_keys_are_the_data_keys_under_its_subscriptio
     under = {k for k in data_keys
              if any(zenoh.KeyExpr(sub).includes(zenoh.KeyExpr(k)) for sub in keys.input_subscriptions)}
     assert set(keys.inputs) == under
+
+
+# ------------------------------------------------------------------ the person of a fleet (issue 26)
+
+FLEET = ["v1", "v2", "v3"]
+
+
+def person(o=None, **fields):
+    """A Person message of ``o`` (v1's outbox by default): flying v1, v3 calling since NOW - 2."""
+    base = dict(person="p1", fleet=FLEET, activity="flying", holding="v1", attending="v1", switch_time=1.5,
+                pending=[P.Request(vehicle="v3", since=NOW - 2.0, value=4.5)])
+    base.update(fields)
+    return (o or outbox()).make(P.Person, k=7, episode=2, stamp=NOW, **base)
+
+
+def test_person_round_trips_on_its_key_and_is_accepted():
+    o = outbox(sender="person-test")
+    msg = person(o)
+    key_expr, raw = o.key_of(msg), P.encode(msg)
+    assert key_expr == "flipteam/v1/person" == P.VehicleKeys("v1").person
+    doc = json.loads(raw)
+    assert doc["kind"] == "person" and doc["pending"] == [{"vehicle": "v3", "since": NOW - 2.0, "value": 4.5}]
+    assert doc["rule"] == "value-then-oldest"
+    assert P.decode(raw) == msg
+    assert P.parse_key(key_expr) == ("v1", "person")
+    got = P.Inbox("v1").receive(raw, key_expr, NOW)
+    assert got == msg and got.busy_elsewhere("v3") and not got.busy_elsewhere("v1")
+    # the person's key is not under the arbiter's input subscriptions: an arbiter of today never sees it
+    assert key_expr not in P.VehicleKeys("v1").inputs
+    # on another vehicle's key, or another kind on the person's key: refused
+    assert P.Inbox("v2").receive(raw, key_expr, NOW) is P.Refusal.FOREIGN_VEHICLE
+    intent = P.encode(o.make(P.Intent, k=1, episode=0, stamp=NOW, intent="idle", pi_H=0))
+    assert P.Inbox("v1").receive(intent, key_expr, NOW) is P.Refusal.WRONG_KIND
+    assert P.Inbox("v1").receive(raw, "flipteam/v1/operator/intent", NOW) is P.Refusal.WRONG_KIND
+
+
+def test_every_consistent_activity_is_accepted():
+    """free before any hold, free just after one (switch_until set), switching, flying."""
+    for fields in (dict(activity="free", holding=None, attending=None, pending=[]),
+                   dict(activity="free", holding=None, attending="v2", switch_until=NOW + 1.0),
+                   dict(activity="switching", holding=None, attending="v1", switch_to="v3", switch_until=NOW + 1.0),
+                   dict(activity="flying", pending=[P.Request(vehicle="v2", since=NOW), P.Request(vehicle="v3", since=NOW)])):
+        msg = person(**fields)
+        assert P.decode(P.encode(msg)) == msg
+    free = person(activity="free", holding=None, attending="v2", pending=[])
+    assert not any(free.busy_elsewhere(v) for v in FLEET)
+    switching = person(activity="switching", holding=None, attending="v1", switch_to="v3", switch_until=NOW + 1)
+    assert switching.busy_elsewhere("v1") and switching.busy_elsewhere("v2") and not switching.busy_elsewhere("v3")
+
+
+INCONSISTENT_PERSONS = [
+    (dict(holding="v9", attending="v9"), "not in the person's fleet"),
+    (dict(fleet=["v1", "v1"]), "twice"),
+    (dict(pending=[P.Request(vehicle="v3", since=NOW), P.Request(vehicle="v3", since=NOW)]), "twice"),
+    (dict(activity="free"), "contradicts"),                                  # free while holding v1
+    (dict(activity="flying", holding=None), "contradicts"),
+    (dict(switch_to="v3"), "contradicts"),                                   # flying and switching
+    (dict(attending="v2"), "flying"),                                        # flying v1, attending v2
+    (dict(pending=[P.Request(vehicle="v1", since=NOW)]), "flying"),          # its own vehicle pending
+    (dict(switch_until=NOW + 1), "flying"),
+    (dict(activity="switching", holding=None, attending="v3", switch_to="v3", switch_until=NOW), "switching"),
+    (dict(activity="switching", holding=None, attending="v1", switch_to="v2", switch_until=NOW), "switching"),
+    (dict(activity="switching", holding=None, attending="v1", switch_to="v3"), "switching"),
+    (dict(activity="free", holding=None, attending=None, switch_until=NOW), "without a vehicle attended"),
+]
+
+
+@pytest.mark.parametrize("fields,words", INCONSISTENT_PERSONS)
+def test_an_inconsistent_person_is_refused(fields, words):
+    """Built in code: a ValueError naming the contradiction; on the wire: malformed, counted."""
+    with pytest.raises(ValueError, match=words):
+        person(**fields)
+    good = json.loads(P.encode(person()))
+    doc = dict(good, **{k: (msgspec.to_builtins(v) if k == "pending" else v) for k, v in fields.items()})
+    ib = P.Inbox("v1")
+    assert ib.receive(json.dumps(doc).encode(), "flipteam/v1/person", NOW) is P.Refusal.MALFORMED
+    assert ib.refusals["malformed"] == 1 and ib.accepted == 0
+
+
+@pytest.mark.parametrize("change", [
+    {"activity": "asleep"}, {"switch_time": -1.0}, {"switch_time": math.inf}, {"rule": "random"},
+    {"person": "p 1"}, {"fleet": []}, {"pending": [{"vehicle": "v3", "since": NOW, "extra": 1}]},
+    {"pending": [{"vehicle": "v3", "since": NOW, "value": math.nan}]}, {"mood": "tired"}])
+def test_a_bad_person_field_is_malformed(change):
+    doc = dict(json.loads(P.encode(person())), **change)
+    raw = json.dumps(doc).encode()  # NaN and Infinity as JSON's non-standard tokens
+    with pytest.raises(P.ProtocolError) as exc:
+        P.decode(raw)
+    assert exc.value.reason is P.Refusal.MALFORMED
+
+
+def test_a_decisions_attention_is_optional_and_absent_from_todays_bytes():
+    o = outbox()
+    plain = o.make(P.Decision, k=1, episode=0, stamp=NOW, pi_H=1, pi_A=0, regime="override", authority="A",
+                   x_hat=[1.0, -0.5])
+    assert "attention" not in json.loads(P.encode(plain))
+    valued = o.make(P.Decision, k=1, episode=0, stamp=NOW, pi_H=1, pi_A=0, regime="override", authority="A",
+                    x_hat=[1.0, -0.5], attention=-2.25)
+    assert P.decode(P.encode(valued)).attention == -2.25
+    with pytest.raises(P.ProtocolError):
+        P.encode(o.make(P.Decision, k=1, episode=0, stamp=NOW, pi_H=1, pi_A=0, regime="override", authority="A",
+                        x_hat=[1.0, -0.5], attention=math.nan))
