@@ -70,6 +70,7 @@ class StepCycle:
         self.offboard = None
         self.by_pilot = False
         self.takeovers = 0  # over the run: the pilot's takeovers seen at a step
+        self.rc_opportunity: int | None = None  # step k - 1's opportunity, its outcome the pilot's (_pilot)
 
     def begin(self, ms: int) -> list[Action]:
         """A new episode whose x_1 is the sample stamped ``ms``; with ``learn``, the learner's note."""
@@ -172,11 +173,18 @@ class StepCycle:
         return actions if resolved is None else actions + resolved
 
     def _pilot(self, holds: bool) -> None:
-        """The safety pilot's authority at this step: alpha_k = H from the first step after its takeover
-        (a spontaneous override), A again from the first step after its switch back."""
+        """The safety pilot's authority at this step: alpha_k = H from the first step after its takeover,
+        A again from the first step after its switch back. The pilot is the human of eq. 24: an
+        opportunity at step k - 1 that no console answered (``rc_opportunity``) has its outcome now,
+        exercised if the pilot took over by step k; a takeover after no opportunity is spontaneous,
+        counted apart (:mod:`arbiter.flipteam.estimators`)."""
+        k, self.rc_opportunity = self.rc_opportunity, None
+        if k is not None and k == self.k - 1:
+            self.account.opportunity(k, holds)
+            self.propensity.observe(k, holds)  # exercised=True: p_hat cannot fall (no alert)
         if holds and not self.by_pilot:
             self.takeovers += 1
-            self.account.spontaneous += not self.is_H
+            self.account.spontaneous += not self.is_H and k != self.k - 1
             self.account.switches += not self.is_H
             self.is_H = self.by_pilot = True
         elif not holds and self.by_pilot:
@@ -260,7 +268,10 @@ class StepCycle:
             self.failsafes += 1
             actions.append(Note(text=f"FAILSAFE episode {self.episode} step {k}: {failsafe}: authority to autonomy"))
             actions.append(self.alert(now, f"failsafe: {failsafe}"))
-        if not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is not None:
+        if not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is None and self.offboard is not None \
+                and self.offboard.active and not next_H:
+            self.rc_opportunity = k  # the safety pilot's answer is the next step's mode (_pilot)
+        elif not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is not None:
             a.opportunity(k, bool(pi_H))
             if self.propensity.observe(k, bool(pi_H)):
                 actions.append(self.alert(now, "p_hat below p_lower: do not rely on the operator's overrides"))

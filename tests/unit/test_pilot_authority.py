@@ -159,3 +159,21 @@ def test_the_io_links_events_and_mode_request():
     link = NS(system_id=1, frames_out=0, conn=NS(mav=NS(command_long_send=lambda *a: sent.append(a))))
     MavlinkLink.execute(link, Mode(autopilot="px4", name="OFFBOARD"))
     assert sent == [(1, 1, 176, 0, *set_mode_command("px4", "OFFBOARD"))] and sent[0][5] == 6.0
+
+
+def test_the_pilots_takeover_after_an_opportunity_is_its_exercised_outcome():
+    """The safety pilot is the human of eq. 24: an override opportunity that no console answered
+    (the optimal policy's (pi_H, pi_A) = (1, 0) under A at step 15 of each episode here) has the
+    pilot's answer as its outcome: exercised when the pilot took over by the next step (episode 1,
+    STATUSTEXT right after step 15), not exercised when the vehicle stayed in OFFBOARD (episode 2)."""
+    events = [Telemetry(now=e.now, time_boot_ms=e.time_boot_ms, altitude=11.0, velocity=1.0)
+              if isinstance(e, Telemetry) else e for e in flight(takeover_at=4.2, text=True, end=8.0)]
+    core, timeline = run(events, ArbiterConfig(autopilot="auto", engage="auto", policy="optimal"))
+    decisions = [P.decode(a.payload) for _, out in timeline for a in out
+                 if isinstance(a, Publish) and a.key.endswith("/decision")]
+    override = [(d.episode, d.k) for d in decisions if d.regime == "override" and d.authority == "A"]
+    assert override == [(1, 15), (2, 15)], override
+    first = core.results[0]
+    assert (first.opportunity_steps, first.override_steps, first.spontaneous) == ([15], [15], 0)
+    assert core.cycle.account.opportunity_steps == [15] and core.cycle.account.override_steps == []
+    assert core.propensity.counts.N[14] == 2 and core.propensity.counts.M[14] == 1
