@@ -12,7 +12,9 @@ Key expressions (one subtree per vehicle, see :class:`VehicleKeys`)::
     flipteam/<vehicle>/operator/setpoint   Setpoint(source="operator")
     flipteam/<vehicle>/autonomy/setpoint   Setpoint(source="autonomy")
     flipteam/<vehicle>/operator/alive      liveliness token of the operator
-    flipteam/<vehicle>/arbiter/alive       liveliness token of the arbiter
+    flipteam/<vehicle>/arbiter/alive       liveliness token of the arbiter (primary or standby)
+    flipteam/<vehicle>/arbiter/active      liveliness token of the active arbiter: the lease
+    flipteam/<vehicle>/arbiter/standby     liveliness token of a warm standby arbiter
     flipteam/<vehicle>/person              Person       person   -> arbiters (one copy per vehicle)
 
 Payloads are JSON objects. Every message carries the header ``kind`` (the message type, the tag),
@@ -86,7 +88,7 @@ def validate_vehicle(vehicle: str) -> str:
 
 CHANNELS = ("state", "decision", "alert", "diagnostics", "episode",
             "operator/intent", "operator/setpoint", "autonomy/setpoint", "person")
-LIVELINESS = ("operator/alive", "arbiter/alive")
+LIVELINESS = ("operator/alive", "arbiter/alive", "arbiter/active", "arbiter/standby")
 
 
 def key(vehicle: str, channel: str) -> str:
@@ -135,6 +137,9 @@ class VehicleKeys:
     autonomy_setpoint = functools.cached_property(lambda self: key(self.vehicle, "autonomy/setpoint"))
     operator_alive = functools.cached_property(lambda self: key(self.vehicle, "operator/alive"))
     arbiter_alive = functools.cached_property(lambda self: key(self.vehicle, "arbiter/alive"))
+    # the lease: held by the one arbiter that sends the vehicle setpoints (docs/arbiter.md, "Standby and failover")
+    arbiter_active = functools.cached_property(lambda self: key(self.vehicle, "arbiter/active"))
+    arbiter_standby = functools.cached_property(lambda self: key(self.vehicle, "arbiter/standby"))
     person = functools.cached_property(lambda self: key(self.vehicle, "person"))
 
     @functools.cached_property
