@@ -18,6 +18,12 @@ not wired into the vehicle shell yet. The rules, each from the source named (Ard
   RC_Channel.cpp); RC_CHANNELS streams every channel's PWM. MANUAL_CONTROL is an RC override of
   channels 1-4: the throttle flies ALT_HOLD/LOITER's climb rate and STABILIZE's thrust.
 
+- SYS_STATUS (libraries/GCS_MAVLink/GCS.cpp update_sensor_status_flags, ArduCopter/GCS_Copter.cpp
+  update_vehicle_sensor_status_flags): gyro, accel, compass, baro, GPS, battery, AHRS, motor outputs,
+  the pre-arm check and the RC receiver present, enabled and healthy; rate, attitude and yaw control
+  always; z/altitude and x/y position control present, enabled and healthy only in the modes that fly
+  them (GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE both; ALT_HOLD, GUIDED_NOGPS altitude only).
+
 Emulation choices: RTL is flown as LAND; AUTO, CIRCLE and SMART_RTL are not emulated (FAILED); the
 mode switch's six positions hold :data:`SWITCH_MODES`; touchdown in LAND disarms at once.
 """
@@ -43,6 +49,17 @@ MANUAL_THROTTLE = ("STABILIZE", "ACRO")
 SWITCH_MODES = ("STABILIZE", "ALT_HOLD", "LOITER", "GUIDED", "LAND", "RTL")
 SWITCH_PWM = (1165, 1295, 1425, 1555, 1685, 1815)
 RC_PERIOD = 0.5  # s between RC_CHANNELS (an emulation rate)
+_S = mavlink
+#: SYS_STATUS's bits in every mode (GCS.cpp, GCS_Copter.cpp; no optical flow, rangefinder, fence, logging)
+SENSORS = (_S.MAV_SYS_STATUS_SENSOR_3D_GYRO | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL | _S.MAV_SYS_STATUS_SENSOR_3D_MAG
+           | _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | _S.MAV_SYS_STATUS_SENSOR_GPS | _S.MAV_SYS_STATUS_SENSOR_BATTERY
+           | _S.MAV_SYS_STATUS_AHRS | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _S.MAV_SYS_STATUS_PREARM_CHECK
+           | _S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+           | _S.MAV_SYS_STATUS_SENSOR_YAW_POSITION | _S.MAV_SYS_STATUS_SENSOR_RC_RECEIVER)
+Z_CONTROL, XY_CONTROL = _S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL, _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+#: GCS_Copter.cpp: the modes whose controllers fly z and x/y, and those flying z only
+XY_Z_MODES = ("GUIDED", "LOITER", "RTL", "LAND", "POSHOLD", "BRAKE")
+Z_MODES = ("ALT_HOLD", "GUIDED_NOGPS")
 
 
 class ArduCopter:
@@ -218,4 +235,9 @@ class ArduCopter:
         return Sample(int(round(self._t * 1000)) & 0xFFFFFFFF, float(y[0]), float(y[1]))
 
     def _status(self) -> list:
-        return [self.heartbeat(), ap.ExtendedSysState(self.landed_state()), ap.SysStatus(0, 0, 0)]
+        return [self.heartbeat(), ap.ExtendedSysState(self.landed_state()), self.sys_status()]
+
+    def sys_status(self) -> ap.SysStatus:
+        """SYS_STATUS (module docstring): z and x/y control present always, enabled and healthy by mode."""
+        flown = (Z_CONTROL | XY_CONTROL if self.mode in XY_Z_MODES else Z_CONTROL if self.mode in Z_MODES else 0)
+        return ap.SysStatus(SENSORS | Z_CONTROL | XY_CONTROL, SENSORS | flown, SENSORS | flown)

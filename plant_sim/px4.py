@@ -21,11 +21,20 @@ The rules, each from the source named (PX4-Autopilot, src/modules/commander/ unl
   COM_RC_STICK_OV % of full travel per second (the rate low-passed with a 0.1 s time constant,
   manual_control/ManualControl.cpp, MovingDiff) switches to POSCTL and sends "Pilot took over using
   sticks" (Commander.cpp). The RC mode switch always changes the mode (if it can run).
-- Take-off: a fresh upward acceleration setpoint in OFFBOARD lifts the armed vehicle off.
+- Take-off: a fresh upward acceleration setpoint in OFFBOARD lifts the armed vehicle off. AUTO.TAKEOFF
+  (MAV_CMD_NAV_TAKEOFF, or DO_SET_MODE to it) only changes the mode (Commander.cpp: ACCEPTED, or
+  TEMPORARILY_REJECTED "Takeoff denied! Please disarm and retry"); armed in it, the vehicle climbs at
+  MPC_TKO_SPEED (1.5 m/s) to param7 (AMSL; NaN: MIS_TAKEOFF_ALT, 2.5 m above home; navigator
+  takeoff.cpp) and Commander then switches to AUTO.LOITER (Hold); EXTENDED_SYS_STATE says TAKEOFF while
+  it climbs (mavlink streams/EXTENDED_SYS_STATE.hpp: an auto mode with a take-off setpoint).
+- Landing: NAV_LAND or LAND (and RTL, flown as LAND) descend at MPC_LAND_SPEED; touchdown disarms.
+- SYS_STATUS (mavlink streams/SYS_STATUS.hpp, v1.14: health_report): a component present is enabled;
+  healthy unless it reports an error; PREARM_CHECK only in the health word, set when the flown mode
+  allows arming.
 
 Emulation choices: the safety pilot's RC is always present (sticks centred until MANUAL_CONTROL says
 otherwise), so the vehicle boots into POSCTL, as Commander does with manual control and no mode change
-yet; RTL is flown as LAND (no horizontal axes); AUTO.TAKEOFF and MISSION are not emulated; touchdown
+yet; RTL is flown as LAND (no horizontal axes); MISSION is not emulated; touchdown
 disarms at once (no COM_DISARM_LAND delay, no pre-flight auto-disarm); COM_FAIL_ACT_T's hold before
 Return/Land is left out.
 """
@@ -38,6 +47,7 @@ from typing import NamedTuple
 from arbiter.io import autopilots as ap
 from arbiter.io.mavlink import TYPE_MASK_ACCELERATION, mavlink
 
+from .config import VehicleConfig
 from .dynamics import AltitudeDynamics, HoldController
 from .parameters import BYTEWISE, PX4_PARAMETERS, ParameterStore
 
@@ -55,9 +65,20 @@ PERIOD = 1.0  # s between HEARTBEAT / EXTENDED_SYS_STATE / SYS_STATUS
 #: COM_OBL_RC_ACT -> the fallback (failsafe.cpp fromOffboardLossActParam)
 LOSS_ACTIONS = {0: "POSCTL", 1: "ALTCTL", 2: "STABILIZED", 3: "RTL", 4: "LAND", 5: "LOITER", 6: "TERMINATE", 7: "DISARM"}
 NO_ARMING = ("RTL", "LAND")
-NOT_EMULATED = ("TAKEOFF", "MISSION")
+NOT_EMULATED = ("MISSION",)
 AUTO = ("LOITER", "RTL", "LAND", "TAKEOFF", "MISSION")
 LANDED, IN_AIR, TAKEOFF, LANDING = 1, 2, 3, 4  # MAV_LANDED_STATE
+TAKEOFF_SPEED = 1.5  # m/s, MPC_TKO_SPEED's default
+TAKEOFF_ALT = 2.5  # m above home, MIS_TAKEOFF_ALT's default (navigator/mission_params.c)
+HOME_AMSL = VehicleConfig.home_amsl  # m: the shell's home (GLOBAL_POSITION_INT), for NAV_TAKEOFF's param7
+_S = mavlink
+#: SYS_STATUS: what a multicopter with GPS, compass, baro and an RC receiver reports present
+#: (SYS_STATUS.hpp's fillOutComponent, one bit per health component; no airspeed, no parachute)
+PX4_SENSORS = (_S.MAV_SYS_STATUS_SENSOR_3D_GYRO | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL | _S.MAV_SYS_STATUS_SENSOR_3D_MAG
+               | _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | _S.MAV_SYS_STATUS_SENSOR_GPS
+               | _S.MAV_SYS_STATUS_SENSOR_RC_RECEIVER | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+               | _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | _S.MAV_SYS_STATUS_AHRS | _S.MAV_SYS_STATUS_LOGGING
+               | _S.MAV_SYS_STATUS_SENSOR_BATTERY | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
 
 
 class Sample(NamedTuple):
@@ -109,6 +130,7 @@ class Px4:
         self.user_mode = "POSCTL"
         self.fallback = None  # the COM_OBL_RC_ACT mode while the stream is lost in OFFBOARD
         self.h_hold = h0
+        self.takeoff_alt = TAKEOFF_ALT  # m above home, AUTO.TAKEOFF's target
         self.u_sp = 0.0
         self.sticks = (0.0, 0.0, 0.0, 0.0)  # x, y, throttle, r in [-1, 1]
         self._rates = [0.0] * 4
@@ -135,6 +157,8 @@ class Px4:
             return LANDED
         if self.mode in ("LAND", "RTL"):
             return LANDING
+        if self.mode == "TAKEOFF":
+            return TAKEOFF
         return TAKEOFF if h < 1.0 and v > 0.0 else IN_AIR
 
     def signal_ok(self, now: float) -> bool:
@@ -162,6 +186,11 @@ class Px4:
             if self.armed and self.air.on_ground and self.mode in ("LAND", "RTL"):
                 self.armed = False
                 out.append(ap.StatusText(mavlink.MAV_SEVERITY_INFO, "Landing detected"))
+            if self.armed and self.mode == "TAKEOFF" and self.air.x[0] >= self.takeoff_alt:
+                target = self.takeoff_alt
+                self._enter("LOITER")  # Commander: take-off done -> Hold, at the take-off altitude
+                self.h_hold = target
+                out.append(ap.StatusText(mavlink.MAV_SEVERITY_INFO, "Takeoff complete: Hold"))
             out.append(self._sample())
         if now >= self._next_msg:
             self._next_msg = max(self._next_msg + PERIOD, now)
@@ -180,7 +209,7 @@ class Px4:
         return []
 
     def on_command(self, now: float, command: int, params, requester) -> list:
-        """COMMAND_LONG: ARM_DISARM (400), DO_SET_MODE (176), NAV_LAND (21); others UNSUPPORTED."""
+        """COMMAND_LONG: ARM_DISARM (400), DO_SET_MODE (176), NAV_TAKEOFF (22), NAV_LAND (21); others UNSUPPORTED."""
         p = [float(x) if math.isfinite(float(x)) else 0.0 for x in params] + [0.0] * 7  # MAVSDK sends NaN for unused
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result, texts = self._arm(now, p[0], p[1])
@@ -188,6 +217,8 @@ class Px4:
             result, texts = self._set_mode(now, int(p[0]) & 0xFF, int(p[1]) & 0xFF, int(p[2]) & 0xFF)
         elif command == mavlink.MAV_CMD_NAV_LAND:
             result, texts = self._change(now, "LAND")
+        elif command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            result, texts = self._takeoff(now, float(params[6]) if len(params) > 6 else math.nan)
         else:
             result, texts = mavlink.MAV_RESULT_UNSUPPORTED, []
         return [ap.CommandAck(command, result, *requester)] + texts
@@ -229,6 +260,7 @@ class Px4:
     def _enter(self, name: str) -> None:
         if name != self.mode:
             self.h_hold = float(self.air.x[0])
+            self.takeoff_alt = TAKEOFF_ALT  # a mode switch to AUTO.TAKEOFF climbs to MIS_TAKEOFF_ALT
         self.user_mode, self.fallback = name, None
 
     def _change(self, now: float, name: str | None):
@@ -239,6 +271,14 @@ class Px4:
                 ap.StatusText(mavlink.MAV_SEVERITY_CRITICAL, f"Switching to {name} is currently not available")]
         self._enter(name)
         return mavlink.MAV_RESULT_ACCEPTED, []
+
+    def _takeoff(self, now: float, amsl: float):
+        """NAV_TAKEOFF: AUTO.TAKEOFF to param7 (AMSL; NaN: MIS_TAKEOFF_ALT above home)."""
+        result, texts = self._change(now, "TAKEOFF")
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            return result, [ap.StatusText(mavlink.MAV_SEVERITY_CRITICAL, "Takeoff denied! Please disarm and retry")]
+        self.takeoff_alt = amsl - HOME_AMSL if math.isfinite(amsl) else TAKEOFF_ALT
+        return result, texts
 
     def _set_mode(self, now: float, base: int, main: int, sub: int):
         if not base & ap.CUSTOM_MODE_FLAG:
@@ -287,6 +327,8 @@ class Px4:
             return self.u_sp  # on the ground, an upward setpoint is the take-off
         if mode in ("LAND", "RTL"):
             return self.air.climb(-LAND_SPEED)
+        if mode == "TAKEOFF" and self.armed:
+            return self.air.climb(TAKEOFF_SPEED)
         if mode in ("POSCTL", "ALTCTL"):
             if abs(thr) > STICK_DEADZONE:
                 self.h_hold = float(self.air.x[0])
@@ -301,4 +343,10 @@ class Px4:
         return Sample(int(round(self._t * 1000)) & 0xFFFFFFFF, float(y[0]), float(y[1]))
 
     def _status(self) -> list:
-        return [self.heartbeat(), ap.ExtendedSysState(self.landed_state()), ap.SysStatus(0, 0, 0)]
+        return [self.heartbeat(), ap.ExtendedSysState(self.landed_state()), self.sys_status()]
+
+    def sys_status(self) -> ap.SysStatus:
+        """SYS_STATUS.hpp: every emulated component present, enabled and healthy; PREARM_CHECK healthy
+        (health word only) when the flown mode allows arming (health_report's can_arm_mode_flags)."""
+        can_arm = self.mode not in NO_ARMING and self._can_run(self._t, self.mode)
+        return ap.SysStatus(PX4_SENSORS, PX4_SENSORS, PX4_SENSORS | (_S.MAV_SYS_STATUS_PREARM_CHECK if can_arm else 0))

@@ -163,3 +163,24 @@ def test_disarm_in_the_air_refused_unless_forced():
     v = airborne_in_guided()
     assert acks(arm(v, 6.0, 0.0)) == [(400, FAILED)]
     assert acks(arm(v, 6.0, 0.0, 21196)) == [(400, ACK)]
+
+
+# --- SYS_STATUS (issue 25 §5's flight); self-contained
+
+
+def test_sys_status_sensor_bits_and_the_controllers_of_the_mode():
+    m = mavlink
+    v = ArduCopter()
+    s = [o for o in v.start(0.0) if isinstance(o, ap.SysStatus)][0]
+    always = (m.MAV_SYS_STATUS_SENSOR_3D_GYRO, m.MAV_SYS_STATUS_SENSOR_3D_ACCEL, m.MAV_SYS_STATUS_SENSOR_3D_MAG,
+              m.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE, m.MAV_SYS_STATUS_SENSOR_GPS, m.MAV_SYS_STATUS_AHRS,
+              m.MAV_SYS_STATUS_SENSOR_RC_RECEIVER, m.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL,
+              m.MAV_SYS_STATUS_PREARM_CHECK)
+    for bit in always:
+        assert s.sensors_present & bit and s.sensors_enabled & bit and s.sensors_health & bit
+    z, xy = m.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL, m.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    assert s.sensors_present & z and s.sensors_present & xy and not s.sensors_enabled & (z | xy)  # STABILIZE
+    v.on_command(0.0, m.MAV_CMD_DO_SET_MODE, ap.set_mode_command(ap.ARDUPILOT, "ALT_HOLD"), (255, 190))
+    assert v.sys_status().sensors_enabled & (z | xy) == z
+    v.on_command(0.0, m.MAV_CMD_DO_SET_MODE, ap.set_mode_command(ap.ARDUPILOT, "GUIDED"), (255, 190))
+    assert v.sys_status().sensors_enabled & (z | xy) == z | xy and v.sys_status().sensors_health & (z | xy) == z | xy

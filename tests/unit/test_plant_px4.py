@@ -208,3 +208,54 @@ def test_land_descends_and_disarms_at_touchdown():
     assert v.landed_state() == 4 and -0.8 < v.air.x[1] < 0.0
     out = v.on_timer(10.0)
     assert v.air.on_ground and not v.armed and "Landing detected" in texts(out)
+
+
+# --- AUTO.TAKEOFF and SYS_STATUS (the demo's flight, issue 25 §5); self-contained: own helpers
+
+
+def _flight_cmd(v, now, command, *params):
+    out = v.on_command(now, command, params + (float("nan"),) * (7 - len(params)), (255, 190))
+    return [o.result for o in out if isinstance(o, ap.CommandAck)], out
+
+
+def test_nav_takeoff_climbs_to_param7_amsl_reports_takeoff_and_holds_after():
+    from plant_sim.px4 import HOME_AMSL, IN_AIR, TAKEOFF, TAKEOFF_SPEED
+
+    v = Px4()
+    v.start(0.0)
+    assert _flight_cmd(v, 0.0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)[0] == [mavlink.MAV_RESULT_ACCEPTED]
+    assert _flight_cmd(v, 0.0, mavlink.MAV_CMD_NAV_TAKEOFF, *(float("nan"),) * 6, HOME_AMSL + 10.0)[0] == [
+        mavlink.MAV_RESULT_ACCEPTED]
+    assert v.heartbeat().custom_mode == ap.PX4_MODES["TAKEOFF"]
+    v.on_timer(2.0)
+    assert v.landed_state() == TAKEOFF and abs(v.air.x[1] - TAKEOFF_SPEED) < 0.1  # MPC_TKO_SPEED
+    out = v.on_timer(10.0)
+    assert v.mode == "LOITER" and "Takeoff complete: Hold" in [t.text for t in out if isinstance(t, ap.StatusText)]
+    v.on_timer(25.0)
+    assert v.landed_state() == IN_AIR and abs(v.air.x[0] - 10.0) < 0.1 and abs(v.air.x[1]) < 0.05
+
+
+def test_nav_takeoff_without_param7_climbs_to_mis_takeoff_alt_and_only_once_armed():
+    from plant_sim.px4 import TAKEOFF_ALT
+
+    v = Px4()
+    v.start(0.0)
+    assert _flight_cmd(v, 0.0, mavlink.MAV_CMD_NAV_TAKEOFF)[0] == [mavlink.MAV_RESULT_ACCEPTED]
+    v.on_timer(3.0)
+    assert v.mode == "TAKEOFF" and v.air.on_ground and v.landed_state() == LANDED  # disarmed: only the mode
+    _flight_cmd(v, 3.0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)  # arming in AUTO.TAKEOFF takes off
+    v.on_timer(15.0)
+    assert v.mode == "LOITER" and abs(v.air.x[0] - TAKEOFF_ALT) < 0.1
+
+
+def test_sys_status_sensor_bits_and_the_prearm_check_by_mode():
+    m = mavlink
+    v = Px4()
+    s = [o for o in v.start(0.0) if isinstance(o, ap.SysStatus)][0]
+    for bit in (m.MAV_SYS_STATUS_SENSOR_3D_GYRO, m.MAV_SYS_STATUS_SENSOR_3D_ACCEL, m.MAV_SYS_STATUS_SENSOR_GPS,
+                m.MAV_SYS_STATUS_SENSOR_RC_RECEIVER, m.MAV_SYS_STATUS_SENSOR_BATTERY, m.MAV_SYS_STATUS_AHRS):
+        assert s.sensors_present & bit and s.sensors_enabled & bit and s.sensors_health & bit
+    assert not s.sensors_present & m.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE  # no airspeed on a multicopter
+    assert s.sensors_health & m.MAV_SYS_STATUS_PREARM_CHECK and not s.sensors_present & m.MAV_SYS_STATUS_PREARM_CHECK
+    _flight_cmd(v, 0.0, mavlink.MAV_CMD_NAV_LAND)  # LAND prevents arming: the pre-arm check fails
+    assert not v.sys_status().sensors_health & m.MAV_SYS_STATUS_PREARM_CHECK
