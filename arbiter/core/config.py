@@ -21,7 +21,8 @@ RETIRED_FIELDS = frozenset({"adapt_directions"})
 #: today's default. ``episode_forgetting`` (gamma_e): before it the counts were discounted per
 #: opportunity only, i.e. gamma_e = 1.
 #: ``autopilot`` and ``engage`` (issue 25): before them the arbiter flew only the generic vehicle.
-ADDED_FIELDS = {"episode_forgetting": 1.0, "autopilot": "generic", "engage": "auto"}
+#: ``role`` (issue 27): before it every arbiter was alone with its vehicle (``solo``: no lease).
+ADDED_FIELDS = {"episode_forgetting": 1.0, "autopilot": "generic", "engage": "auto", "role": "solo"}
 
 
 class ConfigurationError(ValueError):
@@ -75,6 +76,10 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     autopilot: Literal["auto", "generic", "px4", "ardupilot"] = "auto"
     engage: Literal["auto", "manual"] = "auto"
     future_tolerance: float = 0.5  # s
+    # Standby and failover (issue 27, :mod:`.standby`): ``solo`` no lease (the cores built in code,
+    # and every recording before it); ``primary`` takes the lease unless an active arbiter holds it;
+    # ``standby`` follows the active arbiter's stream and takes over when its lease goes.
+    role: Literal["solo", "primary", "standby"] = "solo"
 
 
 def check(config: ArbiterConfig, scenario: Scenario) -> None:
