@@ -96,10 +96,9 @@ class HumanModel:
         """The one U(0, 1) draw of step k in ``episode`` (see the module docstring)."""
         return override_uniform(self.seed, episode, k)
 
-    def respond(self, *, k: int, episode: int, authority: str, pi_H: int, pi_A: int,
-                x_hat) -> Response:
-        """The human's response to the team decision (pi_H, pi_A) for step k under ``authority``.
-        Raises ValueError for k outside 1..L or an x_hat of the wrong length."""
+    def check(self, *, k: int, authority: str, x_hat) -> np.ndarray:
+        """x_hat as an array, if this model can answer step k under ``authority``; else ValueError
+        (k outside 1..L, an authority other than H or A, an x_hat of the wrong length)."""
         if not (1 <= k <= self.L):
             raise ValueError(f"step k = {k} outside the scenario's horizon 1..{self.L}")
         if authority not in ("H", "A"):
@@ -107,6 +106,13 @@ class HumanModel:
         x = np.asarray(x_hat, dtype=float)
         if x.shape != (self.n,):
             raise ValueError(f"x_hat has {x.size} values, the scenario's state has {self.n}")
+        return x
+
+    def respond(self, *, k: int, episode: int, authority: str, pi_H: int, pi_A: int,
+                x_hat) -> Response:
+        """The human's response to the team decision (pi_H, pi_A) for step k under ``authority``.
+        Raises ValueError for k outside 1..L or an x_hat of the wrong length."""
+        x = self.check(k=k, authority=authority, x_hat=x_hat)
         spontaneous = False
         if authority == "A":
             if pi_H and pi_A:
