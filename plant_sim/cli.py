@@ -15,6 +15,7 @@ import sys
 from arbiter.io.cli import ConfigError, OneLineParser, finite, non_negative, non_negative_int, positive, run_command
 
 PROG = "flipteam plant"
+DEFAULT_MAVLINK = "udpout:127.0.0.1:14540"
 
 
 def _noise_pair(text: str) -> tuple[float, float]:
@@ -45,9 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
         "Simulated MAVLink 2 vehicle: 1-D quadrotor altitude, the double integrator of the paper's "
         "eq. (26), flown by acceleration setpoints (SET_POSITION_TARGET_LOCAL_NED, type_mask 3135)."))
     a = p.add_argument
-    a("--mavlink", metavar="URL", default="udpout:127.0.0.1:14540",
-      help="pymavlink UDP URL: udpout:HOST:PORT (send to a listening arbiter; default %(default)s) "
-           "or udpin:HOST:PORT (listen)")
+    a("--mavlink", metavar="URL", action="append", default=None,
+      help=f"pymavlink UDP URL: udpout:HOST:PORT (send to a listening arbiter; default {DEFAULT_MAVLINK}) "
+           "or udpin:HOST:PORT (listen); repeatable, one link each (telemetry to all, setpoints and "
+           "commands from any, as PX4's MAVLink instances: a standby arbiter on its own)")
     a("--scenario", metavar="NAME|FILE", default="quadrotor-altitude",
       help="scenario giving dt and the target altitude (default %(default)s)")
     a("--clock", choices=("realtime", "accelerated", "lockstep"), default="realtime",
@@ -115,6 +117,7 @@ def build_config(args):
                         else (target if target is not None else 10.0))
     if start_altitude is not None:
         initial_altitude = start_altitude
+    urls = args.mavlink or [DEFAULT_MAVLINK]
     key = None
     if args.signing_key is not None:
         key = signing.load_key(args.signing_key)
@@ -122,7 +125,7 @@ def build_config(args):
             print(f"{PROG}: warning: signing key file {args.signing_key!r} is readable by others",
                   file=sys.stderr)
     return VehicleConfig(
-        mavlink=args.mavlink, dt=sc.dt, clock=args.clock,
+        mavlink=urls[0], extra_mavlink=tuple(urls[1:]), dt=sc.dt, clock=args.clock,
         speed=args.speed if args.speed is not None else (10.0 if args.clock == "accelerated" else 1.0),
         rate=args.rate, accel_limit=args.accel_limit, setpoint_timeout=args.setpoint_timeout,
         initial_altitude=initial_altitude,
@@ -196,7 +199,7 @@ def _serve(args, stop: _Stop) -> int:
         raise ConfigError(str(e).splitlines()[0]) from None  # one line, whichever of the three
     stop.vehicle = vehicle
     try:
-        log(f"system 1/1 on {cfg.mavlink}" + (f", {cfg.autopilot} ({cfg.start or 'landed'})" if cfg.emulated else "")
+        log(f"system 1/1 on {' + '.join(cfg.mavlinks)}" + (f", {cfg.autopilot} ({cfg.start or 'landed'})" if cfg.emulated else "")
             + (f", gcs {cfg.gcs}" if cfg.gcs else "") + f", clock {cfg.clock}"
             + (f" x{cfg.speed:g}" if cfg.clock == "accelerated" else "")
             + f", dt {cfg.dt:g} s, rate {cfg.rate:g} Hz, signing {'on' if cfg.signing_key else 'off'}")

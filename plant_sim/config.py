@@ -31,6 +31,8 @@ class VehicleConfig:
     """Everything the vehicle needs; the CLI fills it from options and the scenario."""
 
     mavlink: str = "udpout:127.0.0.1:14540"
+    #: the further ``--mavlink`` links (a PX4's several MAVLink instances: a standby arbiter's own)
+    extra_mavlink: tuple[str, ...] = ()
     dt: float = 0.1  # s; the lockstep step (the scenario's dt)
     clock: str = "realtime"
     speed: float = 1.0  # sim seconds per wall second (accelerated)
@@ -57,6 +59,11 @@ class VehicleConfig:
     gcs: str | None = None  # px4/ardupilot: the ground station's (safety pilot's) MAVLink URL
 
     @property
+    def mavlinks(self) -> tuple[str, ...]:
+        """Every ``--mavlink`` URL, in order: link 0 is ``mavlink``."""
+        return (self.mavlink,) + tuple(self.extra_mavlink)
+
+    @property
     def emulated(self) -> bool:
         """px4 or ardupilot: the autopilot emulations, not the generic vehicle."""
         return self.autopilot != "generic"
@@ -72,6 +79,10 @@ class VehicleConfig:
         if self.autopilot not in AUTOPILOTS:
             raise ConfigError(f"autopilot must be one of {', '.join(AUTOPILOTS)}, got {self.autopilot!r}")
         self._validate_profile()
+        urls = self.mavlinks + ((self.gcs,) if self.gcs is not None else ())
+        if len(set(urls)) != len(urls):
+            again = next(u for u in urls if urls.count(u) > 1)
+            raise ConfigError(f"--mavlink/--gcs {again!r} given twice; give each link its own")
         positive("dt", self.dt)
         if abs(self.dt * 1000.0 - round(self.dt * 1000.0)) > 1e-9 or round(self.dt * 1000.0) < 1:
             # time_boot_ms = k * dt * 1000 must be an exact integer for every step k
@@ -122,5 +133,5 @@ class VehicleConfig:
             raise ConfigError(f"start must be one of {', '.join(STARTS)}, got {self.start!r}")
         if self.start == "airborne" and not (math.isfinite(self.initial_altitude) and self.initial_altitude > 0):
             raise ConfigError(f"--start airborne needs an altitude > 0, got {self.initial_altitude!r}")
-        if self.gcs is not None and self.gcs == self.mavlink:
-            raise ConfigError(f"--gcs {self.gcs!r} is the --mavlink link; give the ground station its own")
+        if self.gcs is not None and self.gcs in self.mavlinks:
+            raise ConfigError(f"--gcs {self.gcs!r} is a --mavlink link; give the ground station its own")

@@ -7,10 +7,11 @@ and the packing, as :mod:`plant_sim.vehicle` does for the generic vehicle:
 - **the clock**: the machines run on sim time, ``(wall - wall at start) * speed`` (1 in realtime);
   ``on_timer`` is called at every physics step (1/``--rate`` of sim time) and returns a sample per step
   and the 1 Hz HEARTBEAT, EXTENDED_SYS_STATE and SYS_STATUS (and RC_CHANNELS on ArduPilot);
-- **two links**: ``--mavlink`` (the companion computer: setpoints, commands, modes, parameters) and
-  ``--gcs`` (the ground station where the safety pilot acts: a mode command arriving there *is* the RC
-  mode switch, MANUAL_CONTROL the sticks; its other commands and parameter requests are a ground
-  station's). Everything the vehicle streams (HEARTBEAT, telemetry, STATUSTEXT) goes to both; an ACK or
+- **the links** (:class:`plant_sim.link.Link`): each ``--mavlink`` (a companion computer: setpoints,
+  commands, modes, parameters; given twice, a primary and a standby arbiter, as PX4's MAVLink instances)
+  and ``--gcs`` (the ground station where the safety pilot acts: a mode command arriving there *is* the
+  RC mode switch, MANUAL_CONTROL the sticks; its other commands and parameter requests are a ground
+  station's). Everything the vehicle streams (HEARTBEAT, telemetry, STATUSTEXT) goes to all; an ACK or
   PARAM_VALUE answers the link that asked;
 - **AUTOPILOT_VERSION** on MAV_CMD_REQUEST_MESSAGE(148) and MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, with
   each autopilot's parameter encoding (PX4 bytewise, ArduPilot C cast), as MAVSDK asks for it;
@@ -23,7 +24,6 @@ the same refusal names as the generic vehicle (stats ``refused``).
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import math
 import select
@@ -31,22 +31,20 @@ import time
 
 from arbiter.io import autopilots as ap
 from arbiter.io.cli import ConfigError
-from arbiter.io.mavlink import (POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION,
-                                mavlink, parse_udp_url, peer_for, probe_bind, udp_sender)
-from arbiter.io.mavlink_reader import FOREIGN, FOREIGN_SOURCE, MOVED, SOCKET_ERROR, FrameReader, Handler
+from arbiter.io.mavlink import POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink
+from arbiter.io.mavlink_reader import Handler
 from arbiter.io.signals import StopRequest
 
 from .ardupilot import ArduCopter
 from .autopilot import Telemetry
 from .config import VehicleConfig
 from .parameters import ARDUPILOT_PARAMETERS, BYTEWISE, C_CAST, PX4_PARAMETERS, ParameterStore, ParamValue
+from .link import COMPONENT_ID, REFUSED, SYSTEM_ID, Link, Senders, open_tlog
 from .px4 import Px4, Sample
-from .vehicle import (COMPONENT_ID, MAX_DATAGRAM, PEER_SILENCE, REFUSED, SYSTEM_ID, _connect, _open_tlog,
-                      _pack_telemetry)
+from .vehicle import _pack_telemetry
 
 __all__ = ["EmulatedVehicle", "build_profile", "CAPABILITIES", "FLIGHT_SW_VERSION"]
 
-_DRAIN_LIMIT = 256
 _m = mavlink
 _COMMON_CAPS = (_m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | _m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | _m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | _m.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
@@ -75,101 +73,6 @@ def build_profile(cfg: VehicleConfig):
         raise ConfigError(str(e)) from None
 
 
-class _Link:
-    """One MAVLink link of the vehicle: its pymavlink connection, its peer, its reader and its sends."""
-
-    def __init__(self, vehicle: "EmulatedVehicle", url: str, gcs: bool) -> None:
-        self.url, self.gcs, self.vehicle = url, gcs, vehicle
-        self.conn = self.reader = None
-        self._batch: list[bytes] | None = None
-
-    def open(self, tlog) -> None:
-        cfg, v = self.vehicle.cfg, self.vehicle
-        try:
-            server, host, port = parse_udp_url(self.url)
-            if server:
-                probe_bind(host, port, self.url)
-        except ConfigError as e:
-            if not self.gcs:
-                raise
-            raise ConfigError(str(e).replace("--mavlink", "--gcs", 1)) from None
-        self.conn = conn = _connect(cfg, self.url, "--gcs" if self.gcs else "--mavlink")
-        peer = peer_for(self.url, PEER_SILENCE)
-        self._write = udp_sender(conn.port, peer)
-        m = mavlink
-        on = v.handlers(self)
-        table = {SET_POSITION_TARGET_LOCAL_NED.id: Handler(on["setpoint"], SET_POSITION_TARGET_LOCAL_NED, on["fields"]),
-                 m.MAVLINK_MSG_ID_COMMAND_LONG: Handler(on["command"]), m.MAVLINK_MSG_ID_SET_MODE: Handler(on["set_mode"]),
-                 m.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: Handler(on["param_list"]),
-                 m.MAVLINK_MSG_ID_PARAM_REQUEST_READ: Handler(on["param_read"]),
-                 m.MAVLINK_MSG_ID_PARAM_SET: Handler(on["param_set"])}
-        if self.gcs:
-            table[m.MAVLINK_MSG_ID_MANUAL_CONTROL] = Handler(on["manual_control"])
-        self.reader = FrameReader(conn.mav, peer, table, signed=cfg.signing_key is not None, refuse=v.refuse,
-                                  authenticate=False, default=Handler(v.other), adopt="authentic", tlog=tlog,
-                                  stamp=False)
-
-        def write(buf):
-            v.counters["frames_sent"] += 1
-            if tlog is not None:
-                tlog.write(buf)
-            if self._batch is None:
-                return self._send_datagram(buf)
-            self._batch.append(bytes(buf))
-            if sum(map(len, self._batch)) >= MAX_DATAGRAM:
-                self._flush()
-
-        conn.write = write
-
-    def close(self) -> None:
-        if self.conn is not None:
-            with contextlib.suppress(OSError):
-                self.conn.close()
-            self.conn = None
-
-    def _send_datagram(self, data) -> None:
-        try:
-            self._write(data)
-        except OSError:
-            self.vehicle.refused[SOCKET_ERROR] += 1
-
-    def _flush(self) -> None:
-        if self._batch:
-            data = b"".join(self._batch)
-            self._batch.clear()
-            self._send_datagram(data)
-
-    def send(self, records) -> None:
-        """Pack the records as one datagram (several if over MAX_DATAGRAM)."""
-        if not records:
-            return
-        self._batch = []
-        try:
-            for r in records:
-                _pack(self.conn.mav, self.vehicle, r)
-        finally:
-            self._flush()
-            self._batch = None
-
-    def drain(self) -> None:
-        recvfrom, read = self.conn.port.recvfrom, self.reader.read
-        for _ in range(_DRAIN_LIMIT):
-            try:
-                data, addr = recvfrom(65536)
-            except (BlockingIOError, InterruptedError):
-                return
-            except ConnectionRefusedError:
-                continue
-            except OSError:
-                self.vehicle.refused[SOCKET_ERROR] += 1
-                return
-            verdict = read(data, addr, time.monotonic(), None)
-            if verdict == FOREIGN:
-                self.vehicle.refused[FOREIGN_SOURCE] += 1
-            elif verdict == MOVED:
-                self.vehicle.log(f"MAVLink {'ground station' if self.gcs else 'companion'} at {addr[0]}:{addr[1]}")
-
-
 class EmulatedVehicle:
     """PX4 or ArduPilot Copter on MAVLink (module docstring): ``open()``, ``run()`` until
     ``request_stop()``, ``close()``; ``stats()`` at any time."""
@@ -180,24 +83,29 @@ class EmulatedVehicle:
         self.profile = build_profile(config)
         self.name = config.autopilot
         self.log = log if log is not None else (lambda line: None)
-        self.links = [_Link(self, config.mavlink, gcs=False)] + ([_Link(self, config.gcs, gcs=True)] if config.gcs else [])
-        self._tlog = None
-        self._stop = StopRequest()
-        self._speed = float(config.speed) if config.clock == "accelerated" else 1.0
-        self._wall0 = None
         self.counters = dict.fromkeys(("frames_sent", "unknown_messages", "ignored_messages", "not_for_us",
                                        "setpoints_received", "setpoints_applied", "commands_received",
                                        "mode_switches", "manual_control"), 0)
         self.refused = dict.fromkeys(REFUSED, 0)
+        urls = [(url, "--mavlink", "companion") for url in config.mavlinks]
+        urls += [(config.gcs, "--gcs", "ground station")] if config.gcs else []
+        self.links = [Link(config, url, index=i, flag=flag, label=label, counters=self.counters,
+                           refused=self.refused, log=self.log) for i, (url, flag, label) in enumerate(urls)]
+        self.gcs = self.links[-1] if config.gcs else None  # the safety pilot's link
+        self._senders = Senders(self.log)
+        self._tlog = None
+        self._stop = StopRequest()
+        self._speed = float(config.speed) if config.clock == "accelerated" else 1.0
+        self._wall0 = None
 
     # ------------------------------------------------------------------ lifecycle
 
     def open(self) -> None:
         if self.cfg.tlog is not None:
-            self._tlog = _open_tlog(self.cfg.tlog)
+            self._tlog = open_tlog(self.cfg.tlog)
         try:
             for link in self.links:
-                link.open(self._tlog)
+                link.open(self._tlog, self._table(link), Handler(self.other))
         except ConfigError:
             self.close()
             raise
@@ -218,6 +126,7 @@ class EmulatedVehicle:
         out = dict(self.counters)
         out["frames_received"] = sum(link.reader.frames for link in self.links if link.reader is not None)
         out["refused"] = dict(self.refused)
+        out["links"] = [link.stats() for link in self.links]
         out.update(autopilot=self.name, clock=self.cfg.clock, mode=p.mode, armed=p.armed,
                    altitude=round(float(p.air.x[0]), 3), sim_time_ms=int(round(self.sim_now() * 1000)))
         return out
@@ -235,7 +144,7 @@ class EmulatedVehicle:
         end = None if self.cfg.duration is None else now + self.cfg.duration
         self.broadcast(self.profile.start(0.0))
         dt = 1.0 / self.cfg.rate
-        socks = {link.conn.port: link for link in self.links}
+        socks = {link.port: link for link in self.links}
         while not self._stop.requested:
             now = time.monotonic()
             if end is not None and now >= end:
@@ -261,11 +170,18 @@ class EmulatedVehicle:
 
     def broadcast(self, records) -> None:
         for link in self.links:
-            link.send(records)
+            self._send(link, records)
 
-    def answer(self, link: _Link, records) -> None:
+    def _send(self, link: Link, records) -> None:
+        """Pack the records as one datagram (several if over MAX_DATAGRAM)."""
+        if records:
+            with link.batched():
+                for r in records:
+                    _pack(link.mav, self, r)
+
+    def answer(self, link: Link, records) -> None:
         """ACKs and PARAM_VALUEs to the link that asked; STATUSTEXT (what the vehicle says) to every link."""
-        link.send([r for r in records if not isinstance(r, ap.StatusText)])
+        self._send(link, [r for r in records if not isinstance(r, ap.StatusText)])
         texts = [r for r in records if isinstance(r, ap.StatusText)]
         if texts:
             self.broadcast(texts)
@@ -278,15 +194,29 @@ class EmulatedVehicle:
     def other(self, m, now: float, out) -> None:
         self.counters["unknown_messages" if m.get_type().startswith("UNKNOWN_") else "ignored_messages"] += 1
 
-    def handlers(self, link: _Link) -> dict:
+    def _table(self, link: Link) -> dict:
+        """One link's reader's table: message id -> mavlink_reader.Handler; MANUAL_CONTROL on --gcs only."""
+        on, m = self.handlers(link), mavlink
+        table = {SET_POSITION_TARGET_LOCAL_NED.id: Handler(on["setpoint"], SET_POSITION_TARGET_LOCAL_NED, on["fields"]),
+                 m.MAVLINK_MSG_ID_COMMAND_LONG: Handler(on["command"]), m.MAVLINK_MSG_ID_SET_MODE: Handler(on["set_mode"]),
+                 m.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: Handler(on["param_list"]),
+                 m.MAVLINK_MSG_ID_PARAM_REQUEST_READ: Handler(on["param_read"]),
+                 m.MAVLINK_MSG_ID_PARAM_SET: Handler(on["param_set"])}
+        if link is self.gcs:
+            table[m.MAVLINK_MSG_ID_MANUAL_CONTROL] = Handler(on["manual_control"])
+        return table
+
+    def handlers(self, link: Link) -> dict:
         """The handlers of one link's reader (mavlink_reader.Handler), bound to it."""
         def setpoint(m, now, out):
             if self._for_us(link, m, target=True):
+                self._senders.took(link, m.get_srcSystem(), m.get_srcComponent())
                 self._setpoint(link, m)
 
         def fields(system, component, values, now, out):
             sp = SET_POSITION_TARGET_LOCAL_NED.named(values)
             if self._for_us(link, sp, target=True, checked=True):
+                self._senders.took(link, system, component)
                 self._setpoint(link, sp)
 
         def command(m, now, out):
@@ -316,7 +246,7 @@ class EmulatedVehicle:
 
         return {k: v for k, v in locals().items() if callable(v) and k not in ("link", "self")}
 
-    def _for_us(self, link: _Link, m, target: bool, component: bool = True, checked: bool = False) -> bool:
+    def _for_us(self, link: Link, m, target: bool, component: bool = True, checked: bool = False) -> bool:
         """Addressed to system 1 (component 1 or all) and authentic on a signed link."""
         t_sys = getattr(m, "target_system" if hasattr(m, "target_system") else "target", SYSTEM_ID)
         if target and (t_sys != SYSTEM_ID or (component and m.target_component not in (0, COMPONENT_ID))):
@@ -328,7 +258,7 @@ class EmulatedVehicle:
             return False
         return True
 
-    def _setpoint(self, link: _Link, sp) -> None:
+    def _setpoint(self, link: Link, sp) -> None:
         p = self.profile
         self.counters["setpoints_received"] += 1
         now = self.sim_now()
@@ -338,7 +268,7 @@ class EmulatedVehicle:
             out = list(out) + [_Echo(int(round(now * 1000)) & 0xFFFFFFFF, sp)]
         self.broadcast(out)
 
-    def _command(self, link: _Link, m) -> None:
+    def _command(self, link: Link, m) -> None:
         self.counters["commands_received"] += 1
         params = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
         requester = (m.get_srcSystem(), m.get_srcComponent())
@@ -346,23 +276,23 @@ class EmulatedVehicle:
         if m.command in _VERSION_REQUESTS or (m.command == _m.MAV_CMD_REQUEST_MESSAGE
                                               and m.param1 == _m.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
             self.answer(link, [ap.CommandAck(m.command, _m.MAV_RESULT_ACCEPTED, *requester), _Version(self.name)])
-        elif link.gcs and m.command in _MODE_COMMANDS and _flag(m.param1) & ap.CUSTOM_MODE_FLAG:
+        elif link is self.gcs and m.command in _MODE_COMMANDS and _flag(m.param1) & ap.CUSTOM_MODE_FLAG:
             custom = (ap.px4_custom_mode(_flag(m.param2), _flag(m.param3)) if self.name == "px4" else _flag(m.param2))
             self._switch(link, requester, m.command, custom, lambda: self.profile.on_command(now, m.command, params,
                                                                                             requester))
         else:
             self.answer(link, self.profile.on_command(now, m.command, params, requester))
 
-    def _set_mode(self, link: _Link, system: int, component: int, base_mode: int, custom: int) -> None:
+    def _set_mode(self, link: Link, system: int, component: int, base_mode: int, custom: int) -> None:
         now = self.sim_now()
-        if link.gcs and base_mode & ap.CUSTOM_MODE_FLAG:
+        if link is self.gcs and base_mode & ap.CUSTOM_MODE_FLAG:
             self._switch(link, (system, component), _m.MAVLINK_MSG_ID_SET_MODE if self.name == "ardupilot"
                          else _m.MAV_CMD_DO_SET_MODE, custom,
                          lambda: self.profile.on_set_mode(now, base_mode, custom, (system, component)))
         else:
             self.answer(link, self.profile.on_set_mode(now, base_mode, custom, (system, component)))
 
-    def _switch(self, link: _Link, requester, ack_command: int, custom: int, as_command) -> None:
+    def _switch(self, link: Link, requester, ack_command: int, custom: int, as_command) -> None:
         """A mode request on the --gcs link is the safety pilot's RC mode switch: the autopilot's
         on_mode_switch (ACKed ACCEPTED, as the GCS expects an answer); a mode the switch cannot hold
         (ArduPilot's six positions) is a ground station's ordinary command."""

@@ -18,37 +18,27 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import math
 import select
 import time
 
-from arbiter.io.cli import ConfigError
 from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, POSITION_TARGET_LOCAL_NED,
-                                SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, guard_stream_timestamps,
-                                mavlink, mavutil, parse_udp_url, peer_for, probe_bind, udp_sender)
-from arbiter.io.mavlink_reader import (BAD_FRAME, BAD_SIGNATURE, FOREIGN, FOREIGN_SOURCE, MOVED, PARSE_ERROR,
-                                       SOCKET_ERROR, TRUNCATED, UNSIGNED, FrameReader, Handler)
+                                SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink)
+from arbiter.io.cli import ConfigError
+from arbiter.io.mavlink_reader import Handler
 from arbiter.io.signals import StopRequest
-from arbiter.io.tlog import TlogWriter
 from arbiter.io.autopilots import CommandAck, StatusText
 
 from .autopilot import Autopilot, Echo, Heartbeat, Log, Telemetry, TextRateLimit
 from .config import VehicleConfig
+from .link import COMPONENT_ID, REFUSED, SYSTEM_ID, Link, Senders, open_tlog
 
 __all__ = ["COMPONENT_ID", "REFUSED", "SYSTEM_ID", "Vehicle"]
 
-SYSTEM_ID = 1
-COMPONENT_ID = 1
-MAX_DATAGRAM = 1200  # bytes: batched frames are flushed before a datagram grows past this
-_DRAIN_LIMIT = 256  # datagrams per poll, so timers are never starved by a flood
-#: udpin: the arbiter's address may change (a restarted arbiter) after this long without a valid
-#: frame from it: three of its 1 Hz heartbeats
-PEER_SILENCE = 3.0  # s
 _HEARTBEAT_BASE_MODE = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
                         | mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 _I32 = (-(2**31), 2**31 - 1)
-#: the reader's refusals the vehicle counts (stats ``refused``; the reasons are the arbiter's)
-REFUSED = (BAD_FRAME, PARSE_ERROR, TRUNCATED, UNSIGNED, BAD_SIGNATURE, FOREIGN_SOURCE, SOCKET_ERROR)
 
 
 def _clamp_int(value: float, lo: int, hi: int) -> int:
@@ -60,6 +50,9 @@ def _clamp_int(value: float, lo: int, hi: int) -> int:
 class Vehicle:
     """The MAVLink vehicle. ``open()``, then ``run()`` until ``request_stop()``; ``close()``.
 
+    One :class:`~plant_sim.link.Link` per ``--mavlink`` URL: what the autopilot says (telemetry,
+    HEARTBEAT, echoes, STATUSTEXT) goes to every link, a COMMAND_ACK to the link that asked, and
+    setpoints and commands are taken from any link, as PX4's MAVLink instances do.
     ``stats()`` returns the counters (a dict, JSON-serialisable) at any time.
     """
 
@@ -67,63 +60,45 @@ class Vehicle:
         self.autopilot = Autopilot(config)  # validates the config
         self.cfg = config
         self._log = log if log is not None else (lambda line: None)
-        self._conn = None
-        self._batch: list[bytes] | None = None  # frames waiting to go out as one datagram
-        self._tlog: TlogWriter | None = None
+        self._tlog = None
         self._stop = StopRequest()
         self._texts = TextRateLimit()  # of the signing drops (the autopilot has its own)
         self._counters = dict.fromkeys(("frames_sent", "unknown_messages", "ignored_messages", "not_for_us"), 0)
         self._refused = dict.fromkeys(REFUSED, 0)
-        self._reader: FrameReader | None = None  # the arbiter's frames judged and read (open())
+        self.links = [Link(config, url, index=i, counters=self._counters, refused=self._refused, log=self._log)
+                      for i, url in enumerate(config.mavlinks)]
+        self._senders = Senders(self._log)
+
+    @property
+    def _reader(self):
+        """The first link's reader (the only one of a one-link vehicle)."""
+        return self.links[0].reader
+
+    @property
+    def _conn(self):
+        return self.links[0].conn
 
     # ------------------------------------------------------------------ lifecycle
 
     def open(self) -> None:
-        """Open the MAVLink link (and the .tlog); ConfigError with one line if impossible."""
-        cfg = self.cfg
-        server, host, port = parse_udp_url(cfg.mavlink)
-        if server:
-            probe_bind(host, port, cfg.mavlink)
-        if cfg.tlog is not None:
-            self._tlog = _open_tlog(cfg.tlog)
+        """Open the MAVLink links (and the .tlog); ConfigError with one line if impossible."""
+        if self.cfg.tlog is not None:
+            self._tlog = open_tlog(self.cfg.tlog)
         try:
-            conn = _connect(cfg)
+            for link in self.links:
+                p = functools.partial
+                table = {SET_POSITION_TARGET_LOCAL_NED.id: Handler(p(self._setpoint_message, link),
+                                                                   SET_POSITION_TARGET_LOCAL_NED,
+                                                                   p(self._setpoint_fields, link)),
+                         mavlink.MAVLINK_MSG_ID_COMMAND_LONG: Handler(p(self._command, link))}
+                link.open(self._tlog, table, Handler(self._other))
         except ConfigError:
             self.close()
             raise
-        # Answer the arbiter only (issue 14): udpout's destination, or in udpin the source of the
-        # first valid frame, never pymavlink's udpin list of every address ever heard from.
-        peer = peer_for(cfg.mavlink, PEER_SILENCE)
-        self._inner_write = udp_sender(conn.port, peer)
-        # Anyone's frames (no source), the setpoints read straight from their frames on an
-        # unsigned link; only setpoints and commands must be authentic (the handlers ask), and
-        # the arbiter is the source of the first authentic frame, whatever it is (its heartbeat).
-        m = mavlink
-        table = {SET_POSITION_TARGET_LOCAL_NED.id: Handler(self._setpoint_message, SET_POSITION_TARGET_LOCAL_NED,
-                                                           self._setpoint_fields),
-                 m.MAVLINK_MSG_ID_COMMAND_LONG: Handler(self._command)}
-        self._reader = FrameReader(conn.mav, peer, table, signed=cfg.signing_key is not None, refuse=self._refuse,
-                                   authenticate=False, default=Handler(self._other), adopt="authentic",
-                                   tlog=self._tlog, stamp=False)
-
-        def write(buf):  # pymavlink writes exactly one frame per call: count and record it here
-            self._counters["frames_sent"] += 1
-            if self._tlog is not None:
-                self._tlog.write(buf)
-            if self._batch is None:
-                return self._inner_write(buf)
-            self._batch.append(bytes(buf))
-            if sum(map(len, self._batch)) >= MAX_DATAGRAM:
-                self._flush_batch()
-
-        conn.write = write
-        self._conn = conn
 
     def close(self) -> None:
-        if self._conn is not None:
-            with contextlib.suppress(OSError):
-                self._conn.close()
-            self._conn = None
+        for link in self.links:
+            link.close()
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None
@@ -134,25 +109,28 @@ class Vehicle:
         self._stop.request()
 
     def stats(self) -> dict:
-        """Counters: frames, setpoints (accepted, rejected by reason, stale), failsafe, resets."""
+        """Counters: frames, setpoints (accepted, rejected by reason, stale), failsafe, resets;
+        ``links``: each link's URL, frames received and setpoints taken by sender."""
         out = dict(self._counters)
-        out["frames_received"] = 0 if self._reader is None else self._reader.frames
+        out["frames_received"] = sum(link.reader.frames for link in self.links if link.reader is not None)
         out["refused"] = dict(self._refused)
         out.update(self.autopilot.stats())
         out["clock"] = self.cfg.clock
+        out["links"] = [link.stats() for link in self.links]
         return out
 
     # ------------------------------------------------------------------ main loop
 
     def run(self) -> None:
         """Serve until request_stop() or the configured duration has passed."""
-        if self._conn is None:
+        if any(link.conn is None for link in self.links):
             raise RuntimeError("open() first")
         ap = self.autopilot
         now = time.monotonic()
         end = None if self.cfg.duration is None else now + self.cfg.duration
         self._send(ap.start(now))
-        sock = self._conn.port
+        socks = {link.port: link for link in self.links}
+        waited = list(socks) + [self._stop]
         while not self._stop.requested:
             now = time.monotonic()
             if end is not None and now >= end:
@@ -161,78 +139,36 @@ class Vehicle:
             deadline = min(d for d in (ap.next_deadline(), end) if d is not None)
             timeout = max(0.0, deadline - time.monotonic())
             try:
-                ready, _, _ = select.select([sock, self._stop], [], [], timeout)
+                ready, _, _ = select.select(waited, [], [], timeout)
             except OSError as e:
                 if e.errno == errno.EBADF:
                     break
                 raise
-            if self._stop in ready:
-                self._stop.drain()
-            if sock in ready:
-                self._drain()
+            for sock in ready:
+                if sock is self._stop:
+                    self._stop.drain()
+                else:
+                    socks[sock].drain()
 
-    @contextlib.contextmanager
-    def _batched(self):
-        """Frames sent inside go out as one datagram (several if over MAX_DATAGRAM), as PX4 packs
-        its MAVLink stream: a telemetry sample (and, in lockstep, the echo before it) is one sendto
-        and one wake-up of the receiver, not four. Re-entrant: the outermost block sends."""
-        if self._batch is not None:
-            yield
-            return
-        self._batch = []
-        try:
-            yield
-        finally:
-            self._flush_batch()
-            self._batch = None
+    # ------------------------------------------------------------------ the readers' handlers (mavlink_reader.Handler)
 
-    def _flush_batch(self) -> None:
-        if self._batch:
-            data = b"".join(self._batch)
-            self._batch.clear()
-            try:
-                self._inner_write(data)
-            except OSError:
-                self._refused[SOCKET_ERROR] += 1
-
-    # ------------------------------------------------------------------ receive
-
-    def _drain(self) -> None:
-        recvfrom, read = self._conn.port.recvfrom, self._reader.read
-        for _ in range(_DRAIN_LIMIT):
-            try:
-                data, addr = recvfrom(65536)
-            except (BlockingIOError, InterruptedError):
-                return
-            except ConnectionRefusedError:  # an ICMP error of an earlier send: not a datagram
-                continue
-            except OSError:
-                self._refused[SOCKET_ERROR] += 1
-                return
-            verdict = read(data, addr, time.monotonic(), None)
-            if verdict == FOREIGN:
-                self._refused[FOREIGN_SOURCE] += 1  # not parsed: O(1), nothing kept of it
-            elif verdict == MOVED:
-                self._log(f"MAVLink arbiter at {addr[0]}:{addr[1]}")
-
-    # the reader's handlers (mavlink_reader.Handler), and its refusals
-
-    def _refuse(self, reason: str, now: float, out) -> None:
-        self._refused[reason] += 1
-
-    def _setpoint_fields(self, system: int, component: int, values: tuple, now: float, out) -> None:
+    def _setpoint_fields(self, link: Link, system: int, component: int, values: tuple, now: float, out) -> None:
         sp = SET_POSITION_TARGET_LOCAL_NED.named(values)  # its CRC checked, and the link is unsigned
         if self._addressed(sp):
+            self._senders.took(link, system, component)
             self._on_setpoint(sp)
 
-    def _setpoint_message(self, m, now: float, out) -> None:
-        if self._addressed(m) and self._authentic(m):
+    def _setpoint_message(self, link: Link, m, now: float, out) -> None:
+        if self._addressed(m) and self._authentic(m, link):
+            self._senders.took(link, m.get_srcSystem(), m.get_srcComponent())
             self._on_setpoint(m)
 
-    def _command(self, m, now: float, out) -> None:
-        if self._addressed(m) and self._authentic(m):
-            self._send(self.autopilot.on_command(time.monotonic(), m.command, (m.param1, m.param2, m.param3, m.param4),
-                                                 (m.get_srcSystem(), m.get_srcComponent())))
+    def _command(self, link: Link, m, now: float, out) -> None:
+        if self._addressed(m) and self._authentic(m, link):
+            out = self.autopilot.on_command(time.monotonic(), m.command, (m.param1, m.param2, m.param3, m.param4),
+                                            (m.get_srcSystem(), m.get_srcComponent()))
+            for o in out:  # in order (the ACK before the reset's first sample): the ACK to the asker
+                self._send([o], (link,) if isinstance(o, CommandAck) else None)
 
     def _other(self, m, now: float, out) -> None:
         if m.get_type().startswith("UNKNOWN_"):
@@ -243,8 +179,7 @@ class Vehicle:
     def _on_setpoint(self, sp) -> None:
         out = self.autopilot.on_setpoint(time.monotonic(), sp)
         if self.autopilot.lockstep:
-            with self._batched():  # the echo and the next step's sample: one datagram
-                self._send(out)
+            self._send(out, batch=True)  # the echo and the next step's sample: one datagram per link
         else:
             self._send(out)
 
@@ -254,8 +189,8 @@ class Vehicle:
         self._counters["not_for_us"] += 1
         return False
 
-    def _authentic(self, m) -> bool:
-        reason = self._reader.verdict(m)  # bad-signature: wrong key, tampered, or replayed (timestamp not newer)
+    def _authentic(self, m, link: Link) -> bool:
+        reason = link.reader.verdict(m)  # bad-signature: wrong key, tampered, or replayed (timestamp not newer)
         if reason is None:
             return True
         self._refused[reason] += 1
@@ -265,18 +200,26 @@ class Vehicle:
 
     # ------------------------------------------------------------------ send
 
-    def _send(self, outputs) -> None:
-        """Pack and send what the autopilot returned, in order; one datagram per record (a
-        Telemetry's three frames in one), unless the caller batches them together."""
-        mav = self._conn.mav
+    def _send(self, outputs, links=None, batch: bool = False) -> None:
+        """Pack and send what the autopilot returned, in order, on every link (or ``links``): one
+        datagram per record (a Telemetry's three frames in one), or all in one with ``batch``."""
+        if not outputs:
+            return
+        for link in self.links if links is None else links:
+            mav = link.mav
+            with link.batched() if batch else _NOT_BATCHED:
+                for o in outputs:
+                    if isinstance(o, Telemetry):
+                        with link.batched():
+                            _pack_telemetry(mav, self.cfg, o)
+                    elif not isinstance(o, Log):
+                        _pack(mav, o)
         for o in outputs:
             if isinstance(o, Log):
                 self._log(o.text)
-            elif isinstance(o, Telemetry):
-                with self._batched():
-                    _pack_telemetry(mav, self.cfg, o)
-            else:
-                _pack(mav, o)
+
+
+_NOT_BATCHED = contextlib.nullcontext()
 
 
 def _pack(mav, o) -> None:
@@ -304,26 +247,3 @@ def _pack_telemetry(mav, cfg: VehicleConfig, t: Telemetry) -> None:
         _clamp_int((cfg.home_amsl + h) * 1000.0, *_I32), _clamp_int(h * 1000.0, *_I32),
         0, 0, _clamp_int(-v * 100.0, -32768, 32767), 65535)
     LOCAL_POSITION_NED.send(mav, ms, 0.0, 0.0, -h, 0.0, 0.0, -v)
-
-
-def _open_tlog(path: str) -> TlogWriter:
-    try:
-        return TlogWriter(path)
-    except OSError as e:
-        raise ConfigError(f"--tlog {path!r}: cannot write: {e.strerror or e}") from None
-
-
-def _connect(cfg: VehicleConfig, url: str | None = None, flag: str = "--mavlink"):
-    """pymavlink's connection for ``url`` (default ``cfg.mavlink``), signing set up; ConfigError with one line."""
-    url = cfg.mavlink if url is None else url
-    try:
-        conn = mavutil.mavlink_connection(url, source_system=SYSTEM_ID, source_component=COMPONENT_ID)
-    except (OSError, ValueError) as e:
-        raise ConfigError(f"{flag} {url!r}: {getattr(e, 'strerror', None) or e}") from None
-    if cfg.signing_key is not None:
-        # Accept everything at the parser, then refuse unsigned/badly signed frames ourselves:
-        # pymavlink would otherwise turn them into anonymous BAD_DATA and we could not tell a
-        # forged setpoint from line noise, nor count by reason.
-        conn.setup_signing(cfg.signing_key, sign_outgoing=True, allow_unsigned_callback=lambda mav, msg_id: True)
-        guard_stream_timestamps(conn.mav)
-    return conn
