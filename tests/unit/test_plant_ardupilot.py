@@ -1,33 +1,22 @@
 """Unit tests of plant_sim/ardupilot.py, the ArduPilot Copter emulation: pure, with invented (sim) times."""
 
+import functools
+
 from arbiter.io import autopilots as ap
-from arbiter.io.mavlink import SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink
+from arbiter.io.mavlink import mavlink
 from plant_sim.ardupilot import SWITCH_PWM, ArduCopter
 from plant_sim.px4 import LANDED
+from tests.support import emulated
+from tests.support.emulated import of, sp
 
 GCS = (255, 190)
 ACK, FAILED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_FAILED
-
-
-def sp(afz, mask=TYPE_MASK_ACCELERATION):
-    return SET_POSITION_TARGET_LOCAL_NED.fields(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0, 0, 0, 0,
-                                                0.0, 0.0, afz, 0, 0)
-
-
-def of(out, kind):
-    return [o for o in out if isinstance(o, kind)]
+set_mode = functools.partial(emulated.set_mode, requester=GCS)
+arm = functools.partial(emulated.arm, requester=GCS)
 
 
 def acks(out):
     return [(a.command, a.result) for a in of(out, ap.CommandAck)]
-
-
-def set_mode(v, now, name):
-    return v.on_command(now, mavlink.MAV_CMD_DO_SET_MODE, ap.set_mode_command(ap.ARDUPILOT, name), GCS)
-
-
-def arm(v, now, action=1.0, force=0.0):
-    return v.on_command(now, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (action, force), GCS)
 
 
 def takeoff(v, now, alt):

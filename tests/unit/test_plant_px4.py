@@ -1,31 +1,24 @@
 """Unit tests of plant_sim/px4.py, the PX4 v1.14 emulation: pure, with invented (sim) times."""
 
+import functools
+
 import pytest
 
 from arbiter.io import autopilots as ap
-from arbiter.io.mavlink import SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, mavlink
+from arbiter.io.mavlink import mavlink
 from plant_sim.px4 import LANDED, Px4
+from tests.support import emulated
+from tests.support.emulated import of, sp, texts
 
 GCS = (1, 191)
 ACK = mavlink.MAV_RESULT_ACCEPTED
 REJ = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-
-
-def sp(afz, mask=TYPE_MASK_ACCELERATION):
-    return SET_POSITION_TARGET_LOCAL_NED.fields(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0, 0, 0, 0,
-                                                0.0, 0.0, afz, 0, 0)
-
-
-def of(out, kind):
-    return [o for o in out if isinstance(o, kind)]
+set_mode = functools.partial(emulated.set_mode, requester=GCS)
+arm = functools.partial(emulated.arm, requester=GCS)
 
 
 def acks(out):
     return [a.result for a in of(out, ap.CommandAck)]
-
-
-def texts(out):
-    return [t.text for t in of(out, ap.StatusText)]
 
 
 def stream(v, t0, t1, afz=0.0, rate=10.0):
@@ -36,14 +29,6 @@ def stream(v, t0, t1, afz=0.0, rate=10.0):
         out += v.on_timer(t) + v.on_setpoint(t, sp(afz))
         k += 1
     return out
-
-
-def set_mode(v, now, name):
-    return v.on_command(now, mavlink.MAV_CMD_DO_SET_MODE, ap.set_mode_command(ap.PX4, name), GCS)
-
-
-def arm(v, now, action=1.0, force=0.0):
-    return v.on_command(now, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (action, force), GCS)
 
 
 def flying(**kw):
