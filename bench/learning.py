@@ -92,7 +92,7 @@ def drift(settings, seeds, episodes=500) -> tuple[list[str], bool]:
     for spec, after in (("linear:0.3:500", 51), ("step:0.2:250", 300)):
         truth = OperatorTruth(np.full(L, 0.9), OperatorTruth.parse_drift(spec))
         runs = [_run(sc, 0.7, truth, episodes, s, settings) for s in seeds]
-        worst, fixed_worst, regret = -np.inf, -np.inf, []
+        worst, fixed_worst = -np.inf, -np.inf
         for s0 in range(after - 1, episodes - 49, 10):
             sl = slice(s0, s0 + 50)
             lr = np.mean([r.learner[sl].mean() for r in runs]) / np.mean([r.oracle[sl].mean() for r in runs]) - 1
