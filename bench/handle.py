@@ -72,11 +72,13 @@ def worker(directories: list[str], repeat: int, check: bool = True) -> dict:
 
     import arbiter
     from arbiter.io.recording import read
-    try:  # recording version 2: the core built with the recorded tables, replay in the service
-        from arbiter.core.computed import Recorded
+    try:  # replay in the service (issue 24)
         from arbiter.service.replay import build_core
-    except ImportError:  # a revision before it (its recordings hold no tables; it reads no others)
+    except ImportError:  # a revision before it
         from arbiter.io.recording import build_core
+    try:  # recording version 2: the core built with the recorded tables
+        from arbiter.core.computed import Recorded
+    except ImportError:  # a revision before it (its recordings hold no tables; it reads no others)
         Recorded = None
 
     enc = msgspec.json.Encoder()
