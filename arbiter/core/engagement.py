@@ -43,8 +43,11 @@ R6 Don't fight the human: while the pilot holds, no ModeRequest for OFFBOARD/GUI
    uav_motion issue 2, PX4-Autopilot issue 6371; MAVSDK stops for good once out of OFFBOARD > 3 s).
 R7 Hand-back: only the pilot's own switch back to OFFBOARD/GUIDED releases the latch (``handbacks``
    counts it): engaged and not pilot_holds, so authority A at the next step. After a STATUSTEXT takeover
-   a HEARTBEAT must first show the vehicle out of OFFBOARD: an OFFBOARD heartbeat sent before the
-   takeover and read after the text is stale, not a hand-back.
+   an OFFBOARD heartbeat read within ``stale_heartbeat`` (0.5 s) of the text, before any HEARTBEAT showed
+   the vehicle out of OFFBOARD, is stale (sent before the takeover: the link keeps the autopilot's order,
+   so such a one arrives within the link's latency), not a hand-back; one read later was sent after the
+   takeover, so the pilot switched back (a stick takeover and a switch back within one HEARTBEAT period,
+   whose POSCTL no HEARTBEAT showed: without this the arbiter would hold H while the vehicle flies).
 R8 The autopilot owns its failsafes. PX4: the stream lost for COM_OF_LOSS_T (``offboard_loss_timeout``,
    default 1.0 s, commander_params.c) puts the vehicle in COM_OBL_RC_ACT's mode (Position by default:
    the same POSCTL as a stick takeover). So the arbiter tells them apart by what it alone knows, its own
@@ -161,6 +164,7 @@ class EngagementConfig:
     max_attempts: int = 3  # requests of one kind before the alert (R4)
     offboard_loss_timeout: float = 1.0  # PX4 COM_OF_LOSS_T (R8)
     guided_timeout: float = 3.0  # ArduPilot GUID_TIMEOUT (R8)
+    stale_heartbeat: float = 0.5  # s after the pilot's STATUSTEXT: an OFFBOARD HEARTBEAT read later is new (R7)
     failsafe_modes: frozenset[str] | None = None  # the failsafe's mode names (None: any, on PX4)
     launch_altitude: float | None = None  # arm and take off a fresh flight (ArduPilot: this altitude)
 
@@ -297,7 +301,7 @@ class Engagement:
         self.stream = Stream(c.stream_gap)
         self.mode_tries = Attempts("engage", c.max_attempts)
         self.mode_at_request: str | None = None
-        self.seen_out = True  # R7: a HEARTBEAT out of OFFBOARD seen since the takeover
+        self.seen_out, self.t_pilot = True, 0.0  # R7: a HEARTBEAT out of OFFBOARD seen since the takeover (at)
         self.takeovers = self.handbacks = self.failsafes = 0
         self.out: list[Output] = []
 
@@ -440,7 +444,7 @@ class Engagement:
         elif s is Status.PILOT:
             if not ob:
                 self.seen_out = True
-            elif self.seen_out:  # R7: the pilot's own switch back
+            elif self.seen_out or now - self.t_pilot >= self.c.stale_heartbeat:  # R7: the pilot's switch back
                 self.handbacks += 1
                 self._engage(f"HAND-BACK: the pilot switched to {self.mode}: authority to autonomy",
                              "pilot-handback")
@@ -470,7 +474,7 @@ class Engagement:
 
     def _pilot(self, why: str, seen_out: bool) -> None:
         """R5, R6: the pilot holds, latched."""
-        self.status, self.wanted, self.seen_out = Status.PILOT, False, seen_out
+        self.status, self.wanted, self.seen_out, self.t_pilot = Status.PILOT, False, seen_out, self.now
         self.takeovers += 1
         self.mode_tries.reset()
         self.launch.stop()

@@ -223,6 +223,19 @@ def test_r7_only_the_pilots_switch_back_hands_back():
     assert not e.pilot_holds and e.engaged and e.handbacks == 1 and alerts(out) == ["pilot-handback"]
 
 
+def test_r7_a_stick_takeover_and_a_switch_back_within_one_heartbeat_is_a_hand_back():
+    # PX4 took over on the sticks and the pilot switched back to OFFBOARD before the next HEARTBEAT, so
+    # none showed POSCTL: before this rule the arbiter held H for good while the vehicle flew its stream
+    e = engaged()
+    stream(e, 3.55, 4.4)
+    e.on_statustext(4.4, PILOT_TEXT)
+    e.on_heartbeat(4.5, PX4, True, "OFFBOARD")  # within 0.5 s of the text: sent before it, stale
+    assert e.pilot_holds and e.handbacks == 0
+    stream(e, 4.5, 5.5)
+    out = e.on_heartbeat(5.5, PX4, True, "OFFBOARD")  # sent after the takeover: the pilot switched back
+    assert not e.pilot_holds and e.engaged and e.handbacks == 1 and alerts(out) == ["pilot-handback"]
+
+
 # R8 --------------------------------------------------------------------------------------------------
 
 def test_r8_px4_a_mode_change_after_the_stream_was_lost_is_the_autopilots():
