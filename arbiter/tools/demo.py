@@ -12,11 +12,17 @@ belief) the arbiter learns the operator (``flipteam arbiter --learn``) and the o
 the offline learner of ``flipteam learn`` on the same draws: the demo shows the live p_hat
 converging beside the offline one, episode windows side by side, and the alerts when p_hat falls
 below p_lower.
+
+With ``--autopilot px4|ardupilot`` (realtime) each policy is one whole flight of the emulated autopilot
+(arbiter/tools/flight.py): arm, take off to the task altitude, the arbiter engages OFFBOARD/GUIDED, the
+episodes, a scripted safety-pilot takeover and hand-back on the vehicle's ``--gcs`` link, land; the
+recording is replayed (``flipteam replay``) and must be identical. The default ``generic`` is the demo above.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import signal
 import sys
@@ -58,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the simulated operator's true propensity, apart from the scenario's belief (implies --learn)")
     ap.add_argument("--operator-drift", metavar="SPEC",
                     help="the true propensity drifts: linear:END:EPISODE, exp:END:TAU, step:END:EPISODE (implies --learn)")
+    ap.add_argument("--autopilot", choices=("generic", "px4", "ardupilot"), default="generic",
+                    help="generic: the paper's vehicle (default); px4/ardupilot: a whole realtime flight of the "
+                         "emulated autopilot with a safety pilot's takeover (docs/autopilots.md)")
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
     return ap
 
@@ -251,7 +260,7 @@ def learning_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def table(rows: list[dict]) -> str:
+def table(rows: list[dict], summaries: bool = True) -> str:
     head = (f"{'policy':<8} {'episodes':>8} {'live J (95% CI)':>17} {'offline J':>10} {'max|dJ|':>8} "
             f"{'offline 1e4':>13} {'switches':>11} {'% human':>11}  p_hat (true p, opportunities)")
     lines = ["live: the three processes on loopback; offline: the Monte Carlo of the same policy on the "
@@ -263,7 +272,7 @@ def table(rows: list[dict]) -> str:
             f"{r['offline_same_J']:>10.2f} {r['max_abs_dJ']:>8.1e} {r['offline_fresh_J']:>7.2f} ± {r['offline_fresh_ci95']:<4.2f}"
             f" {r['live_switches']:>5.2f}/{r['offline_switches']:<5.2f} {100 * r['live_human']:>5.1f}/{100 * r['offline_human']:<5.1f}"
             f"  {ph}")
-    for r in rows:
+    for r in rows if summaries else ():
         lines.append(f"{r['policy']}: {r['steps']} control steps in {r['seconds']:.1f} s "
                      f"({r['steps_per_s']:.0f} steps/s including start-up), {r['failsafes']} failsafes")
     return "\n".join(lines)
@@ -296,7 +305,11 @@ def _main(argv: list[str], stop) -> int:
         root = Path(args.record)
         if root.exists() and any(root.iterdir()):
             raise ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
-    episodes = args.episodes or (5 if args.realtime else 200)
+    flight = args.autopilot != "generic"
+    if flight and (args.learn or args.operator_p is not None or args.operator_drift is not None):
+        raise ConfigError(f"--autopilot {args.autopilot}: not with --learn, --operator-p or --operator-drift "
+                          f"(a flight's table is the policy's, beside the offline Monte Carlo)")
+    episodes = args.episodes or (4 if flight else 5 if args.realtime else 200)
     if args.operator_p is not None and not 0.0 < args.operator_p < 1.0:
         raise ConfigError(f"--operator-p: {args.operator_p:g} outside the open interval (0, 1)")
     learn = args.learn or args.operator_p is not None or args.operator_drift is not None
@@ -322,15 +335,70 @@ def _main(argv: list[str], stop) -> int:
             print(f"  {policy}: {n}/{total} episodes", file=sys.stderr, flush=True)
 
     rows = []
+    if flight:
+        return _flights(args, scenario, episodes, root, progress, previous)
+
+    def one(policy: str, base: Path) -> None:
+        print(f"{PROG}: {policy}: {episodes} episodes of {scenario.name}, "
+              f"{'realtime' if args.realtime else 'lockstep'}, seed {args.seed}", file=sys.stderr, flush=True)
+        run = run_live(policy, episodes, args.scenario, args.seed, args.realtime, base / policy, progress,
+                       arbiter_args=arbiter_args, operator_args=operator_args)
+        rows.append(compare_learning(run, scenario, args.seed, truth) if learn else compare(run, scenario, args.seed))
+
+    rc = _each_policy(args.policy, root, "flipteam-demo-", one, previous)
+    if rc is not None:
+        return rc
+    if args.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        print(learning_table(rows) if learn else table(rows))
+        if root is not None:
+            print(f"recordings: {root}/<policy>/ (flipteam replay {root}/{args.policy[0]})")
+    return 0
+
+
+def _flights(args, scenario, episodes: int, root: Path | None, progress, previous) -> int:
+    """``--autopilot px4|ardupilot``: one whole flight per policy (arbiter/tools/flight.py), its table."""
+    from .flight import compare_flight, fly, flight_footer
+
+    rows, flights = [], []
+
+    def one(policy: str, base: Path) -> None:
+        base.mkdir(parents=True, exist_ok=True)  # the vehicle's tlog goes beside the recordings
+        print(f"{PROG}: {policy}: a {args.autopilot} flight, {episodes} episodes of {scenario.name} at "
+              f"{scenario.target_altitude:g} m, realtime, seed {args.seed}", file=sys.stderr, flush=True)
+        f = fly(args.autopilot, policy, episodes, args.scenario, args.seed, scenario.target_altitude,
+                base / policy, base / f"{policy}-vehicle.tlog", progress=progress)
+        flights.append(f)
+        rows.append(compare_flight(f, policy, scenario, args.seed))
+
+    rc = _each_policy(args.policy, root, "flipteam-flight-", one, previous)
+    if rc is not None:
+        return rc
+    if args.json:
+        print(json.dumps([{"autopilot": f.autopilot, "phases": f.phases, "pilot_steps": f.pilot_steps,
+                           "replay": f.replay, "rows": r} for f, r in zip(flights, rows)], indent=1))
+        return 0
+    print(table([r for rs in rows for r in rs], summaries=False))
+    for f, rs in zip(flights, rows):
+        policy = rs[0]["policy"].rstrip("*")
+        print(f"{policy}: {f.steps} control steps in {f.seconds:.1f} s (the whole flight), "
+              f"{sum(r['failsafes'] for r in rs)} failsafes")
+        print(flight_footer(f, rs))
+    if root is not None:
+        print(f"recordings: {root}/<policy>/ (flipteam replay {root}/{args.policy[0]}), the vehicle's tlog "
+              f"{root}/<policy>-vehicle.tlog")
+    return 0
+
+
+def _each_policy(policies, root: Path | None, prefix: str, one, previous) -> int | None:
+    """``one(policy, base)`` for each policy, the recordings under ``root`` (else a temporary directory);
+    the exit status of an interruption (130) or a failed run (1), None when all ran; SIGTERM's handler
+    restored."""
     try:
-        with tempfile.TemporaryDirectory(prefix="flipteam-demo-") as tmp:
-            base = root or Path(tmp)
-            for policy in args.policy:
-                print(f"{PROG}: {policy}: {episodes} episodes of {scenario.name}, "
-                      f"{'realtime' if args.realtime else 'lockstep'}, seed {args.seed}", file=sys.stderr, flush=True)
-                run = run_live(policy, episodes, args.scenario, args.seed, args.realtime, base / policy, progress,
-                               arbiter_args=arbiter_args, operator_args=operator_args)
-                rows.append(compare_learning(run, scenario, args.seed, truth) if learn else compare(run, scenario, args.seed))
+        with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+            for policy in policies:
+                one(policy, root or Path(tmp))
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; all processes stopped", file=sys.stderr)
         return 130
@@ -339,12 +407,4 @@ def _main(argv: list[str], stop) -> int:
         return 1
     finally:
         signal.signal(signal.SIGTERM, previous)
-    if args.json:
-        import json
-
-        print(json.dumps(rows, indent=1))
-    else:
-        print(learning_table(rows) if learn else table(rows))
-        if root is not None:
-            print(f"recordings: {root}/<policy>/ (flipteam replay {root}/{args.policy[0]})")
-    return 0
+    return None
