@@ -198,7 +198,7 @@ class Arbiter:
     def _on_time(self, now: float) -> None:
         """Whatever is due at ``now``, in this order (each sees what the previous did)."""
         c, cycle, out = self.config, self.cycle, self.out
-        if self.phase is WAITING and self.clock.t_heard is not None:
+        if self.phase is WAITING and self.clock.t_heard is not None and self.offboard.engagement.kind is not None:
             if self.sources.operator.alive or c.await_operator <= 0 or now >= self.t_first + c.await_operator:
                 self._start_episode(now)
         elif self.phase is RESETTING and now >= self.t_reset + c.reset_timeout:
@@ -291,6 +291,9 @@ class Arbiter:
             if self.phase is RESETTING:
                 return
             self.clock.observe(ms)  # the first sample of the restarted vehicle's clock
+        if self.offboard.engagement.kind is None:  # --autopilot auto before the first HEARTBEAT: no step
+            self.estimator.take(ms, 0.0, ev.altitude, ev.velocity)  # until it says which vehicle this is
+            return
         if self.offboard.active and not self.offboard.flying:  # no arbitrated step (.offboard)
             if self.phase is not WAITING and self.phase is not DONE:
                 self._abort_episode(f"the vehicle is not engaged ({self.offboard.engagement.status})")

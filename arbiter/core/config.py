@@ -70,10 +70,11 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # (all at once, a fleet's diagnostics made one long wake-up of the service every second)
     diagnostics_phase: float = 0.0
     max_age: float = 2.0  # s: older Zenoh messages are stale
-    # The vehicle's autopilot (issue 25): auto takes it from HEARTBEAT (generic until one says px4 or
-    # ardupilot); engage auto requests OFFBOARD/GUIDED itself, manual waits for the pilot's switch
-    # (:mod:`.engagement`). The generic vehicle is flown as before them.
-    autopilot: Literal["auto", "generic", "px4", "ardupilot"] = "auto"
+    # The vehicle's autopilot (issue 25): auto takes it from HEARTBEAT, and no step is made before the
+    # first one says which vehicle this is (`flipteam arbiter`'s default); engage auto requests
+    # OFFBOARD/GUIDED itself, manual waits for the pilot's switch (:mod:`.engagement`). The generic
+    # vehicle is flown as before them; it is the default of the cores built in code.
+    autopilot: Literal["auto", "generic", "px4", "ardupilot"] = "generic"
     engage: Literal["auto", "manual"] = "auto"
     future_tolerance: float = 0.5  # s
     # Standby and failover (issue 27, :mod:`.standby`): ``solo`` no lease (the cores built in code,

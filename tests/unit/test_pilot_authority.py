@@ -105,8 +105,8 @@ def test_the_console_cannot_take_from_the_pilot():
 def test_a_generic_heartbeat_changes_nothing():
     events = [VehicleHeartbeat(now=T0, mode=0)] + [Telemetry(now=T0 + i * 0.1, time_boot_ms=i * 100, altitude=10.0,
                                                              velocity=0.0) for i in range(1, 30)]
-    _, a = run(events)
-    _, b = run([Tick(now=T0)] + events[1:])  # the same first event's time, the same diagnostics
+    _, a = run(events)  # auto: the generic vehicle, from its HEARTBEAT
+    _, b = run([Tick(now=T0)] + events[1:], ArbiterConfig(autopilot="generic"))  # the same first event's time
     def steps(timeline):  # the diagnostics differ: they say vehicle_mode 0
         return [[x for x in out if not (isinstance(x, Publish) and x.key.endswith("/diagnostics"))] for _, out in timeline]
 
@@ -177,3 +177,21 @@ def test_the_pilots_takeover_after_an_opportunity_is_its_exercised_outcome():
     assert (first.opportunity_steps, first.override_steps, first.spontaneous) == ([15], [15], 0)
     assert core.cycle.account.opportunity_steps == [15] and core.cycle.account.override_steps == []
     assert core.propensity.counts.N[14] == 2 and core.propensity.counts.M[14] == 1
+
+
+def test_with_autopilot_auto_no_step_is_made_before_the_first_heartbeat():
+    """``--autopilot auto`` (the command's default): telemetry before the first HEARTBEAT makes no step,
+    no setpoint and no reset (a PX4 heard first by its telemetry is not flown as the generic vehicle);
+    the first HEARTBEAT says which vehicle it is, and the generic one is then flown as always."""
+    from arbiter.core.events import ResetVehicle
+
+    core = Arbiter(load("quadrotor-altitude"), ArbiterConfig(autopilot="auto", reset_vehicle=True), "arbiter-test")
+    before = []
+    for i in range(20):
+        before += core.handle(Telemetry(now=T0 + i * 0.1, time_boot_ms=i * 100, altitude=10.0, velocity=0.0))
+        before += core.handle(Tick(now=T0 + i * 0.1 + 0.05))
+    assert not [a for a in before if isinstance(a, (Forward, ResetVehicle))], before
+    assert not [a for a in before if isinstance(a, Publish) and a.key.endswith(("/state", "/decision"))]
+    after = core.handle(VehicleHeartbeat(now=T0 + 2.0, mode=0))
+    after += core.handle(Telemetry(now=T0 + 2.01, time_boot_ms=2000, altitude=10.0, velocity=0.0))
+    assert [a for a in after if isinstance(a, ResetVehicle)]
