@@ -57,14 +57,21 @@ def exhaustive_cost(model: TeamModel, policy: Policy, x1, start_H: bool) -> floa
     return total + float(prob @ np.where(is_H, quad(model.G_H_terminal, XX), quad(model.G_A_terminal, XX)))
 
 
+def tree_levels(model: TeamModel, x1) -> list[np.ndarray]:
+    """The states of every authority sequence from ``x1``: ``levels[d]`` (2^d, n) at depth d (step
+    d + 1); node m's children are m (H: Bt x) and m + 2^d (A: Ct x)."""
+    levels = [np.atleast_2d(np.asarray(x1, dtype=float))]
+    for i in range(model.L):
+        X = levels[-1]
+        levels.append(np.concatenate([X @ model.Bt[i].T, X @ model.Ct[i].T]))
+    return levels
+
+
 def exhaustive_optimum(model: TeamModel, x1, start_H: bool) -> float:
     """The team-optimal expected J from ``x1`` (eqs. 11-14 with the true minimum), by dynamic
     programming over every authority sequence."""
     _check_horizon(model)
-    levels = [np.atleast_2d(np.asarray(x1, dtype=float))]
-    for i in range(model.L):  # states at depth k: children (H: Bt x, A: Ct x) of each node
-        X = levels[-1]
-        levels.append(np.concatenate([X @ model.Bt[i].T, X @ model.Ct[i].T]))
+    levels = tree_levels(model, x1)
     XX = outer_flat(levels[-1])
     V_H, V_A = quad(model.G_H_terminal, XX), quad(model.G_A_terminal, XX)
     for i in range(model.L - 1, -1, -1):

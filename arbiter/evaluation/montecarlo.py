@@ -78,6 +78,19 @@ class Trajectories:
                               ("stage", "is_H", "codes", "opportunities", "exercised")))
 
 
+def stage_costs(model: TeamModel, i: int, X: np.ndarray, is_H: np.ndarray, pi_H, pi_A) -> np.ndarray:
+    """eq. 5's cost of step k = i + 1 for the rows of X: ``x'G^alpha x + pi_H x'Hx + pi_A x'Ax``."""
+    XX = outer_flat(X)
+    g = np.where(is_H, quad(model.G_H[i], XX), quad(model.G_A[i], XX))
+    return g + pi_H * quad(model.H[i], XX) + pi_A * quad(model.A[i], XX)
+
+
+def terminal_costs(model: TeamModel, X: np.ndarray, is_H: np.ndarray) -> np.ndarray:
+    """eq. 5's terminal cost ``x'G^alpha_{L+1} x`` for the rows of X."""
+    XX = outer_flat(X)
+    return np.where(is_H, quad(model.G_H_terminal, XX), quad(model.G_A_terminal, XX))
+
+
 def simulate(model: TeamModel, policy: Policy, draws: Draws, start_H: bool,
              p_true: np.ndarray | None = None, releases: np.ndarray | None = None) -> Trajectories:
     """Run ``policy`` on every trajectory of ``draws``; overrides succeed with ``p_true``
@@ -106,14 +119,11 @@ def simulate(model: TeamModel, policy: Policy, draws: Draws, start_H: bool,
             # A release is a handoff the person makes: (1, 1) under H, which eq. 3 passes to A.
             released = is_H & releases[:, i]
             pi_H, pi_A = np.where(released, 1, pi_H), np.where(released, 1, pi_A)
-        XX = outer_flat(X)
-        g = np.where(is_H, quad(model.G_H[i], XX), quad(model.G_A[i], XX))
-        stage[:, i] = g + pi_H * quad(model.H[i], XX) + pi_A * quad(model.A[i], XX)
+        stage[:, i] = stage_costs(model, i, X, is_H, pi_H, pi_A)
         is_H = next_authority(is_H, pi_H, pi_A, exercised[:, i])
         X = np.where(is_H[:, None], X @ model.Bt[i].T, X @ model.Ct[i].T)
     auth[:, L] = is_H
-    XX = outer_flat(X)
-    stage[:, L] = np.where(is_H, quad(model.G_H_terminal, XX), quad(model.G_A_terminal, XX))
+    stage[:, L] = terminal_costs(model, X, is_H)
     opportunities = ~auth[:, :L] & (codes == Regime.OVERRIDE)
     return Trajectories(stage, auth, codes, opportunities, exercised & opportunities)
 

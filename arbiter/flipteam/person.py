@@ -10,11 +10,13 @@ A fleet of vehicles 0..N-1 shares one person, whose state is a :class:`PersonSta
 person flies, where the attention is, when it is free again; the switch time S in steps). All
 vehicles step together: k = 1..L. At each step k:
 
-1. **Request** (per vehicle, from its own state only): ``r = request(policy, j, k, x_hat, alpha)``.
+1. **Request** (per vehicle, from its own state and the person state): ``r = request(policy,
+   autonomy, j, k, x_hat, alpha, person)``, ``autonomy = Autonomy.of(model)`` built once.
    ``r.own`` is the single-vehicle policy's choice (a person of its own: eqs. 11-14 at x_hat);
    ``r.value`` the value of the person's attention at this vehicle (below): what the console
-   ranks by and what the vehicle publishes. ``policy`` is a :class:`.policy.TablePolicy`
-   (``flipteam-state`` or ``flipteam-optimal``).
+   ranks by, what the person's choice rule ranks by, and what the vehicle publishes;
+   ``r.saving`` and ``r.arrival`` what the hand-back compares. ``policy`` is a
+   :class:`.policy.TablePolicy` (``flipteam-state`` or ``flipteam-optimal``).
 2. **Decide** (per vehicle, pure in the step's shared data): ``choice = decide(j, board, person,
    k, rule)`` with ``board`` every vehicle's request of the step (``board[j]`` its own) and
    ``person`` the state at the step's start. Every vehicle computes the same allocation from the
@@ -49,24 +51,29 @@ The person's model
   step are unanswered (contention). The same rule for every policy, so the policies are compared
   for one person.
 
-The value of the person's attention (``request(...).value``)
-------------------------------------------------------------
+The value of the person's attention (``request(...).value``) and the savings
+--------------------------------------------------------------------------------
 From the 2x2 tables (eqs. 11, 13) at x = x_hat_k, with the policy's continuation values
 ``vH = V^H_{k+1}(Bt_k x)``, ``vA = V^A_{k+1}(Ct_k x)`` (eq. 10's quadratics ``x'P x`` for
-Theorem 1's P, eqs. 16, 18; minima of quadratics for the exact optimum) and ``h = x'H_k x``,
-``a = x'A_k x`` (eq. 8):
+Theorem 1's P, eqs. 16, 18; minima of quadratics for the exact optimum), ``h = x'H_k x``,
+``a = x'A_k x`` (eq. 8), and the cost-to-go of autonomy to the end, ``w = W^A_{k+1}(Ct_k x)``,
+``W^A_k = G^A_k + Ct_k' W^A_{k+1} Ct_k``, ``W^A_{L+1} = G^A_{L+1}`` (the always-autonomous
+recursion, eq. 5 with alpha = A throughout; :class:`Autonomy`):
 
-* under A: the expected cost a call saves against keeping autonomy (retain's entry less the
-  best call's), ``v = vA - min(p_k vH + (1 - p_k) vA + h,  vH + h + a)``, that is
-  ``v = max(p_k (vA - vH) - h,  (vA - vH) - h - a)``; with Theorem 1's P, ``vA - vH =
-  x'P~_{k+1}x`` (P~ of eq. 15), so ``v = max(p_k x'P~_{k+1}x - x'H_k x,  x'(P~_{k+1} - H_k - A_k)x)``:
-  the issue's "x'(P^A - P^H)x less h", taken at the continuation values of the decision (the
-  difference of eq. 10's P^A_k, P^H_k would also hold the step's stage costs G^A_k, G^H_k, which
-  no decision of step k changes) and with the propensity. v > 0 exactly when the vehicle's own
-  policy calls (override or handoff; ties retain). With the propensity conditioned on a busy
-  person (0, and no handoff) the saving would be ``-h < 0``: a vehicle does not call then.
-* under H: the expected cost keeping the person saves against a handoff,
-  ``v = (vA + h + a) - vH``; v < 0 exactly when the own policy hands back.
+* ``value`` under A, the expected cost a takeover now saves against the autonomy flying on to
+  the end: ``w - min(p_k vH + (1 - p_k) vA + h,  vH + h + a)`` (the best call's entry of Xi^A,
+  eq. 13). With Theorem 1's P (``vH = x'Bt'P^H_{k+1}Bt x``) this is the issue's
+  "x'(P^A - P^H)x less h" with P^A read as autonomy for good and taken at the step's
+  continuation (the step's own stage cost x'G x is paid whatever is decided).
+  Under H, the cost that keeping the person saves against releasing to autonomy for good:
+  ``(w + h + a) - vH``.
+* ``saving``, the same against the single-vehicle values (a person of its own, who may come
+  back): under A ``vA - min(...)`` (> 0 exactly when the own policy calls; ties retain), under H
+  ``(vA + h + a) - vH`` (< 0 exactly when the own policy hands back). With the propensity
+  conditioned on a busy person (0, and no handoff) a call's saving would be ``-h < 0``: a vehicle
+  does not call a person who cannot come.
+* ``arrival`` (under A, calling): the saving at the step the person could arrive if released
+  now, k + S, at the state autonomy leads to, ``Ct_{k+S-1} ... Ct_k x`` (-inf if k + S > L).
 
 What is proved and what is a heuristic (docs/mathematics.md, "One person, many vehicles")
 -----------------------------------------------------------------------------------------
@@ -77,11 +84,11 @@ What is proved and what is a heuristic (docs/mathematics.md, "One person, many v
   one caller is the one the person's choice rule answers among blind's calls, so the
   trajectories are the same, and it does not pay h (+ a) for the calls blind makes to a busy
   person; the saving is exactly their sum.
-* Heuristic: the values rank with a person of each vehicle's own thereafter (the single-vehicle
-  V^H, V^A), not with the shared person; and :data:`AWARE`'s hand-back (release the flown vehicle
-  i when the largest waiting value exceeds i's own value of keeping the person, ``v_j > v_i``).
-  Measured against the exact fleet optimum (N = 2, :mod:`arbiter.evaluation.fleet`) by
-  bench/people.py.
+* Heuristic: the ranking by ``value`` (the choice rule), and :data:`AWARE`'s hand-back: release
+  the flown vehicle i when a waiting vehicle's ``arrival`` exceeds i's ``saving`` (both against
+  the single-vehicle values, so a vehicle is handed back only for a saving available when the
+  person can get there). Measured against the exact fleet optimum (N = 2,
+  :mod:`arbiter.evaluation.fleet`) by bench/people.py.
 """
 
 from __future__ import annotations
@@ -89,6 +96,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Sequence
 
+from .arithmetic import dot, matvec
+from .cost import quadratic
+from .model import TeamModel
 from .policy import Choice, TablePolicy
 from .regime import Regime
 
@@ -150,15 +160,54 @@ def propensity(p_k: float, person: PersonState, vehicle: int, k: int) -> float:
     return p_k if person.can_take(vehicle, k) else 0.0
 
 
+@dataclass(frozen=True, eq=False)
+class Autonomy:
+    """Autonomy to the end, per step k (fixed-order floats, the same bits on every machine):
+    ``forms[k-1] = Ct_k' W^A_{k+1} Ct_k`` (so ``W^A_{k+1}(Ct_k x) = x' forms[k-1] x``) and the
+    closed loops ``Ct[k-1] = E_k + C_k W_k`` (eq. 9), as nested lists."""
+
+    forms: tuple
+    Ct: tuple
+    L: int
+
+    @classmethod
+    def of(cls, model: TeamModel) -> "Autonomy":
+        def product(P, Q):  # P Q, each entry a dot in a fixed order
+            columns = list(zip(*Q))
+            return [[dot(row, col) for col in columns] for row in P]
+
+        def transpose(P):
+            return [list(col) for col in zip(*P)]
+
+        L = model.L
+        Ct = [[[e + dot(c_row, w_col) for e, w_col in zip(e_row, zip(*model.W[i].tolist()))]
+               for e_row, c_row in zip(model.E[i].tolist(), model.C[i].tolist())] for i in range(L)]
+        W = model.G_A_terminal.tolist()
+        forms: list = [None] * L
+        for i in range(L - 1, -1, -1):
+            forms[i] = product(transpose(Ct[i]), product(W, Ct[i]))
+            W = [[g + f for g, f in zip(g_row, f_row)] for g_row, f_row in zip(model.G_A[i].tolist(), forms[i])]
+        return cls(tuple(forms), tuple(Ct), L)
+
+    def predict(self, k: int, x, steps: int) -> list[float]:
+        """The state autonomy leads x_k to in ``steps`` steps: ``Ct_{k+steps-1} ... Ct_k x``."""
+        y = [float(v) for v in x]
+        for i in range(k - 1, k - 1 + steps):
+            y = matvec(self.Ct[i], y)
+        return y
+
+
 @dataclass(frozen=True)
 class Request:
-    """One vehicle's step: its authority (``"H"``/``"A"``), its own single-vehicle choice and
-    the value of the person's attention (module docstring)."""
+    """One vehicle's step: its authority (``"H"``/``"A"``), its own single-vehicle choice, the
+    value of the person's attention, and the savings (module docstring)."""
 
     vehicle: int
     authority: str
     own: Choice
     value: float
+    saving: float
+    arrival: float = float("-inf")
 
     @property
     def calls(self) -> bool:
@@ -166,21 +215,32 @@ class Request:
         return self.authority == "A" and self.own.regime is not RETAIN
 
 
-def value_of_attention(policy: TablePolicy, k: int, x, authority: str) -> tuple[Choice, float]:
-    """``(the own choice, v)`` at one state (module docstring): the tables of eqs. 11, 13 in floats,
-    entries and comparisons exactly as :meth:`TablePolicy.decide` makes them."""
-    own = policy.decide(k, x, authority)
+def _entries(policy: TablePolicy, k: int, x):
     vH, vA, h, a = policy.quantities(k, x)
-    (keep_H, handoff_H), (keep_A, override_A, handoff_A) = policy.entries(vH, vA, h, a, float(policy.model.p[k - 1]))
+    return (vH, vA, h, a), policy.entries(vH, vA, h, a, float(policy.model.p[k - 1]))
+
+
+def call_saving(policy: TablePolicy, k: int, x) -> float:
+    """Under A: ``vA - min(override, handoff)`` of Xi^A (eq. 13) at x, step k."""
+    _, (_, (keep_A, override_A, handoff_A)) = _entries(policy, k, x)
+    return keep_A - min(override_A, handoff_A)
+
+
+def request(policy: TablePolicy, autonomy: Autonomy, vehicle: int, k: int, x, authority: str,
+            person: PersonState) -> Request:
+    """Step 1 of the contract: the vehicle's own choice, the value of the person's attention and
+    the savings (module docstring), in floats."""
+    own = policy.decide(k, x, authority)
+    (vH, vA, h, a), ((keep_H, handoff_H), (keep_A, override_A, handoff_A)) = _entries(policy, k, x)
+    w = quadratic(autonomy.forms[k - 1], [float(v) for v in x])
     if authority == "H":
-        return own, handoff_H - keep_H
-    return own, keep_A - min(override_A, handoff_A)
-
-
-def request(policy: TablePolicy, vehicle: int, k: int, x, authority: str) -> Request:
-    """Step 1 of the contract: the vehicle's own choice and the value of the person's attention."""
-    own, value = value_of_attention(policy, k, x, authority)
-    return Request(vehicle, authority, own, value)
+        return Request(vehicle, authority, own, (w + h + a) - keep_H, handoff_H - keep_H)
+    best = min(override_A, handoff_A)
+    arrival = float("-inf")
+    if own.regime is not RETAIN and k + person.switch <= autonomy.L:
+        y = autonomy.predict(k, x, person.switch)
+        arrival = call_saving(policy, k + person.switch, y)
+    return Request(vehicle, authority, own, w - best, keep_A - best, arrival)
 
 
 def choose(board: Sequence[Request], person: PersonState, k: int, calling=None) -> int | None:
@@ -195,17 +255,17 @@ def choose(board: Sequence[Request], person: PersonState, k: int, calling=None) 
     return best
 
 
-def _best_waiting(board: Sequence[Request], flown: int) -> float | None:
+def _best_arrival(board: Sequence[Request], flown: int) -> float | None:
     best = None
     for r in board:
-        if r.vehicle != flown and r.calls and (best is None or r.value > best):
-            best = r.value
+        if r.vehicle != flown and r.calls and (best is None or r.arrival > best):
+            best = r.arrival
     return best
 
 
 def _release(board: Sequence[Request], person: PersonState, k: int, rule: str) -> bool:
     """Whether the flown vehicle lets go at step k: its own policy hands back, or (AWARE) a waiting
-    vehicle's value exceeds its own value of keeping the person (the hand-back)."""
+    vehicle's saving at the person's arrival exceeds the flown one's saving (the hand-back)."""
     i = person.flying
     if i is None:
         return False
@@ -214,8 +274,8 @@ def _release(board: Sequence[Request], person: PersonState, k: int, rule: str) -
         return True
     if rule != AWARE:
         return False
-    best = _best_waiting(board, i)
-    return best is not None and best > me.value
+    best = _best_arrival(board, i)
+    return best is not None and best > me.saving
 
 
 def after_releases(board: Sequence[Request], person: PersonState, k: int, rule: str) -> PersonState:
