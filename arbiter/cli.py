@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from .io.cli import ConfigError, OneLineParser, floats, non_negative_int, positive_int, run_command
+from .io.cli import ConfigError, OneLineParser, floats, non_negative, non_negative_int, positive_int, run_command
 
 # Subcommands served by another module's own main(): ``flipteam plant ARGS`` == ``python -m plant_sim ARGS``.
 # name -> (module, one line of help). numpy is imported only by the subcommands that need it, so
@@ -108,6 +108,8 @@ def cmd_evaluate(args) -> int:
     from .evaluation.montecarlo import draw
 
     sc = _load(args)
+    if args.vehicles is not None or args.people is not None or args.switch_time is not None:
+        return _evaluate_fleet(args, sc)
     model = sc.model
     names = args.strategies or list(strategies.STRATEGIES)
     for name in names:
@@ -170,6 +172,35 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _evaluate_fleet(args, sc) -> int:
+    """``evaluate --vehicles N --people 1``: one person for a fleet (issue 26; docs/evaluation.md)."""
+    if args.vehicles is None:
+        raise ConfigError("--people and --switch-time go with --vehicles")
+    if args.people is not None and args.people != 1:
+        raise ConfigError(f"--people: one person is modelled, got {args.people}")
+    for flag, given in (("--exact", args.exact), ("--strategies", args.strategies), ("--plots", args.plots),
+                        ("--x1", args.x1 is not None), ("--alpha1", args.alpha1)):
+        if given:
+            raise ConfigError(f"{flag} does not go with --vehicles")
+    from .evaluation import fleet
+    from .flipteam.person import DEFAULT_SWITCH_TIME, switch_steps
+    from .flipteam.strategies import Solved, policy_for
+
+    model, N, T = sc.model, args.vehicles, args.trajectories
+    seconds = DEFAULT_SWITCH_TIME if args.switch_time is None else args.switch_time
+    S = switch_steps(seconds, sc.dt or 1.0)
+    draws = fleet.fleet_draws(T, N, model.L, sc.x1_mean, sc.x1_cov, args.seed)
+    t0 = time.perf_counter()
+    runs = fleet.evaluate(model, policy_for("flipteam-optimal", Solved(model)), draws, N, S)
+    if args.json:
+        print(json.dumps(fleet.fleet_json(runs, N, T, args.seed)))
+    else:
+        print(fleet.fleet_table(runs, f"{sc.name}: {N} vehicles, 1 person, switch time {seconds:g} s = {S} steps, "
+                                      f"{T} fleet episodes, seed {args.seed}, L = {model.L}, flipteam-optimal per "
+                                      f"vehicle; {time.perf_counter() - t0:.2f} s"))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="flipteam", description="Flip-Team authority arbitration: the mathematics, the evaluation and the simulators.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
@@ -199,6 +230,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exact", action="store_true", help="exact expected cost from --x1 over every override outcome")
     p.add_argument("--x1", type=_vector, help="initial state for --exact (default: the scenario mean)")
     p.add_argument("--alpha1", choices=("H", "A"), help="initial authority for --exact (default: each strategy's own)")
+    p.add_argument("--vehicles", type=positive_int, metavar="N", help="a fleet of N vehicles and one person (issue 26)")
+    p.add_argument("--people", type=positive_int, help="people of the fleet (1: the one supported)")
+    p.add_argument("--switch-time", type=non_negative, metavar="SECONDS",
+                   help="the person's attention switch between vehicles (default 0.5 s)")
     p.set_defaults(func=cmd_evaluate)
 
     for name, (module, text) in DELEGATED.items():

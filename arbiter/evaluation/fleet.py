@@ -371,3 +371,23 @@ def evaluate(model: TeamModel, policy: TablePolicy, draws: Draws, N: int, switch
     if optimal:
         runs["optimal"], _ = simulate_fleet_optimum(model, draws, switch)
     return runs
+
+
+def fleet_json(runs: dict[str, FleetRun], N: int, T: int, seed: int) -> dict:
+    """``flipteam evaluate --vehicles N --people 1 --json``'s document (docs/evaluation.md)."""
+    return {"policies": {name: run.summary() for name, run in runs.items()}, "vehicles": N, "people": 1,
+            "trajectories": T, "seed": seed}
+
+
+def fleet_table(runs: dict[str, FleetRun], conditions: str) -> str:
+    """The same figures as a text table, per vehicle-episode."""
+    head = f"{'policy':<8} {'J mean':>8} {'95% CI':>8} {'switches':>8} {'% human':>7} {'contention':>10}"
+    lines = [conditions, head, "-" * len(head)]
+    for name, run in runs.items():
+        m = run.summary()
+        lines.append(f"{name:<8} {m['J']:8.2f} {'±' + format(m['ci'], '.2f'):>8} {m['switches']:8.2f} "
+                     f"{m['human_share'] * 100:6.1f}% {m['contention']:10.2f}")
+    lines.append("per vehicle-episode; ideal: a person per vehicle (a lower bound); blind: today's policy, one "
+                 "person; aware: the person-aware rule; optimal: the exact fleet optimum (N = 2, small L); "
+                 "contention: calls that found the person busy")
+    return "\n".join(lines)
