@@ -5,17 +5,22 @@ the vehicle ids given, as JSON on stdout. Only the standard library: it runs any
     python3 docker/acl.py 1 > docker/acl.json          # vehicle v1 (the file in this folder)
     python3 docker/acl.py 10 > secrets/acl.json        # v1..v10
     python3 docker/acl.py --vehicles v1,alpha > acl.json
+    python3 docker/acl.py 3 --person p1 > acl.json   # v1..v3, and one person answering them all
 
 Default deny. One identity (zenoh username) per role and vehicle, which the router's ``--users``
 dictionary must hold, and one monitor identity for every vehicle:
 
 - ``arbiter-<v>``: publishes ``flipteam/<v>/{state,decision,alert,episode,diagnostics}``, holds the
-  token ``flipteam/<v>/arbiter/alive``, receives ``flipteam/<v>/operator/**`` and
-  ``flipteam/<v>/autonomy/**`` and the operator's liveliness token;
+  token ``flipteam/<v>/arbiter/alive``, receives ``flipteam/<v>/operator/**``,
+  ``flipteam/<v>/autonomy/**``, the person's state ``flipteam/<v>/person`` and the operator's
+  liveliness token;
 - ``operator-<v>``: publishes ``flipteam/<v>/operator/**`` (intent, setpoint), holds the token
   ``flipteam/<v>/operator/alive``, receives what the arbiter publishes and its token;
 - ``autonomy-<v>``: publishes ``flipteam/<v>/autonomy/**`` (the arbiter's ``--autonomy external``),
   receives state and decision;
+- ``person-<id>`` (``--person ID``, issue 26: ``flipteam operator --fleet N --people 1``): for every
+  vehicle v, what ``operator-<v>`` may, and publishes the person's state ``flipteam/<v>/person``,
+  which no one else may;
 - ``monitor`` (health checks, dashboards): subscribes to and queries the liveliness of
   ``flipteam/**``, publishes nothing.
 
@@ -50,10 +55,11 @@ def vehicle_rules(v: str) -> tuple[list[dict], list[dict], list[dict]]:
         _rule(f"{v}-arbiter-publish", "ingress", ["put"], arbiter_out),
         _rule(f"{v}-arbiter-token", "ingress", ["liveliness_token"], [f"{root}/arbiter/alive"]),
         _rule(f"{v}-arbiter-subscribe", "ingress", ["declare_subscriber"],
-              [f"{root}/operator/**", f"{root}/autonomy/**"]),
+              [f"{root}/operator/**", f"{root}/autonomy/**", f"{root}/person"]),
         _rule(f"{v}-arbiter-watch-operator", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
               [f"{root}/operator/alive"]),
-        _rule(f"{v}-arbiter-receive", "egress", ["put"], [f"{root}/operator/**", f"{root}/autonomy/**"]),
+        _rule(f"{v}-arbiter-receive", "egress", ["put"], [f"{root}/operator/**", f"{root}/autonomy/**",
+                                                            f"{root}/person"]),
         _rule(f"{v}-operator-token-to-arbiter", "egress", ["liveliness_token"], [f"{root}/operator/alive"]),
         # operator
         _rule(f"{v}-operator-publish", "ingress", ["put"], [f"{root}/operator/**"]),
@@ -84,8 +90,22 @@ def vehicle_rules(v: str) -> tuple[list[dict], list[dict], list[dict]]:
     return rules, subjects, policies
 
 
-def access_control(vehicles: list[str]) -> dict:
-    """zenoh's ``access_control`` object for these vehicles (default deny)."""
+def person_rules(person: str, vehicles: list[str]) -> tuple[list[dict], dict, dict]:
+    """``(rules, subject, policy)`` of the person ``person`` answering ``vehicles``: the operator's
+    rights on each (its rules, by their ids), and the person's state ``flipteam/<v>/person``."""
+    roots = [f"flipteam/{v}" for v in vehicles]
+    rules = [_rule(f"{person}-person-publish", "ingress", ["put"],
+                   [k for r in roots for k in (f"{r}/operator/**", f"{r}/person")])]
+    shared = [f"{v}-{r}" for v in vehicles for r in ("learn-subscribers", "operator-token", "operator-subscribe",
+                                                      "operator-watch-arbiter", "operator-receive",
+                                                      "arbiter-token-to-operator")]
+    subject = {"id": f"person-{person}", "usernames": [f"person-{person}"]}
+    policy = {"id": f"person-{person}", "subjects": [f"person-{person}"], "rules": [f"{person}-person-publish", *shared]}
+    return rules, subject, policy
+
+
+def access_control(vehicles: list[str], person: str | None = None) -> dict:
+    """zenoh's ``access_control`` object for these vehicles (default deny), and ``person``'s if given."""
     rules = [
         _rule("monitor-subscribe", "ingress", ["declare_subscriber", "declare_liveliness_subscriber",
                                                "liveliness_query"], ["flipteam/**"]),
@@ -98,6 +118,11 @@ def access_control(vehicles: list[str]) -> dict:
         rules += r
         subjects += s
         policies += p
+    if person is not None:
+        r, s, p = person_rules(person, vehicles)
+        rules += r
+        subjects.append(s)
+        policies.append(p)
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -107,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("n", nargs="?", type=int, help="vehicles v1..vN")
     g.add_argument("--vehicles", help="comma-separated vehicle ids")
+    ap.add_argument("--person", metavar="ID", help="a person answering all these vehicles: identity person-ID")
     args = ap.parse_args(argv)
     if args.vehicles is not None:
         vehicles = [v.strip() for v in args.vehicles.split(",") if v.strip()]
@@ -117,7 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     bad = [v for v in vehicles if not VEHICLE_RE.fullmatch(v)]
     if bad or not vehicles:
         ap.error(f"bad vehicle id(s): {bad}; expected [A-Za-z0-9_-]{{1,64}}")
-    json.dump(access_control(vehicles), sys.stdout, indent=1)
+    if args.person is not None and not VEHICLE_RE.fullmatch(args.person):
+        ap.error(f"bad person id {args.person!r}; expected [A-Za-z0-9_-]{{1,64}}")
+    json.dump(access_control(vehicles, args.person), sys.stdout, indent=1)
     sys.stdout.write("\n")
     return 0
 

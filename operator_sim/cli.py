@@ -1,8 +1,10 @@
-"""``flipteam operator``: run a simulated operator for one vehicle.
+"""``flipteam operator``: run a simulated operator for one vehicle, or for a fleet (``--fleet N``):
+one independent simulated human per vehicle, or with ``--people 1`` one simulated person answering
+them all (:mod:`operator_sim.person`).
 
 Exit status: 0 after SIGINT/SIGTERM or ``--duration``; 2 for a bad configuration (unknown
-scenario, bad profile, bad endpoint, unreachable endpoint in client mode, busy listen port),
-reported as one line on stderr.
+scenario, bad profile, bad endpoint, unreachable endpoint in client mode, busy listen port, a bad
+combination of the fleet's flags), reported as one line on stderr.
 """
 
 from __future__ import annotations
@@ -11,8 +13,8 @@ import argparse
 import sys
 import threading
 
-from arbiter.io.cli import (ConfigError, OneLineParser, add_zenoh_flags, floats, non_negative, non_negative_int, positive,
-                            probability, run_command, zenoh_options)
+from arbiter.io.cli import (ConfigError, OneLineParser, add_zenoh_flags, fleet_vehicles, floats, non_negative,
+                            non_negative_int, positive, positive_int, probability, run_command, zenoh_options)
 from arbiter.io.signals import freeze_heap
 
 PROG = "flipteam operator"
@@ -23,6 +25,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog=PROG,
                  description="A simulated human operator: answers the arbiter's decisions over Zenoh.")
     ap.add_argument("--vehicle", default="v1", help="vehicle id (default v1)")
+    ap.add_argument("--fleet", type=positive_int, metavar="N",
+                    help="the vehicles v1..vN of an arbiter's --fleet, in one process: one simulated human each "
+                         "(vehicle i's draws with seed --seed + i - 1), or one person with --people 1")
+    ap.add_argument("--fleet-start", type=positive_int, default=1, metavar="S",
+                    help="with --fleet: the vehicles are vS..vS+N-1 (default 1)")
+    ap.add_argument("--people", type=positive_int, metavar="P",
+                    help="with --fleet: 1, one simulated person answers every vehicle, with H on at most one "
+                         "at a time (default: one human per vehicle)")
+    ap.add_argument("--switch-time", type=non_negative, metavar="S",
+                    help="with --people 1: seconds of attention switch before the person can take another "
+                         "vehicle after a hold ends (default 0)")
+    ap.add_argument("--person", metavar="ID", help="with --people 1: the person's id on the wire (default p1)")
     ap.add_argument("--scenario", default="quadrotor-altitude",
                     help="packaged scenario name or TOML file (default quadrotor-altitude)")
     add_zenoh_flags(ap, connect=f"Zenoh endpoint to connect to (default {DEFAULT_CONNECT} when no --listen is given)",
@@ -49,20 +63,38 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _people(args, argv) -> list[str]:
+    """The vehicles served; ConfigError for a bad combination of --fleet, --people, --switch-time, --person."""
+    from arbiter.wire.protocol import validate_vehicle
+
+    vehicles = fleet_vehicles(args, argv)
+    if args.people is None:
+        for flag in ("--switch-time", "--person"):
+            if getattr(args, flag[2:].replace("-", "_")) is not None:
+                raise ConfigError(f"{flag} needs --people 1")
+    elif args.fleet is None:
+        raise ConfigError("--people needs --fleet N: the vehicles the person answers")
+    elif args.people != 1:
+        raise ConfigError(f"--people {args.people}: one person per process (--people 1); run one "
+                          "flipteam operator --fleet N --fleet-start S --people 1 per person")
+    if args.person is not None:
+        try:
+            validate_vehicle(args.person)
+        except ValueError as exc:
+            raise ConfigError(f"--person: {exc}".replace("vehicle id", "person id")) from None
+    return vehicles
+
+
 def _configure(argv):
     """Parse and validate everything; return (node, duration, quiet) or raise ConfigError."""
     import numpy as np
 
-    from arbiter.wire.protocol import validate_vehicle
-
     from .human import HumanModel, validate_profile
-    from .operator import OperatorNode, stderr_log
+    from .operator import FleetOperator, OperatorNode, stderr_log
+    from .person import Person
 
     args = build_parser().parse_args(argv)
-    try:
-        validate_vehicle(args.vehicle)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
+    vehicles = _people(args, argv)
 
     from arbiter.io.scenario_file import load
 
@@ -90,14 +122,24 @@ def _configure(argv):
     except ValueError as exc:
         raise ConfigError(f"--drift: {exc}") from None
     try:
-        human = HumanModel(p, model.K, seed=args.seed, spontaneous_rate=args.spontaneous_rate, drift=drift)
+        humans = {v: HumanModel(p, model.K, seed=args.seed + i, spontaneous_rate=args.spontaneous_rate, drift=drift)
+                  for i, v in enumerate(vehicles)}  # one p and drift: the [operator] section's, per person
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
     opts = zenoh_options(args, default_connect=[DEFAULT_CONNECT])
-    node = OperatorNode(human, args.vehicle, opts, response_delay=args.response_delay,
-                        max_age=args.max_age, log=None if args.quiet else stderr_log)
-    return node, args.duration, args.quiet
+    log = None if args.quiet else stderr_log
+    if args.fleet is None:
+        node = OperatorNode(humans[vehicles[0]], vehicles[0], opts, response_delay=args.response_delay,
+                            max_age=args.max_age, log=log)
+        return node, args.duration, args.quiet
+    person = None
+    if args.people is not None:  # calls expire after the decisions' max age: the arbiter is gone
+        person = Person(humans, switch_time=args.switch_time or 0.0, request_timeout=args.max_age,
+                        person_id=args.person or "p1")
+    fleet = FleetOperator.build(humans, opts, person=person, response_delay=args.response_delay,
+                                max_age=args.max_age, log=log)
+    return fleet, args.duration, args.quiet
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,5 @@
-"""The Zenoh shell around :class:`operator_sim.human.HumanModel`.
+"""The Zenoh shell around :class:`operator_sim.human.HumanModel`, and around the one person of a
+fleet (:class:`operator_sim.person.Person`, :class:`FleetOperator`).
 
 Subscribes to ``flipteam/<vehicle>/decision`` and ``.../state``; validates every sample with an
 :class:`arbiter.wire.protocol.Inbox` (refusals are counted, never acted on); answers EVERY accepted
@@ -12,6 +13,12 @@ answered on the Zenoh thread that delivers it (one thread switch less per contro
 one, samples are queued to the thread that called :meth:`OperatorNode.run`, which answers when
 the delay is up. ``run`` returns when ``stop`` is set or ``duration`` has passed and always
 closes the session.
+
+A fleet (:class:`FleetOperator`): one session, one :class:`OperatorNode` per vehicle, one
+:class:`Desk` (one lock, one delay queue). With a person, every node's answer is the person's
+(:class:`Seat`), and after every answer, and at least once a second, the person's state goes out as
+a :class:`arbiter.wire.protocol.Person` on every vehicle's ``flipteam/<v>/person`` (when it
+changed: :meth:`operator_sim.person.View.shape`).
 """
 
 from __future__ import annotations
@@ -29,6 +36,9 @@ from arbiter.wire import protocol as P
 from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 
 from .human import HumanModel
+from .person import Person
+
+REFRESH = 1.0  # [s] the person's state is published at least this often (docs/wire.md)
 
 
 @dataclass
@@ -40,27 +50,82 @@ class Stats:
     errors: int = 0  # accepted decisions the model could not answer (k outside 1..L, wrong n)
 
 
+class Desk:
+    """The decisions of one or more nodes waiting out the response delay, and the loop that answers
+    them (:meth:`serve`, on the thread that runs it). ``lock``: the nodes' Inboxes, stats, the heap
+    and a person's state, shared by Zenoh's threads and the loop. ``tick``: called under the lock at
+    every turn of the loop (at most 50 ms apart), with the unix time."""
+
+    def __init__(self, response_delay: float = 0.0, tick=None, clock=time.time):
+        self.response_delay = float(response_delay)
+        self.tick = tick
+        self.clock = clock
+        self.lock = threading.Lock()
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()  # (node, raw, key, t_recv)
+        self.heap: list = []  # (due monotonic, order, node, decision) with a response delay
+        self.order = 0
+
+    def defer(self, node: "OperatorNode", d: P.Decision) -> None:
+        self.order += 1
+        heapq.heappush(self.heap, (time.monotonic() + self.response_delay, self.order, node, d))
+
+    def serve(self, stop: threading.Event, duration: float | None) -> None:
+        t_end = None if duration is None else time.monotonic() + duration
+        while not stop.is_set():
+            now_m = time.monotonic()
+            if t_end is not None and now_m >= t_end:
+                break
+            with self.lock:
+                while self.heap and self.heap[0][0] <= now_m:
+                    _, _, node, d = heapq.heappop(self.heap)
+                    node._answer(d)
+                if self.tick is not None:
+                    self.tick(self.clock())
+                timeout = 0.05
+                if self.heap:
+                    timeout = min(timeout, max(0.0, self.heap[0][0] - now_m))
+            if t_end is not None:
+                timeout = min(timeout, max(0.0, t_end - now_m))
+            try:
+                node, *item = self.queue.get(timeout=timeout)
+            except queue.Empty:
+                continue
+            with self.lock:
+                node._receive(*item)
+
+
+class Seat:
+    """The person's place at one vehicle: what an :class:`OperatorNode` asks for an answer."""
+
+    def __init__(self, person: Person):
+        self.person = person
+
+    def respond_to(self, decision: P.Decision, now: float):
+        return self.person.respond_to(decision, now)
+
+
 class OperatorNode:
     """One simulated operator for one vehicle. ``response_delay``: seconds between receiving a
-    decision and answering it (the human's reaction time). ``clock``: unix time source."""
+    decision and answering it (the human's reaction time), unless a shared ``desk`` is given
+    (a fleet's: its delay). ``human``: a HumanModel, or the :class:`Seat` of a fleet's person.
+    ``role``: the sender id's prefix. ``on_answer``: called under the desk's lock after every
+    answer, with the unix time. ``clock``: unix time source."""
 
-    def __init__(self, human: HumanModel, vehicle: str, zenoh_options: ZenohOptions, *,
+    def __init__(self, human: HumanModel | Seat, vehicle: str, zenoh_options: ZenohOptions, *,
                  response_delay: float = 0.0, max_age: float = 2.0, future_tolerance: float = 0.5,
-                 log=None, clock=time.time):
+                 log=None, clock=time.time, desk: Desk | None = None, role: str = "operator", on_answer=None):
         self.human = human
         self.keys = P.VehicleKeys(vehicle)
         self.options = zenoh_options
-        self.response_delay = float(response_delay)
+        self.desk = Desk(response_delay, clock=clock) if desk is None else desk
+        self.response_delay = self.desk.response_delay
         self.inbox = P.Inbox(vehicle, max_age=max_age, future_tolerance=future_tolerance,
                              kinds=(P.Decision, P.State))
-        self.outbox = P.Outbox(vehicle, P.new_sender_id("operator"))
+        self.outbox = P.Outbox(vehicle, P.new_sender_id(role))
         self.stats = Stats()
         self.log = log  # callable(str) or None
         self.clock = clock
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._lock = threading.Lock()  # the Inbox, the stats and the heap: Zenoh's thread and ours
-        self._pending: list = []  # heap of (due monotonic, order, decision) with a response delay
-        self._order = 0
+        self.on_answer = on_answer
         self._pubs = None
         self._decls: list = []
 
@@ -69,11 +134,11 @@ class OperatorNode:
             return
         item = (sample.payload.to_bytes(), str(sample.key_expr), self.clock())
         if self.response_delay > 0:
-            self._queue.put(item)  # answered later by the thread in run()
+            self.desk.queue.put((self, *item))  # answered later by the desk's thread
             return
         # No reaction time: answer on Zenoh's receiving thread (on_zenoh_thread); a hand-off to
         # ours would add a thread switch to every control step of a lockstep loop.
-        with self._lock:
+        with self.desk.lock:
             self._receive(*item)
 
     def _say(self, text: str) -> None:
@@ -105,36 +170,14 @@ class OperatorNode:
         try:
             self.attach(s)
             self._say(f"operator {self.keys.vehicle}: alive as {self.outbox.sender} "
-                      f"({self.options.mode}; connect {list(self.options.connect)}, "
-                      f"listen {list(self.options.listen)}; seed {self.human.seed})")
+                      f"({where(self.options)}; seed {self.human.seed})")
             if ready is not None:
                 ready.set()
-            self._serve(stop, duration)
+            self.desk.serve(stop, duration)
             self.detach()
         finally:
             close_session(s)
         return self.stats
-
-    def _serve(self, stop, duration) -> None:
-        t_end = None if duration is None else time.monotonic() + duration
-        while not stop.is_set():
-            now_m = time.monotonic()
-            if t_end is not None and now_m >= t_end:
-                break
-            with self._lock:
-                while self._pending and self._pending[0][0] <= now_m:
-                    self._answer(heapq.heappop(self._pending)[2])
-                timeout = 0.05
-                if self._pending:
-                    timeout = min(timeout, max(0.0, self._pending[0][0] - now_m))
-            if t_end is not None:
-                timeout = min(timeout, max(0.0, t_end - now_m))
-            try:
-                item = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                continue
-            with self._lock:
-                self._receive(*item)
 
     def _receive(self, raw: bytes, key_expr: str, t_recv: float) -> None:
         """Validate one sample; answer a decision now, or after the response delay."""
@@ -146,21 +189,20 @@ class OperatorNode:
             return
         self.stats.decisions += 1
         if self.response_delay > 0:
-            self._order += 1
-            heapq.heappush(self._pending, (time.monotonic() + self.response_delay, self._order, msg))
+            self.desk.defer(self, msg)
         else:
             self._answer(msg)
 
     def _answer(self, d: P.Decision) -> None:
         pub_intent, pub_setpoint = self._pubs
+        now = self.clock()  # the person's time of the answer is its messages' stamp
         try:
-            r = self.human.respond_to(d)
+            r = self.human.respond_to(d, now) if isinstance(self.human, Seat) else self.human.respond_to(d)
         except ValueError as exc:
             # Cannot model this step (scenario mismatch): still answer, idle, so nobody waits.
             self.stats.errors += 1
             self._say(f"decision k={d.k}: {exc}; answering idle")
             r = None
-        now = self.clock()
         if r is not None and r.holds_authority:
             pub_setpoint.put(P.encode(self.outbox.make(
                 P.Setpoint, k=d.k, episode=d.episode, stamp=now, u=list(r.u), source="operator")))
@@ -170,6 +212,8 @@ class OperatorNode:
             P.Intent, k=d.k, episode=d.episode, stamp=now, intent=intent, pi_H=pi_H, spontaneous=spont)))
         self.stats.intents[intent] = self.stats.intents.get(intent, 0) + 1  # also the console's "release"
         self.stats.spontaneous += int(spont)
+        if self.on_answer is not None:
+            self.on_answer(now)
 
     def summary(self) -> str:
         st = self.stats
@@ -177,6 +221,95 @@ class OperatorNode:
         return (f"operator {self.keys.vehicle}: {st.decisions} decisions, intents {st.intents}"
                 f" ({st.spontaneous} spontaneous), {st.setpoints} setpoints,"
                 f" {st.errors} unanswerable, refused {refused or 0}")
+
+
+class FleetOperator:
+    """The operators of a fleet in one Zenoh session: one node per vehicle, one :class:`Desk`.
+    ``person``: None for one independent HumanModel per vehicle (the nodes' own); else the one
+    person answering every node (their humans are its :class:`Seat`), whose state this publishes
+    on each vehicle's ``flipteam/<v>/person`` (:meth:`publish`)."""
+
+    def __init__(self, nodes: list[OperatorNode], zenoh_options: ZenohOptions, desk: Desk, *,
+                 person: Person | None = None, log=None):
+        self.nodes, self.options, self.desk, self.person, self.log = nodes, zenoh_options, desk, person, log
+        self.published = 0
+        self._shape = None
+        self._t_published = float("-inf")
+        self._person_pubs: list = []
+        if person is not None:
+            desk.tick = self.publish
+            for node in nodes:
+                node.on_answer = self.publish
+
+    @classmethod
+    def build(cls, humans: dict[str, HumanModel], zenoh_options: ZenohOptions, *, person: Person | None = None,
+              response_delay: float = 0.0, max_age: float = 2.0, log=None, clock=time.time) -> "FleetOperator":
+        """The fleet of ``humans`` (vehicle -> HumanModel), answered by ``person`` if given."""
+        desk = Desk(response_delay, clock=clock)
+        role = "operator" if person is None else f"person-{person.person_id}"
+        nodes = [OperatorNode(humans[v] if person is None else Seat(person), v, zenoh_options,
+                              max_age=max_age, log=log, clock=clock, desk=desk, role=role) for v in humans]
+        return cls(nodes, zenoh_options, desk, person=person, log=log)
+
+    def publish(self, now: float, force: bool = False) -> None:
+        """The person's state on every vehicle's key, if it changed or :data:`REFRESH` has passed
+        (under the desk's lock: Zenoh's threads answer too)."""
+        view = self.person.view(now)
+        shape = view.shape()
+        if not force and shape == self._shape and now - self._t_published < REFRESH:
+            return
+        self._shape, self._t_published = shape, now
+        pe = self.person
+        pending = [P.Request(vehicle=v, since=since, value=value) for v, since, value in view.pending]
+        for node, pub in zip(self.nodes, self._person_pubs):
+            episode, k = pe.heard[node.keys.vehicle]
+            pub.put(P.encode(node.outbox.make(
+                P.Person, k=k, episode=episode, stamp=now, person=pe.person_id, fleet=pe.fleet,
+                activity=view.activity, holding=view.holding, attending=view.attending, switch_to=view.switch_to,
+                switch_until=view.switch_until, switch_time=pe.switch_time, pending=pending)))
+            self.published += 1
+
+    def run(self, stop: threading.Event, duration: float | None = None,
+            ready: threading.Event | None = None) -> None:
+        """Open the session, attach every node (the person's publishers first), serve until
+        ``stop`` or ``duration`` s, close."""
+        s = open_session(self.options)
+        try:
+            if self.person is not None:
+                self._person_pubs = [s.declare_publisher(n.keys.person, congestion_control=zenoh.CongestionControl.BLOCK)
+                                     for n in self.nodes]
+            for node in self.nodes:
+                node.attach(s)
+            if self.person is not None:
+                with self.desk.lock:
+                    self.publish(self.desk.clock(), force=True)
+            vehicles = [n.keys.vehicle for n in self.nodes]
+            who = ("one human per vehicle" if self.person is None else
+                   f"one person {self.person.person_id}, switch time {self.person.switch_time:g} s")
+            if self.log is not None:
+                self.log(f"operator fleet {vehicles[0]}..{vehicles[-1]} ({len(vehicles)} vehicles, {who}): "
+                         f"alive ({where(self.options)})")
+            if ready is not None:
+                ready.set()
+            self.desk.serve(stop, duration)
+            for node in self.nodes:
+                node.detach()
+        finally:
+            close_session(s)
+
+    def summary(self) -> str:
+        lines = [n.summary() for n in self.nodes]
+        if self.person is not None:
+            st = self.person.stats
+            lines.append(f"person {self.person.person_id}: {st.takes} takes, {st.switches} switches, "
+                         f"{st.releases} releases, {st.contention} calls found busy, {st.disowned} disowned, "
+                         f"{self.published} states published")
+        return "\n".join(lines)
+
+
+def where(options: ZenohOptions) -> str:
+    """The startup line's account of the session: mode and endpoints."""
+    return f"{options.mode}; connect {list(options.connect)}, listen {list(options.listen)}"
 
 
 def stderr_log(text: str) -> None:

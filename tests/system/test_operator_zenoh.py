@@ -81,11 +81,18 @@ class DecisionPeer:
 
 @contextmanager
 def operator_and_peer(*extra: str, vehicle="v1"):
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
+    with peer_and_operator(lambda s: DecisionPeer(s, vehicle), "--vehicle", vehicle, *extra) as (peer, proc):
+        yield peer, proc
+
+
+@contextmanager
+def peer_and_operator(make_peer, *args: str):
+    """A Zenoh peer listening on a fresh port, ``make_peer(session)`` on it, and an operator process
+    (``args``) connected to it; yields (peer, process) once the peer has seen the operator alive."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
     with session(ZenohOptions(mode="peer", listen=(ep,))) as s:
-        peer = DecisionPeer(s, vehicle)
-        proc = start_operator("--connect", ep, "--vehicle", vehicle, *extra)
+        peer = make_peer(s)
+        proc = start_operator("--connect", ep, *args)
         try:
             peer.wait_alive()
             yield peer, proc
