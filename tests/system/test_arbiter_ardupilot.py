@@ -315,3 +315,25 @@ def test_a_restarted_arbiter_does_not_re_engage_a_vehicle_the_pilot_moved(flight
     back = next((i for i in switches_to(frames, flight.autopilot, ob) if i > moved), len(frames))
     assert not [i for i in requests_by(frames, flight.autopilot, ARBITER) if moved < i < back]
     assert not [i for i in echoes(frames) if moved < i < back]
+
+
+@pytest.mark.parametrize("flight", [("px4", "--start", "airborne:3")], indirect=True)
+def test_px4_after_its_offboard_loss_fallback_a_restarted_arbiters_stream_brings_offboard_back(flight):
+    """PX4's offboard-loss fallback keeps the user's intention OFFBOARD (failsafe.cpp checkModeFallback):
+    the stream of a restarted arbiter, not a request of it, returns the vehicle to OFFBOARD."""
+    first = flight.arbiter("auto")
+    beats(flight.gcs, 2)
+    switch(flight.gcs, "OFFBOARD")
+    beats(flight.gcs, 2)
+    first.stop()
+    assert flight.gcs.wait_mode("POSCTL") == "POSCTL"  # COM_OF_LOSS_T 1 s, COM_OBL_RC_ACT 0: Position
+    second = flight.arbiter("auto")
+    assert flight.gcs.wait_mode("OFFBOARD") == "OFFBOARD"
+    beats(flight.gcs, 2)
+    records, _ = second.stop()
+    flight.plant.stop()
+    assert mode_requests(records) == []
+    frames = flight.frames()
+    assert requests_by(frames, "px4", ARBITER) == [] and switches_to(frames, "px4", "OFFBOARD")
+    st = states(records)
+    assert st and all(s.authority == "A" for _, s in st)
