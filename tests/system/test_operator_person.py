@@ -248,3 +248,32 @@ def test_the_acl_admits_the_persons_identity_and_refuses_everyone_elses_state(tm
     assert peer.refused == [], peer.refused
     assert _router_stats(err)["acl_denied_by"] == {"operator-v1 put (ingress) flipteam/v1/person": 1,
                                                    "monitor put (ingress) flipteam/v1/person": 1}, err
+
+
+def test_without_people_each_vehicle_has_its_own_human():
+    """--fleet 3 alone: one independent simulated human per vehicle (as one operator process per
+    vehicle), vehicle i drawing with seed --seed + i - 1: three vehicles under H at once, v2's
+    overrides those of a HumanModel of seed 9 + 1, and no person state published."""
+    from arbiter.io.scenario_file import load
+    from operator_sim.human import HumanModel
+
+    model = load("quadrotor-altitude").model
+    twin = HumanModel(model.p, model.K, seed=10)
+    with peer_and_operator(FleetPeer, "--fleet", "3", "--seed", "9") as (peer, proc):
+        for v in FLEET:
+            intent, sp = peer.decide(v, k=1, episode=0, pi_H=1, pi_A=1)
+            assert intent.intent == "override" and sp is not None
+        assert all(a == "H" for a in peer.alpha.values())
+        for v in FLEET:
+            peer.decide(v, k=2, episode=0, pi_H=1, pi_A=1)  # every one handed back
+        for e in range(1, 6):
+            for k in range(10, 23):
+                intent, _ = peer.decide("v2", k=k, episode=e, pi_H=1, pi_A=0)
+                assert intent.intent == twin.respond(k=k, episode=e, authority="A", pi_H=1, pi_A=0,
+                                                     x_hat=[1.0, -0.5]).intent
+                if peer.alpha["v2"] == "H":
+                    peer.decide("v2", k=k, episode=e, pi_H=1, pi_A=1)
+        rc, err = stop_checked(proc)
+    assert rc == 0, err
+    assert peer.states.empty() and peer.refused == []
+    assert "person" not in err and err.count("operator v") == 3, err
