@@ -207,13 +207,14 @@ def simulate_fleet_loop(model: TeamModel, policy: TablePolicy, draws: Draws, N: 
             for j in res.unanswered:
                 out["contention"][t, j] += 1
             for j in range(N):
-                out["human"][t, j] += is_H[j] / L
+                out["human"][t, j] += is_H[j]
                 out["switches"][t, j] += res.after[j] != is_H[j]
             is_H, person = list(res.after), res.person
             out["H_count"][t] = np.maximum(out["H_count"][t], sum(is_H))
             xs = [(model.Bt[i] if is_H[j] else model.Ct[i]) @ xs[j] for j in range(N)]
         for j in range(N):
             out["cost"][t, j] += terminal_cost(model, xs[j], is_H[j])
+    out["human"] /= L
     return FleetRun(**out)
 
 
@@ -340,13 +341,14 @@ def simulate_fleet_optimum(model: TeamModel, draws: Draws, switch: int) -> tuple
             for j, (pi_H, pi_A) in enumerate((pis1, pis2)):
                 x = levels[j][d][node[j]]
                 out["cost"][t, j] += stage_cost(model, d + 1, x, is_H[j], pi_H, pi_A)
-                out["human"][t, j] += is_H[j] / L
+                out["human"][t, j] += is_H[j]
                 out["switches"][t, j] += after[j] != is_H[j]
                 node[j] += 0 if after[j] else 2 ** d
             is_H = after
             out["H_count"][t] = np.maximum(out["H_count"][t], sum(is_H))
         for j in range(N):
             out["cost"][t, j] += terminal_cost(model, levels[j][L][node[j]], is_H[j])
+    out["human"] /= L
     return FleetRun(**out), values
 
 
