@@ -50,7 +50,7 @@ class Link:
         self.conn = self.mav = self.port = self.reader = None
         self._tlog = None
         self._batch: list[bytes] | None = None  # frames waiting to go out as one datagram
-        self._batched_bytes = 0
+        self._depth = 0  # of the batched() blocks entered
         #: the setpoints taken from this link, by their sender (system, component): stats ``links``
         self.setpoints: dict[tuple[int, int], int] = {}
 
@@ -93,22 +93,25 @@ class Link:
         if self._batch is None:
             return self._write(buf)
         self._batch.append(bytes(buf))
-        self._batched_bytes += len(buf)
-        if self._batched_bytes >= MAX_DATAGRAM:
+        if sum(map(len, self._batch)) >= MAX_DATAGRAM:
             self._flush()
 
-    @contextlib.contextmanager
-    def batched(self):
-        """Frames sent inside go out as one datagram (several if over MAX_DATAGRAM), as PX4 packs
-        its MAVLink stream: a telemetry sample (and, in lockstep, the echo before it) is one sendto
-        and one wake-up of the receiver, not four. Re-entrant: the outermost block sends."""
-        if self._batch is not None:
-            yield
-            return
-        self._batch = []
-        try:
-            yield
-        finally:
+    def batched(self) -> "Link":
+        """``with link.batched():`` frames sent inside go out as one datagram (several if over
+        MAX_DATAGRAM), as PX4 packs its MAVLink stream: a telemetry sample (and, in lockstep, the
+        echo before it) is one sendto and one wake-up of the receiver, not four. Re-entrant: the
+        outermost block sends. (The link is its own context manager: a generator's would cost
+        more than the block's frames on every sample.)"""
+        return self
+
+    def __enter__(self) -> None:
+        if self._batch is None:
+            self._batch = []
+        self._depth += 1
+
+    def __exit__(self, *exc) -> None:
+        self._depth -= 1
+        if not self._depth:
             self._flush()
             self._batch = None
 
@@ -116,7 +119,6 @@ class Link:
         if self._batch:
             data = b"".join(self._batch)
             self._batch.clear()
-            self._batched_bytes = 0
             try:
                 self._write(data)
             except OSError:

@@ -16,7 +16,6 @@ socket and the vehicle's reactions: its handlers of the setpoint, the command an
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import functools
 import math
@@ -179,7 +178,9 @@ class Vehicle:
     def _on_setpoint(self, sp) -> None:
         out = self.autopilot.on_setpoint(time.monotonic(), sp)
         if self.autopilot.lockstep:
-            self._send(out, batch=True)  # the echo and the next step's sample: one datagram per link
+            for link in self.links:  # the echo and the next step's sample: one datagram per link
+                with link.batched():
+                    self._send(out, (link,), log=link.index == 0)
         else:
             self._send(out)
 
@@ -200,26 +201,22 @@ class Vehicle:
 
     # ------------------------------------------------------------------ send
 
-    def _send(self, outputs, links=None, batch: bool = False) -> None:
+    def _send(self, outputs, links=None, log: bool = True) -> None:
         """Pack and send what the autopilot returned, in order, on every link (or ``links``): one
-        datagram per record (a Telemetry's three frames in one), or all in one with ``batch``."""
-        if not outputs:
-            return
-        for link in self.links if links is None else links:
-            mav = link.mav
-            with link.batched() if batch else _NOT_BATCHED:
-                for o in outputs:
-                    if isinstance(o, Telemetry):
-                        with link.batched():
-                            _pack_telemetry(mav, self.cfg, o)
-                    elif not isinstance(o, Log):
-                        _pack(mav, o)
+        datagram per record (a Telemetry's three frames in one), unless the caller batches them
+        together; its Log lines to the log if ``log``."""
+        links = self.links if links is None else links
         for o in outputs:
             if isinstance(o, Log):
-                self._log(o.text)
-
-
-_NOT_BATCHED = contextlib.nullcontext()
+                if log:
+                    self._log(o.text)
+            elif isinstance(o, Telemetry):
+                for link in links:
+                    with link.batched():
+                        _pack_telemetry(link.mav, self.cfg, o)
+            else:
+                for link in links:
+                    _pack(link.mav, o)
 
 
 def _pack(mav, o) -> None:

@@ -7,10 +7,15 @@ answers the asker only, both links are held to the one signing key, and the send
 setpoint (link, system, component) is in the vehicle's stats, its log and its .tlog.
 """
 
+import math
 import os
+import select
+import socket
+import time
 
 from pymavlink import mavutil
 
+from arbiter.io.mavlink import SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, frame_spans
 from tests.support.harness import MAV_CMD_SIM_RESET, GroundLink, PlantProcess, free_port, mavlink
 
 KEY = bytes(range(32))
@@ -94,3 +99,45 @@ def test_an_emulated_px4_with_two_links_streams_to_both_and_answers_the_asker(tm
         a.wait(lambda m: False, 1.0)
         assert not [m for m in a.received if m.get_type() == "PARAM_VALUE"]  # the answer to the asker only
     assert plant.returncode == 0 and [link["frames_received"] > 0 for link in plant.stats["links"]] == [True, True]
+
+
+def _datagrams(sock, until, timeout=30.0) -> list[tuple[list[int], tuple]]:
+    """The message ids of each datagram received on ``sock`` (and its source), until ``until(ids)``."""
+    got, end = [], time.monotonic() + timeout
+    while time.monotonic() < end:
+        if select.select([sock], [], [], 0.5)[0]:
+            data, addr = sock.recvfrom(65536)
+            got.append(([msgid for msgid, _, _ in frame_spans(data)], addr))
+            if until(got[-1][0]):
+                return got
+    raise AssertionError(f"waited {timeout:g} s: {[ids for ids, _ in got[-5:]]}")
+
+
+def test_each_link_gets_the_lockstep_answer_as_one_datagram():
+    """The echo and the next step's ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED: one datagram
+    on each link (docs/wire.md), whichever link sent the setpoint."""
+    m = mavlink
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        ports = [s.getsockname()[1] for s in socks]
+        answer = [m.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, m.MAVLINK_MSG_ID_ALTITUDE,
+                  m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, m.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+        with _plant(ports, "--clock", "lockstep") as plant:
+            vehicle = [_datagrams(s, lambda ids: m.MAVLINK_MSG_ID_HEARTBEAT in ids)[-1][1] for s in socks]
+            mav = m.MAVLink(None, srcSystem=1, srcComponent=191)
+            socks[0].sendto(mav.command_long_encode(1, 1, MAV_CMD_SIM_RESET, 0, 11.0, 0.0, math.nan, math.nan,
+                                                    0, 0, 0).pack(mav), vehicle[0])
+            _datagrams(socks[0], lambda ids: m.MAVLINK_MSG_ID_COMMAND_ACK in ids)
+            for k, sender in enumerate((1, 0)):
+                sp = SET_POSITION_TARGET_LOCAL_NED.frame(k, 1, 191 + sender, 100 * k, 1, 1, m.MAV_FRAME_LOCAL_NED,
+                                                         TYPE_MASK_ACCELERATION, 0, 0, 0, 0, 0, 0, 0.0, 0.0, -9.5, 0, 0)
+                socks[sender].sendto(sp, vehicle[sender])
+                for s in socks:  # the answer is one datagram, on both links (the first: the mode's STATUSTEXT first)
+                    ids = _datagrams(s, lambda ids: m.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED in ids)[-1][0]
+                    assert ids == ([m.MAVLINK_MSG_ID_STATUSTEXT] if k == 0 else []) + answer, ids
+    finally:
+        for s in socks:
+            s.close()
+    assert plant.returncode == 0 and plant.stats["setpoints_accepted"] == 2, plant.stderr
