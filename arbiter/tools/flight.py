@@ -15,7 +15,7 @@ pilot's transmitter on the vehicle's ``--gcs`` link (pymavlink). The flight:
    acceleration target (mode_guided.cpp: a new target replaces the take-off);
 3. engage: the arbiter requests OFFBOARD / GUIDED itself; the ground station only watches the HEARTBEAT;
 4. the episodes of the paper's task on the arbiter's grid (receding horizon: no reset);
-5. the safety pilot's takeover during episode ``takeover_episode``: PX4 a stick move beyond
+5. the safety pilot's takeover early in episode 2 (episode 1 of 2): PX4 a stick move beyond
    COM_RC_STICK_OV (the plant runs with COM_RC_OVERRIDE=3: sticks override OFFBOARD too) -> POSCTL and
    "Pilot took over using sticks"; ArduPilot the mode switch to LOITER. Held ``hold`` s, the sticks
    centred, then the hand-back: the switch to OFFBOARD / GUIDED;
@@ -195,8 +195,11 @@ class Flight:
 
 
 def fly(autopilot: str, policy: str, episodes: int, scenario: str, seed: int, altitude: float, record: Path,
-        tlog: Path, takeover_episode: int = 2, hold: float = 1.0, progress=None) -> Flight:
-    """The whole flight (module docstring); raises RuntimeError (FlightError) naming what failed."""
+        tlog: Path, takeover_episode: int | None = None, hold: float = 1.0, progress=None) -> Flight:
+    """The whole flight (module docstring); raises RuntimeError (FlightError) naming what failed. The
+    takeover comes in episode 2 (1 of 2): an episode is left after it for the hand-back, which PX4 takes
+    only with the arbiter's stream running."""
+    takeover_episode = takeover_episode or max(1, min(2, episodes - 1))
     udp, gcs_port, endpoint = free_port(), free_port(), free_endpoint()
     flight = Flight(autopilot, record, tlog)
     done = [0]
