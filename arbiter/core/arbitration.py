@@ -46,6 +46,7 @@ from typing import Any
 
 from ..wire import protocol as P
 from .config import ArbiterConfig, ConfigurationError, check
+from .attention import BUSY_ELSEWHERE
 from .diagnostics import counters, snapshot
 from .episode import RECENT_EPISODES
 from .estimation import AltitudeEstimator
@@ -134,7 +135,8 @@ class Arbiter:
         self.L = self.model.L
         self.keys = P.VehicleKeys(config.vehicle)
         self.inbox = P.Inbox(config.vehicle, max_age=config.max_age,
-                             future_tolerance=config.future_tolerance, kinds=(P.Intent, P.Setpoint))
+                             future_tolerance=config.future_tolerance,
+                             kinds=(P.Intent, P.Setpoint) + ((P.Person,) if config.person != "none" else ()))
         self.outbox = P.Outbox(config.vehicle, sender)
         self.target = scenario.target_altitude if config.target_altitude is None else config.target_altitude
         self.estimator = AltitudeEstimator(self.target, config.measurement_sigma, config.process_noise)
@@ -341,10 +343,13 @@ class Arbiter:
         msg = self.inbox.receive(ev.payload, ev.key, ev.now)
         if isinstance(msg, P.Refusal):
             return  # counted by the inbox
+        if type(msg) is P.Person:  # the fleet's person (.attention): no answer to a step
+            self.cycle.attention.hear(msg, ev.now)
+            return
         refusal = self.cycle.answer(msg, ev.now)
         if refusal is not None:
             self._refuse(refusal)
-        else:
+        if refusal is None or refusal == BUSY_ELSEWHERE:  # that one is filed as an idle answer
             self._resolve(ev.now)
 
     def _resolve(self, now: float, force: bool = False) -> None:

@@ -22,7 +22,9 @@ RETIRED_FIELDS = frozenset({"adapt_directions"})
 #: opportunity only, i.e. gamma_e = 1.
 #: ``autopilot`` and ``engage`` (issue 25): before them the arbiter flew only the generic vehicle.
 #: ``role`` (issue 27): before it every arbiter was alone with its vehicle (``solo``: no lease).
-ADDED_FIELDS = {"episode_forgetting": 1.0, "autopilot": "generic", "engage": "auto", "role": "solo"}
+#: ``person`` (issue 26): before it no arbiter knew of a person answering several vehicles.
+ADDED_FIELDS = {"episode_forgetting": 1.0, "autopilot": "generic", "engage": "auto", "role": "solo",
+                "person": "none"}
 
 
 class ConfigurationError(ValueError):
@@ -81,6 +83,10 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # and every recording before it); ``primary`` takes the lease unless an active arbiter holds it;
     # ``standby`` follows the active arbiter's stream and takes over when its lease goes.
     role: Literal["solo", "primary", "standby"] = "solo"
+    # One person, many vehicles (issue 26, :mod:`.attention`): ``none`` no person's state is read;
+    # ``blind`` the value of attention published and the one-vehicle-at-a-time invariant kept;
+    # ``aware`` the choice conditioned on the person's availability too.
+    person: Literal["none", "blind", "aware"] = "none"
 
 
 def check(config: ArbiterConfig, scenario: Scenario) -> None:

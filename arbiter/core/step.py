@@ -26,6 +26,7 @@ import msgspec
 from ..wire import protocol as P
 from .config import ArbiterConfig
 from .diagnostics import StepStatus
+from .attention import BUSY_ELSEWHERE, Attention
 from .episode import EpisodeAccount, Ledger
 from .events import Action, Forward, Note, Publish
 from .propensity import OperatorPropensity
@@ -52,6 +53,9 @@ class StepCycle:
         self.policy_name, self.resend_after, self.episodes = config.policy, config.resend_after, config.episodes
         self.counters = dict.fromkeys(STEP_COUNTERS, 0)
         self.ledger = Ledger()  # the episodes closed
+        # One person, many vehicles (issue 26): the person's state and the value of attention; None: no person
+        self.attention = None if config.person == "none" else Attention(config.person, model, config.vehicle,
+                                                                        config.max_age)
         self.episode = 0  # episodes started
         self.k = 0
         self.is_H = False
@@ -155,7 +159,10 @@ class StepCycle:
             self._pilot(self.offboard.pilot_holds)
         authority = "H" if self.is_H else "A"
         k, episode = self.k, self.episode
-        choice = self.propensity.policy.decide(k, x, authority)
+        policy = self.propensity.policy
+        choice, attention = policy.decide(k, x, authority), None
+        if self.attention is not None:  # the value of the person's attention, the person-aware choice
+            choice, attention = self.attention.step(policy, k, x, authority, choice, now)
         self.counters["decisions"] += 1
         xs = x.tolist()
         # The decision first: the operator answers it, the state is for whoever watches. Both are
@@ -163,7 +170,8 @@ class StepCycle:
         outbox = self.outbox
         key_expr, payload = outbox.encode_decision(k, episode, now, choice.pi_H, choice.pi_A,
                                                    REGIME_LABELS[choice.regime], authority, xs,
-                                                   self.propensity.p_hat, self.policy_name)
+                                                   self.propensity.p_hat, self.policy_name,
+                                                   *(() if attention is None else (attention,)))
         decision = Publish(key=key_expr, payload=payload)
         key_expr, payload = outbox.encode_state(k, episode, now, authority, xs, (ms - self.t0_ms) / 1000.0,
                                                 *(("pilot",) if self.by_pilot else ()))
@@ -203,6 +211,10 @@ class StepCycle:
             return "step/second-answer"
         if msg.intent == "release" and not self.is_H:
             return "step/release-without-authority"  # nothing to let go under A
+        if msg.pi_H and not self.is_H and self.attention is not None and not self.attention.may_take(now):
+            # the person holds or goes to another vehicle: never H on two (.attention); the step goes on
+            p.intent = msgspec.structs.replace(msg, intent="idle", pi_H=0, spontaneous=False)
+            return BUSY_ELSEWHERE
         p.intent = msg
         return None
 

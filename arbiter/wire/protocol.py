@@ -477,12 +477,14 @@ class Outbox:
     # is validated in full.
 
     def encode_decision(self, k: int, episode: int, stamp: float, pi_H: int, pi_A: int, regime: str,
-                        authority: str, x_hat: list[float], p_hat: float | None, policy: str) -> tuple[str, bytes]:
-        """``(key expression, payload)`` of the step's :class:`Decision` (see above)."""
+                        authority: str, x_hat: list[float], p_hat: float | None, policy: str,
+                        attention=msgspec.UNSET) -> tuple[str, bytes]:
+        """``(key expression, payload)`` of the step's :class:`Decision` (see above); ``attention``
+        absent unless given (today's bytes)."""
         self.seq += 1
         msg = Decision(vehicle=self.vehicle, sender=self.sender, seq=self.seq, k=k, episode=episode,
                        stamp=float(stamp), pi_H=pi_H, pi_A=pi_A, regime=regime, authority=authority, x_hat=x_hat,
-                       p_hat=p_hat, policy=policy)
+                       p_hat=p_hat, policy=policy, attention=attention)
         return self.keys.decision, _encoder.encode(msg)
 
     def encode_state(self, k: int, episode: int, stamp: float, authority: str, x_hat: list[float],

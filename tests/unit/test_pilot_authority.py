@@ -7,11 +7,10 @@ from __future__ import annotations
 
 from arbiter.core.arbitration import Arbiter, ArbiterConfig, Forward, Publish, Telemetry, Tick
 from arbiter.core.events import LandedState, ModeRequest, StatusText, VehicleHeartbeat
-from arbiter.io import recording
 from arbiter.io.autopilots import custom_mode
-from arbiter.io.scenario_file import load, read_text
-from arbiter.service.replay import replay
+from arbiter.io.scenario_file import load
 from arbiter.wire import protocol as P
+from tests.support.recorded import assert_replays_identically
 
 T0 = 1.0e9
 
@@ -114,16 +113,8 @@ def test_a_generic_heartbeat_changes_nothing():
 
 
 def test_the_pilots_flight_replays_identically(tmp_path):
-    label, text = read_text("quadrotor-altitude")
     core = Arbiter(load("quadrotor-altitude"), ArbiterConfig(autopilot="px4"), "arbiter-test")
-    recorder = recording.EventLog(tmp_path, recording.header(core, label, text, T0))
-    events = flight()
-    for ev in events:
-        recorder.write(ev, core.handle(ev), core.compute.take())
-    recorder.close()
-    result = replay(tmp_path)
-    assert result.difference is None, result.difference
-    assert result.records == len(events)
+    assert_replays_identically(tmp_path, core, flight())
 
 
 def msgspec_unset():
