@@ -27,9 +27,12 @@ class ZenohLink:
     so a token declared before us is seen), and the arbiter's own token. Events are queued as
     ``(vehicle, event)`` for :meth:`receive`."""
 
-    def __init__(self, options: ZenohOptions, vehicles, wake_fd: int | None = None, clock=time.time):
+    def __init__(self, options: ZenohOptions, vehicles, wake_fd: int | None = None, clock=time.time,
+                 persons=()):
         vehicles = [vehicles] if isinstance(vehicles, str) else list(vehicles)
         self.keys = {v: P.VehicleKeys(v) for v in vehicles}
+        # the vehicles whose core reads the fleet's person (issue 26, `--person`): its state subscribed to
+        self.persons = [v for v in vehicles if v in set(persons)]
         self.options = options
         self.clock = clock
         self.wake_fd = wake_fd
@@ -55,6 +58,9 @@ class ZenohLink:
             self._keyexprs += [s.declare_keyexpr(k) for k in keys.inputs]
             on_sample = functools.partial(self._on_sample, vehicle)
             self._decls += [s.declare_subscriber(k, on_zenoh_thread(on_sample)) for k in keys.input_subscriptions]
+            if vehicle in self.persons:
+                self._keyexprs.append(s.declare_keyexpr(keys.person))
+                self._decls.append(s.declare_subscriber(keys.person, on_zenoh_thread(on_sample)))
             self._decls.append(s.liveliness().declare_subscriber(
                 keys.operator_alive, on_zenoh_thread(functools.partial(self._on_alive, vehicle)), history=True))
         for keys in self.keys.values():

@@ -52,11 +52,15 @@ def build_parser() -> OneLineParser:
     a("--autonomy", choices=("internal", "external"), default="internal",
       help="internal: w = W x_hat in the arbiter; external: setpoints on flipteam/<vehicle>/autonomy/setpoint")
     a("--autopilot", choices=("auto", "generic", "px4", "ardupilot"), default="auto",
-      help="the vehicle's autopilot: auto takes it from HEARTBEAT (generic until one says px4 or ardupilot; "
-           "docs/autopilots.md)")
+      help="the vehicle's autopilot: auto takes it from HEARTBEAT, and makes no step before the first one "
+           "(docs/autopilots.md)")
     a("--engage", choices=("auto", "manual"), default="auto",
       help="px4/ardupilot: auto requests OFFBOARD/GUIDED once armed, airborne and after 1 s of setpoints; "
            "manual waits for the pilot or a ground station to switch (default auto)")
+    a("--person", choices=("none", "blind", "aware"), default="none",
+      help="one person answering a fleet (flipteam operator --people 1; issue 26): blind publishes the value of "
+           "the person's attention and refuses a takeover while the person holds another vehicle; aware also "
+           "conditions the policy on the person's availability (default none)")
     a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
     a("--system-id", type=int, default=1, help="the vehicle's MAVLink system id (default 1)")
     a("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters)")
@@ -110,7 +114,7 @@ def _configure(argv):
         autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,
-        estimator_rate=args.estimator_rate, autopilot=args.autopilot, engage=args.engage)
+        estimator_rate=args.estimator_rate, autopilot=args.autopilot, engage=args.engage, person=args.person)
     try:
         check(ArbiterConfig(**cfg), scenario)
         # The tables (the policy, with --learn the grid, solved before the first event) are solved
@@ -185,7 +189,8 @@ def _main(argv, stop) -> int:
         for lane in lanes:
             lane.mav.close()
         raise ConfigError(str(exc).splitlines()[0]) from None
-    zen = ZenohLink(zopts, [core.keys.vehicle for core in cores])
+    zen = ZenohLink(zopts, [core.keys.vehicle for core in cores],
+                    persons=[] if args.person == "none" else [core.keys.vehicle for core in cores])
     service = Service(lanes, zen, log, progress=not args.quiet)
     if not args.quiet:
         who = f"vehicle {cores[0].keys.vehicle}" if not fleet else \

@@ -182,11 +182,13 @@ def test_aware_keep_is_never_worse_than_blind_episode_by_episode(case):
 
 
 def _tiny(L=4, seed=0) -> TeamModel:
-    """A random scalar-pair model in which the person is worth having (G_A > G_H)."""
+    """A random model in which the person is worth having (G_A > G_H), the human's loop contracts
+    fast and switching is cheap: the fleet optimum moves the person between the vehicles, so the
+    switch time binds (seeds 0, 2, 5, 9: the value grows with S)."""
     rng = np.random.default_rng(seed)
-    return TeamModel.from_arrays(E=np.eye(2) + 0.1 * rng.normal(size=(2, 2)), B=[[0.0], [0.1]], C=[[0.0], [0.1]],
-                                 K=[[-3.0, -3.0]], W=[[-0.5, -0.5]], G_H=np.eye(2), G_A=3 * np.eye(2),
-                                 H=0.3 * np.eye(2), A=rng.uniform(0.2, 2.0) * np.eye(2),
+    return TeamModel.from_arrays(E=np.eye(2) + 0.1 * rng.normal(size=(2, 2)), B=[[0.0], [0.5]], C=[[0.0], [0.1]],
+                                 K=[[-1.5, -1.5]], W=[[-0.5, -0.5]], G_H=np.eye(2), G_A=3 * np.eye(2),
+                                 H=0.05 * np.eye(2), A=rng.uniform(0.02, 0.2) * np.eye(2),
                                  p=rng.uniform(0.3, 0.9, L))
 
 
@@ -213,13 +215,15 @@ def _brute_force(model, x1, x2, switch) -> float:
     return go(1, [np.asarray(x1, float), np.asarray(x2, float)], (False, False), P.PersonState(switch=switch))
 
 
-@pytest.mark.parametrize("seed,switch", [(0, 0), (1, 1), (2, 2), (3, 0)])
+@pytest.mark.parametrize("seed,switch", [(0, 0), (2, 1), (2, 2), (9, 1), (5, 0)])
 def test_the_exact_fleet_optimum_equals_brute_force(seed, switch):
     model = _tiny(L=4, seed=seed)
     rng = np.random.default_rng(seed)
     x1, x2 = rng.normal(1, 1, 2), rng.normal(1, 1, 2)
     opt = fleet.fleet_optimum(model, x1, x2, switch)
     assert opt.value == pytest.approx(_brute_force(model, x1, x2, switch), rel=1e-12)
+    if switch:  # the case is one where the switch time binds
+        assert opt.value > fleet.fleet_optimum(model, x1, x2, 0).value + 1e-6
     # Proved: a person per vehicle is a lower bound (the single-vehicle optima, exact.exhaustive_optimum).
     ideal = exact.exhaustive_optimum(model, x1, False) + exact.exhaustive_optimum(model, x2, False)
     assert ideal <= opt.value + 1e-9
