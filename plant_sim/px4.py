@@ -70,7 +70,7 @@ AUTO = ("LOITER", "RTL", "LAND", "TAKEOFF", "MISSION")
 LANDED, IN_AIR, TAKEOFF, LANDING = 1, 2, 3, 4  # MAV_LANDED_STATE
 TAKEOFF_SPEED = 1.5  # m/s, MPC_TKO_SPEED's default
 TAKEOFF_ALT = 2.5  # m above home, MIS_TAKEOFF_ALT's default (navigator/mission_params.c)
-HOME_AMSL = VehicleConfig.home_amsl  # m: the shell's home (GLOBAL_POSITION_INT), for NAV_TAKEOFF's param7
+HOME_AMSL = VehicleConfig.home_amsl  # m: the shell's default home (GLOBAL_POSITION_INT), NAV_TAKEOFF's param7's datum
 _S = mavlink
 #: SYS_STATUS: what a multicopter with GPS, compass, baro and an RC receiver reports present
 #: (SYS_STATUS.hpp's fillOutComponent, one bit per health component; no airspeed, no parachute)
@@ -121,8 +121,9 @@ class Px4:
     """PX4's offboard-facing behaviour (module docstring). ``params`` is a PX4 ParameterStore."""
 
     def __init__(self, params: ParameterStore | None = None, *, initial_altitude: float | None = None,
-                 dt: float = 0.02, accel_limit: float = 20.0, **noise) -> None:
+                 dt: float = 0.02, accel_limit: float = 20.0, home_amsl: float = HOME_AMSL, **noise) -> None:
         self.params = params or ParameterStore(PX4_PARAMETERS, BYTEWISE)
+        self.home_amsl = float(home_amsl)  # NAV_TAKEOFF's param7 is AMSL
         h0 = 0.0 if initial_altitude is None else float(initial_altitude)
         self.air = Airframe((h0, 0.0), dt=dt, accel_limit=accel_limit, **noise)
         self.dt = dt
@@ -277,7 +278,7 @@ class Px4:
         result, texts = self._change(now, "TAKEOFF")
         if result != mavlink.MAV_RESULT_ACCEPTED:
             return result, [ap.StatusText(mavlink.MAV_SEVERITY_CRITICAL, "Takeoff denied! Please disarm and retry")]
-        self.takeoff_alt = amsl - HOME_AMSL if math.isfinite(amsl) else TAKEOFF_ALT
+        self.takeoff_alt = amsl - self.home_amsl if math.isfinite(amsl) else TAKEOFF_ALT
         return result, texts
 
     def _set_mode(self, now: float, base: int, main: int, sub: int):

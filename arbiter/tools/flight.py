@@ -53,6 +53,7 @@ STICK_NUDGE = 600  # of 1000: the roll stick's move that takes over (6 /s of tra
 STICK_SETTLE = 0.6  # s: centred sticks, so that the filtered rate is below COM_RC_STICK_OV before the hand-back
 PX4_PARAMS = ("--param", "COM_RC_OVERRIDE=3")  # bit 1: the sticks override OFFBOARD (bit 0, auto modes: default)
 DEADLINE = 60.0  # s for each phase of the flight
+HEARD_LINE = re.compile(r"^flipteam arbiter: MAVLink \S+: vehicle at ")  # the arbiter's first frame from it
 EPISODE_LINE = re.compile(r"flipteam arbiter: episode \d+/\d+: J")  # the core's note of an episode done
 
 
@@ -202,10 +203,11 @@ def fly(autopilot: str, policy: str, episodes: int, scenario: str, seed: int, al
     takeover_episode = takeover_episode or max(1, min(2, episodes - 1))
     udp, gcs_port, endpoint = free_port(), free_port(), free_endpoint()
     flight = Flight(autopilot, record, tlog)
-    done = [0]
+    done, heard = [0], [False]
     t0 = time.monotonic()
 
     def on_arbiter_line(line: str) -> None:
+        heard[0] = heard[0] or HEARD_LINE.search(line) is not None
         if EPISODE_LINE.match(line):
             done[0] += 1
             if progress is not None:
@@ -239,7 +241,8 @@ def fly(autopilot: str, policy: str, episodes: int, scenario: str, seed: int, al
                                         "--clock", "realtime", "--tlog", str(tlog), "--quiet",
                                         *(PX4_PARAMS if autopilot == ap.PX4 else ())]))
         gs.wait("the vehicle's HEARTBEAT", lambda: gs.mode is not None)
-        gs.hold(1.5)  # the arbiter has seen the vehicle disarmed on the ground (R9 b: a fresh flight)
+        gs.wait("the arbiter hearing the vehicle", lambda: heard[0])
+        gs.hold(1.5)  # a HEARTBEAT and a landed state more: the arbiter saw it disarmed on the ground (R9 b)
         if autopilot == ap.ARDUPILOT:
             gs.switch(TAKEOFF_SWITCH)
         gs.arm()

@@ -244,3 +244,12 @@ def test_sys_status_sensor_bits_and_the_prearm_check_by_mode():
     assert s.sensors_health & m.MAV_SYS_STATUS_PREARM_CHECK and not s.sensors_present & m.MAV_SYS_STATUS_PREARM_CHECK
     _flight_cmd(v, 0.0, mavlink.MAV_CMD_NAV_LAND)  # LAND prevents arming: the pre-arm check fails
     assert not v.sys_status().sensors_health & m.MAV_SYS_STATUS_PREARM_CHECK
+
+
+def test_nav_takeoff_param7_is_amsl_over_the_given_home():
+    v = Px4(home_amsl=100.0)
+    v.start(0.0)
+    _flight_cmd(v, 0.0, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    _flight_cmd(v, 0.0, mavlink.MAV_CMD_NAV_TAKEOFF, *(float("nan"),) * 6, 104.0)
+    v.on_timer(20.0)
+    assert v.mode == "LOITER" and abs(v.air.x[0] - 4.0) < 0.1
