@@ -5,7 +5,8 @@ diagnostics and recorded. The datagrams are judged and read by :class:`~.mavlink
 the vehicle's reader too; this keeps the socket and makes the events.
 
 Identity: the companion computer, the vehicle's system id, component 191
-(MAV_COMP_ID_ONBOARD_COMPUTER), HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER. It reads
+(MAV_COMP_ID_ONBOARD_COMPUTER; ``--component-id``, a standby's default 192, so that the vehicle's
+tlog tells the two arbiters' frames apart), HEARTBEAT at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER. It reads
 LOCAL_POSITION_NED (the last of each telemetry triple, see docs/wire.md), HEARTBEAT and COMMAND_ACK
 of the vehicle (component 1), and sends SET_POSITION_TARGET_LOCAL_NED (acceleration only,
 type_mask 3135, afz = -u: NED z is down) and the simulator's reset (COMMAND_LONG 31010). A PX4 or
@@ -40,6 +41,8 @@ from .mavlink_reader import FOREIGN, FOREIGN_SOURCE, MOVED, SOCKET_ERROR, VALID,
 from .tlog import TlogWriter
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+#: a standby arbiter's default (issue 27): the vehicle's tlog tells the two arbiters' setpoints apart
+STANDBY_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER2  # 192
 VEHICLE_COMPONENT = 1
 _DRAIN_LIMIT = 256  # datagrams per call, so the loop is never starved by a flood
 #: the messages the arbiter acts on (LOCAL_POSITION_NED, HEARTBEAT, COMMAND_ACK, STATUSTEXT: the
@@ -54,17 +57,21 @@ class MavlinkLink:
     carries out Forward and ResetVehicle actions; ``heartbeat()`` is due at 1 Hz."""
 
     def __init__(self, url: str, system_id: int = 1, signing_key: bytes | None = None,
-                 tlog_path: str | None = None, clock=time.time, log=None, silence: float = 1.5):
+                 tlog_path: str | None = None, clock=time.time, log=None, silence: float = 1.5,
+                 component_id: int = COMPONENT_ID):
         server, host, port = parse_udp_url(url)
         if not 1 <= system_id <= 255:
             raise ConfigError(f"--system-id: must be 1..255, got {system_id}")
+        if not 1 <= component_id <= 255:
+            raise ConfigError(f"--component-id: must be 1..255, got {component_id}")
+        self.component_id = component_id
         self.url, self.system_id, self.clock, self.log = url, system_id, clock, log
         self.signing_key = signing_key
         if server:
             probe_bind(host, port, url)
         self.tlog = TlogWriter(tlog_path) if tlog_path else None
         try:
-            conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=COMPONENT_ID)
+            conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id)
         except (OSError, ValueError) as e:
             raise ConfigError(f"--mavlink {url!r}: {getattr(e, 'strerror', None) or e}") from None
         # The vehicle: the only address sent to and listened to (mavlink.Peer, issue 14), silent

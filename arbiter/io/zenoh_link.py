@@ -20,19 +20,31 @@ from ..wire import protocol as P
 from ..core.events import Liveliness, Sample
 from .zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
 
+#: how long a primary waits for Zenoh to say whether the lease is held before its first event
+#: (immediate with no peer; a round trip through a router)
+LEASE_PROBE_S = 1.0
+
 
 class ZenohLink:
     """One Zenoh session for the arbiter of one or many vehicles: per vehicle, subscriptions to
     ``operator/*`` and ``autonomy/*`` data and to the operator's liveliness token (with history,
     so a token declared before us is seen), and the arbiter's own token. Events are queued as
-    ``(vehicle, event)`` for :meth:`receive`."""
+    ``(vehicle, event)`` for :meth:`receive`.
+
+    ``roles``: the vehicles with a lease (issue 27, :mod:`arbiter.core.standby`), ``primary`` or
+    ``standby``: their active arbiter's stream (state, decision, episode: another session's only)
+    is subscribed to, and :meth:`set_role` holds the lease's token while the core is active, or
+    watches the lease (and holds ``arbiter/standby`` while ready) while it follows. A primary asks
+    Zenoh whether the lease is held before its first event: if it is, that is its first event."""
 
     def __init__(self, options: ZenohOptions, vehicles, wake_fd: int | None = None, clock=time.time,
-                 persons=()):
+                 roles: dict[str, str] | None = None, persons=()):
         vehicles = [vehicles] if isinstance(vehicles, str) else list(vehicles)
         self.keys = {v: P.VehicleKeys(v) for v in vehicles}
         # the vehicles whose core reads the fleet's person (issue 26, `--person`): its state subscribed to
         self.persons = [v for v in vehicles if v in set(persons)]
+        self.roles = dict(roles or {})
+        self._held: dict[str, list] = {}  # vehicle -> [role, its declarations, ready]: "active" | "standby" | "held"
         self.options = options
         self.clock = clock
         self.wake_fd = wake_fd
@@ -48,6 +60,15 @@ class ZenohLink:
 
     def open(self) -> None:
         s = self.session = open_session(self.options)
+        if "primary" in self.roles.values():
+            self._connected(s)
+        for vehicle, role in self.roles.items():  # first: the answer is the core's first event
+            self._held[vehicle] = ["none", [], False]
+            keys = self.keys[vehicle]
+            if role == "primary" and any(
+                    r.ok is not None for r in s.liveliness().get(keys.arbiter_active, timeout=LEASE_PROBE_S)):
+                self._held[vehicle][0] = "held"  # the core yields on this
+                self._deliver(vehicle, Liveliness(now=self.clock(), key=keys.arbiter_active, alive=True))
         for vehicle, keys in self.keys.items():
             # The keys the subscriptions below are for, declared in this session: Zenoh keeps the
             # route of a sample on a declared key; on any other key it matches the sample against
@@ -65,6 +86,47 @@ class ZenohLink:
                 keys.operator_alive, on_zenoh_thread(functools.partial(self._on_alive, vehicle)), history=True))
         for keys in self.keys.values():
             self._decls.append(s.liveliness().declare_token(keys.arbiter_alive))
+        for vehicle, role in self.roles.items():
+            keys, on_sample = self.keys[vehicle], functools.partial(self._on_sample, vehicle)
+            # the active arbiter's stream; not our own puts (a core that is active ignores the rest)
+            self._decls += [s.declare_subscriber(k, on_zenoh_thread(on_sample), allowed_origin=zenoh.Locality.REMOTE)
+                            for k in (keys.state, keys.decision, keys.episode)]
+            if role == "primary":
+                self.set_role(vehicle, True)  # the lease was free (held: the core's answer first)
+
+    def _connected(self, s) -> None:
+        """A peer that connects to others: until one of them is connected (up to LEASE_PROBE_S), or
+        the lease's answer would be the answer of nobody. (A peer's ``open`` returns before its
+        connections are made; a client's once its router is connected; a peer that only listens
+        has no one to ask.)"""
+        if self.options.mode != "peer" or not self.options.connect:
+            return
+        end = time.monotonic() + LEASE_PROBE_S
+        while not list(s.info.peers_zid()) and time.monotonic() < end:
+            time.sleep(0.005)
+
+    def set_role(self, vehicle: str, active: bool, ready: bool = False) -> None:
+        """The lease's token while the core is ``active``; else the lease watched (with its history:
+        a token held already is seen) and, while ``ready``, the standby's token."""
+        held, want = self._held.get(vehicle), "active" if active else "standby"
+        if held is None or held[0] == want and (active or held[2] == ready):
+            return
+        if held[0] == "held" and active:
+            return  # the core has not yet had the lease's answer
+        keys, lv = self.keys[vehicle], self.session.liveliness()
+        if held[0] != want:
+            for d in held[1]:
+                d.undeclare()
+            held[1] = [lv.declare_token(keys.arbiter_active)] if active else [
+                lv.declare_subscriber(keys.arbiter_active, on_zenoh_thread(functools.partial(self._on_alive, vehicle)),
+                                      history=True)]
+            held[0], held[2] = want, False
+        if not active and ready != held[2]:
+            if ready:
+                held[1].append(lv.declare_token(keys.arbiter_standby))
+            else:
+                held[1].pop().undeclare()
+            held[2] = ready
 
     def _wake(self) -> None:
         if self.wake_fd is not None and not self._wake_pending:
@@ -122,7 +184,14 @@ class ZenohLink:
                 self.session.undeclare(ke)
             except Exception:  # noqa: BLE001 - closing anyway
                 pass
+        for held in self._held.values():
+            for d in held[1]:
+                try:
+                    d.undeclare()
+                except Exception:  # noqa: BLE001 - closing anyway
+                    pass
         self._pubs.clear()
+        self._held.clear()
         self._decls, self._keyexprs = [], []
         close_session(self.session)
         self.session = None

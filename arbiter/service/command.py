@@ -63,6 +63,13 @@ def build_parser() -> OneLineParser:
            "conditions the policy on the person's availability (default none)")
     a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
     a("--system-id", type=int, default=1, help="the vehicle's MAVLink system id (default 1)")
+    a("--role", choices=("primary", "standby", "solo"),
+      help="primary: take the lease (flipteam/<vehicle>/arbiter/active) unless an active arbiter holds it, "
+           "then be its standby; standby: follow the active arbiter's stream, send nothing, take over when its "
+           "lease goes; solo: no lease (default primary; solo with --fleet)")
+    a("--component-id", type=int, metavar="N",
+      help="this arbiter's MAVLink component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER; 192 with --role "
+           "standby: the vehicle's tlog tells the two arbiters apart)")
     a("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters)")
     add_zenoh_flags(ap, listen=f"Zenoh endpoint to listen on (default {DEFAULT_LISTEN} when no --connect is given)",
                     connect="Zenoh endpoint to connect to (a router)")
@@ -103,6 +110,10 @@ def _configure(argv):
     for n, default in LEARN_FLAGS.items():
         setattr(args, n, default if getattr(args, n) is None else getattr(args, n))
     vehicles = fleet_vehicles(args, argv)
+    if args.role is None:
+        args.role = "solo" if args.fleet is not None else "primary"
+    if args.component_id is None:
+        args.component_id = 192 if args.role == "standby" else 191
     try:
         label, text = read_text(args.scenario)
         scenario = loads(label, text)
@@ -114,7 +125,8 @@ def _configure(argv):
         autonomy=args.autonomy, operator_timeout=args.operator_timeout, autonomy_timeout=args.autonomy_timeout,
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,
-        estimator_rate=args.estimator_rate, autopilot=args.autopilot, engage=args.engage, person=args.person)
+        estimator_rate=args.estimator_rate, autopilot=args.autopilot, engage=args.engage, role=args.role,
+        person=args.person)
     try:
         check(ArbiterConfig(**cfg), scenario)
         # The tables (the policy, with --learn the grid, solved before the first event) are solved
@@ -152,6 +164,15 @@ def summary(core) -> str:
             f"{100 * t['human_fraction'] / n:.1f} % human, {core.failsafes} failsafes, refused {refused or 0}")
 
 
+def _lease_stats(core) -> dict:
+    """The exit stats of a core with a lease (issue 27): its role now and what it did."""
+    f = getattr(core, "follow", None)
+    if f is None:
+        return {}
+    return {"lease": {"active": f.active, "takeovers": f.takeovers, "yields": f.yields, "followed": f.followed,
+                      "steps_followed": f.shadowed}}
+
+
 def main(argv: list[str] | None = None) -> int:
     return run_command(PROG, build_parser, _main, argv)
 
@@ -181,7 +202,8 @@ def _main(argv, stop) -> int:
             url = args.mavlink if not fleet else f"{scheme}:{host}:{int(port) + i}"
             d = None if root is None else (recording.prepare(root / core.keys.vehicle) if fleet else root)
             mav = MavlinkLink(url, args.system_id, key, None if d is None else str(d / recording.TLOG),
-                              log=None if args.quiet else log, silence=args.telemetry_timeout)
+                              log=None if args.quiet else log, silence=args.telemetry_timeout,
+                              component_id=args.component_id)
             recorder = None if d is None else recording.EventLog(
                 d, recording.header(core, label, text, time.time(), argv))
             lanes.append(Lane(core, mav, recorder))
@@ -190,13 +212,15 @@ def _main(argv, stop) -> int:
             lane.mav.close()
         raise ConfigError(str(exc).splitlines()[0]) from None
     zen = ZenohLink(zopts, [core.keys.vehicle for core in cores],
+                    roles=None if args.role == "solo" else {core.keys.vehicle: args.role for core in cores},
                     persons=[] if args.person == "none" else [core.keys.vehicle for core in cores])
     service = Service(lanes, zen, log, progress=not args.quiet)
     if not args.quiet:
         who = f"vehicle {cores[0].keys.vehicle}" if not fleet else \
             f"{len(cores)} vehicles {cores[0].keys.vehicle}..{cores[-1].keys.vehicle}"
         log(f"{who}: {args.policy} policy{' (adaptive)' if args.adaptive else ''}{f' (learning, {args.explore})' if args.learn else ''}, "
-            f"MAVLink {args.mavlink}{' + i - 1' if fleet else ''} (system {args.system_id}, component 191), "
+            f"MAVLink {args.mavlink}{' + i - 1' if fleet else ''} (system {args.system_id}, component {args.component_id}), "
+            f"role {args.role}, "
             f"Zenoh {zopts.mode} listen {list(zopts.listen)} connect {list(zopts.connect)}")
     try:
         from ..io.signals import freeze_heap
@@ -212,7 +236,7 @@ def _main(argv, stop) -> int:
         d = core.diagnostics(time.time())
         print(f"{PROG}: stats " + json.dumps({"vehicle": core.keys.vehicle, "episodes": core.cycle.ledger.episodes_done,
                                                "failsafes": core.failsafes, "refused": d["refused"],
-                                               "counters": d["counters"],
+                                               "counters": d["counters"], **_lease_stats(core),
                                                "worst_handle_us": round(service.worst_handle * 1e6, 1)}),
               file=sys.stderr, flush=True)
         if core.done and core.config.episodes is not None and core.cycle.ledger.episodes_done < core.config.episodes:

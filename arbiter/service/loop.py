@@ -90,12 +90,19 @@ class Rounds:
 
 
 class Lane:
-    """One vehicle of the service: its core, its MAVLink link and its recording."""
+    """One vehicle of the service: its core, its MAVLink link and its recording. ``follow``: the
+    core's lease and followed stream (:mod:`arbiter.core.standby`; None: a core alone)."""
 
     def __init__(self, core, mav, recorder=None):
         self.core, self.mav, self.recorder = core, mav, recorder
         self.index = 0  # in the service's lanes
         self.finished = core.done
+        self.follow = getattr(core, "follow", None)
+
+    @property
+    def sends(self) -> bool:
+        """The core is active: a standby sends the vehicle nothing, not even a HEARTBEAT."""
+        return self.follow is None or self.follow.active
 
 
 class Service:
@@ -160,6 +167,10 @@ class Service:
             self.log(text)
         self.notes.clear()
 
+    def _lease(self, lane) -> None:
+        """The lease's token while the core is active, the standby's while it is ready (issue 27)."""
+        self.zen.set_role(lane.core.keys.vehicle, lane.follow.active, lane.follow.ready)
+
     def feed(self, lane, ev) -> None:
         t0 = time.perf_counter()
         actions = lane.core.handle(ev)
@@ -171,6 +182,8 @@ class Service:
         if lane.recorder is not None:
             lane.recorder.write(ev, actions, computed)
         self._execute(lane, actions)
+        if lane.follow is not None:
+            self._lease(lane)
         self.deadlines.set(lane.index, lane.core.next_deadline())
         if lane.core.done and not lane.finished:
             lane.finished = True
@@ -183,6 +196,9 @@ class Service:
         self.zen.wake_fd = wake_w
         try:
             self.zen.open()
+            for lane in self.lanes:
+                if lane.follow is not None:
+                    self._lease(lane)
             self._loop(stop, duration, wake_r)
         finally:
             self.zen.close()
@@ -215,7 +231,8 @@ class Service:
                 events = []
                 for i in beats.due(mono):
                     lane = self.lanes[i]
-                    lane.mav.heartbeat()
+                    if lane.sends:
+                        lane.mav.heartbeat()
                     events += [(lane, ev) for ev in lane.mav.strangers()]  # counted at 1 Hz (issue 14)
                 timeout = min(0.2, beats.next_at - mono)
                 first = self.deadlines.first()

@@ -11,7 +11,12 @@ Unless ``--no-fresh``, every table is also solved again on this machine and a no
 kind, whether the fresh solve is identical or by how many ulps it differs: a note, not a
 failure (docs/arbiter.md, "Replay on any machine").
 
-Exit status: 0 identical; 1 a difference (the first one is reported); 2 not a readable recording.
+``flipteam replay A B ...``: each recording replays on its own, then :func:`join` reads them as
+one episode stream (a crashed active arbiter's and its standby's, issue 27): every step sent by one
+arbiter only, the episodes closed once each and in order.
+
+Exit status: 0 identical; 1 a difference (the first one is reported), or recordings that are not
+one stream; 2 not a readable recording.
 """
 
 from __future__ import annotations
@@ -101,10 +106,60 @@ def replay(directory: str | Path, fresh: bool = False) -> ReplayResult:
 
 
 
+@dataclass
+class Joined:
+    """The recordings read as one stream: ``episodes`` closed (number, recording index), ``steps``
+    sent (episode, k, recording index) in time order, the ``takeovers`` (index in steps where
+    the sender changed), ``gaps`` (steps of the stream no recording sent) and ``problem``."""
+
+    episodes: list[tuple[int, int]]
+    steps: list[tuple[int, int, int]]
+    takeovers: list[int]
+    gaps: int
+    problem: str | None
+
+
+def join(directories) -> Joined:
+    """The recordings of the arbiters of one vehicle, as one episode stream (see :class:`Joined`)."""
+    from ..core.events import Forward, Publish
+    from ..wire import protocol as P
+
+    sent, closed = [], []
+    for i, d in enumerate(directories):
+        _, records, _ = read(d)
+        for rec in records:
+            for a in rec.actions:
+                if isinstance(a, Forward) and not a.resend:
+                    sent.append((rec.event.now, a.episode, a.k, i))
+                elif isinstance(a, Publish) and a.key.endswith("/episode"):
+                    closed.append((P.decode(a.payload).episode, i))
+    sent.sort()
+    steps = [(e, k, i) for _, e, k, i in sent]
+    takeovers = [j for j in range(1, len(steps)) if steps[j][2] != steps[j - 1][2]]
+    problem, seen, gaps = None, {}, 0
+    for e, k, i in steps:
+        if (e, k) in seen and seen[(e, k)] != i:
+            problem = f"step {k} of episode {e} sent by {directories[seen[(e, k)]]} and by {directories[i]}"
+            break
+        seen[(e, k)] = i
+    for (e1, k1, _), (e2, k2, _) in zip(steps, steps[1:]):
+        if problem is None and (e2, k2) < (e1, k1):
+            problem = f"the steps go back from {e1}.{k1} to {e2}.{k2}"
+        gaps += k2 - k1 - 1 if e2 == e1 else k2 - 1  # (a new episode starts at step 1)
+    numbers = sorted(e for e, _ in closed)
+    if problem is None and len(numbers) != len(set(numbers)):
+        problem = f"an episode closed twice: {sorted(e for e in numbers if numbers.count(e) > 1)[0]}"
+    if problem is None and numbers and numbers != list(range(numbers[0], numbers[0] + len(numbers))):
+        problem = f"the episodes closed are not consecutive: {numbers}"
+    return Joined(sorted(closed), steps, takeovers, gaps, problem)
+
+
 def build_parser() -> OneLineParser:
     ap = OneLineParser(prog=PROG, description="Replay a recording (flipteam arbiter --record DIR) through the "
                                               "arbitration core and compare every action with the recorded one.")
-    ap.add_argument("directory", metavar="DIR")
+    ap.add_argument("directory", metavar="DIR", nargs="+",
+                    help="a recording; several: the arbiters of one vehicle (active, then standby ...), "
+                         "each replayed, then read as one episode stream")
     ap.add_argument("--quiet", action="store_true", help="print only a difference or an error")
     ap.add_argument("--no-fresh", action="store_true",
                     help="do not solve the recorded tables again on this machine to compare them")
@@ -121,15 +176,29 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str], stop) -> int:
     args = build_parser().parse_args(argv)
-    result = replay(args.directory, fresh=not args.no_fresh)
-    if result.cut and not args.quiet:
-        print(f"{PROG}: note: {result.cut}", file=sys.stderr)
-    for kind, text in (result.fresh or {}).items() if not args.quiet else ():
-        print(f"{PROG}: note: a fresh solve on this machine, {kind}: {text}", file=sys.stderr)
-    if result.difference is not None:
-        print(f"{PROG}: DIFFERENT at {result.difference}", file=sys.stderr)
+    for directory in args.directory:
+        result = replay(directory, fresh=not args.no_fresh)
+        name = f"{directory}: " if len(args.directory) > 1 else ""
+        if result.cut and not args.quiet:
+            print(f"{PROG}: note: {name}{result.cut}", file=sys.stderr)
+        for kind, text in (result.fresh or {}).items() if not args.quiet else ():
+            print(f"{PROG}: note: {name}a fresh solve on this machine, {kind}: {text}", file=sys.stderr)
+        if result.difference is not None:
+            print(f"{PROG}: DIFFERENT at {name}{result.difference}", file=sys.stderr)
+            return 1
+        if not args.quiet:
+            print(f"{PROG}: {name}identical: {result.records} events, {result.actions} actions reproduced bit for "
+                  f"bit in {result.seconds:.2f} s")
+    if len(args.directory) == 1:
+        return 0
+    j = join(args.directory)
+    if j.problem is not None:
+        print(f"{PROG}: NOT ONE STREAM: {j.problem}", file=sys.stderr)
         return 1
     if not args.quiet:
-        print(f"{PROG}: identical: {result.records} events, {result.actions} actions reproduced bit for bit "
-              f"in {result.seconds:.2f} s")
+        first, last = (j.steps[0], j.steps[-1]) if j.steps else ((0, 0, 0), (0, 0, 0))
+        by = ", ".join(f"{args.directory[i]} {sum(1 for *_, r in j.steps if r == i)}" for i in range(len(args.directory)))
+        print(f"{PROG}: one episode stream: steps {first[0]}.{first[1]} to {last[0]}.{last[1]}, each sent once "
+              f"({by}), {len(j.takeovers)} takeovers, {j.gaps} steps not sent; episodes closed "
+              f"{[e for e, _ in j.episodes]}")
     return 0

@@ -16,6 +16,17 @@ from plant_sim.dynamics import AltitudeDynamics
 LATENCY = 1e-4  # s of simulated time per hop
 
 
+def answers(human: HumanModel, outbox: P.Outbox, d: P.Decision, now: float) -> list[tuple[str, bytes]]:
+    """The simulated operator's answer to a decision: its setpoint if it holds authority, then its intent."""
+    r, keys, out = human.respond_to(d), outbox.keys, []
+    if r.holds_authority:
+        out.append((keys.operator_setpoint, P.encode(outbox.make(
+            P.Setpoint, k=d.k, episode=d.episode, stamp=now, u=list(r.u), source="operator"))))
+    out.append((keys.operator_intent, P.encode(outbox.make(
+        P.Intent, k=d.k, episode=d.episode, stamp=now, intent=r.intent, pi_H=r.pi_H, spontaneous=r.spontaneous))))
+    return out
+
+
 class PureLoop:
     def __init__(self, config: ArbiterConfig, scenario="quadrotor-altitude", human_seed=0, p_true=None,
                  spontaneous_rate=0.0, operator=True):
@@ -66,14 +77,8 @@ class PureLoop:
                 self.ms += self.dt_ms
                 self.push_telemetry()
         elif isinstance(a, Publish) and a.key == self.keys.decision and self.operator_on:
-            d = P.decode(a.payload)
-            r = self.human.respond_to(d)
-            if r.holds_authority:
-                self.push(Sample, key=self.keys.operator_setpoint, payload=P.encode(self.operator.make(
-                    P.Setpoint, k=d.k, episode=d.episode, stamp=self.now, u=list(r.u), source="operator")))
-            self.push(Sample, key=self.keys.operator_intent, payload=P.encode(self.operator.make(
-                P.Intent, k=d.k, episode=d.episode, stamp=self.now, intent=r.intent, pi_H=r.pi_H,
-                spontaneous=r.spontaneous)))
+            for key, payload in answers(self.human, self.operator, P.decode(a.payload), self.now):
+                self.push(Sample, key=key, payload=payload)
 
     def run(self, max_events=10**7):
         n = 0

@@ -1,0 +1,372 @@
+"""The standby arbiter and the lease (issue 27 §1): a core in role ``standby`` follows the active
+arbiter of its vehicle, and takes over when the active arbiter's lease goes.
+
+The lease is the active arbiter's liveliness token ``flipteam/<v>/arbiter/active`` (the shell
+declares it while :attr:`Follower.active`). Two roles, one rule set, all of it on recorded
+events, so a standby's recording replays as the active's does:
+
+- ``primary`` starts active. If the lease is held when it starts (the shell asks Zenoh before its
+  first event and feeds the answer as a ``Liveliness`` of the lease), it has sent nothing yet and
+  becomes the standby: a primary that comes back after a crash never takes the vehicle from the
+  arbiter that took over from it.
+- ``standby`` starts following. Once it has seen the lease held, the lease's loss (``Liveliness``
+  alive False: the active arbiter's process or its Zenoh session is gone) makes it active at once.
+
+While following, the core sends nothing (no Forward, no Publish, no reset, no mode request) and
+answers no operator; the shell sends no HEARTBEAT. It keeps everything it needs to fly the next
+step warm, from its own link and from the active's stream:
+
+- its own telemetry: the vehicle clock and the Kalman filter (x_hat_k, eq. 26), with the input
+  the vehicle flies (``u_applied``);
+- the active's ``decision`` of step k (episode, k, alpha_k, (pi_H, pi_A), x_hat_k, p_hat of
+  eq. 25): step k is opened here as it is there, and resolved by this core's own step cycle with
+  the operator's answers, which reach both arbiters (their Zenoh inputs are the same). So the
+  stage cost (eq. 5), the opportunity and its outcome (eqs. 24-25, the counts), alpha_{k+1}
+  (eqs. 3-4) and the setpoint u_k are computed here as there, from the same numbers (x_hat in the
+  decision's floats, exactly those the active decided on). Nothing of it is sent;
+- the active's ``state`` of step k: the authority alpha_k and the episode's time base (t_0 of x_1),
+  matched to this link's own sample of that step by its arrival time (the message's stamp is the
+  active's arrival time of the same sample);
+- the active's ``episode`` summaries: the ledger of the episodes closed.
+
+On takeover the core continues the same episode at the same k, with the same authority and
+counts: a step decided there and not yet resolved is resolved here (the operator's answer is
+filed already, or comes), and its setpoint is the first this core sends; else the next step is
+decided at its sample. A takeover is a log line (``FAILOVER``) and an alert on Zenoh.
+
+Two active arbiters (both started at once, or a partition healed): each sees the other's stream;
+the one whose sender id is the greater yields (an alert, then it follows). Two primaries started
+within the same few milliseconds may both send setpoints until then.
+
+The hooks in :class:`arbiter.core.arbitration.Arbiter` are two: it builds a :class:`Follower`
+(:func:`follower_for`, None in role ``solo``), and its ``handle`` gives each event to
+:meth:`Follower.handle` first, which returns the event's actions, or None to leave the event to
+the Arbiter (an active core's own events).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from ..wire import protocol as P
+from ..flipteam.policy import Choice
+from ..flipteam.regime import Regime
+from .events import (CommandAck, Forward, LandedState, Liveliness, MavlinkRefused, Note, Sample, StatusText,
+                     Telemetry, Tick, VehicleHeartbeat)
+from .sources import PendingStep
+from .vehicle_clock import Verdict
+
+#: own samples kept to find the one a followed message was decided on: 1.3 s at 50 Hz
+RECENT_SAMPLES = 64
+#: a sample matched to the active's within this (s) is the one it decided on: half a 50 Hz period
+TRUSTED = 0.01
+#: answers filed early (the operator's intent or setpoint before the active's decision reached us)
+EARLY_ANSWERS = 16
+_CHOICES = {(c.pi_H, c.pi_A): c for c in (Choice.of(r) for r in Regime)}
+_CHOICES.setdefault((0, 1), Choice(Regime.RETAIN, 0, 1))  # a wire pair no policy gives, kept as sent
+
+
+def follower_for(a) -> Follower | None:
+    """The Arbiter ``a``'s follower: None in role ``solo`` (no lease, as before issue 27)."""
+    return None if a.config.role == "solo" else Follower(a)
+
+
+class Follower:
+    """The lease and the followed stream of one Arbiter (see the module docstring).
+
+    ``active``: this core sends (the shell holds the lease's token while it is); ``ready``: a
+    standby that could take over now (the shell's ``arbiter/standby`` token); ``leader``: the
+    sender followed; ``takeovers``, ``yields``, ``followed``, ``foreign`` count what it did."""
+
+    def __init__(self, a):
+        c = a.config
+        self._a = a
+        self.active = c.role == "primary"
+        self.lease_key = a.keys.arbiter_active
+        self.stream = {a.keys.state, a.keys.decision, a.keys.episode}
+        self.inbox = P.Inbox(c.vehicle, max_age=c.max_age, future_tolerance=c.future_tolerance,
+                             kinds=(P.State, P.Decision, P.Episode))
+        self.samples: deque[tuple[float, int]] = deque(maxlen=RECENT_SAMPLES)  # (arrival, time_boot_ms)
+        self.early: deque = deque(maxlen=EARLY_ANSWERS)
+        self.leader: str | None = None
+        # the episode whose time base t_1 is known (from its state), and how far in time the own
+        # sample it was matched to arrived from the active's (the nearer, the surer)
+        self.based: tuple[int, float] = (0, float("inf"))
+        self.handing = False  # the lease went while a followed step awaited its answers
+        self.lease_seen = False
+        self.took_over = False
+        self.shadowed = 0  # steps resolved while following: counted as forwarded by the cycle, never sent
+        self.takeovers = self.yields = self.followed = self.foreign = 0
+
+    @property
+    def ready(self) -> bool:
+        return not self.active and self._a.estimator.initialised and self._a.phase != "lost"
+
+    def flown(self, a) -> bool:
+        """This core has sent a setpoint of its own (not one of a step it followed)."""
+        return a.cycle.counters["forwarded"] > self.shadowed
+
+    def handle(self, a, ev) -> list | None:
+        """The actions of ``ev``, or None: an active core's event for the Arbiter's own dispatch."""
+        if isinstance(ev, Liveliness) and ev.key == self.lease_key:
+            return self._lease(a, ev)
+        stream = isinstance(ev, Sample) and ev.key in self.stream
+        if self.active and not stream:
+            return None
+        failsafes = a.cycle.failsafes
+        out = self._from_stream(a, ev) if stream else self._follow(a, ev)
+        if self.handing and a.cycle.pending is None:  # the step decided there is resolved here: ours from now
+            out = out + self._take_over(a, ev.now)
+        if not self.active:  # the run's count is of the steps this core flew: a standby that has not
+            a.cycle.failsafes = failsafes  # yet heard the operator resolves its steps as failsafes
+        return out
+
+    def _follow(self, a, ev) -> list:
+        a.out = []
+        if isinstance(ev, Telemetry):
+            _telemetry(self, a, ev)
+        elif isinstance(ev, Sample):
+            self._answer(a, ev)
+        elif isinstance(ev, Liveliness):
+            a._on_liveliness(ev)  # the operator's token: its answers are awaited or not, as there
+            return self._silent(a, [x for x in a.out if isinstance(x, Note) and x.text.startswith("operator")])
+        elif isinstance(ev, Tick):
+            _tick(a, ev)
+        elif isinstance(ev, MavlinkRefused):
+            a.refused[key] = a.refused.get(key := f"mavlink/{ev.reason}", 0) + ev.count
+        elif isinstance(ev, (VehicleHeartbeat, LandedState, StatusText, CommandAck)):
+            a.offboard.on_event(ev)  # the vehicle's mode, for the diagnostics; its requests are not sent
+        # (a ResetAck: the active arbiter's reset, not ours)
+        return self._silent(a, [])
+
+    def _silent(self, a, own: list) -> list:
+        """What a following core emits: its own notes only; the cycle's actions are the active's."""
+        self.shadowed += sum(isinstance(x, Forward) and not x.resend for x in a.out)
+        a.out = own
+        return own
+
+    # ------------------------------------------------------------------ the lease
+
+    def _lease(self, a, ev: Liveliness) -> list:
+        a.out = []
+        if self.active:
+            if ev.alive and not self.took_over and not self.flown(a):
+                return self._yield(a, ev.now, "the lease is held by an active arbiter", alert=False)
+            return []  # our own token, or (split brain) another's: its stream tells (_from_stream)
+        if ev.alive:
+            self.lease_seen = True
+            return []
+        if not self.lease_seen:
+            return []  # no arbiter was ever active here: nothing to take over from
+        p = a.cycle.pending
+        if p is not None and ev.now < p.t_decided + a.sources.wait_limit():
+            # Step k was decided there, and its setpoint may have gone out before the lease did:
+            # it is resolved here as there (its answers reach us too), and not sent; the next
+            # step is ours. (Sent again, the vehicle would have two senders' setpoints for k.)
+            self.handing = True
+            return []
+        return self._take_over(a, ev.now)
+
+    def _take_over(self, a, now: float) -> list:
+        c = a.cycle
+        self.active = self.took_over = True
+        self.handing = False
+        self.takeovers += 1
+        p = c.pending
+        if p is not None and now >= p.t_decided + a.sources.wait_limit():
+            c.abort()  # its answers are long overdue (a hung active arbiter): step k is decided afresh
+        a.phase = _phase(a, c.pending is not None)
+        text = (f"failover: the lease of {self.leader or 'the active arbiter'} went; continuing episode "
+                f"{c.episode} at step {c.k}, authority {'H' if c.is_H else 'A'}")
+        a.out = [Note(text=f"FAILOVER {text}"), c.alert(now, text[:256])]
+        ms = a.clock.last_ms
+        if a.phase == "idle" and ms is not None and c.due(ms) and a.estimator.initialised:
+            a._step(now, ms, a.estimator.x_hat)  # step k is due on the last sample: decided now, not at the next
+        return a.out
+
+    def _yield(self, a, now: float, why: str, alert: bool = True) -> list:
+        """Follow from now on; ``alert``: a split brain resolved (a primary that starts beside an
+        active arbiter has nothing to tell the operator)."""
+        c = a.cycle
+        out = [Note(text=f"standby: {why}: following it, sending nothing")]
+        if alert:
+            out.append(c.alert(now, f"standby: {why}"[:256]))
+        self.active = False
+        self.lease_seen = True
+        self.yields += 1
+        if c.pending is not None:
+            c.abort()
+        a.phase = _phase(a, False)
+        return out
+
+    # ------------------------------------------------------------------ the followed stream
+
+    def _from_stream(self, a, ev: Sample) -> list:
+        a.out = []
+        msg = self.inbox.receive(ev.payload, ev.key, ev.now)
+        if isinstance(msg, P.Refusal) or msg.sender == a.outbox.sender:
+            return []
+        out = []
+        if self.active:
+            if msg.sender > a.outbox.sender:
+                self.foreign += 1  # two active arbiters: the other one yields
+                return []
+            out = self._yield(a, ev.now, f"another active arbiter ({msg.sender})")
+        if msg.sender != self.leader:
+            out.append(Note(text=f"standby: following {msg.sender}"))
+        self.leader = msg.sender
+        self.lease_seen = True  # its stream flows: an active arbiter holds the lease
+        self.followed += 1
+        if isinstance(msg, P.Decision):
+            self._decision(a, msg, ev.now)
+        elif isinstance(msg, P.State):
+            self._state(a, msg)
+        else:
+            led = a.cycle.ledger
+            if not led.results or msg.episode > led.results[-1].episode:
+                led.record(msg)
+                a.propensity.episode_ended()  # the adaptive policy's re-solve, as there
+        return self._silent(a, out)
+
+    def _align(self, a, episode: int, k: int, ms: int, now: float) -> None:
+        """Step k of the episode is the active's now: close what is open here, begin the episode."""
+        c = a.cycle
+        if c.pending is not None:
+            a._resolve(now, force=True)  # as the active did when the next step came without its answers
+            c.abort()
+        if episode != c.episode:
+            c.episode = episode - 1
+            c.begin(ms - (k - 1) * c.dt_ms)  # its time base, corrected by the state (t)
+        c.k = k
+
+    def _decision(self, a, d: P.Decision, now: float) -> None:
+        if (d.episode, d.k) <= _at(a):
+            return  # late
+        c = a.cycle
+        ms = self._sample_at(d.stamp)[0]
+        self._align(a, d.episode, d.k, ms, now)
+        c.is_H = d.authority == "H"
+        if d.p_hat is not None:
+            a.propensity.smoothed.p_hat = d.p_hat  # eq. 25 as the active has it
+        if self.based[0] == d.episode:
+            ms = c.t_k()  # the grid's: the state that follows says it exactly
+        c.pending = _pending(d, now, ms)
+        a.phase = _phase(a, True)
+        a._resolve(now)  # none of its answers is awaited here either (no operator, internal autonomy)
+        early = [m for m in self.early if (m.episode, m.k) == (d.episode, d.k)]
+        self.early = deque((m for m in self.early if (m.episode, m.k) > (d.episode, d.k)), maxlen=EARLY_ANSWERS)
+        for m in early:
+            self._file(a, m, now)
+
+    def _state(self, a, s: P.State) -> None:
+        at = _at(a)
+        if (s.episode, s.k) < at:
+            return  # late
+        c = a.cycle
+        ms, delta = self._sample_at(s.stamp)
+        if (s.episode, s.k) > at:  # its decision did not reach us
+            self._align(a, s.episode, s.k, ms, s.stamp)
+            c.is_H = s.authority == "H"
+            a.phase = _phase(a, False)
+        if s.episode != self.based[0] or delta < self.based[1] or s.k == 1 and delta <= TRUSTED:
+            # t_1: the sample of x_1 (step 1 is decided on it; a step k > 1 may be on the grid
+            # between two samples, t_k = t_1 + (k - 1) dt), or the best match so far: the samples
+            # a core reads in a burst as it starts arrive long after the active's
+            c.t0_ms, self.based = ms - round(s.t * 1000), (s.episode, delta)
+        if c.pending is not None and c.pending.k == s.k:
+            c.pending.time_boot_ms = c.t0_ms + round(s.t * 1000)  # the step's time there
+
+    def _sample_at(self, stamp: float) -> tuple[int, float]:
+        """time_boot_ms of this link's sample that arrived nearest ``stamp`` (the active's arrival
+        time of the sample it decided on: the vehicle sends both links the same sample at once),
+        and how far from it."""
+        best, ms = float("inf"), 0
+        for t, m in self.samples:
+            if abs(t - stamp) < best:
+                best, ms = abs(t - stamp), m
+        return ms, best
+
+    # ------------------------------------------------------------------ own inputs, while following
+
+    def _answer(self, a, ev: Sample) -> None:
+        """The operator's (or autonomy's) answer: filed to the followed step, as the active files it."""
+        msg = a.inbox.receive(ev.payload, ev.key, ev.now)
+        if isinstance(msg, P.Refusal):
+            return
+        if (msg.episode, msg.k) > _at(a):
+            self.early.append(msg)  # the active's decision is on its way
+            return
+        self._file(a, msg, ev.now)
+
+    def _file(self, a, msg, now: float) -> None:
+        refusal = a.cycle.answer(msg, now)
+        if refusal is not None:
+            a._refuse(refusal)
+        else:
+            a._resolve(now)
+
+
+
+def _telemetry(f: Follower, a, ev: Telemetry) -> None:
+    """A sample while following: the vehicle's clock and the Kalman filter, as the active keeps them."""
+    a.own["telemetry"] += 1
+    a.clock.t_heard = ev.now
+    if a.phase == "lost":
+        a.clock.restart()
+        a.estimator.restart()
+        a.phase = _phase(a, a.cycle.pending is not None)
+    verdict = a.clock.observe(ev.time_boot_ms)
+    if verdict is Verdict.REPEAT:
+        a.own["telemetry_repeats"] += 1
+        return
+    if verdict is Verdict.STALE:
+        a._refuse("telemetry/stale")
+        return
+    if verdict is Verdict.RESTARTED:
+        a._refuse("telemetry/time-went-back")
+        a.estimator.restart()
+        a.clock.observe(ev.time_boot_ms)
+    f.samples.append((ev.now, ev.time_boot_ms))
+    c, ms, est = a.cycle, ev.time_boot_ms, a.estimator
+    if a.phase == "idle" and c.due(ms) and ms > c.t_k() and est.initialised and a.config.estimator_rate == "telemetry":
+        est.predict_to(c.t_k(), c.u_applied)  # as the active does for its step k on the grid
+    est.take(ms, c.u_applied, ev.altitude, ev.velocity)
+
+
+def _tick(a, ev: Tick) -> None:
+    """The deadlines a following core keeps (none of them sends anything)."""
+    a.shell_stats = dict(ev.stats)
+    now, c = ev.now, a.cycle
+    if c.pending is not None and now >= c.pending.t_decided + a.sources.wait_limit():
+        a._resolve(now)
+    if a.phase == "idle" and c.resend_due(a.clock.last_ms) is not None and now >= c.resend_due(a.clock.last_ms):
+        c.t_resent = now  # nothing to send again: the active sends
+    from .arbitration import telemetry_due_since
+
+    due = telemetry_due_since(a)
+    if due is not None and now - due > a.config.telemetry_timeout:
+        a.phase = "lost"
+    if a.next_diagnostics is not None and now >= a.next_diagnostics:  # published by the active only
+        a.next_diagnostics = max(a.next_diagnostics + a.config.diagnostics_period, now)
+
+
+def _at(a) -> tuple[int, int]:
+    """(episode, k) of the last step the core knows of: pending, or the last one resolved."""
+    c = a.cycle
+    return c.episode, c.k - (c.pending is None)
+
+
+def _pending(d: P.Decision, now: float, ms: int) -> PendingStep:
+    return PendingStep(d.k, np.array(d.x_hat), _CHOICES[(d.pi_H, d.pi_A)], now, ms, list(d.x_hat))
+
+
+def _phase(a, pending: bool):
+    """The Arbiter's phase for what this core knows: a step awaiting its answers, or the next step
+    awaited (idle), or no episode yet (starting: the next sample is x_1)."""
+    from .arbitration import Phase
+
+    if pending:
+        return Phase.AWAITING
+    return Phase.IDLE if a.cycle.episode else Phase.STARTING
