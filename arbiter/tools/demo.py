@@ -260,11 +260,14 @@ def learning_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def table(rows: list[dict], summaries: bool = True) -> str:
+TITLE = ("live: the three processes on loopback; offline: the Monte Carlo of the same policy on the same x_1 and "
+         "operator draws, and on 10^4 fresh trajectories")
+
+
+def table(rows: list[dict], summaries: bool = True, title: str = TITLE) -> str:
     head = (f"{'policy':<8} {'episodes':>8} {'live J (95% CI)':>17} {'offline J':>10} {'max|dJ|':>8} "
             f"{'offline 1e4':>13} {'switches':>11} {'% human':>11}  p_hat (true p, opportunities)")
-    lines = ["live: the three processes on loopback; offline: the Monte Carlo of the same policy on the "
-             "same x_1 and operator draws, and on 10^4 fresh trajectories", head, "-" * len(head)]
+    lines = [title, head, "-" * len(head)]
     for r in rows:
         ph = ", ".join(f"{'-' if v is None else f'{v:.2f}'} ({lv:g}, {n})" for lv, v, n in r["p_hat"])
         lines.append(
@@ -359,7 +362,7 @@ def _main(argv: list[str], stop) -> int:
 
 def _flights(args, scenario, episodes: int, root: Path | None, progress, previous) -> int:
     """``--autopilot px4|ardupilot``: one whole flight per policy (arbiter/tools/flight.py), its table."""
-    from .flight import compare_flight, fly, flight_footer
+    from .flight import FLIGHT_TITLE, compare_flight, fly, flight_footer
 
     rows, flights = [], []
 
@@ -379,7 +382,7 @@ def _flights(args, scenario, episodes: int, root: Path | None, progress, previou
         print(json.dumps([{"autopilot": f.autopilot, "phases": f.phases, "pilot_steps": f.pilot_steps,
                            "replay": f.replay, "rows": r} for f, r in zip(flights, rows)], indent=1))
         return 0
-    print(table([r for rs in rows for r in rs], summaries=False))
+    print(table([r for rs in rows for r in rs], summaries=False, title=FLIGHT_TITLE))
     for f, rs in zip(flights, rows):
         policy = rs[0]["policy"].rstrip("*")
         print(f"{policy}: {f.steps} control steps in {f.seconds:.1f} s (the whole flight), "

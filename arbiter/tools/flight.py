@@ -57,6 +57,11 @@ HEARD_LINE = re.compile(r"^flipteam arbiter: MAVLink \S+: vehicle at ")  # the a
 EPISODE_LINE = re.compile(r"flipteam arbiter: episode \d+/\d+: J")  # the core's note of an episode done
 
 
+FLIGHT_TITLE = ("live: a flight of the arbiter, the operator, the vehicle and the ground station on loopback; offline: "
+                "the Monte Carlo of the same policy from each live episode's x_1 and operator draws, and on 10^4 "
+                "fresh trajectories")
+
+
 class FlightError(RuntimeError):
     """A phase of the flight did not happen in time (the message names it)."""
 
