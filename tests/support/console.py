@@ -15,6 +15,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import msgspec
 from websockets.sync.client import connect
 
 from arbiter.wire import protocol as P
@@ -223,3 +224,97 @@ def launch_chromium(playwright):
     """Debian's chromium through ``playwright`` (bench/: a script, not a test)."""
     assert Path(CHROMIUM).exists(), f"{CHROMIUM} is missing: {INSTALL}"
     return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+
+
+# The fleet view (tests/system/test_console_triage.py). A script of the tab's own, before the
+# page's: a MutationObserver that snapshots what the fleet table and the pending line show after
+# every change of the DOM (every rendering: one per WebSocket message, a task each), read from
+# the DOM, not from the page's script: [[vehicle, episode, k, attention text, silent] per row],
+# and the pending line's (person sender, seq, vehicles).
+TRIAGE_SNAPSHOTS = """(() => { window.__snaps = [];
+  const snap = () => {
+    const body = document.querySelector('#fleet tbody'), pend = document.getElementById('pending');
+    if (!body || !body.rows.length) return;
+    const rows = Array.from(body.rows).map((tr) => [tr.dataset.vehicle, tr.dataset.episode, tr.dataset.k,
+      tr.querySelector('td.attention').textContent, tr.dataset.silent === '1']);
+    window.__snaps.push({ rows, pending: [pend.dataset.sender || '', pend.dataset.seq || '', pend.dataset.vehicles || ''] });
+  };
+  new MutationObserver(snap).observe(document, { childList: true, subtree: true, characterData: true }); })();"""
+DASH = "\u2014"
+
+
+def triage_order(values: dict[str, float | None], fleet: list[str]) -> list[str]:
+    """The order the fleet view must show, written apart from the console's (triage.rank): the
+    vehicles with a value, largest first, then those without; ties in the fleet's order."""
+    valued = [v for v in fleet if values.get(v) is not None]
+    valued.sort(key=lambda v: values[v], reverse=True)  # stable: equal values keep the fleet's order
+    return valued + [v for v in fleet if values.get(v) is None]
+
+
+class FleetWatch:
+    """The decisions and the person's states of a fleet as a Zenoh session of the test's own
+    receives them (each validated by its vehicle's Inbox): ``decisions[(vehicle, episode, k)]``
+    is the published attention (None when absent), ``persons[(sender, seq)]`` the pending vehicles."""
+
+    def __init__(self, session, fleet: list[str]):
+        self.fleet = fleet
+        self.inbox = {v: P.Inbox(v, kinds=(P.Decision, P.Person)) for v in fleet}
+        self.decisions: dict[tuple[str, int, int], float | None] = {}
+        self.calling: set[tuple[str, int, int]] = set()
+        self.persons: dict[tuple[str, int], list[str]] = {}
+        self.refused: list = []
+        self._lock = threading.Lock()
+        keys = [k for v in fleet for k in (P.VehicleKeys(v).decision, P.VehicleKeys(v).person)]
+        self._subs = [session.declare_subscriber(k, self._on) for k in keys]
+
+    def _on(self, sample):
+        vehicle = P.parse_key(str(sample.key_expr))[0]
+        with self._lock:
+            msg = self.inbox[vehicle].receive(sample.payload.to_bytes(), str(sample.key_expr), time.time())
+            if isinstance(msg, P.Refusal):
+                self.refused.append((msg, self.inbox[vehicle].last_detail))
+            elif isinstance(msg, P.Decision):
+                a = msg.attention
+                self.decisions[(vehicle, msg.episode, msg.k)] = None if a is msgspec.UNSET else a
+                if msg.authority == "A" and msg.regime in ("override", "handoff"):
+                    self.calling.add((vehicle, msg.episode, msg.k))
+            else:
+                self.persons[(msg.sender, msg.seq)] = [r.vehicle for r in msg.pending]
+
+    def close(self):
+        for s in self._subs:
+            s.undeclare()
+
+
+def triage_mismatches(snaps: list[dict], watch: FleetWatch) -> list[str]:
+    """What the page showed that the published values contradict, per snapshot: a row for a
+    decision nobody published, an attention shown other than the published one (or a dash for a
+    value), an order other than :func:`triage_order`'s of the published values, a pending line
+    other than the person's state it names. Empty when every snapshot is right."""
+    bad = []
+    for i, snap in enumerate(snaps):
+        values = {}
+        for vehicle, episode, k, text, silent in snap["rows"]:
+            if episode == "":
+                values[vehicle] = None
+                continue
+            key = (vehicle, int(episode), int(k))
+            if key not in watch.decisions:
+                bad.append(f"snapshot {i}: {key} shown, never published")
+                continue
+            a = watch.decisions[key]
+            values[vehicle] = None if silent else a
+            if a is None or silent:
+                if text != DASH:
+                    bad.append(f"snapshot {i}: {key} shows {text!r}, published none")
+            elif text == DASH or abs(float(text) - a) > 0.005 + 1e-9:
+                bad.append(f"snapshot {i}: {key} shows {text!r}, published {a!r}")
+        shown = [r[0] for r in snap["rows"]]
+        if shown != triage_order(values, watch.fleet):
+            bad.append(f"snapshot {i}: order {shown}, published values {values} give {triage_order(values, watch.fleet)}")
+        sender, seq, pending = snap["pending"]
+        if sender:
+            want = watch.persons.get((sender, int(seq)))
+            if want is None or ",".join(want) != pending:
+                bad.append(f"snapshot {i}: pending {pending!r} for the person's {sender} #{seq}: {want}")
+    return bad

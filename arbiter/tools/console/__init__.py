@@ -155,6 +155,8 @@ def _main(argv: list[str], stop: threading.Event) -> int:
     for lane in st.get("vehicles", {}).values():
         for k, v in lane["zenoh_refused"].items():
             zenoh[k] = zenoh.get(k, 0) + v
+        for k, v in lane.get("person_refused", {}).items():  # the fleet's person (the fleet view)
+            zenoh[f"person {k}"] = zenoh.get(f"person {k}", 0) + v
     log(f"{PROG}: {st['counters']['pages']} pages, {answers} decisions answered, "
         f"refused {({k: v for k, v in st['refused'].items() if v}) or 0}, "
         f"{st['counters'].get('dropped', 0)} page messages dropped, zenoh refused {zenoh or 0}")

@@ -38,6 +38,7 @@ from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_threa
 from operator_sim.operator import OperatorNode
 
 from .pilot import REFUSALS, Input, Person, Select, parse
+from .triage import PersonInbox, Triage
 
 SHOWN = (P.State, P.Decision, P.Alert, P.Diagnostics, P.Episode)
 QUEUE = 512  # messages waiting for one page; the oldest are dropped beyond (a page that lags)
@@ -128,6 +129,7 @@ class ConsoleVehicle:
         self.keys = P.VehicleKeys(vehicle)
         self.person = Person(console.u_limit)
         self.inbox = _ArbiterInbox(self, SHOWN)
+        self.person_inbox = PersonInbox(self.vehicle)  # the fleet's person (triage.py), its sender pinned too
         self._inbox_lock = threading.Lock()  # the five subscribers' callbacks may run on several Zenoh threads
         self.arbiter: str | None = None  # the sender id of the arbiter shown (ConsoleVehicle.admit)
         self._t_arbiter = 0.0  # when it was last heard (unix time)
@@ -143,6 +145,8 @@ class ConsoleVehicle:
     def subscribe(self, s: zenoh.Session) -> None:
         for k in (self.keys.state, self.keys.decision, self.keys.alert, self.keys.diagnostics, self.keys.episode):
             self._subs.append(s.declare_subscriber(k, on_zenoh_thread(self._on_sample)))
+        if self.console.triage is not None:
+            self._subs.append(s.declare_subscriber(self.keys.person, on_zenoh_thread(self._on_person)))
 
     def unsubscribe(self) -> None:
         for sub in self._subs:
@@ -221,6 +225,11 @@ class ConsoleVehicle:
         if msg is None or isinstance(msg, P.Refusal):
             return  # counted by the inbox
         self.console.counters["samples"] += 1
+        triage = self.console.triage
+        if triage is not None and isinstance(msg, P.Decision):
+            triage.decision(msg, time.time())
+        elif triage is not None and isinstance(msg, P.State):
+            triage.state(msg)
         out = [{"type": msg.__struct_config__.tag, "vehicle": self.vehicle, "data": msgspec.to_builtins(msg)}]
         if isinstance(msg, P.Decision):
             # Step k's decision comes before step k's state, which says who applied u_{k-1}.
@@ -230,6 +239,17 @@ class ConsoleVehicle:
         elif isinstance(msg, P.State) and msg.k > 1:
             out.append(self._applied(msg))
         self.console.push(self, *out)
+
+    def _on_person(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        now = time.time()
+        msg = self.person_inbox.receive(sample.payload.to_bytes(), str(sample.key_expr), now)
+        if isinstance(msg, str):  # counted by the person's inbox; said once per reason
+            self._refused(f"person {msg}", self.person_inbox.last_detail)
+            return
+        self.console.counters["samples"] += 1
+        self.console.triage.person_state(msg, now)
 
     def _applied(self, state: P.State) -> dict[str, Any]:
         """Who applied u_{k-1} and what it was: alpha_k is who held authority for step k - 1; the
@@ -260,7 +280,8 @@ class ConsoleVehicle:
         return {"pilot": self.pilot is not None, "answering": node is not None,
                 "answers": self.answers + (node.stats.decisions if node is not None else 0),
                 "intents": dict(node.stats.intents) if node is not None else {},
-                "arbiter": self.arbiter, "zenoh_refused": {r: n for r, n in self.inbox.refusals.items() if n}}
+                "arbiter": self.arbiter, "zenoh_refused": {r: n for r, n in self.inbox.refusals.items() if n},
+                "person_refused": {r: n for r, n in self.person_inbox.refusals.items() if n}}
 
 
 def checked(console, page: Page, raw: str | bytes) -> Input | str | None:
@@ -287,6 +308,8 @@ class Console:
         self.model, self.target = model, float(target)
         self.u_limit, self.page_timeout = float(u_limit), float(page_timeout)
         self.log = log
+        # The fleet view (triage.py): with more than one vehicle.
+        self.triage = Triage(list(vehicles), self._push_all) if len(vehicles) > 1 else None
         self.lanes = {v: ConsoleVehicle(self, v) for v in vehicles}
         self.vehicles = list(self.lanes)
         self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
@@ -328,6 +351,21 @@ class Console:
             loop.call_soon_threadsafe(self._fanout, lane, texts)
         except RuntimeError:
             pass  # the loop is closing
+
+    def _push_all(self, message: dict[str, Any]) -> None:
+        """Queue ``message`` to every page, whatever vehicle it views (the fleet view)."""
+        loop = self.loop
+        if loop is None or not self.pages:
+            return
+        text = json.dumps(message, separators=(",", ":"))
+        try:
+            loop.call_soon_threadsafe(self._fanout_all, text)
+        except RuntimeError:
+            pass  # the loop is closing
+
+    def _fanout_all(self, text: str) -> None:
+        for page in list(self.pages):
+            self._to_page(page, text)
 
     def _fanout(self, lane: ConsoleVehicle, texts: list[str]) -> None:
         for page in list(self.pages):

@@ -6,7 +6,8 @@
   const WINDOW = 300;          // points kept per chart: 30 s at 10 Hz
   const HEARTBEAT_MS = 50;
   const $ = (id) => document.getElementById(id);
-  const st = { vehicle: null, role: "-", uLimit: 20, target: 0, hold: false, u: 0, authority: "-", decision: null };
+  const st = { vehicle: null, role: "-", uLimit: 20, target: 0, hold: false, u: 0, authority: "-", decision: null,
+    fleet: null };  // fleet: the last "fleet" message (its rows in the console's triage order, triage.py)
 
   // ---------------------------------------------------------------- charts
   const stepped = uPlot.paths.stepped({ align: 1 });
@@ -73,7 +74,50 @@
     for (const id of ["altitude", "authority", "step", "episode", "applied", "answer"]) $(id).textContent = "-";
   }
   // The fleet's selector: the page turns to another vehicle (and lets go of this one).
-  $("vehicles").addEventListener("change", (e) => { setHold(false); send({ type: "select", vehicle: e.target.value }); });
+  function turnTo(vehicle) { setHold(false); send({ type: "select", vehicle }); }
+  $("vehicles").addEventListener("change", (e) => turnTo(e.target.value));
+
+  // ---------------------------------------------------------------- the fleet view
+  // The rows come ranked by the console (triage.py's rank, the one place the order is computed):
+  // shown in the order received, never sorted here.
+  const dash = "\u2014";
+  function ago(now, t) { return `${Math.max(0, now - t).toFixed(1)} s`; }
+  function renderFleet() {
+    const m = st.fleet;
+    if (!m) return;
+    const trs = m.rows.map((r, i) => {
+      const tr = document.createElement("tr");
+      tr.dataset.vehicle = r.vehicle; tr.dataset.rank = i + 1;
+      tr.dataset.episode = r.episode === null ? "" : r.episode; tr.dataset.k = r.k === null ? "" : r.k;
+      tr.dataset.attention = r.attention === null ? "" : String(r.attention);
+      tr.dataset.calling = r.calling ? "1" : "0"; tr.dataset.silent = r.silent ? "1" : "0";
+      tr.className = (r.vehicle === st.vehicle ? "here " : "") + (r.calling ? "calling" : "");
+      const auth = r.authority === null ? "-" : r.authority + (r.pilot ? " (pilot)" : "");
+      const since = r.since === null ? "" : (r.pending !== null ? `#${r.pending}, ` : "") + ago(m.now, r.since);
+      const cells = [i < 9 ? String(i + 1) : "", r.vehicle, auth,
+        r.attention === null ? dash : r.attention.toFixed(2), r.calling ? "CALLING" : (r.silent ? "silent" : ""),
+        since, r.person === null ? dash : r.person];
+      const names = ["key", "vehicle", "authority", "attention", "calling", "since", "person"];
+      cells.forEach((c, j) => { const td = tr.insertCell(); td.textContent = c; td.className = names[j]; });
+      tr.addEventListener("click", () => { if (r.vehicle !== st.vehicle) turnTo(r.vehicle); });
+      return tr;
+    });
+    $("fleet").tBodies[0].replaceChildren(...trs);
+    const p = m.person, el = $("pending");
+    $("person").textContent = p === null ? "not heard" : `${p.person} ${p.activity}` +
+      (p.holding ? ` ${p.holding}` : "") + (p.switch_to ? ` to ${p.switch_to}` : "") +
+      (p.attending && !p.holding ? `, attending ${p.attending}` : "");
+    const pending = p === null ? [] : p.pending;
+    el.dataset.vehicles = pending.map((q) => q.vehicle).join(",");
+    el.dataset.seq = p === null ? "" : p.seq; el.dataset.sender = p === null ? "" : p.sender;
+    el.textContent = pending.length ? pending.map((q, i) => `${q.vehicle} (#${i + 1}, ${ago(m.now, q.since)}` +
+      (q.value === null ? "" : `, value ${q.value.toFixed(2)}`) + ")").join(", ") : "-";
+  }
+  // The attention switch: Enter turns to the top-ranked vehicle, 1-9 to that row's.
+  function turnToRow(i) {
+    const r = st.fleet && st.fleet.rows[i];
+    if (r && r.vehicle !== st.vehicle) turnTo(r.vehicle);
+  }
 
   function setRole(role, why) {
     st.role = role;
@@ -132,11 +176,18 @@
         sel.innerHTML = "";
         for (const v of m.vehicles) sel.add(new Option(v, v));
       }
-      sel.hidden = m.vehicles.length < 2; sel.value = m.vehicle; st.uLimit = m.u_limit; st.target = m.target;
+      sel.hidden = m.vehicles.length < 2; sel.value = m.vehicle;
+      $("fleet-view").hidden = m.vehicles.length < 2 || m.role === "playback"; st.uLimit = m.u_limit; st.target = m.target;
       $("target").textContent = m.target.toFixed(1);
       $("u").min = -m.u_limit; $("u").max = m.u_limit;
       $("playback").hidden = m.role !== "playback";
       setRole(m.role, m.why);
+      renderFleet();
+    },
+    fleet(m) {
+      if (st.fleet && m.seq <= st.fleet.seq) return;  // queued from two Zenoh threads: the latest wins
+      st.fleet = m;
+      renderFleet();
     },
     state(m) {
       const d = m.data, alt = st.target + d.x_hat[0];
@@ -212,6 +263,8 @@
     if (e.code === "Space") { e.preventDefault(); if (!e.repeat) setHold(true); }
     else if (e.code === "ArrowUp") { e.preventDefault(); setU(st.u + 0.5); }
     else if (e.code === "ArrowDown") { e.preventDefault(); setU(st.u - 0.5); }
+    else if (e.key === "Enter" && st.fleet) { e.preventDefault(); turnToRow(0); }
+    else if (e.key >= "1" && e.key <= "9" && e.key.length === 1 && st.fleet) { e.preventDefault(); turnToRow(Number(e.key) - 1); }
   });
   document.addEventListener("keyup", (e) => { if (e.code === "Space") { e.preventDefault(); setHold(false); } });
   // A key held while the page loses focus never sees its keyup: letting go is the safe reading.
