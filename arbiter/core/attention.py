@@ -24,6 +24,11 @@ it through Zenoh, never through memory. A copy older than the Inbox's ``max_age`
   that one first). Under H, the step asks to hand back (the (1, 1) handoff of eq. 4: the person's
   release) when another vehicle's pending call has a larger value than keeping the person here.
 
+The propensity is learnt per context (issue 15's learner and eq. 24's counts): an override
+opportunity met while the person is busy elsewhere is the busy context, where the person cannot come
+(p = 0, :func:`arbiter.flipteam.person.propensity`): it is counted apart (``busy_calls``), not as
+evidence of p_k, which p_hat estimates in the free context only.
+
 The value (:func:`arbiter.flipteam.person.request`'s ``value``, from Theorem 1's tables at x_hat_k,
 eqs. 11 and 13, against autonomy to the end): under A, the expected cost a takeover now saves;
 under H, the cost keeping the person saves against releasing to autonomy for good. Only the table
@@ -60,6 +65,7 @@ class Attention:
         self.t_heard: float | None = None
         self.retained = 0  # calls not made: the person busy elsewhere or going to a larger value
         self.handed_back = 0  # steps under H that asked to hand back for a larger value elsewhere
+        self.busy_calls = 0  # override opportunities met while the person was busy elsewhere (.step)
 
     def hear(self, msg: P.Person, now: float) -> None:
         self.person, self.t_heard = msg, now

@@ -283,6 +283,9 @@ class StepCycle:
         if not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is None and self.offboard is not None \
                 and self.offboard.active and not next_H:
             self.rc_opportunity = k  # the safety pilot's answer is the next step's mode (_pilot)
+        elif not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is not None \
+                and self.attention is not None and not self.attention.may_take(now):
+            self.attention.busy_calls += 1  # the busy context: p = 0 there (eq. 4 conditioned), no evidence of p_k
         elif not self.is_H and choice.regime is Regime.OVERRIDE and p.intent is not None:
             a.opportunity(k, bool(pi_H))
             if self.propensity.observe(k, bool(pi_H)):

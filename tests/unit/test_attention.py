@@ -123,3 +123,25 @@ def test_a_run_with_the_persons_state_replays_identically(tmp_path):
         if i == 10:
             events.append(person_sample(T0 + 1.05, "flying", holding="v2"))
     assert_replays_identically(tmp_path, core, events)
+
+
+def test_an_opportunity_met_while_the_person_is_busy_elsewhere_is_not_evidence_of_p():
+    """The propensity per context: under blind, the optimal policy's override opportunity at step 15
+    (x = (1, 1)) unanswered because the person flies v2 is counted apart, not as an override not
+    exercised; with the person free, the same unanswered opportunity is eq. 24's evidence."""
+    counts = {}
+    for busy in (True, False):
+        core = core_of("blind", policy="optimal")
+        out = first_step(core, [person_sample(T0 + 0.005, "flying", holding="v2") if busy else person_sample(T0 + 0.005)],
+                         altitude=11.0, velocity=1.0)
+        for i in range(1, 20):
+            now = T0 + 0.01 + i * 0.1
+            for d in decisions(out):
+                core.handle(Sample(now=now - 0.05, key=P.key("v1", "operator/intent"), payload=P.encode(
+                    OPERATOR.make(P.Intent, k=d.k, episode=1, stamp=now - 0.05, intent="idle", pi_H=0))))
+            if i % 5 == 0:
+                core.handle(person_sample(now - 0.02, "flying", holding="v2") if busy else person_sample(now - 0.02))
+            out = core.handle(Telemetry(now=now, time_boot_ms=i * 100, altitude=11.0, velocity=1.0))
+        counts[busy] = (core.propensity.counts.N.sum(), core.cycle.attention.busy_calls)
+    assert counts[False][0] >= 1 and counts[False][1] == 0, counts
+    assert counts[True] == (0, counts[False][0]), counts
