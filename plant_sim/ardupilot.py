@@ -1,7 +1,7 @@
 """ArduPilot Copter as a companion computer sees it: a pure, sans-I/O state machine (issue 25 §1).
 
 Same style and records as plant_sim/px4.py (``now`` is sim time; every call returns what to send);
-not wired into the vehicle shell yet. The rules, each from the source named (ArduPilot/ardupilot):
+plant_sim/emulated.py is its shell (``flipteam plant --autopilot ardupilot``). The rules, each from the source named (ArduPilot/ardupilot):
 
 - custom_mode is the Copter mode number (ArduCopter/mode.h); DO_SET_MODE (param1 with
   MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 the number) and SET_MODE are ACKed ACCEPTED or FAILED,

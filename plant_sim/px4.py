@@ -2,8 +2,8 @@
 
 In plant_sim/autopilot.py's style: every input is a method call carrying ``now`` (sim time, s; the
 shell scales the wall clock when accelerated) and returns the records to send (arbiter/io/autopilots.py's
-Heartbeat, CommandAck, StatusText, ExtendedSysState, SysStatus, and :class:`Sample`). Not wired into
-the vehicle shell yet.
+Heartbeat, CommandAck, StatusText, ExtendedSysState, SysStatus, and :class:`Sample`); plant_sim/emulated.py is its
+shell (``flipteam plant --autopilot px4``).
 
 The rules, each from the source named (PX4-Autopilot, src/modules/commander/ unless said):
 
