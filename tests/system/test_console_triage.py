@@ -17,6 +17,8 @@ import random
 import socket
 import time
 
+import pytest
+
 from arbiter.io.zenoh_session import ZenohOptions, session
 from arbiter.tools.console.triage import SILENT, Triage, rank
 from arbiter.tools.processes import Child, free_port
@@ -27,8 +29,6 @@ from tests.support.stack import wait_until
 from tests.system.test_console_browser import browser  # noqa: F401 - the module's chromium, or a NoBrowser
 
 DEADLINE = 60.0
-# As tests/system/test_console_browser.py: a generous page timeout and operator timeout on a loaded host.
-ARBITER = ("--policy", "theorem", "--operator-timeout", "2")
 # The top row when a key goes down, read by a listener of the test's own registered before the
 # page's (the page turns to the row it shows, and the order moves at every decision).
 KEYS = """(() => { window.__keys = []; document.addEventListener('keydown', (e) => {
@@ -233,19 +233,27 @@ def test_the_persons_state_from_zenoh_is_validated_counted_and_said_once(browser
         sim.close()
 
 
-def test_live_the_fleet_views_order_matches_the_published_values_at_every_decision(tmp_path, browser):
-    """``flipteam arbiter --fleet 3`` (theorem policy), a plant each on the wall clock, and
-    ``flipteam operator --fleet 3 --people 1`` answering: over 200 decisions of each vehicle the
-    page's order is, at every decision, the order of the values the arbiters published (today:
-    the fleet's order while they publish none), each row's attention the published one, the
-    pending calls the person's queue; Enter turns the page to the top row's vehicle."""
+# The theorem policy publishes no value of attention (no tables): the view ranks by the fleet's
+# order; the optimal policy with the person aware (arbiter/core/attention.py) publishes one at every step.
+LIVE = {"no-attention": ("--policy", "theorem", "--person", "none"),
+        "attention": ("--policy", "optimal", "--person", "aware")}
+
+
+@pytest.mark.parametrize("arbiter", list(LIVE))
+def test_live_the_fleet_views_order_matches_the_published_values_at_every_decision(tmp_path, browser, arbiter):
+    """``flipteam arbiter --fleet 3``, a plant each on the wall clock, and ``flipteam operator
+    --fleet 3 --people 1`` answering: over 200 decisions of each vehicle the page's order is, at
+    every decision, the order of the values the arbiters published (the fleet's order where they
+    publish none), each row's attention the published one, the pending calls the person's queue;
+    Enter turns the page to the top row's vehicle."""
     if isinstance(browser, NoBrowser):
         browser.new_context()
     fleet = ["v1", "v2", "v3"]
     # Peers connected to the arbiter's listener do not route to each other (docs/console.md): the
     # console and the test's session listen too, and the person connects to all three.
     mine, console = (f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}" for _ in range(2))
-    cs = ConsoleStack(tmp_path, "--page-timeout", "1", "--listen", console, arbiter_args=ARBITER, fleet=3)
+    cs = ConsoleStack(tmp_path, "--page-timeout", "1", "--listen", console, fleet=3,
+                      arbiter_args=(*LIVE[arbiter], "--operator-timeout", "2"))
     op = ctx = None
     try:
         with session(ZenohOptions(mode="peer", connect=(cs.stack.endpoint,), listen=(mine,))) as s:
@@ -278,6 +286,11 @@ def test_live_the_fleet_views_order_matches_the_published_values_at_every_decisi
                 published = {(e, k) for w, e, k in watch.decisions if w == v and mine[0] <= (e, k) <= mine[-1]}
                 assert published == set(mine), (v, sorted(published - set(mine))[:5])
             attention = sum(a is not None for a in watch.decisions.values())
+            if arbiter == "attention":  # values published, and an order they changed shown
+                assert attention == len(watch.decisions), (attention, len(watch.decisions))
+                assert any([r[0] for r in sn["rows"]] != fleet for sn in snaps)
+            else:
+                assert attention == 0
             print(f"{len(snaps)} renderings, {len(shown)} decisions shown, {attention} with an attention value, "
                   f"{sum(bool(sn['pending'][2]) for sn in snaps)} with a pending call")
             rows = _press(pg, "Enter")
