@@ -29,7 +29,13 @@ vehicles step together: k = 1..L. At each step k:
    alpha_{k+1} of every vehicle. :func:`advance` raises :class:`InvariantError` if after has
    authority H on two vehicles, or if a vehicle was taken that the person could not take
    (:meth:`PersonState.can_take`); :func:`check_invariant` checks one step's authorities alone.
-   The live core refuses a takeover intent of vehicle j unless ``may_take(person, board, j, k)``.
+   ``may_take(person, board, j, k)`` is the check a takeover intent of vehicle j must pass
+   before it is granted (the live core's, once wired).
+
+k is the fleet's common step (``ready_at`` counts in it). A live fleet whose vehicles do not
+step in lockstep can use any common count of dt-steps for k (the switch time is S of them), and
+the latest request of each vehicle as its board entry; what a vehicle decides is then a pure
+function of that board and the person state, as here.
 
 The person's model
 ------------------
