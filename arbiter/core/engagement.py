@@ -88,9 +88,6 @@ flies (the wiki's "Copter Commands in Guided Mode"); not engaged until the lande
 PX4: OFFBOARD (R1, R3, R4), then arm: PX4 takes off on an upward acceleration setpoint in OFFBOARD (the
 step's first setpoints must climb). Arming and take-off are confirmed from HEARTBEAT's armed bit and the
 landed state, retried as R4, and refused as alerts ``arm-refused`` / ``takeoff-refused``.
-
-:func:`prediction_horizon_ms` is the pure helper for steps on the arbiter's own 0.1 s grid at any
-telemetry rate: how far the Kalman filter predicts from its last update to the grid time t_k.
 """
 
 from __future__ import annotations
@@ -234,14 +231,6 @@ class Attempts:
 
     def reset(self) -> None:
         self.n, self.t_sent, self.t_next, self.reason = 0, None, None, ""
-
-
-def prediction_horizon_ms(t_update_ms: int, t0_ms: int, k: int, dt_ms: int) -> int:
-    """Step k on the arbiter's own grid, t_k = t0 + (k - 1) dt (vehicle boot ms, integers: exact in a
-    replay), at any telemetry rate and phase: how far the Kalman filter predicts from its last update
-    (the last sample's time_boot_ms) to t_k. Never negative: a sample already past t_k (jitter) is not
-    predicted back; its estimate stands for t_k (the step's x_hat is then at most one sample newer)."""
-    return max(0, t0_ms + (k - 1) * dt_ms - t_update_ms)
 
 
 class Launch:

@@ -10,8 +10,7 @@ from hypothesis import given, settings, strategies as st
 
 from arbiter.core.engagement import (ARDUPILOT, CMD_ARM, CMD_DO_SET_MODE, CMD_NAV_TAKEOFF, CMD_SET_MODE,
                                      GENERIC, IN_AIR, ON_GROUND, PILOT_TEXT, PX4, TAKEOFF, ArmRequest,
-                                     Engagement, EngagementConfig, ModeRequest, Notice, Status, TakeoffRequest,
-                                     prediction_horizon_ms)
+                                     Engagement, EngagementConfig, ModeRequest, Notice, Status, TakeoffRequest)
 
 ACCEPTED, TEMPORARILY_REJECTED, DENIED = 0, 1, 2
 OB = {PX4: "OFFBOARD", ARDUPILOT: "GUIDED"}
@@ -409,11 +408,3 @@ def test_the_same_inputs_give_the_same_outputs(config, kind, seq):
             assert outs[-1][3] is None or outs[-1][3] > now  # never a deadline past: the loop would spin
         runs.append(outs)
     assert runs[0] == runs[1]
-
-
-def test_prediction_horizon_on_the_grid():
-    # t0 = 1000 ms, dt = 100 ms: t_3 = 1200 ms
-    assert prediction_horizon_ms(1180, 1000, 3, 100) == 20  # a 50 Hz sample 20 ms before the grid time
-    assert prediction_horizon_ms(1133, 1000, 3, 100) == 67  # a 30 Hz sample, another phase
-    assert prediction_horizon_ms(1200, 1000, 3, 100) == 0
-    assert prediction_horizon_ms(1207, 1000, 3, 100) == 0  # jitter past t_k: not predicted back
