@@ -56,11 +56,11 @@ class FleetRun:
 
     def summary(self) -> dict:
         """The CLI's figures: the mean J per vehicle-episode and its 95 % half-width (the
-        episodes are the independent samples: the fleet's mean per episode), the means of the
-        switches, the share under H and the contention per vehicle-episode."""
+        episodes are the independent samples: the fleet's mean per episode; None for one episode),
+        the means of the switches, the share under H and the contention per vehicle-episode."""
         per_episode = self.cost.mean(axis=1)
         T = len(per_episode)
-        ci = Z95 * float(per_episode.std(ddof=1)) / np.sqrt(T) if T > 1 else float("nan")
+        ci = Z95 * float(per_episode.std(ddof=1)) / np.sqrt(T) if T > 1 else None
         return {"J": float(per_episode.mean()), "ci": ci, "switches": float(self.switches.mean()),
                 "human_share": float(self.human.mean()), "contention": float(self.contention.mean())}
 
@@ -387,7 +387,8 @@ def fleet_table(runs: dict[str, FleetRun], conditions: str) -> str:
     lines = [conditions, head, "-" * len(head)]
     for name, run in runs.items():
         m = run.summary()
-        lines.append(f"{name:<8} {m['J']:8.2f} {'±' + format(m['ci'], '.2f'):>8} {m['switches']:8.2f} "
+        ci = "n/a" if m["ci"] is None else "±" + format(m["ci"], ".2f")
+        lines.append(f"{name:<8} {m['J']:8.2f} {ci:>8} {m['switches']:8.2f} "
                      f"{m['human_share'] * 100:6.1f}% {m['contention']:10.2f}")
     lines.append("per vehicle-episode; ideal: a person per vehicle (a lower bound); blind: today's policy, one "
                  "person; aware: the person-aware rule; optimal: the exact fleet optimum (N = 2, small L); "

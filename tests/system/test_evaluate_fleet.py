@@ -92,3 +92,10 @@ def test_ideal_is_a_lower_bound_in_the_mean():
     for name in ("blind", "aware"):
         assert out["ideal"]["J"] + out["ideal"]["ci"] < out[name]["J"] - out[name]["ci"]
     assert np.isfinite([m["ci"] for m in out.values()]).all()
+
+
+def test_one_episode_has_no_interval():
+    r = run("--vehicles", "2", "--people", "1", "--trajectories", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    assert all(m["ci"] is None for m in json.loads(r.stdout)["policies"].values())  # strict JSON: null, not NaN
+    assert "n/a" in run("--vehicles", "2", "--people", "1", "--trajectories", "1").stdout
