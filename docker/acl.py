@@ -13,7 +13,9 @@ dictionary must hold, and one monitor identity for every vehicle:
 - ``arbiter-<v>``: publishes ``flipteam/<v>/{state,decision,alert,episode,diagnostics}``, holds the
   token ``flipteam/<v>/arbiter/alive``, receives ``flipteam/<v>/operator/**``,
   ``flipteam/<v>/autonomy/**``, the person's state ``flipteam/<v>/person`` and the operator's
-  liveliness token;
+  liveliness token; and, for a standby arbiter (the same identity, issue 27), holds
+  ``.../arbiter/active`` (the lease) and ``.../arbiter/standby``, watches and queries the lease, and
+  receives the active arbiter's ``state``, ``decision`` and ``episode``;
 - ``operator-<v>``: publishes ``flipteam/<v>/operator/**`` (intent, setpoint), holds the token
   ``flipteam/<v>/operator/alive``, receives what the arbiter publishes and its token;
 - ``autonomy-<v>``: publishes ``flipteam/<v>/autonomy/**`` (the arbiter's ``--autonomy external``),
@@ -38,6 +40,7 @@ import re
 import sys
 
 ARBITER_OUT = ("state", "decision", "alert", "episode", "diagnostics")
+FOLLOWED = ("state", "decision", "episode")  # what a standby arbiter follows of the active's
 VEHICLE_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
@@ -61,6 +64,13 @@ def vehicle_rules(v: str) -> tuple[list[dict], list[dict], list[dict]]:
         _rule(f"{v}-arbiter-receive", "egress", ["put"], [f"{root}/operator/**", f"{root}/autonomy/**",
                                                             f"{root}/person"]),
         _rule(f"{v}-operator-token-to-arbiter", "egress", ["liveliness_token"], [f"{root}/operator/alive"]),
+        # the standby arbiter (issue 27): the lease and its own token, the active arbiter's stream followed
+        _rule(f"{v}-arbiter-lease", "ingress", ["liveliness_token"], [f"{root}/arbiter/active", f"{root}/arbiter/standby"]),
+        _rule(f"{v}-arbiter-follow", "ingress", ["declare_subscriber"], [f"{root}/{c}" for c in FOLLOWED]),
+        _rule(f"{v}-arbiter-watch-lease", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+              [f"{root}/arbiter/active"]),
+        _rule(f"{v}-arbiter-followed", "egress", ["put"], [f"{root}/{c}" for c in FOLLOWED]),
+        _rule(f"{v}-lease-to-arbiter", "egress", ["liveliness_token"], [f"{root}/arbiter/active"]),
         # operator
         _rule(f"{v}-operator-publish", "ingress", ["put"], [f"{root}/operator/**"]),
         _rule(f"{v}-operator-token", "ingress", ["liveliness_token"], [f"{root}/operator/alive"]),
@@ -78,7 +88,9 @@ def vehicle_rules(v: str) -> tuple[list[dict], list[dict], list[dict]]:
     policies = [
         {"id": f"arbiter-{v}", "subjects": [f"arbiter-{v}"],
          "rules": [f"{v}-learn-subscribers", f"{v}-arbiter-publish", f"{v}-arbiter-token", f"{v}-arbiter-subscribe",
-                   f"{v}-arbiter-watch-operator", f"{v}-arbiter-receive", f"{v}-operator-token-to-arbiter"]},
+                   f"{v}-arbiter-watch-operator", f"{v}-arbiter-receive", f"{v}-operator-token-to-arbiter",
+                   f"{v}-arbiter-lease", f"{v}-arbiter-follow", f"{v}-arbiter-watch-lease", f"{v}-arbiter-followed",
+                   f"{v}-lease-to-arbiter"]},
         {"id": f"operator-{v}", "subjects": [f"operator-{v}"],
          "rules": [f"{v}-learn-subscribers", f"{v}-operator-publish", f"{v}-operator-token",
                    f"{v}-operator-subscribe", f"{v}-operator-watch-arbiter", f"{v}-operator-receive",

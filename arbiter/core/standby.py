@@ -30,9 +30,11 @@ step warm, from its own link and from the active's stream:
 - the active's ``episode`` summaries: the ledger of the episodes closed.
 
 On takeover the core continues the same episode at the same k, with the same authority and
-counts: a step decided there and not yet resolved is resolved here (the operator's answer is
-filed already, or comes), and its setpoint is the first this core sends; else the next step is
-decided at its sample. A takeover is a log line (``FAILOVER``) and an alert on Zenoh.
+counts. A step decided there whose answers were still awaited when the lease went may have been
+sent already (its setpoint goes out the moment its answer comes, and the lease goes after): it is
+resolved here as there, and not sent, and the core takes over once it is (within the operator's
+timeout). If step k is due on the last sample, it is decided at once; else at its sample. A
+takeover is a log line (``FAILOVER``) and an alert on Zenoh (``failover: ...``).
 
 Two active arbiters (both started at once, or a partition healed): each sees the other's stream;
 the one whose sender id is the greater yields (an alert, then it follows). Two primaries started

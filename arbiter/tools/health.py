@@ -4,7 +4,9 @@ A process being alive says little: what matters is that the router admits sessio
 arbiter and the operator hold their liveliness tokens (``flipteam/<vehicle>/arbiter/alive``,
 ``.../operator/alive``), and that telemetry flows (the arbiter publishes ``.../state``). The probe
 opens a client session to ``--connect``, then checks each ``--alive KEY`` has a token and each
-``--sample KEY`` receives a put within ``--within`` seconds. It imports neither numpy nor the
+``--sample KEY`` receives a put within ``--within`` seconds. ``--failover VEHICLE`` (issue 27):
+an arbiter holds the vehicle's lease (``.../arbiter/active``) and a warm standby is ready to take
+over (``.../arbiter/standby``): unhealthy while one of the two is down. It imports neither numpy nor the
 mathematics (starts in ~0.1 s), so a fleet's healthchecks stay cheap.
 
 Exit status: 0 healthy; 1 unhealthy, with one line on stderr saying which check failed; 2 bad flags.
@@ -31,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a liveliness token that must exist, e.g. flipteam/v1/arbiter/alive (repeatable)")
     ap.add_argument("--sample", action="append", default=[], metavar="KEY",
                     help="a key expression that must receive a put within --within s (repeatable)")
+    ap.add_argument("--failover", action="append", default=[], metavar="VEHICLE",
+                    help="the vehicle has an active arbiter (flipteam/VEHICLE/arbiter/active) and a ready "
+                         "standby (flipteam/VEHICLE/arbiter/standby) (repeatable)")
     ap.add_argument("--within", type=positive, default=3.0, metavar="S",
                     help="how long to wait for each token or sample (default 3 s)")
     return ap
@@ -73,7 +78,14 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str], stop) -> int:
     t0 = time.monotonic()
     args = build_parser().parse_args(argv)
-    reason = probe(args.connect, alive=args.alive, sample=args.sample, within=args.within, auth_file=args.auth_file)
+    from ..wire.protocol import VehicleKeys
+
+    try:
+        pairs = [k for v in args.failover for k in (VehicleKeys(v).arbiter_active, VehicleKeys(v).arbiter_standby)]
+    except ValueError as exc:
+        print(f"{PROG}: error: --failover: {exc}", file=sys.stderr)
+        return 2
+    reason = probe(args.connect, alive=[*args.alive, *pairs], sample=args.sample, within=args.within, auth_file=args.auth_file)
     if reason is not None:
         print(f"{PROG}: unhealthy: {reason}", file=sys.stderr)
         return 1
