@@ -43,6 +43,8 @@ not equal the offline fleet evaluation episode by episode (docs/mathematics.md).
 
 from __future__ import annotations
 
+import msgspec
+
 from ..flipteam.person import Autonomy, PersonState, request
 from ..flipteam.policy import Choice, TablePolicy
 from ..flipteam.regime import Regime
@@ -81,6 +83,13 @@ class Attention:
         another vehicle (an unknown person: no constraint from here)."""
         person = self.current(now)
         return person is None or not person.busy_elsewhere(self.vehicle)
+
+    def filed(self, intent: P.Intent, now: float) -> P.Intent:
+        """The intent to file under A: a takeover the person cannot make (:meth:`may_take`) becomes
+        an idle answer (never H on two vehicles of one person; the step goes on under its policy)."""
+        if not intent.pi_H or self.may_take(now):
+            return intent
+        return msgspec.structs.replace(intent, intent="idle", pi_H=0, spontaneous=False)
 
     def step(self, policy, k: int, x, authority: str, choice: Choice, now: float) -> tuple[Choice, float | None]:
         """Step k's (choice, value of attention): the value None without the tables; the choice

@@ -40,6 +40,13 @@ REGIME_LABELS = {r: r.label for r in Regime}  # the wire's names, looked up at e
 STEP_COUNTERS = ("steps", "forwarded", "resent", "held", "clipped", "decisions", "alerts")
 
 
+def episode_line(e: P.Episode, episodes: int | None) -> str:
+    """The episode's line for the log (the core's Note: the service writes it, composes none)."""
+    total = f"/{episodes}" if episodes else ""
+    return (f"episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, {100 * e.human_fraction:.0f} % "
+            f"human, p_hat = {e.p_hat:.3f}" + (f", {e.failsafes} failsafes" if e.failsafes else ""))
+
+
 class StepCycle:
     """The steps of the current episode: ``episode`` (1-based, 0 before the first), ``k``,
     alpha_k (``is_H``), the ``pending`` step, the last setpoint forwarded, and the ``ledger`` of
@@ -117,12 +124,8 @@ class StepCycle:
         e = self.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now,
                              policy=self.policy_name, p_hat=self.propensity.p_hat, **self.account.close(x, self.is_H))
         self.ledger.record(e)
-        total = f"/{self.episodes}" if self.episodes else ""
-        actions: list[Action] = [
-            Publish(key=self.outbox.keys.episode, payload=P.encode(e)),
-            Note(text=f"episode {e.episode}{total}: J = {e.J:.3f}, {e.switches} switches, "
-                      f"{100 * e.human_fraction:.0f} % human, p_hat = {e.p_hat:.3f}"
-                      + (f", {e.failsafes} failsafes" if e.failsafes else ""))]
+        actions: list[Action] = [Publish(key=self.outbox.keys.episode, payload=P.encode(e)),
+                                 Note(text=episode_line(e, self.episodes))]
         if self.propensity.episode_ended():
             actions.append(Note(text=f"adaptive: re-solved on p_hat after {self.ledger.episodes_done} episodes"))
         return actions
@@ -211,12 +214,8 @@ class StepCycle:
             return "step/second-answer"
         if msg.intent == "release" and not self.is_H:
             return "step/release-without-authority"  # nothing to let go under A
-        if msg.pi_H and not self.is_H and self.attention is not None and not self.attention.may_take(now):
-            # the person holds or goes to another vehicle: never H on two (.attention); the step goes on
-            p.intent = msgspec.structs.replace(msg, intent="idle", pi_H=0, spontaneous=False)
-            return BUSY_ELSEWHERE
-        p.intent = msg
-        return None
+        p.intent = msg if self.attention is None or self.is_H else self.attention.filed(msg, now)
+        return None if p.intent is msg else BUSY_ELSEWHERE
 
     def resolve(self, now: float, force: bool = False) -> list[Action] | None:
         """Finish the pending step if its answers are in, or can no longer come (timeouts,
