@@ -290,9 +290,16 @@ def triage_mismatches(snaps: list[dict], watch: FleetWatch) -> list[str]:
     """What the page showed that the published values contradict, per snapshot: a row for a
     decision nobody published, an attention shown other than the published one (or a dash for a
     value), an order other than :func:`triage_order`'s of the published values, a pending line
-    other than the person's state it names. Empty when every snapshot is right."""
+    other than the person's state it names, or two decisions new in one rendering (the view is
+    rendered at every decision: one at a time). Empty when every snapshot is right."""
     bad = []
+    seen: dict[str, tuple] = {}
     for i, snap in enumerate(snaps):
+        now = {r[0]: (r[1], r[2]) for r in snap["rows"]}
+        new = sorted(v for v, ek in now.items() if v in seen and seen[v] != ek)
+        if len(new) > 1:
+            bad.append(f"snapshot {i}: decisions of {new} new in one rendering")
+        seen = now
         values = {}
         for vehicle, episode, k, text, silent in snap["rows"]:
             if episode == "":
