@@ -83,11 +83,15 @@ def test_triage_rows_calls_the_persons_queue_and_a_silent_arbiter():
     assert len(sent) == n + 1
     rows = {r["vehicle"]: r for r in sent[-1]["rows"]}
     assert rows["v1"]["person"] == "flying" and rows["v3"]["pending"] == 1 and rows["v3"]["since"] == 99.5
+    out_state = out["v3"].make(P.State, k=1, episode=1, stamp=100.2, authority="H", x_hat=[0.0, 0.0], t=0.1,
+                               source="pilot")
+    t.state(out_state)  # the safety pilot holds v3: shown at the next message
     # v1's arbiter silent for longer than SILENT: its value no longer ranks it.
     t.decision(_decision(out["v2"], 4, attention=0.5), 100.2 + SILENT + 0.1)
     m = sent[-1]
     assert [r["vehicle"] for r in m["rows"]] == ["v2", "v1", "v3"] and m["rows"][1]["silent"]
     assert m["rows"][1]["attention"] is None and m["person"] is None  # the person too is not heard
+    assert m["rows"][2]["pilot"] and not m["rows"][0]["pilot"]
 
 
 # ---------------------------------------------------------------- in the browser
@@ -185,6 +189,8 @@ def test_the_fleet_view_shows_the_published_order_and_enter_turns_to_the_top(bro
             rows = _press(pg, "3")
             wait_until(lambda: pg.text_content("#vehicle") == rows[2] and con.lane(rows[2])["pilot"], DEADLINE,
                        f"the page on {rows[2]}")
+            pg.click("#fleet tbody tr:nth-child(1)")
+            wait_until(lambda: pg.text_content("#vehicle") == final[0], DEADLINE, "the click on the first row")
             watch.close()
     finally:
         if ctx is not None:
