@@ -45,20 +45,19 @@ def median_time(fn, repeat: int = 5):
 def spread(values, fmt: str = "{:.0f}", unit: str = "") -> str:
     """``median M (min..max over N runs)``: a figure of several runs with how much the runs differed
     (on a shared host one run says little)."""
+    if not len(values):
+        return "-"
+    return f"median {median_range(values, fmt, unit, unit)[:-1]} over {len(values)} runs)"
+
+
+def median_range(values, fmt: str = "{:.0f}", unit: str = "", max_unit: str = "") -> str:
+    """``M (min..max)`` (``unit`` after the median, ``max_unit`` after the max): one figure over the
+    rounds, ``-`` if none."""
     v = sorted(values)
     if not v:
         return "-"
     f = fmt.format
-    return f"median {f(statistics.median(v))}{unit} ({f(v[0])}..{f(v[-1])}{unit} over {len(v)} runs)"
-
-
-def median_range(values, fmt: str = "{:.0f}", unit: str = "") -> str:
-    """``M (min..max)`` (``unit`` after the median): one figure over the rounds, ``-`` if none."""
-    v = sorted(values)
-    if not v:
-        return "-"
-    f = fmt.format
-    return f"{f(statistics.median(v))}{unit} ({f(v[0])}..{f(v[-1])})"
+    return f"{f(statistics.median(v))}{unit} ({f(v[0])}..{f(v[-1])}{max_unit})"
 
 
 def conditions() -> str:

@@ -97,6 +97,11 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, starts: 
     from arbiter.io.mavlink import SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram, split_frames
     from bench.mavlink_rx import telemetry_datagram
 
+    # the generic vehicle's 1 Hz HEARTBEAT (offboard, active), its own datagram as plant_sim sends it: an
+    # arbiter on --autopilot auto (the default since issue 25) steps only once it has heard one
+    tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    heartbeat = tx.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 137, 1,
+                                    mavlink.MAV_STATE_ACTIVE).pack(tx)
     ep = select.epoll()
     vehicles, by_fd = [], {}
     for i in range(n):
@@ -165,6 +170,8 @@ def run_vehicles(n: int, base_port: int, seconds: float, warmup: float, starts: 
                 v["answered"] = {k for k in v["answered"] if k in v["sent"]}
                 v["sent"][ms] = (time.time(), measuring)
             try:
+                if ms % 1000 == 0:  # before the sample: the first one is then step 1 (ms 0, the bench's grid)
+                    v["sock"].sendto(heartbeat, v["dest"])
                 v["sock"].sendto(frame, v["dest"])
             except OSError:
                 pass
@@ -375,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     sizes = [int(v) for v in args.vehicles.split(",")]
     trees = [None] if args.baseline is None else [None, os.path.abspath(args.baseline)]
-    print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames), "
+    print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames) and a 1 Hz HEARTBEAT, "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
           f"measured after {args.warmup:g} s; vehicle i's first sample at i/N of {' then of '.join(STARTS[k] for k in starts)}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, {'through a Zenoh router (all clients of it)' if args.router else 'operators connected to the arbiters as Zenoh peers'}, {' then '.join(str(Steal(f)) for f in steals)}, {'arbiter flags ' + ' '.join(args.arbiter_flag) + ', ' if args.arbiter_flag else ''}Kalman filter at the {args.estimator_rate} rate; "
           f"{args.repeat} round(s) of the sizes{'' if args.baseline is None else f', in each round this checkout (this) then {trees[1]} (base)'}; "

@@ -24,7 +24,7 @@ from pathlib import Path
 import tempfile
 
 from arbiter.io.mavlink import mavlink
-from bench.common import HostLoad, Stack, conditions, spread, stats
+from bench.common import HostLoad, Stack, conditions, rounds_in_order, spread, stats
 
 SOURCES = 50_000
 SETPOINT = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
@@ -129,8 +129,8 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             time.sleep(0.1)
         time.sleep(3.0)  # reset done, setpoints flowing
-        for r in range(2 * args.rounds):
-            kind = ("quiet", "flood")[r % 2]
+        kinds = [k for _, order in rounds_in_order(args.rounds, ("quiet", "flood")) for k in order]
+        for r, kind in enumerate(kinds):
             heard_before = flood.heard()  # the quiet time before (late frames of the last round)
             if kind == "flood":
                 flood.on.set()

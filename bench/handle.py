@@ -66,6 +66,7 @@ def worker(directories: list[str], repeat: int, check: bool = True) -> dict:
     """Replay each recording ``repeat`` times through a fresh core; ``{kind: [ns, ...]}`` and where
     ``arbiter`` was imported from. Only the recording's reader and ``build_core`` are used, so that
     the core of another revision can be timed by the same code. ``check``: the actions must be the recorded ones
+    (:func:`_decided`: the notes apart)
     (not under valgrind, whose floating point differs from the CPU's in the last bit: numpy's
     products use fused multiply-adds)."""
     import msgspec
@@ -101,9 +102,15 @@ def worker(directories: list[str], repeat: int, check: bool = True) -> dict:
                 times[kind].append(t1 - t0)
                 got.append(actions)
             for rec, g, w in zip(records, got, wanted):  # outside the timed calls
-                if check and [enc.encode(a) for a in g] != w:
+                if check and _decided([enc.encode(a) for a in g]) != _decided(w):
                     raise SystemExit(f"{d}: record {rec.i} replayed differently: the bench times a wrong core")
     return {"times": times, "arbiter": str(Path(arbiter.__file__).parent)}
+
+
+def _decided(encoded: list[bytes]) -> list[bytes]:
+    """The actions but the log's notes: what the check compares, so that a core that writes a line
+    more or less (the episode's Note, since issue 24) times the same decisions on the same recordings."""
+    return [a for a in encoded if not a.startswith(b'{"type":"note"')]
 
 
 # ---------------------------------------------------------------------- recording

@@ -45,7 +45,7 @@ from arbiter.evaluation.learning import LearnSettings, episode_draws, run_learni
 from arbiter.flipteam.names import EXPLORATIONS
 from arbiter.flipteam.operator_truth import OperatorTruth
 from arbiter.io.scenario_file import load
-from bench.common import ROOT, conditions, median_range, rounds_in_order
+from bench.common import ROOT, conditions, median_range, percentile, rounds_in_order
 
 PRONE = str(ROOT / "tests" / "scenarios" / "override-prone.toml")
 BELIEVED, TRUE = (0.2, 0.5, 0.7), (0.2, 0.5, 0.9)
@@ -173,7 +173,7 @@ def handle_times(episodes: int = 20) -> list[str]:
         loop.run()
         us = np.array(times) * 1e6
         lines.append(f"  {label:<34} core built (grid solved) in {built:6.2f} s; {len(us)} events: p50 "
-                     f"{np.percentile(us, 50):7.1f}  p99 {np.percentile(us, 99):7.1f}  max {us.max():9.1f}; "
+                     f"{percentile(us, 50):7.1f}  p99 {percentile(us, 99):7.1f}  max {us.max():9.1f}; "
                      f"episode-ending events max {1e6 * max(ends):9.1f}")
     return lines
 

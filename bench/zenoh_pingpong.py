@@ -22,8 +22,7 @@ import time
 import numpy as np
 
 from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_session
-from arbiter.tools.processes import free_endpoint
-from arbiter.tools.processes import stop
+from arbiter.tools.processes import free_endpoint, stop
 from bench.common import bench_command, conditions, percentile, spawn, spread
 
 MODES = ("default", "direct", "kept")

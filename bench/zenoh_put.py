@@ -13,8 +13,7 @@ import time
 import zenoh
 
 from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
-from arbiter.tools.processes import free_endpoint
-from arbiter.tools.processes import stop
+from arbiter.tools.processes import free_endpoint, stop
 from bench.common import spawn
 
 SUBSCRIBER = """

@@ -27,9 +27,8 @@ import time
 
 from arbiter.io.zenoh_link import ZenohLink
 from arbiter.io.zenoh_session import ZenohOptions
-from arbiter.tools.processes import free_endpoint
-from arbiter.tools.processes import stop
-from bench.common import HostLoad, conditions, spawn, spread
+from arbiter.tools.processes import free_endpoint, stop
+from bench.common import HostLoad, conditions, rounds_in_order, spawn, spread
 
 PUBLISHER = """
 import sys, time
@@ -93,9 +92,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.rounds} rounds, sides alternated")
     results: dict = {}
     with HostLoad() as host:
-        for r in range(args.rounds):
+        for r, order in rounds_in_order(args.rounds, (True, False), "reverse"):
             for n in sizes:
-                for declared in ((True, False) if r % 2 == 0 else (False, True)):
+                for declared in order:
                     us, got = one(n, declared, args.samples, args.rate)
                     results.setdefault((n, declared), []).append(us)
                     print(f"  round {r}: {n:>4} vehicles, {'declared' if declared else 'undeclared':>10}: "

@@ -16,8 +16,7 @@ import signal
 import time
 
 from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
-from arbiter.tools.processes import free_endpoint
-from arbiter.tools.processes import stop
+from arbiter.tools.processes import free_endpoint, stop
 from bench.common import bench_command, conditions, spawn
 
 
