@@ -254,17 +254,22 @@ def test_live_the_fleet_views_order_matches_the_published_values_at_every_decisi
     Enter turns the page to the top row's vehicle."""
     if isinstance(browser, NoBrowser):
         browser.new_context()
-    fleet = ["v1", "v2", "v3"]
+    print(live_run(tmp_path, browser, LIVE[arbiter], values=arbiter == "attention"))
+
+
+def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_vehicle: int = 200) -> str:
+    """The live run of n vehicles and one simulated person, held as the test says; its account."""
+    fleet = [f"v{i}" for i in range(1, n + 1)]
     # Peers connected to the arbiter's listener do not route to each other (docs/console.md): the
     # console and the test's session listen too, and the person connects to all three.
     mine, console = (f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}" for _ in range(2))
-    cs = ConsoleStack(tmp_path, "--page-timeout", "1", "--listen", console, fleet=3,
-                      arbiter_args=(*LIVE[arbiter], "--operator-timeout", "2"))
+    cs = ConsoleStack(tmp_path, "--page-timeout", "1", "--listen", console, fleet=n,
+                      arbiter_args=(*arbiter_args, "--operator-timeout", "2"))
     op = ctx = None
     try:
         with session(ZenohOptions(mode="peer", connect=(cs.stack.endpoint,), listen=(mine,))) as s:
             watch = FleetWatch(s, fleet)
-            op = Child("operator", ["operator", "--fleet", "3", "--people", "1", "--switch-time", "0.5",
+            op = Child("operator", ["operator", "--fleet", str(n), "--people", "1", "--switch-time", "0.5",
                                     "--lease-ms", "1000", *(a for ep in (cs.stack.endpoint, mine, console)
                                                             for a in ("--connect", ep))])
             wait_until(lambda: watch.persons or (op.proc.poll() is not None and op.tail(5)), DEADLINE,
@@ -277,8 +282,8 @@ def test_live_the_fleet_views_order_matches_the_published_values_at_every_decisi
             def run_long_enough():
                 snaps = _snaps(pg)
                 per = {v: {(e, k) for sn in snaps for w, e, k, _, _ in sn["rows"] if w == v and e != ""} for v in fleet}
-                return all(len(p) >= 200 for p in per.values()) and any(sn["pending"][2] for sn in snaps)
-            wait_until(run_long_enough, 4 * DEADLINE, "200 decisions of each vehicle and a pending call shown",
+                return all(len(p) >= per_vehicle for p in per.values()) and any(sn["pending"][2] for sn in snaps)
+            wait_until(run_long_enough, 4 * DEADLINE, f"{per_vehicle} decisions of each vehicle and a pending call shown",
                        poll=1.0)
             snaps = _snaps(pg)
             shown = {(v, int(e), int(k)) for sn in snaps for v, e, k, _, _ in sn["rows"] if e != ""}
@@ -288,20 +293,21 @@ def test_live_the_fleet_views_order_matches_the_published_values_at_every_decisi
             assert not bad, bad[:5]
             # At every decision: each vehicle's decisions between the first and the last shown were shown.
             for v in fleet:
-                mine = sorted((e, k) for w, e, k in shown if w == v)
-                published = {(e, k) for w, e, k in watch.decisions if w == v and mine[0] <= (e, k) <= mine[-1]}
-                assert published == set(mine), (v, sorted(published - set(mine))[:5])
+                its = sorted((e, k) for w, e, k in shown if w == v)
+                published = {(e, k) for w, e, k in watch.decisions if w == v and its[0] <= (e, k) <= its[-1]}
+                assert published == set(its), (v, sorted(published - set(its))[:5])
             attention = sum(a is not None for a in watch.decisions.values())
-            if arbiter == "attention":  # values published, and an order they changed shown
+            if values:  # values published, and an order they changed shown
                 assert attention == len(watch.decisions), (attention, len(watch.decisions))
                 assert any([r[0] for r in sn["rows"]] != fleet for sn in snaps)
             else:
                 assert attention == 0
-            print(f"{len(snaps)} renderings, {len(shown)} decisions shown, {attention} with an attention value, "
-                  f"{sum(bool(sn['pending'][2]) for sn in snaps)} with a pending call")
             rows = _press(pg, "Enter")
             wait_until(lambda: pg.text_content("#vehicle") == rows[0], DEADLINE, f"the page on {rows[0]}")
             watch.close()
+            return (f"{n} vehicles: {len(snaps)} renderings, {len(shown)} decisions shown, {attention} published "
+                    f"with a value, {sum(bool(sn['pending'][2]) for sn in snaps)} renderings with a pending call, "
+                    f"{sum([r[0] for r in sn['rows']] != fleet for sn in snaps)} in another order than the fleet's")
     finally:
         if ctx is not None:
             ctx.close()
