@@ -55,6 +55,7 @@ from .events import (Action, CommandAck, Event, Forward, LandedState, Liveliness
 from .offboard import Offboard
 from .propensity import OperatorPropensity
 from .sources import Sources
+from .standby import follower_for
 from .step import StepCycle
 from .vehicle_clock import Verdict, VehicleClock
 from ..flipteam.scenario import Scenario, episode_x1
@@ -91,6 +92,14 @@ def reset_x1(compute: Computations, scenario: Scenario, seed: int, episode: int)
     """x_1 of ``episode`` for the vehicle's reset (a normal draw: the C library's exp and log)."""
     return compute("x1", {"seed": seed, "episode": episode},
                    lambda: episode_x1(scenario.x1_mean, scenario.x1_cov, seed, episode).tolist(), list)
+
+
+def abort_episode(a: Arbiter, why: str) -> None:
+    """The episode in flight ends without its summary (telemetry lost, the vehicle restarted ...)."""
+    if a.phase in (IDLE, AWAITING) and a.cycle.k >= 1:
+        a.own["episodes_aborted"] += 1
+        a.out.append(Note(text=f"episode {a.cycle.episode} aborted at step {a.cycle.k}: {why}"))
+    a.cycle.abort()
 
 
 def resend_due(a: Arbiter) -> float | None:
@@ -148,6 +157,7 @@ class Arbiter:
         # PX4/ArduPilot (issue 25): the offboard manager, wired; inert on the generic vehicle
         self.offboard = self.cycle.offboard = Offboard(config.autopilot, config.engage, self.cycle.alert,
                                                        self.cycle.dt_ms, config.u_limit, self.sources.autonomy.W)
+        self.follow = follower_for(self)  # the lease and the active's stream (.standby); None: solo
         self.own = dict.fromkeys(ARBITER_COUNTERS, 0)  # the Arbiter's counters
         self.out: list[Action] = []  # the actions of the event being handled
         self.phase = WAITING
@@ -173,6 +183,8 @@ class Arbiter:
         self.out, now = [], ev.now
         if self.t_first is None:
             self.t_first, self.next_diagnostics = now, now + self.config.diagnostics_phase
+        if self.follow is not None and (out := self.follow.handle(self, ev)) is not None:
+            return out  # the lease, the active's stream, and every event of a standby (.standby)
         if isinstance(ev, Telemetry):
             self._on_telemetry(ev)
         elif isinstance(ev, Sample):
@@ -215,7 +227,7 @@ class Arbiter:
         if due is not None and now - due > c.telemetry_timeout:
             out.append(Note(text=f"telemetry lost: no sample for {c.telemetry_timeout:g} s; forwarding "
                                  f"stopped (the vehicle's failsafe holds)"))
-            self._abort_episode("telemetry lost")
+            abort_episode(self, "telemetry lost")
             self.phase = LOST
             out.append(cycle.alert(now, "telemetry-lost"))
         if self.next_diagnostics is not None and now >= self.next_diagnostics:
@@ -256,12 +268,6 @@ class Arbiter:
         if self.config.reset_vehicle:
             self.estimator.restart()
 
-    def _abort_episode(self, why: str) -> None:
-        if self.phase in (IDLE, AWAITING) and self.cycle.k >= 1:
-            self.own["episodes_aborted"] += 1
-            self.out.append(Note(text=f"episode {self.cycle.episode} aborted at step {self.cycle.k}: {why}"))
-        self.cycle.abort()
-
     def _on_telemetry(self, ev: Telemetry) -> None:
         self.own["telemetry"] += 1
         now, ms, cycle = ev.now, ev.time_boot_ms, self.cycle
@@ -286,7 +292,7 @@ class Arbiter:
         if verdict is RESTARTED:
             self._refuse("telemetry/time-went-back")
             self.out.append(Note(text=f"vehicle clock went back ({last_ms} -> {ms} ms): vehicle restarted?"))
-            self._abort_episode("vehicle restarted")
+            abort_episode(self, "vehicle restarted")
             self.estimator.restart()
             self.phase = WAITING
             self._on_time(now)
@@ -298,7 +304,7 @@ class Arbiter:
             return
         if self.offboard.active and not self.offboard.flying:  # no arbitrated step (.offboard)
             if self.phase is not WAITING and self.phase is not DONE:
-                self._abort_episode(f"the vehicle is not engaged ({self.offboard.engagement.status})")
+                abort_episode(self, f"the vehicle is not engaged ({self.offboard.engagement.status})")
                 self.phase = WAITING
             self.out += self.offboard.stream(self.cycle, self.estimator, ev)
             return
@@ -341,16 +347,18 @@ class Arbiter:
 
     def _on_sample(self, ev: Sample) -> None:
         msg = self.inbox.receive(ev.payload, ev.key, ev.now)
-        if isinstance(msg, P.Refusal):
-            return  # counted by the inbox
+        if not isinstance(msg, P.Refusal):  # a refusal is counted by the inbox
+            self._file(msg, ev.now)
+
+    def _file(self, msg, now: float) -> None:  # an input (the standby's too): the person, or a step's answer
         if type(msg) is P.Person:  # the fleet's person (.attention): no answer to a step
-            self.cycle.attention.hear(msg, ev.now)
+            self.cycle.attention.hear(msg, now)
             return
-        refusal = self.cycle.answer(msg, ev.now)
+        refusal = self.cycle.answer(msg, now)
         if refusal is not None:
             self._refuse(refusal)
         if refusal is None or refusal == BUSY_ELSEWHERE:  # that one is filed as an idle answer
-            self._resolve(ev.now)
+            self._resolve(now)
 
     def _resolve(self, now: float, force: bool = False) -> None:
         actions = self.cycle.resolve(now, force)

@@ -260,7 +260,7 @@ class Follower:
         early = [m for m in self.early if (m.episode, m.k) == (d.episode, d.k)]
         self.early = deque((m for m in self.early if (m.episode, m.k) > (d.episode, d.k)), maxlen=EARLY_ANSWERS)
         for m in early:
-            self._file(a, m, now)
+            a._file(m, now)
 
     def _state(self, a, s: P.State) -> None:
         at = _at(a)
@@ -297,18 +297,10 @@ class Follower:
         msg = a.inbox.receive(ev.payload, ev.key, ev.now)
         if isinstance(msg, P.Refusal):
             return
-        if (msg.episode, msg.k) > _at(a):
+        if isinstance(msg, (P.Intent, P.Setpoint)) and (msg.episode, msg.k) > _at(a):
             self.early.append(msg)  # the active's decision is on its way
             return
-        self._file(a, msg, ev.now)
-
-    def _file(self, a, msg, now: float) -> None:
-        refusal = a.cycle.answer(msg, now)
-        if refusal is not None:
-            a._refuse(refusal)
-        else:
-            a._resolve(now)
-
+        a._file(msg, ev.now)
 
 
 def _telemetry(f: Follower, a, ev: Telemetry) -> None:

@@ -1,0 +1,248 @@
+"""The standby arbiter's core (arbiter/core/standby.py, issue 27 §1) without I/O: two cores, the
+active and the standby, on one simulated vehicle (plant_sim's pure dynamics, lockstep) and one
+simulated operator (operator_sim's human model), wired by a deterministic event queue as the
+shells wire them: the vehicle's samples reach both cores, the operator's answers reach both, the
+active's state, decision and episode reach the standby, and the lease is a Liveliness event."""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arbiter.wire import protocol as P
+from arbiter.core.arbitration import Arbiter, ArbiterConfig, Forward, Liveliness, Note, Publish, Sample, Telemetry, Tick
+from arbiter.io.scenario_file import load
+from operator_sim.human import HumanModel
+from plant_sim.dynamics import AltitudeDynamics
+from tests.support.pure_loop import answers
+
+LATENCY = 1e-4  # s of simulated time per hop
+#: a scenario where the policy calls for overrides (opportunities, eq. 24's counts)
+OVERRIDE_PRONE = str(Path(__file__).parents[1] / "scenarios" / "override-prone.toml")
+STREAM = ("state", "decision", "episode")
+
+
+class Duo:
+    """Cores by name (their sender ids), one vehicle, one operator; ``kill(name)`` stops a core
+    (kill -9: it handles nothing more) and tells the others its lease went."""
+
+    def __init__(self, roles: dict[str, str], policy="theorem", human_seed=1, scenario=OVERRIDE_PRONE):
+        self.sc = sc = load(scenario)
+        self.cores: dict[str, Arbiter] = {}
+        self.keys = P.VehicleKeys("v1")
+        self.human = HumanModel(sc.model.p, sc.model.K, seed=human_seed)
+        self.dyn = AltitudeDynamics(sc.dt, (sc.target_altitude + 1.0, 0.0))
+        self.dt_ms = int(round(sc.dt * 1000))
+        self.ms = 0
+        self.now = 1.0e9
+        self.operator = P.Outbox("v1", "operator-test")
+        self.queue: deque = deque()  # (core name, event)
+        self.out: dict[str, list] = {}  # every action of each core, in order
+        self.policy = policy
+        for name, role in roles.items():
+            self.start(name, role)
+        self.telemetry()
+
+    def start(self, name: str, role: str, lease_held: bool = False) -> Arbiter:
+        """A core; ``lease_held``: the lease is held when it starts (what its shell tells it first)."""
+        self.cores[name] = Arbiter(self.sc, ArbiterConfig(policy=self.policy, role=role, autopilot="generic"), name)
+        self.out[name] = []
+        if lease_held:  # its shell asks before anything else reaches the core
+            self.push(name, Liveliness, key=self.keys.arbiter_active, alive=True)
+        self.push(name, Liveliness, key=self.keys.operator_alive, alive=True)
+        return self.cores[name]
+
+    def push(self, name, kind, **fields):
+        self.now += LATENCY
+        self.queue.append((name, kind(now=self.now, **fields)))
+
+    def everyone(self, kind, **fields):
+        self.now += LATENCY
+        for name in self.cores:
+            self.queue.append((name, kind(now=self.now, **fields)))  # the same instant on both links
+
+    def telemetry(self):
+        h, v = self.dyn.measure()
+        self.everyone(Telemetry, time_boot_ms=self.ms, altitude=float(h), velocity=float(v))
+
+    def kill(self, name: str) -> None:
+        del self.cores[name]
+        self.queue = deque((n, ev) for n, ev in self.queue if n != name)
+        self.everyone(Liveliness, key=self.keys.arbiter_active, alive=False)
+
+    def step(self) -> None:
+        if not self.queue:
+            deadlines = [d for d in (c.next_deadline() for c in self.cores.values()) if d is not None]
+            self.now = max(self.now + LATENCY, min(deadlines, default=self.now))
+            for name in self.cores:
+                self.queue.append((name, Tick(now=self.now)))
+        name, ev = self.queue.popleft()
+        if name not in self.cores:
+            return
+        out = self.cores[name].handle(ev)
+        self.out[name].extend(out)
+        for a in out:
+            self.react(name, a)
+
+    def react(self, name, a):
+        if isinstance(a, Forward) and a.time_boot_ms == self.ms and not a.resend:
+            self.dyn.step(a.u[0])
+            self.ms += self.dt_ms
+            self.telemetry()
+        elif isinstance(a, Publish) and a.key.rsplit("/", 1)[1] in STREAM:
+            for other in self.cores:
+                if other != name:
+                    self.push(other, Sample, key=a.key, payload=a.payload)
+            if a.key == self.keys.decision:
+                for key, payload in answers(self.human, self.operator, P.decode(a.payload), self.now):
+                    self.everyone(Sample, key=key, payload=payload)
+
+    def until(self, predicate, limit=200000):
+        for _ in range(limit):
+            if predicate():
+                return
+            self.step()
+        raise AssertionError("the condition never held")
+
+    def forwards(self, name):
+        return [a for a in self.out[name] if isinstance(a, Forward) and not a.resend]
+
+    def sent(self, name):
+        """What a core asked its shells to send: setpoints and publications."""
+        return [a for a in self.out[name] if isinstance(a, (Forward, Publish))]
+
+
+def _same_step(a, b) -> bool:
+    """Both cores have resolved the same step and await the next one."""
+    return a.pending is None and b.pending is None and b.follow.followed and (a.episode, a.k) == (b.episode, b.k)
+
+
+def _counts(core):
+    c = core.propensity.counts
+    return c.N.tolist(), c.M.tolist()
+
+
+def test_the_standby_follows_the_active_and_sends_nothing():
+    """While the primary lives, the standby's core knows the episode, k, the authority, p_hat and
+    the counts of eq. 24 as the primary has them, at every step; its filter is warm on its own
+    samples; and it asks for nothing to be sent: no setpoint, no publication."""
+    duo = Duo({"arbiter-a": "primary", "arbiter-b": "standby"})
+    duo.push("arbiter-b", Liveliness, key=duo.keys.arbiter_active, alive=True)
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    checked = 0
+    for _ in range(200000):
+        if a.cycle.ledger.episodes_done >= 3:
+            break
+        duo.step()
+        if _same_step(a, b):  # both have resolved the same step
+            assert (b.episode, b.k, b.is_H) == (a.episode, a.k, a.is_H)
+            assert _counts(b) == _counts(a) and b.propensity.p_hat == a.propensity.p_hat
+            assert b.cycle.u_applied == a.cycle.u_applied
+            checked += 1
+    assert checked > 60 and any(e.override_steps for e in a.results), "no opportunity was exercised"
+    duo.until(lambda: len(b.results) == 3, limit=100)  # the third summary on its way to the standby
+    assert duo.sent("arbiter-b") == [] and len(duo.forwards("arbiter-a")) >= 3 * a.L
+    assert [e.episode for e in b.results] == [e.episode for e in a.results] == [1, 2, 3]
+    np.testing.assert_allclose(b.estimator.x_hat, a.estimator.x_hat, atol=1e-9)
+    assert b.follow.active is False and b.follow.ready and a.follow.active
+
+
+@pytest.mark.parametrize("holding", [True, False], ids=["under-H", "under-A"])
+def test_the_standby_takes_over_at_the_same_step_with_the_same_authority_and_counts(holding):
+    """The primary is killed mid-episode; the lease's loss makes the standby active at once: its
+    first setpoint is for the primary's next step, on the vehicle's current sample (lockstep: the
+    vehicle takes it, no failsafe), under the same authority, with the same counts; the episode
+    goes on and closes under the standby, which alerts and logs the failover. No step is sent by both."""
+    duo = Duo({"arbiter-a": "primary", "arbiter-b": "standby"})
+    duo.push("arbiter-b", Liveliness, key=duo.keys.arbiter_active, alive=True)
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    duo.until(lambda: a.episode >= 2 and a.k >= (9 if holding else 2) and a.is_H == holding and _same_step(a, b))
+    episode, k, is_H, counts = a.episode, a.k, a.is_H, _counts(a)
+    last = duo.forwards("arbiter-a")[-1]
+    duo.kill("arbiter-a")
+    duo.until(lambda: b.follow.active)
+    assert (b.episode, b.k, b.is_H) == (episode, k, is_H) and _counts(b) == counts
+    duo.until(lambda: b.cycle.ledger.episodes_done >= episode + 1)
+    out = duo.out["arbiter-b"]
+    i = next(i for i, x in enumerate(out) if isinstance(x, Note) and x.text.startswith("FAILOVER"))
+    taken = out[i:i + 2]
+    alert = P.decode(taken[1].payload)
+    assert alert.reason.startswith("failover:") and (alert.episode, alert.k) == (episode, k)
+    first = duo.forwards("arbiter-b")[0]
+    assert (first.episode, first.k) == (last.episode, last.k + 1) and first.time_boot_ms == last.time_boot_ms + duo.dt_ms
+    decided = [P.decode(x.payload) for x in duo.sent("arbiter-b") if isinstance(x, Publish) and x.key == duo.keys.decision]
+    assert (decided[0].episode, decided[0].k, decided[0].authority) == (episode, k, "H" if is_H else "A")
+    steps_a = {(f.episode, f.k) for f in duo.forwards("arbiter-a")}
+    steps_b = [(f.episode, f.k) for f in duo.forwards("arbiter-b")]
+    assert not steps_a & set(steps_b) and len(steps_b) == len(set(steps_b))
+    # the killed primary's episodes and the standby's are one stream; the episode of the kill was closed
+    # by the standby, on its whole account (every step of it, followed then flown)
+    assert [e.episode for e in b.results] == list(range(1, episode + 2))
+    assert b.results[episode - 1].human_fraction * a.L == pytest.approx(round(b.results[episode - 1].human_fraction * a.L))
+    assert duo.sent("arbiter-b")[0] is taken[1]  # nothing sent before it
+
+
+def test_a_primary_that_comes_back_is_the_standby_and_the_failovers_alternate():
+    """kill -9 of the active, again and again, alternating: the killed one comes back as a
+    primary, finds the lease held, and follows (sending nothing); the next kill makes it active.
+    The steps go on without a gap or a step sent twice."""
+    duo = Duo({"arbiter-a": "primary", "arbiter-b": "standby"})
+    duo.push("arbiter-b", Liveliness, key=duo.keys.arbiter_active, alive=True)
+    active, standby, n = "arbiter-a", "arbiter-b", 0
+    for i in range(6):
+        duo.until(lambda: duo.cores[active].k > 3 + 3 * (i % 4)
+                  and _same_step(duo.cores[active], duo.cores[standby]))
+        duo.kill(active)
+        duo.until(lambda: duo.cores[standby].follow.active)
+        n += 1
+        back = f"arbiter-{'ac'[i % 2]}{i}"
+        core = duo.start(back, "primary", lease_held=True)  # its shell found the lease held
+        duo.until(lambda: not core.follow.active)
+        assert core.follow.yields == 1
+        active, standby = standby, back
+    duo.until(lambda: duo.cores[active].k > 10)
+    steps = sorted((f.episode, f.k) for name in duo.out for f in duo.forwards(name))
+    assert len(steps) == len(set(steps)), "a step sent twice"
+    L = duo.cores[active].L
+    assert all((e2, k2) in ((e1, k1 + 1), (e1 + 1, 1)) and (k2 > 1 or k1 == L)
+               for (e1, k1), (e2, k2) in zip(steps, steps[1:])), "a step missing"
+    for name, out in duo.out.items():  # each sent only once it had taken over (the first primary: from the start)
+        if name != "arbiter-a":
+            took = next((i for i, x in enumerate(out) if isinstance(x, Note) and x.text.startswith("FAILOVER")), len(out))
+            assert not [x for x in out[:took] if isinstance(x, (Forward, Publish))], name
+
+
+def test_two_active_arbiters_one_yields():
+    """Two primaries that both found the lease free (started at once): at the first message of the
+    other's stream, the one with the greater sender id alerts and follows; the other flies on."""
+    duo = Duo({"arbiter-a": "primary", "arbiter-b": "primary"})
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    duo.until(lambda: not b.follow.active)
+    assert a.follow.active and b.follow.yields == 1
+    alerts = [P.decode(x.payload).reason for x in duo.sent("arbiter-b") if isinstance(x, Publish) and x.key.endswith("/alert")]
+    assert alerts == ["standby: another active arbiter (arbiter-a)"]
+    mark = len(duo.out["arbiter-b"])
+    duo.until(lambda: a.k > 10)
+    assert [x for x in duo.out["arbiter-b"][mark:] if isinstance(x, (Forward, Publish))] == []
+    assert a.follow.active and a.follow.yields == 0 and a.follow.foreign >= 1  # it saw b's stream, and flew on
+
+
+def test_a_step_the_killed_arbiter_decided_is_resolved_by_the_standby_and_not_sent_again():
+    """The primary is killed between its decision of step k and its setpoint: that setpoint may
+    have gone out (it was on its way when the lease went). The standby resolves step k as the
+    primary would (the operator's answer reaches it too), sends nothing for it, and takes over
+    with step k + 1 under the authority that answer gave."""
+    duo = Duo({"arbiter-a": "primary", "arbiter-b": "standby"})
+    duo.push("arbiter-b", Liveliness, key=duo.keys.arbiter_active, alive=True)
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    duo.until(lambda: a.episode >= 2 and a.k >= 5 and a.pending is not None and b.pending is not None
+              and (b.episode, b.k) == (a.episode, a.k))
+    episode, k = a.episode, a.k
+    duo.kill("arbiter-a")  # the operator's answer to step k is queued: it reaches b after the lease's loss
+    duo.until(lambda: b.follow.active)
+    assert b.follow.handing is False and (b.episode, b.k) == (episode, k + 1) and b.pending is None
+    assert [f for f in duo.forwards("arbiter-b") if (f.episode, f.k) == (episode, k)] == []
+    assert b.is_H == (b.cycle.last_forward.source == "operator")  # alpha_{k+1} from the operator's answer
