@@ -1,4 +1,5 @@
-# flipteam on one machine: a Zenoh router in the middle, and vehicle v1 = plant + arbiter + operator.
+# flipteam on one machine: a Zenoh router in the middle, and vehicle v1 = plant + arbiter + its standby
+# arbiter + operator (the standby follows the arbiter and takes the vehicle over if it dies).
 #   docker compose -f docker/compose.yaml up --build
 # More vehicles: python3 docker/fleet.py 10 > docker/compose.fleet.yaml, then add
 #   -f docker/compose.fleet.yaml   (v2..v10, each its own id, plant, arbiter and operator; see README.md).
@@ -48,11 +49,25 @@ services:
       test: ["CMD", "python", "-m", "arbiter.tools.health", "--connect", "tcp/router:7447",
              "--alive", "flipteam/v1/arbiter/alive"]
 
+  arbiter-standby:  # issue 27: follows the arbiter's stream, sends nothing; takes over when its lease goes
+    <<: *flipteam
+    command: ["arbiter", "--role", "standby", "--vehicle", "v1", "--mavlink", "udpin:0.0.0.0:14541",
+              "--connect", "tcp/router:7447", "--mode", "client"]
+    depends_on:
+      router: {condition: service_healthy}
+    healthcheck:  # healthy = an arbiter holds the lease and a standby is ready (redundancy is there)
+      <<: *health
+      test: ["CMD", "python", "-m", "arbiter.tools.health", "--connect", "tcp/router:7447",
+             "--failover", "v1"]
+
   plant:
     <<: *flipteam
-    command: ["plant", "--mavlink", "udpout:arbiter:14540", "--clock", "realtime"]
-    depends_on:
-      arbiter: {condition: service_started}  # its name must resolve before udpout opens
+    # a MAVLink link to each arbiter, as a PX4 has several MAVLink instances
+    command: ["plant", "--mavlink", "udpout:arbiter:14540", "--mavlink", "udpout:arbiter-standby:14541",
+              "--clock", "realtime"]
+    depends_on:  # their names must resolve before udpout opens
+      arbiter: {condition: service_started}
+      arbiter-standby: {condition: service_started}
     healthcheck:  # healthy = its telemetry reaches the arbiter, which publishes the vehicle's state
       <<: *health
       test: ["CMD", "python", "-m", "arbiter.tools.health", "--connect", "tcp/router:7447",

@@ -21,7 +21,7 @@ from tests.support.tools import missing
 from tests.support.processes import ROOT, flipteam_command, free_port, one_line_error, start, stop_checked, wait_for_router
 
 DOCKER = ROOT / "docker"
-SERVICES = {"router", "arbiter", "plant", "operator"}
+SERVICES = {"router", "arbiter", "arbiter-standby", "plant", "operator"}
 
 
 def _compose_binary() -> Path | None:
@@ -92,7 +92,12 @@ def test_compose_file_is_valid(services):
     assert services["router"]["command"] == ["router", "--listen", "tcp/0.0.0.0:7447", "--connect", ""]
     assert [p["target"] for p in services["router"]["ports"]] == [7447]
     assert services["arbiter"]["depends_on"]["router"]["condition"] == "service_healthy"
-    assert set(services["plant"]["depends_on"]) == {"arbiter"}
+    assert set(services["plant"]["depends_on"]) == {"arbiter", "arbiter-standby"}
+    # the standby (issue 27): its own MAVLink link of the vehicle, and the pair's health as its check
+    standby = services["arbiter-standby"]["command"]
+    assert standby[:3] == ["arbiter", "--role", "standby"] and "udpin:0.0.0.0:14541" in standby
+    assert "udpout:arbiter-standby:14541" in services["plant"]["command"]
+    assert services["arbiter-standby"]["healthcheck"]["test"][-2:] == ["--failover", "v1"]
 
 
 BROKEN = [
@@ -126,13 +131,14 @@ def test_fleet_override_gives_each_vehicle_its_id_and_arbiter(tmp_path):
     svcs = resolved(tmp_path / "compose.yaml", fleet_file(tmp_path, 4, "--mavlink-host-port", "15540"))
     vehicles = [f"v{k}" for k in range(1, 5)]
     tag = {v: ("" if v == "v1" else f"-{v}") for v in vehicles}
-    assert set(svcs) == {"router"} | {f"{s}{tag[v]}" for v in vehicles for s in ("arbiter", "plant", "operator")}
+    assert set(svcs) == {"router", "arbiter-standby"} | {f"{s}{tag[v]}" for v in vehicles
+                                                       for s in ("arbiter", "plant", "operator")}  # v1's standby
     for v in vehicles:
         arbiter, plant, operator = (svcs[f"{s}{tag[v]}"] for s in ("arbiter", "plant", "operator"))
         assert arbiter["command"][arbiter["command"].index("--vehicle") + 1] == v
         assert operator["command"][operator["command"].index("--vehicle") + 1] == v
         assert f"udpout:arbiter{tag[v]}:14540" in plant["command"]
-        assert set(plant["depends_on"]) == {f"arbiter{tag[v]}"}
+        assert set(plant["depends_on"]) == {f"arbiter{tag[v]}"} | ({"arbiter-standby"} if v == "v1" else set())
         assert f"flipteam/{v}/arbiter/alive" in arbiter["healthcheck"]["test"]
         assert f"flipteam/{v}/operator/alive" in operator["healthcheck"]["test"]
         assert f"flipteam/{v}/state" in plant["healthcheck"]["test"]
@@ -194,19 +200,22 @@ class Loopback:
     the arbiter's MAVLink link."""
 
     def __init__(self):
-        self.zenoh, self.mavlink = free_port(socket.SOCK_STREAM), free_port()
+        self.zenoh, self.mavlink, self.standby = free_port(socket.SOCK_STREAM), free_port(), free_port()
         self.table = [("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{self.zenoh}"),
                       ("tcp/router:7447", f"tcp/127.0.0.1:{self.zenoh}"),
                       ("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{self.zenoh}"),
                       ("udpin:0.0.0.0:14540", f"udpin:127.0.0.1:{self.mavlink}"),
-                      ("udpout:arbiter:14540", f"udpout:127.0.0.1:{self.mavlink}")]
+                      ("udpout:arbiter:14540", f"udpout:127.0.0.1:{self.mavlink}"),
+                      ("udpin:0.0.0.0:14541", f"udpin:127.0.0.1:{self.standby}"),
+                      ("udpout:arbiter-standby:14541", f"udpout:127.0.0.1:{self.standby}")]
 
     def args(self, argv: list[str]) -> list[str]:
         out = []
         for a in argv:
             for old, new in self.table:
                 a = a.replace(old, new)
-            assert not re.search(r"0\.0\.0\.0|router:|arbiter:|:7447\b|:14540\b", a), f"unmapped address in {a!r}"
+            assert not re.search(r"0\.0\.0\.0|router:|arbiter(-standby)?:|:7447\b|:1454[01]\b", a), \
+                f"unmapped address in {a!r}"
             out.append(a)
         return out
 
@@ -289,15 +298,17 @@ def test_whole_stack_arbiter_plant_operator(services):
     procs = [net.start(services["router"])]
     try:
         wait_for_router(f"tcp/127.0.0.1:{net.zenoh}", procs[0])
-        for name in ("arbiter", "plant", "operator"):
+        for name in ("arbiter", "arbiter-standby", "plant", "operator"):
             procs.append(net.start(services[name]))
-        for name in ("router", "arbiter", "plant", "operator"):
+        for name in ("router", "arbiter", "arbiter-standby", "plant", "operator"):
             res = net.healthy(services[name], timeout=15)
             assert res.returncode == 0, (name, res.stderr)
     finally:
         errs = stopped_cleanly(*procs)
-    stats = [json.loads(ln.split(" stats ", 1)[1]) for ln in errs[2].splitlines() if ln.startswith("flipteam plant: stats ")]
-    assert stats and stats[0]["setpoints_accepted"] > 0, errs[2]
+    stats = [json.loads(ln.split(" stats ", 1)[1]) for ln in errs[3].splitlines() if ln.startswith("flipteam plant: stats ")]
+    assert stats and stats[0]["setpoints_accepted"] > 0, errs[3]
+    # the arbiter flew, its standby followed and sent nothing (the vehicle's senders)
+    assert [link["setpoints"] for link in stats[0]["links"]] == [{"1/191": stats[0]["setpoints_accepted"]}, {}], stats
 
 
 @pytest.mark.parametrize("args,needle", [([], "--connect"), (["--connect", "nonsense"], "bad connect endpoint"),

@@ -1,0 +1,70 @@
+"""The standby arbiter (issue 27 §1) with real processes: plant_sim realtime at 50 Hz with a MAVLink
+link to each arbiter, a primary and a standby arbiter (peers on Zenoh, each listening and
+connected to the other), operator_sim connected to both; kill -9 of the active arbiter, again
+and again, alternating between the two (the killed one comes back as a primary, finds the lease
+held and follows). What is asserted is logical, from the vehicle's own .tlog and the arbiters'
+recordings; how long a takeover took is bench/failover.py's."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+from tests.support.failover import Pair, senders_per_step, takeovers, tlog_failsafes, tlog_setpoints
+from tests.support.stack import forwards, notes, published, stats_line, wait_until
+
+KILLS = 4
+FAILOVER = re.compile(r"continuing episode (\d+) at step (\d+), authority ([HA])")
+
+
+def _expected(records):
+    """What the killed arbiter left: (episode, k, authority) of the step after its last setpoint,
+    or of the step it had decided and not yet sent."""
+    last = forwards(records)[-1][1]
+    decisions = [m for _, m in published(records, "decision")]
+    if decisions and (decisions[-1].episode, decisions[-1].k) == (last.episode, last.k + 1):
+        return last.episode, last.k + 1, decisions[-1].authority
+    return last.episode, last.k + 1, "H" if last.source == "operator" else "A"
+
+
+def test_kill_9_of_the_active_arbiter_alternating(tmp_path):
+    pair = Pair(tmp_path)
+    try:
+        pair.wait_line("b", "standby: following")
+        health = [sys.executable, "-m", "arbiter", "health", "--connect", pair.endpoints["a"], "--failover", "v1"]
+        # the pair's health: an arbiter holds v1's lease, a standby is ready (flipteam health --failover)
+        wait_until(lambda: subprocess.run(health, capture_output=True, timeout=60).returncode == 0, 60,
+                   "flipteam health --failover v1")
+        for i in range(KILLS):  # an operator holding H keeps H; the kills at several phases of the step
+            pair.cycle(under="H" if i % 2 == 0 else None, phase=0.025 * i)
+        rec = pair.record_of[pair.active]
+        n = len(forwards(pair.records_of(rec)))
+        wait_until(lambda: len(forwards(pair.records_of(rec))) >= n + 10, 60, "10 steps after the last takeover")
+    finally:
+        pair.stop()
+    plant = stats_line(pair.plant, "plant")
+    setpoints = tlog_setpoints(pair.tlog)
+    # 0 vehicle failsafes: its stats, and no HEARTBEAT of it in failsafe mode in its .tlog
+    assert plant["failsafe_engagements"] == 0 and tlog_failsafes(pair.tlog) == 0, plant
+    # never two senders' setpoints for one step, and both arbiters sent (the tlog's component ids)
+    by_step = senders_per_step(setpoints)
+    assert all(len(c) == 1 for c in by_step.values()), {ms: c for ms, c in by_step.items() if len(c) > 1}
+    assert {c for cs in by_step.values() for c in cs} == {191, 192}
+    # at most 2 steps resent or held per takeover (what the vehicle received)
+    seen = takeovers(setpoints, pair.kills)
+    assert len(seen) == KILLS and all(t.held + t.resent <= 2 for t in seen), seen
+    # the episode's k continues, with the authority the killed arbiter left
+    under = []
+    for kill in pair.kills:
+        victim, heir = pair.records_of(kill.victim_record), pair.records_of(kill.heir_record)
+        text = next(t for _, t in notes(heir) if t.startswith("FAILOVER"))
+        got = FAILOVER.search(text).groups()
+        assert (int(got[0]), int(got[1]), got[2]) == _expected(victim), (text, _expected(victim))
+        under.append(got[2])
+    assert "H" in under, under
+    # each recording replays identical, and together they are one episode stream: each step sent once
+    r = subprocess.run([sys.executable, "-m", "arbiter", "replay", "--no-fresh", *map(str, pair.records)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.count("identical") == len(pair.records), r.stdout + r.stderr
+    assert f"{KILLS} takeovers" in r.stdout and "one episode stream" in r.stdout, r.stdout
