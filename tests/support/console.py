@@ -256,9 +256,9 @@ class FleetWatch:
     receives them (each validated by its vehicle's Inbox): ``decisions[(vehicle, episode, k)]``
     is the published attention (None when absent), ``persons[(sender, seq)]`` the pending vehicles."""
 
-    def __init__(self, session, fleet: list[str]):
+    def __init__(self, session, fleet: list[str], max_age: float = 2.0):
         self.fleet = fleet
-        self.inbox = {v: P.Inbox(v, kinds=(P.Decision, P.Person)) for v in fleet}
+        self.inbox = {v: P.Inbox(v, max_age=max_age, kinds=(P.Decision, P.Person)) for v in fleet}
         self.decisions: dict[tuple[str, int, int], float | None] = {}
         self.calling: set[tuple[str, int, int]] = set()
         self.persons: dict[tuple[str, int], list[str]] = {}

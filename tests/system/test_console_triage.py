@@ -257,8 +257,10 @@ def test_live_the_fleet_views_order_matches_the_published_values_at_every_decisi
     print(live_run(tmp_path, browser, LIVE[arbiter], values=arbiter == "attention"))
 
 
-def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_vehicle: int = 200) -> str:
-    """The live run of n vehicles and one simulated person, held as the test says; its account."""
+def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_vehicle: int = 200,
+             max_age: float = 2.0) -> str:
+    """The live run of n vehicles and one simulated person, held as the test says; its account.
+    ``max_age``: the test's own Inbox's (the console's is 2 s)."""
     fleet = [f"v{i}" for i in range(1, n + 1)]
     # Peers connected to the arbiter's listener do not route to each other (docs/console.md): the
     # console and the test's session listen too, and the person connects to all three.
@@ -268,7 +270,7 @@ def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_v
     op = ctx = None
     try:
         with session(ZenohOptions(mode="peer", connect=(cs.stack.endpoint,), listen=(mine,))) as s:
-            watch = FleetWatch(s, fleet)
+            watch = FleetWatch(s, fleet, max_age)
             op = Child("operator", ["operator", "--fleet", str(n), "--people", "1", "--switch-time", "0.5",
                                     "--lease-ms", "1000", *(a for ep in (cs.stack.endpoint, mine, console)
                                                             for a in ("--connect", ep))])
@@ -288,6 +290,7 @@ def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_v
             snaps = _snaps(pg)
             shown = {(v, int(e), int(k)) for sn in snaps for v, e, k, _, _ in sn["rows"] if e != ""}
             wait_until(lambda: shown <= set(watch.decisions), DEADLINE, "the decisions shown at the test's session")
+            watch.close()  # what it holds stays as it is from here
             assert not watch.refused, watch.refused[:3]
             bad = triage_mismatches(snaps, watch)
             assert not bad, bad[:5]
@@ -304,7 +307,6 @@ def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_v
                 assert attention == 0
             rows = _press(pg, "Enter")
             wait_until(lambda: pg.text_content("#vehicle") == rows[0], DEADLINE, f"the page on {rows[0]}")
-            watch.close()
             return (f"{n} vehicles: {len(snaps)} renderings, {len(shown)} decisions shown, {attention} published "
                     f"with a value, {sum(bool(sn['pending'][2]) for sn in snaps)} renderings with a pending call, "
                     f"{sum([r[0] for r in sn['rows']] != fleet for sn in snaps)} in another order than the fleet's")
