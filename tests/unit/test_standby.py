@@ -68,10 +68,13 @@ class Duo:
         h, v = self.dyn.measure()
         self.everyone(Telemetry, time_boot_ms=self.ms, altitude=float(h), velocity=float(v))
 
-    def kill(self, name: str) -> None:
+    def kill(self, name: str, first: bool = False) -> None:
+        """``first``: the lease's loss reaches the others before what is queued for them."""
         del self.cores[name]
         self.queue = deque((n, ev) for n, ev in self.queue if n != name)
         self.everyone(Liveliness, key=self.keys.arbiter_active, alive=False)
+        if first:
+            self.queue.rotate(len(self.cores))
 
     def step(self) -> None:
         if not self.queue:
@@ -241,7 +244,10 @@ def test_a_step_the_killed_arbiter_decided_is_resolved_by_the_standby_and_not_se
     duo.until(lambda: a.episode >= 2 and a.k >= 5 and a.pending is not None and b.pending is not None
               and (b.episode, b.k) == (a.episode, a.k))
     episode, k = a.episode, a.k
-    duo.kill("arbiter-a")  # the operator's answer to step k is queued: it reaches b after the lease's loss
+    assert any(isinstance(ev, Sample) and ev.key == duo.keys.operator_intent for n, ev in duo.queue if n == "arbiter-b")
+    duo.kill("arbiter-a", first=True)  # the operator's answer to step k is queued: it reaches b after the lease's loss
+    duo.step()
+    assert b.follow.handing and not b.follow.active  # step k is resolved first, here
     duo.until(lambda: b.follow.active)
     assert b.follow.handing is False and (b.episode, b.k) == (episode, k + 1) and b.pending is None
     assert [f for f in duo.forwards("arbiter-b") if (f.episode, f.k) == (episode, k)] == []
