@@ -36,9 +36,10 @@ resolved here as there, and not sent, and the core takes over once it is (within
 timeout). If step k is due on the last sample, it is decided at once; else at its sample. A
 takeover is a log line (``FAILOVER``) and an alert on Zenoh (``failover: ...``).
 
-Two active arbiters (both started at once, or a partition healed): each sees the other's stream;
-the one whose sender id is the greater yields (an alert, then it follows). Two primaries started
-within the same few milliseconds may both send setpoints until then.
+Two active arbiters (both started at once, a primary that could not reach its peers in time, or a
+partition healed): each sees the other's stream; the one in the earlier episode yields (a newcomer
+starts at episode 1), and in the same episode the one whose sender id is the greater (an alert,
+then it follows). Until then both may send setpoints.
 
 The hooks in :class:`arbiter.core.arbitration.Arbiter` are two: it builds a :class:`Follower`
 (:func:`follower_for`, None in role ``solo``), and its ``handle`` gives each event to
@@ -212,8 +213,8 @@ class Follower:
             return []
         out = []
         if self.active:
-            if msg.sender > a.outbox.sender:
-                self.foreign += 1  # two active arbiters: the other one yields
+            if (-msg.episode, msg.sender) > (-a.cycle.episode, a.outbox.sender):
+                self.foreign += 1  # two active arbiters: the other one yields (an earlier episode, or the greater id)
                 return []
             out = self._yield(a, ev.now, f"another active arbiter ({msg.sender})")
         if msg.sender != self.leader:

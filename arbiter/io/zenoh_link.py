@@ -23,6 +23,9 @@ from .zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_se
 #: how long a primary waits for Zenoh to say whether the lease is held before its first event
 #: (immediate with no peer; a round trip through a router)
 LEASE_PROBE_S = 1.0
+#: how long a primary that connects to peers waits for one of them first (a loaded host took over
+#: a second): a lone primary whose peers are all down starts this much later
+PEERS_S = 5.0
 
 
 class ZenohLink:
@@ -95,13 +98,13 @@ class ZenohLink:
                 self.set_role(vehicle, True)  # the lease was free (held: the core's answer first)
 
     def _connected(self, s) -> None:
-        """A peer that connects to others: until one of them is connected (up to LEASE_PROBE_S), or
+        """A peer that connects to others: until one of them is connected (up to PEERS_S), or
         the lease's answer would be the answer of nobody. (A peer's ``open`` returns before its
         connections are made; a client's once its router is connected; a peer that only listens
         has no one to ask.)"""
         if self.options.mode != "peer" or not self.options.connect:
             return
-        end = time.monotonic() + LEASE_PROBE_S
+        end = time.monotonic() + PEERS_S
         while not list(s.info.peers_zid()) and time.monotonic() < end:
             time.sleep(0.005)
 

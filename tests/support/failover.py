@@ -38,6 +38,7 @@ class Kill:
     under: str  # the authority the victim's last state said
     victim_record: Path
     heir_record: Path
+    back: str = ""  # the killed one's line as it came back: it found the lease held, or saw the heir's stream
 
 
 @dataclass
@@ -129,7 +130,7 @@ class Pair:
         kill = Kill(victim, t, heir, last, rec, self.record_of[heir])
         self.kills.append(kill)
         self.start(victim, "primary")
-        self.wait_line(victim, "standby: the lease is held", timeout)
+        kill.back = self.children[victim].lines[self.wait_line(victim, "standby: ", timeout)]
         self.active = heir
         return kill
 

@@ -63,6 +63,8 @@ def test_kill_9_of_the_active_arbiter_alternating(tmp_path):
         assert (int(got[0]), int(got[1]), got[2]) == _expected(victim), (text, _expected(victim))
         under.append(got[2])
     assert "H" in under, under
+    # each killed arbiter came back as a primary, found the lease held and followed (no split brain)
+    assert all("the lease is held by an active arbiter" in k.back for k in pair.kills), [k.back for k in pair.kills]
     # each recording replays identical, and together they are one episode stream: each step sent once
     r = subprocess.run([sys.executable, "-m", "arbiter", "replay", "--no-fresh", *map(str, pair.records)],
                        capture_output=True, text=True, timeout=300)

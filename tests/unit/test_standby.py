@@ -252,3 +252,20 @@ def test_a_step_the_killed_arbiter_decided_is_resolved_by_the_standby_and_not_se
     assert b.follow.handing is False and (b.episode, b.k) == (episode, k + 1) and b.pending is None
     assert [f for f in duo.forwards("arbiter-b") if (f.episode, f.k) == (episode, k)] == []
     assert b.is_H == (b.cycle.last_forward.source == "operator")  # alpha_{k+1} from the operator's answer
+
+
+def test_a_primary_that_missed_the_lease_yields_to_the_arbiter_further_along():
+    """A primary that could not ask for the lease in time (its peers not yet connected) starts
+    active beside the flying arbiter: at the first message of its stream it sees an arbiter in a
+    later episode and yields, whatever the sender ids (its own here the smaller); the incumbent
+    flies on without a gap."""
+    duo = Duo({"arbiter-a": "primary"})
+    a = duo.cores["arbiter-a"]
+    duo.until(lambda: a.episode == 2 and a.k > 3)
+    newcomer = duo.start("arbiter-0", "primary")  # no answer from the lease: it is active
+    duo.until(lambda: not newcomer.follow.active)
+    assert newcomer.follow.yields == 1 and a.follow.active and a.follow.yields == 0
+    mark = len(duo.forwards("arbiter-a"))
+    duo.until(lambda: a.episode == 3)
+    assert len(duo.forwards("arbiter-a")) > mark and newcomer.follow.active is False
+    assert [x for x in duo.forwards("arbiter-0")] == []  # it had sent nothing: its first step awaited the operator
