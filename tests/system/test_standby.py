@@ -70,3 +70,8 @@ def test_kill_9_of_the_active_arbiter_alternating(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and r.stdout.count("identical") == len(pair.records), r.stdout + r.stderr
     assert f"{KILLS} takeovers" in r.stdout and "one episode stream" in r.stdout, r.stdout
+    # ... which the join can refuse: one recording given twice is every step sent by two arbiters
+    first = str(pair.records[0])
+    r = subprocess.run([sys.executable, "-m", "arbiter", "replay", "--no-fresh", "--quiet", first, first],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "NOT ONE STREAM: step 1 of episode 1 sent by" in r.stderr, r.stdout + r.stderr
