@@ -11,7 +11,9 @@ from the arbiters' recordings.
 
 from __future__ import annotations
 
+import json
 import os
+import secrets
 import signal
 import time
 from dataclasses import dataclass, field
@@ -47,6 +49,9 @@ class Pair:
     router: bool = False
     args: tuple = ("--policy", "theorem")
     kills: list[Kill] = field(default_factory=list)
+    #: with ``router``: the router's access control (docker/acl.py's JSON); each role then presents
+    #: its identity's credentials (``arbiter-v1``, ``operator-v1``), the router holds the users
+    acl: dict | None = None
 
     def __post_init__(self):
         self.tmp = Path(self.tmp)
@@ -57,17 +62,25 @@ class Pair:
         self.record_of: dict[str, Path] = {}
         self._tails: dict[Path, RecordTail] = {}
         self.hub = None
+        self.auth: dict[str, list[str]] = {"arbiter": [], "operator": []}
         if self.router:
-            self.hub_endpoint = free_endpoint()
-            self.hub = Child("router", ["router", "--listen", self.hub_endpoint])
-            wait_for_router(self.hub_endpoint, self.hub.proc)
+            self.hub_endpoint, secured = free_endpoint(), []
+            if self.acl is not None:
+                users = {role: f"{role}-v1:{secrets.token_hex(8)}\n" for role in self.auth}
+                for role, line in users.items():
+                    self.auth[role] = ["--auth-file", _secret(self.tmp / f"auth-{role}", line)]
+                (self.tmp / "acl.json").write_text(json.dumps(self.acl))
+                secured = ["--users", _secret(self.tmp / "users", "".join(users.values())),
+                           "--acl", str(self.tmp / "acl.json")]
+            self.hub = Child("router", ["router", "--listen", self.hub_endpoint, *secured])
+            wait_for_router(self.hub_endpoint, self.hub.proc, auth_file=(self.auth["arbiter"] or [None, None])[1])
         self.start("a", "primary")
         self.wait_line("a", "role primary")
         self.start("b", "standby")
         self.active = "a"
         zen = ["--mode", "client", "--connect", self.hub_endpoint] if self.router else \
             ["--connect", self.endpoints["a"], "--connect", self.endpoints["b"]]
-        self.operator = Child("operator", ["operator", *zen, "--lease-ms", "1000"])
+        self.operator = Child("operator", ["operator", *zen, *self.auth["operator"], "--lease-ms", "1000"])
         self.tlog = self.tmp / "plant.tlog"
         self.plant = Child("plant", ["plant", *(x for n in COMPONENTS for x in ("--mavlink", f"udpout:127.0.0.1:{self.ports[n]}")),
                                      "--clock", "realtime", "--tlog", str(self.tlog)])
@@ -84,6 +97,7 @@ class Pair:
         self.record_of[name] = rec
         self.children[name] = Child(name, ["arbiter", "--role", role, "--component-id", str(COMPONENTS[name]),
                                            "--mavlink", f"udpin:127.0.0.1:{self.ports[name]}", *self.zenoh(name),
+                                           *self.auth["arbiter"],
                                            "--record", str(rec), *self.args])
         return self.children[name]
 
@@ -138,6 +152,12 @@ class Pair:
         for c in (self.plant, self.operator, *self.children.values(), self.hub):
             if c is not None:
                 c.stop()
+
+
+def _secret(path: Path, text: str) -> str:
+    path.write_text(text)
+    os.chmod(path, 0o600)
+    return str(path)
 
 
 def tlog_setpoints(tlog) -> list[tuple[float, int, int]]:

@@ -7,9 +7,11 @@ recordings; how long a takeover took is bench/failover.py's."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 from tests.support.failover import Pair, senders_per_step, takeovers, tlog_failsafes, tlog_setpoints
 from tests.support.stack import forwards, notes, published, stats_line, wait_until
@@ -75,3 +77,26 @@ def test_kill_9_of_the_active_arbiter_alternating(tmp_path):
     r = subprocess.run([sys.executable, "-m", "arbiter", "replay", "--no-fresh", "--quiet", first, first],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and "NOT ONE STREAM: step 1 of episode 1 sent by" in r.stderr, r.stdout + r.stderr
+
+
+def test_the_standby_behind_the_routers_access_control(tmp_path):
+    """Both arbiters clients of a router with docker/acl.py's access control (default deny), as the
+    one identity arbiter-v1: the standby follows (it may subscribe to the active's stream and watch
+    the lease), takes over when the active is killed (it may hold the lease), and the one that comes
+    back finds the lease held; the vehicle has no failsafe and one sender per step."""
+    acl = subprocess.run([sys.executable, "docker/acl.py", "1"], capture_output=True, text=True, timeout=30,
+                         check=True, cwd=Path(__file__).parents[2]).stdout
+    pair = Pair(tmp_path, router=True, acl=json.loads(acl))
+    try:
+        for _ in range(2):
+            pair.cycle()
+        rec = pair.record_of[pair.active]
+        n = len(forwards(pair.records_of(rec)))
+        wait_until(lambda: len(forwards(pair.records_of(rec))) >= n + 5, 60, "5 steps after the last takeover")
+    finally:
+        pair.stop()
+    setpoints = tlog_setpoints(pair.tlog)
+    assert stats_line(pair.plant, "plant")["failsafe_engagements"] == 0
+    assert all(len(c) == 1 for c in senders_per_step(setpoints).values())
+    assert {c for _, _, c in setpoints} == {191, 192}
+    assert all("the lease is held by an active arbiter" in k.back for k in pair.kills)
