@@ -42,6 +42,7 @@ Return/Land is left out.
 from __future__ import annotations
 
 import math
+import random
 from typing import NamedTuple
 
 from arbiter.io import autopilots as ap
@@ -62,6 +63,13 @@ STICK_FILTER_TAU = 0.1  # s, MovingDiff's low-pass
 GRAVITY = 9.80665
 FORCE_MAGIC = 21196
 PERIOD = 1.0  # s between HEARTBEAT / EXTENDED_SYS_STATE / SYS_STATUS
+#: LOCAL_POSITION_NED (and ALTITUDE, GLOBAL_POSITION_INT) on a companion computer's link: PX4's Onboard
+#: MAVLink mode streams it at 30 Hz (mavlink_main.cpp, MAVLINK_MODE_ONBOARD) on the mavlink thread's
+#: schedule, not the companion's: emulated as the first physics step at or after each interval, the
+#: interval drawn within +-POSITION_JITTER of 1/30 s (the thread's scheduling, seeded), so that the
+#: samples fall at their own phase to the arbiter's 0.1 s grid (which it predicts to: docs/arbiter.md).
+POSITION_RATE = 30.0  # Hz
+POSITION_JITTER = 0.004  # s
 #: COM_OBL_RC_ACT -> the fallback (failsafe.cpp fromOffboardLossActParam)
 LOSS_ACTIONS = {0: "POSCTL", 1: "ALTCTL", 2: "STABILIZED", 3: "RTL", 4: "LAND", 5: "LOITER", 6: "TERMINATE", 7: "DISARM"}
 NO_ARMING = ("RTL", "LAND")
@@ -137,7 +145,8 @@ class Px4:
         self._rates = [0.0] * 4
         self._last_stick_time = None
         self.last_sp = self.stream_since = None
-        self._t = self._next_msg = 0.0
+        self._t = self._next_msg = self._next_sample = 0.0
+        self._stream = random.Random(noise.get("seed"))  # the position stream's schedule (POSITION_RATE)
 
     # ------------------------------------------------------------------ state
 
@@ -177,8 +186,17 @@ class Px4:
         self._t, self._next_msg = now, now + PERIOD
         return self._status() + [self._sample()]
 
+    def _stream_due(self) -> bool:
+        """Whether this physics step sends the position stream (POSITION_RATE): the first step at or
+        after each interval; a physics rate below it sends every step."""
+        if self._t + 1e-9 < self._next_sample:
+            return False
+        gap = 1.0 / POSITION_RATE + self._stream.uniform(-POSITION_JITTER, POSITION_JITTER)
+        self._next_sample = max(self._next_sample + gap, self._t)
+        return True
+
     def on_timer(self, now: float) -> list:
-        """Physics in steps of dt up to ``now``, the offboard-loss check, 1 Hz status; a Sample per step."""
+        """Physics in steps of dt up to ``now``, the offboard-loss check, 1 Hz status; the position stream at POSITION_RATE."""
         out = []
         while self._t + self.dt <= now + 1e-12:
             self._t += self.dt
@@ -192,7 +210,8 @@ class Px4:
                 self._enter("LOITER")  # Commander: take-off done -> Hold, at the take-off altitude
                 self.h_hold = target
                 out.append(ap.StatusText(mavlink.MAV_SEVERITY_INFO, "Takeoff complete: Hold"))
-            out.append(self._sample())
+            if self._stream_due():
+                out.append(self._sample())
         if now >= self._next_msg:
             self._next_msg = max(self._next_msg + PERIOD, now)
             out += self._status()

@@ -21,6 +21,7 @@ one stream; 2 not a readable recording.
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from pathlib import Path
 import msgspec
 
 from ..core.computed import Recorded, Unrecorded
+from ..core.events import Note
 from ..io.cli import OneLineParser, run_command
 from ..io.recording import EVENTS, VERSION, Header, RecordingError, read
 
@@ -60,6 +62,10 @@ def _describe(action) -> str:
     return text if len(text) <= 400 else text[:400] + "..."
 
 
+#: the core's Note of an episode closed (arbiter.core.step.episode_line)
+EPISODE_LINE = re.compile(r"episode \d+(/\d+)?: J = ")
+
+
 def replay(directory: str | Path, fresh: bool = False) -> ReplayResult:
     """Feed the recording back into a core built from its tables; compare every action byte for
     byte. ``fresh``: also solve every recorded table again here and say how it differs."""
@@ -81,6 +87,9 @@ def replay(directory: str | Path, fresh: bool = False) -> ReplayResult:
         return result(0, 0, f"the header's tables: {exc}")
     if compute.left():
         return result(0, 0, f"the header holds {compute.left()} tables more than the core asked for")
+    # A recording made before the core said each episode's line (issue 24: a Note after the episode's
+    # summary) holds none of them: the replay's are left out of the comparison, nothing else is.
+    said = any(type(a) is Note and EPISODE_LINE.match(a.text) for rec in records for a in rec.actions)
     n_actions = 0
     for rec in records:
         compute.load(rec.computed)
@@ -93,6 +102,8 @@ def replay(directory: str | Path, fresh: bool = False) -> ReplayResult:
             return result(rec.i, n_actions, f"{where}: the record holds {compute.left()} computations "
                                             f"the core did not ask for")
         want = rec.actions
+        if not said:
+            got = [a for a in got if not (type(a) is Note and EPISODE_LINE.match(a.text))]
         for j in range(max(len(got), len(want))):
             g = _encoder.encode(got[j]) if j < len(got) else None
             w = _encoder.encode(want[j]) if j < len(want) else None

@@ -77,9 +77,17 @@ def test_the_pilots_takeover_and_hand_back_on_px4(tmp_path, autopilot):
     t_handback = next(t for t, m in modes if m == "OFFBOARD" and t > t_takeover)
     states = [(r.event.now, P.decode(a.payload)) for r in records for a in r.actions
               if isinstance(a, Publish) and a.key.endswith("/state")]
-    # no arbitrated step before engagement (with --autopilot auto: once a HEARTBEAT said px4; before it
-    # the vehicle is taken as generic, and PX4 ignores setpoints outside OFFBOARD)
-    assert not [t for t, _ in states if (autopilot == "px4" or t > modes[0][0]) and t < engaged[0]]
+    # no arbitrated step before engagement (with --autopilot auto: none before the first HEARTBEAT either)
+    assert not [t for t, _ in states if t < engaged[0]]
+    # PX4's 30 Hz position stream at its own phase: each step on the arbiter's grid, t = (k - 1) dt
+    # exactly, and the steps whose grid time fell between two samples predicted to it (their setpoint
+    # is stamped with the grid time, which no sample carries)
+    assert all(s.t == (s.k - 1) * 100 / 1000 for _, s in states), [(s.k, s.t) for _, s in states][:5]
+    sampled = {r.event.time_boot_ms for r in records if type(r.event).__name__ == "Telemetry"}
+    stepped = [a.time_boot_ms for r in records for a in r.actions if type(a).__name__ == "Forward"
+               and a.source != "pilot" and r.event.now > engaged[0]]
+    predicted = [ms for ms in stepped if ms not in sampled]
+    assert predicted and len(predicted) < len(stepped), (len(predicted), len(stepped))
     before = [s for t, s in states if engaged[0] < t < t_takeover]
     held = [s for t, s in states if t_takeover < t < t_handback]
     after = [s for t, s in states if t > t_handback]

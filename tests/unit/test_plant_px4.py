@@ -253,3 +253,20 @@ def test_nav_takeoff_param7_is_amsl_over_the_given_home():
     _flight_cmd(v, 0.0, mavlink.MAV_CMD_NAV_TAKEOFF, *(float("nan"),) * 6, 104.0)
     v.on_timer(20.0)
     assert v.mode == "LOITER" and abs(v.air.x[0] - 4.0) < 0.1
+
+
+def test_the_position_stream_is_30_hz_at_its_own_phase_to_a_companions_grid():
+    """LOCAL_POSITION_NED at PX4's Onboard 30 Hz on a 50 Hz physics: the first step at or after each
+    jittered 1/30 s, so gaps of one or two physics steps, 30 a second, and not on every 0.1 s grid
+    time from the first sample: the arbiter predicts to those (docs/arbiter.md, "One control step")."""
+    from plant_sim.px4 import Sample
+
+    v = Px4(seed=3)
+    out = v.start(0.0)
+    for i in range(1, 501):
+        out += v.on_timer(i * 0.02)
+    ms = [r.time_boot_ms for r in out if isinstance(r, Sample)]
+    gaps = {b - a for a, b in zip(ms, ms[1:])}
+    assert gaps <= {20, 40} and 295 <= len(ms) <= 306, (gaps, len(ms))
+    off_grid = [j for j in range(1, 90) if ms[0] + 100 * j not in set(ms)]
+    assert 10 <= len(off_grid) <= 80, off_grid  # some grid times have a sample, others fall between two

@@ -152,3 +152,32 @@ def test_a_new_recording_keeps_its_own_episode_forgetting(tmp_path, LEARN_V1):
     (tmp_path / "events.jsonl").write_bytes(msgspec.json.encode(doc) + b"\n")
     header, _, _ = read(tmp_path)
     assert header.config.episode_forgetting == 0.5
+
+
+def test_a_recording_from_before_the_cores_episode_line_replays_identically(tmp_path):
+    """A recording made before the core said each episode's line (issue 24: the Note after the
+    episode's summary) holds none: its replay leaves those Notes out, and compares all the rest."""
+    import json
+    import re
+
+    lines = (FIXTURE / "events.jsonl").read_text().splitlines()
+    said = re.compile(r"episode \d+(/\d+)?: J = ")
+    old, dropped = [lines[0]], 0
+    for line in lines[1:]:
+        rec = json.loads(line)
+        keep = [a for a in rec["actions"] if not (a["type"] == "note" and said.match(a["text"]))]
+        dropped += len(rec["actions"]) - len(keep)
+        old.append(json.dumps(dict(rec, actions=keep), separators=(",", ":")))
+    assert dropped >= 2
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "events.jsonl").write_text("\n".join(old) + "\n")
+    result = replay(tmp_path / "old")
+    assert result.difference is None, result.difference
+    # the rest is compared: the episode's summary taken out too is a difference
+    gone = [json.loads(x) for x in old]
+    for rec in gone[1:]:
+        rec["actions"] = [a for a in rec.get("actions", []) if not (a["type"] == "publish" and a["key"].endswith("/episode"))]
+    (tmp_path / "worse").mkdir()
+    (tmp_path / "worse" / "events.jsonl").write_text(
+        "\n".join([old[0]] + [json.dumps(r, separators=(",", ":")) for r in gone[1:]]) + "\n")
+    assert replay(tmp_path / "worse").difference is not None
