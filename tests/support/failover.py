@@ -169,6 +169,16 @@ def tlog_setpoints(tlog) -> list[tuple[float, int, int]]:
     return out
 
 
+def tlog_heartbeats(tlog, component: int) -> list[float]:
+    """Unix times of the HEARTBEATs the vehicle received from ``component``."""
+    log = mavutil.mavlink_connection(str(tlog))
+    out = []
+    while (m := log.recv_match(type="HEARTBEAT")) is not None:
+        if m.get_srcComponent() == component:
+            out.append(m._timestamp)
+    return out
+
+
 def tlog_failsafes(tlog) -> int:
     """HEARTBEATs of the vehicle (component 1) in failsafe mode."""
     log = mavutil.mavlink_connection(str(tlog))

@@ -13,7 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tests.support.failover import Pair, senders_per_step, takeovers, tlog_failsafes, tlog_setpoints
+from tests.support.failover import (Pair, senders_per_step, takeovers, tlog_failsafes, tlog_heartbeats,
+                                    tlog_setpoints)
 from tests.support.stack import forwards, notes, published, stats_line, wait_until
 
 KILLS = 4
@@ -53,6 +54,8 @@ def test_kill_9_of_the_active_arbiter_alternating(tmp_path):
     by_step = senders_per_step(setpoints)
     assert all(len(c) == 1 for c in by_step.values()), {ms: c for ms, c in by_step.items() if len(c) > 1}
     assert {c for cs in by_step.values() for c in cs} == {191, 192}
+    # a standby sends the vehicle nothing, not even a HEARTBEAT: b's first frame came after the first kill
+    assert pair.kills[0].heir == "b" and min(tlog_heartbeats(pair.tlog, 192)) > pair.kills[0].t
     # at most 2 steps resent or held per takeover (what the vehicle received)
     seen = takeovers(setpoints, pair.kills)
     assert len(seen) == KILLS and all(t.held + t.resent <= 2 for t in seen), seen
