@@ -228,7 +228,7 @@ def launch_chromium(playwright):
 
 # The fleet view (tests/system/test_console_triage.py). A script of the tab's own, before the
 # page's: a MutationObserver that snapshots what the fleet table and the pending line show after
-# every change of the DOM (every rendering: one per WebSocket message, a task each), read from
+# every change of the DOM (nodes, texts, attributes) (every rendering: one per WebSocket message, a task each), read from
 # the DOM, not from the page's script: [[vehicle, episode, k, attention text, silent] per row],
 # and the pending line's (person sender, seq, vehicles).
 TRIAGE_SNAPSHOTS = """(() => { window.__snaps = [];
@@ -237,9 +237,11 @@ TRIAGE_SNAPSHOTS = """(() => { window.__snaps = [];
     if (!body || !body.rows.length) return;
     const rows = Array.from(body.rows).map((tr) => [tr.dataset.vehicle, tr.dataset.episode, tr.dataset.k,
       tr.querySelector('td.attention').textContent, tr.dataset.silent === '1']);
-    window.__snaps.push({ rows, pending: [pend.dataset.sender || '', pend.dataset.seq || '', pend.dataset.vehicles || ''] });
+    const s = { rows, pending: [pend.dataset.sender || '', pend.dataset.seq || '', pend.dataset.vehicles || ''] };
+    const text = JSON.stringify(s);
+    if (text !== window.__last) { window.__last = text; window.__snaps.push(s); }  // other parts of the page change too
   };
-  new MutationObserver(snap).observe(document, { childList: true, subtree: true, characterData: true }); })();"""
+  new MutationObserver(snap).observe(document, { childList: true, subtree: true, characterData: true, attributes: true }); })();"""
 DASH = "\u2014"
 
 
@@ -286,18 +288,31 @@ class FleetWatch:
             s.undeclare()
 
 
-def triage_mismatches(snaps: list[dict], watch: FleetWatch) -> list[str]:
+def fleet_snapshots(messages: list[dict]) -> list[dict]:
+    """The ``fleet`` messages a page received (a :class:`Reader`'s), as :data:`TRIAGE_SNAPSHOTS`'s
+    snapshots: what each would show."""
+    out = []
+    for m in messages:
+        rows = [[r["vehicle"], "" if r["episode"] is None else str(r["episode"]), "" if r["k"] is None else str(r["k"]),
+                 DASH if r["attention"] is None else f"{r['attention']:.2f}", r["silent"]] for r in m["rows"]]
+        p = m["person"]
+        pending = ["", "", ""] if p is None else [p["sender"], str(p["seq"]), ",".join(q["vehicle"] for q in p["pending"])]
+        out.append({"rows": rows, "pending": pending})
+    return out
+
+
+def triage_mismatches(snaps: list[dict], watch: FleetWatch, one_at_a_time: bool = False) -> list[str]:
     """What the page showed that the published values contradict, per snapshot: a row for a
     decision nobody published, an attention shown other than the published one (or a dash for a
     value), an order other than :func:`triage_order`'s of the published values, a pending line
-    other than the person's state it names, or two decisions new in one rendering (the view is
-    rendered at every decision: one at a time). Empty when every snapshot is right."""
+    other than the person's state it names; with ``one_at_a_time`` (the messages, sent at every
+    decision) two decisions new in one. Empty when every snapshot is right."""
     bad = []
     seen: dict[str, tuple] = {}
     for i, snap in enumerate(snaps):
         now = {r[0]: (r[1], r[2]) for r in snap["rows"]}
         new = sorted(v for v, ek in now.items() if v in seen and seen[v] != ek)
-        if len(new) > 1:
+        if one_at_a_time and len(new) > 1:
             bad.append(f"snapshot {i}: decisions of {new} new in one rendering")
         seen = now
         values = {}

@@ -16,6 +16,7 @@ from __future__ import annotations
 import random
 import socket
 import time
+from contextlib import ExitStack
 
 import pytest
 
@@ -24,7 +25,7 @@ from arbiter.tools.console.triage import SILENT, Triage, rank
 from arbiter.tools.processes import Child, free_port
 from arbiter.wire import protocol as P
 from tests.support.console import (DASH, TRIAGE_SNAPSHOTS, ConsoleProcess, ConsoleStack, FleetWatch, NoBrowser,
-                                   SimArbiter, triage_mismatches, triage_order)
+                                   Reader, SimArbiter, fleet_snapshots, triage_mismatches, triage_order)
 from tests.support.stack import wait_until
 from tests.system.test_console_browser import browser  # noqa: F401 - the module's chromium, or a NoBrowser
 
@@ -110,6 +111,16 @@ def _snaps(pg) -> list[dict]:
     return pg.evaluate("window.__snaps")
 
 
+def _checked(pg, reader: Reader, watch: FleetWatch) -> tuple[list[dict], set]:
+    """The page's renderings and the fleet messages a page received, each held to the published
+    values (the messages one decision at a time: one is sent at every decision); the snapshots
+    and the decisions the messages showed."""
+    snaps, messages = _snaps(pg), fleet_snapshots(reader.of("fleet"))
+    bad = triage_mismatches(messages, watch, one_at_a_time=True) + triage_mismatches(snaps, watch)
+    assert not bad, bad[:5]
+    return snaps, {(v, int(e), int(k)) for sn in messages for v, e, k, _, _ in sn["rows"] if e != ""}
+
+
 def _press(pg, key: str) -> list[str]:
     """Press ``key``; the rows as the page showed them when it went down."""
     n = pg.evaluate("window.__keys.length")
@@ -139,11 +150,13 @@ def test_the_fleet_view_shows_the_published_order_and_enter_turns_to_the_top(bro
     con = ConsoleProcess(sim.endpoint, "--fleet", "4", "--page-timeout", "30")
     ctx = None
     try:
-        with session(ZenohOptions(mode="peer", connect=(sim.endpoint,))) as s:
+        with session(ZenohOptions(mode="peer", connect=(sim.endpoint,))) as s, ExitStack() as pages:
             watch = FleetWatch(s, fleet)
             ctx, pg = _page(browser, con.url)
             wait_until(lambda: pg.text_content("#vehicle") == "v1" and pg.is_visible("#fleet-view"), DEADLINE,
                        "the fleet view")
+            reader = Reader(pages.enter_context(con.ws()))  # a second page, read-only: every message it gets
+            wait_until(reader.hellos, DEADLINE, "the second page's hello")
             arb = {v: sim.sender(v) for v in fleet}
             person = {v: sim.sender(v, "person-p1") for v in fleet}
             rng = random.Random(26)
@@ -170,13 +183,11 @@ def test_the_fleet_view_shows_the_published_order_and_enter_turns_to_the_top(bro
             final = triage_order(last, fleet)
             wait_until(lambda: [r[0] for r in (_snaps(pg) or [{"rows": []}])[-1]["rows"]] == final
                        and all(r[2] == "40" for r in _snaps(pg)[-1]["rows"]), DEADLINE, "the last round shown")
-            snaps = _snaps(pg)
+            wait_until(lambda: len(reader.of("fleet")) >= 4 * 40, DEADLINE, "the second page's messages")
             assert not watch.refused
-            bad = triage_mismatches(snaps, watch)
-            assert not bad, bad[:5]
-            # Every decision was shown: a rendering per decision, none skipped.
-            shown = {(v, int(e), int(k)) for sn in snaps for v, e, k, _, _ in sn["rows"] if e != ""}
-            assert shown == set(watch.decisions)
+            snaps, shown = _checked(pg, reader, watch)
+            assert shown == set(watch.decisions)  # a message at every decision, none skipped
+            assert snaps[-1] == fleet_snapshots(reader.of("fleet"))[-1:][0]  # the page shows the latest
             assert any(sn["pending"][2] for sn in snaps)  # the person's queue was shown
             assert pg.text_content("#fleet tbody tr:nth-child(4) td.attention") == DASH  # v4: none published
             # The one-key switch: Enter turns to the top row's vehicle (the page's attention switch).
@@ -269,7 +280,7 @@ def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_v
                       arbiter_args=(*arbiter_args, "--operator-timeout", "2"))
     op = ctx = None
     try:
-        with session(ZenohOptions(mode="peer", connect=(cs.stack.endpoint,), listen=(mine,))) as s:
+        with session(ZenohOptions(mode="peer", connect=(cs.stack.endpoint,), listen=(mine,))) as s, ExitStack() as pages:
             watch = FleetWatch(s, fleet, max_age)
             op = Child("operator", ["operator", "--fleet", str(n), "--people", "1", "--switch-time", "0.5",
                                     "--lease-ms", "1000", *(a for ep in (cs.stack.endpoint, mine, console)
@@ -280,20 +291,25 @@ def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_v
             ctx, pg = _page(browser, cs.url)
             wait_until(lambda: "another operator" in (pg.text_content("#role") or ""), DEADLINE,
                        "the page read-only: the simulated person flies")
+            ws = pages.enter_context(cs.ws())
+            reader = Reader(ws)  # a second page: every message it gets
 
             def run_long_enough():
-                snaps = _snaps(pg)
-                per = {v: {(e, k) for sn in snaps for w, e, k, _, _ in sn["rows"] if w == v and e != ""} for v in fleet}
-                return all(len(p) >= per_vehicle for p in per.values()) and any(sn["pending"][2] for sn in snaps)
+                fl = reader.of("fleet")
+                per = {v: {(r["episode"], r["k"]) for m in fl for r in m["rows"] if r["vehicle"] == v} for v in fleet}
+                return (all(len(p) >= per_vehicle for p in per.values())
+                        and any(sn["pending"][2] for sn in _snaps(pg)))
             wait_until(run_long_enough, 4 * DEADLINE, f"{per_vehicle} decisions of each vehicle and a pending call shown",
                        poll=1.0)
-            snaps = _snaps(pg)
-            shown = {(v, int(e), int(k)) for sn in snaps for v, e, k, _, _ in sn["rows"] if e != ""}
+            ws.close()
+            shown = {(r["vehicle"], r["episode"], r["k"]) for m in reader.of("fleet") for r in m["rows"]
+                     if r["episode"] is not None}
             wait_until(lambda: shown <= set(watch.decisions), DEADLINE, "the decisions shown at the test's session")
+            wait_until(lambda: {(v, int(e), int(k)) for sn in _snaps(pg) for v, e, k, _, _ in sn["rows"] if e != ""}
+                       <= set(watch.decisions), DEADLINE, "the decisions the page showed at the test's session")
             watch.close()  # what it holds stays as it is from here
             assert not watch.refused, watch.refused[:3]
-            bad = triage_mismatches(snaps, watch)
-            assert not bad, bad[:5]
+            snaps, shown = _checked(pg, reader, watch)
             # At every decision: each vehicle's decisions between the first and the last shown were shown.
             for v in fleet:
                 its = sorted((e, k) for w, e, k in shown if w == v)
@@ -307,7 +323,7 @@ def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_v
                 assert attention == 0
             rows = _press(pg, "Enter")
             wait_until(lambda: pg.text_content("#vehicle") == rows[0], DEADLINE, f"the page on {rows[0]}")
-            return (f"{n} vehicles: {len(snaps)} renderings, {len(shown)} decisions shown, {attention} published "
+            return (f"{n} vehicles: {len(snaps)} renderings, {len(shown)} decisions sent, {attention} published "
                     f"with a value, {sum(bool(sn['pending'][2]) for sn in snaps)} renderings with a pending call, "
                     f"{sum([r[0] for r in sn['rows']] != fleet for sn in snaps)} in another order than the fleet's")
     finally:

@@ -7,7 +7,8 @@
   const HEARTBEAT_MS = 50;
   const $ = (id) => document.getElementById(id);
   const st = { vehicle: null, role: "-", uLimit: 20, target: 0, hold: false, u: 0, authority: "-", decision: null,
-    fleet: null };  // fleet: the last "fleet" message (its rows in the console's triage order, triage.py)
+    fleet: null, shown: null };  // the last "fleet" message (its rows in the console's triage order,
+  // triage.py) and the one the fleet view shows (rendered once per animation frame, the latest)
 
   // ---------------------------------------------------------------- charts
   const stepped = uPlot.paths.stepped({ align: 1 });
@@ -51,7 +52,12 @@
   // ---------------------------------------------------------------- the socket
   let ws = null;
   function send(msg) { if (ws && ws.readyState === 1) ws.send(JSON.stringify(msg)); }
-  function sendInput() { if (st.role === "pilot") send({ type: "input", hold: st.hold, u: st.u }); }
+  let lastInput = 0;
+  function sendInput() {
+    if (st.role !== "pilot") return;
+    lastInput = Date.now();
+    send({ type: "input", hold: st.hold, u: st.u });
+  }
   function connect() {
     const q = new URLSearchParams(location.search).get("vehicle");
     ws = new WebSocket(`ws://${location.host}/ws` + (q ? `?vehicle=${encodeURIComponent(q)}` : ""));
@@ -61,6 +67,9 @@
       setRole("disconnected", "");
     };
     ws.onmessage = (ev) => {
+      // The heartbeat rides on the messages too: a fleet's flood of them (200 a second for 20
+      // vehicles) can hold back the 50 ms timer on a busy host, and a page that reads is alive.
+      if (Date.now() - lastInput >= HEARTBEAT_MS) sendInput();
       const m = JSON.parse(ev.data);
       if (m.vehicle !== undefined && m.type !== "hello" && m.vehicle !== st.vehicle) return;  // in flight before a turn
       dispatch(m);
@@ -82,40 +91,62 @@
   // shown in the order received, never sorted here.
   const dash = "\u2014";
   function ago(now, t) { return `${Math.max(0, now - t).toFixed(1)} s`; }
+  // One <tr> per vehicle, made once and updated in place (only what changed is written, and the
+  // rows are moved only when the order changed), at most once per animation frame: at 10 Hz per
+  // vehicle a fleet of 20 is 200 messages a second, and the page's heartbeat must not wait.
+  const fleetRows = new Map();
+  const CELLS = ["key", "vehicle", "authority", "attention", "calling", "since", "person"];
+  function set(o, k, v) { if (o[k] !== v) o[k] = v; }
+  function fleetRow(vehicle) {
+    let tr = fleetRows.get(vehicle);
+    if (!tr) {
+      tr = document.createElement("tr");
+      for (const name of CELLS) tr.insertCell().className = name;
+      tr.addEventListener("click", () => { if (vehicle !== st.vehicle) turnTo(vehicle); });
+      fleetRows.set(vehicle, tr);
+    }
+    return tr;
+  }
+  let fleetFrame = false;
+  function renderSoon() {   // once per frame, the latest message: 200 a second for a fleet of 20
+    if (fleetFrame) return;
+    fleetFrame = true;
+    requestAnimationFrame(() => { fleetFrame = false; renderFleet(); });
+  }
   function renderFleet() {
     const m = st.fleet;
     if (!m) return;
+    st.shown = m;
+    const body = $("fleet").tBodies[0];
     const trs = m.rows.map((r, i) => {
-      const tr = document.createElement("tr");
-      tr.dataset.vehicle = r.vehicle; tr.dataset.rank = i + 1;
-      tr.dataset.episode = r.episode === null ? "" : r.episode; tr.dataset.k = r.k === null ? "" : r.k;
-      tr.dataset.attention = r.attention === null ? "" : String(r.attention);
-      tr.dataset.calling = r.calling ? "1" : "0"; tr.dataset.silent = r.silent ? "1" : "0";
-      tr.className = (r.vehicle === st.vehicle ? "here " : "") + (r.calling ? "calling" : "");
+      const tr = fleetRow(r.vehicle), d = tr.dataset;
+      set(d, "vehicle", r.vehicle); set(d, "rank", String(i + 1));
+      set(d, "episode", r.episode === null ? "" : String(r.episode)); set(d, "k", r.k === null ? "" : String(r.k));
+      set(d, "attention", r.attention === null ? "" : String(r.attention));
+      set(d, "calling", r.calling ? "1" : "0"); set(d, "silent", r.silent ? "1" : "0");
+      set(tr, "className", (r.vehicle === st.vehicle ? "here " : "") + (r.calling ? "calling" : ""));
       const auth = r.authority === null ? "-" : r.authority + (r.pilot ? " (pilot)" : "");
       const since = r.since === null ? "" : (r.pending !== null ? `#${r.pending}, ` : "") + ago(m.now, r.since);
       const cells = [i < 9 ? String(i + 1) : "", r.vehicle, auth,
         r.attention === null ? dash : r.attention.toFixed(2), r.calling ? "CALLING" : (r.silent ? "silent" : ""),
         since, r.person === null ? dash : r.person];
-      const names = ["key", "vehicle", "authority", "attention", "calling", "since", "person"];
-      cells.forEach((c, j) => { const td = tr.insertCell(); td.textContent = c; td.className = names[j]; });
-      tr.addEventListener("click", () => { if (r.vehicle !== st.vehicle) turnTo(r.vehicle); });
+      cells.forEach((c, j) => set(tr.cells[j], "textContent", c));
       return tr;
     });
-    $("fleet").tBodies[0].replaceChildren(...trs);
+    if (trs.length !== body.rows.length || trs.some((tr, i) => body.rows[i] !== tr)) body.replaceChildren(...trs);
     const p = m.person, el = $("pending");
-    $("person").textContent = p === null ? "not heard" : `${p.person} ${p.activity}` +
+    set($("person"), "textContent", p === null ? "not heard" : `${p.person} ${p.activity}` +
       (p.holding ? ` ${p.holding}` : "") + (p.switch_to ? ` to ${p.switch_to}` : "") +
-      (p.attending && !p.holding ? `, attending ${p.attending}` : "");
+      (p.attending && !p.holding ? `, attending ${p.attending}` : ""));
     const pending = p === null ? [] : p.pending;
-    el.dataset.vehicles = pending.map((q) => q.vehicle).join(",");
-    el.dataset.seq = p === null ? "" : p.seq; el.dataset.sender = p === null ? "" : p.sender;
-    el.textContent = pending.length ? pending.map((q, i) => `${q.vehicle} (#${i + 1}, ${ago(m.now, q.since)}` +
-      (q.value === null ? "" : `, value ${q.value.toFixed(2)}`) + ")").join(", ") : "-";
+    set(el.dataset, "vehicles", pending.map((q) => q.vehicle).join(","));
+    set(el.dataset, "seq", p === null ? "" : String(p.seq)); set(el.dataset, "sender", p === null ? "" : p.sender);
+    set(el, "textContent", pending.length ? pending.map((q, i) => `${q.vehicle} (#${i + 1}, ${ago(m.now, q.since)}` +
+      (q.value === null ? "" : `, value ${q.value.toFixed(2)}`) + ")").join(", ") : "-");
   }
   // The attention switch: Enter turns to the top-ranked vehicle, 1-9 to that row's.
   function turnToRow(i) {
-    const r = st.fleet && st.fleet.rows[i];
+    const r = st.shown && st.shown.rows[i];  // the row the person sees
     if (r && r.vehicle !== st.vehicle) turnTo(r.vehicle);
   }
 
@@ -187,7 +218,7 @@
     fleet(m) {
       if (st.fleet && m.seq <= st.fleet.seq) return;  // queued from two Zenoh threads: the latest wins
       st.fleet = m;
-      renderFleet();
+      renderSoon();
     },
     state(m) {
       const d = m.data, alt = st.target + d.x_hat[0];
@@ -263,8 +294,8 @@
     if (e.code === "Space") { e.preventDefault(); if (!e.repeat) setHold(true); }
     else if (e.code === "ArrowUp") { e.preventDefault(); setU(st.u + 0.5); }
     else if (e.code === "ArrowDown") { e.preventDefault(); setU(st.u - 0.5); }
-    else if (e.key === "Enter" && st.fleet) { e.preventDefault(); turnToRow(0); }
-    else if (e.key >= "1" && e.key <= "9" && e.key.length === 1 && st.fleet) { e.preventDefault(); turnToRow(Number(e.key) - 1); }
+    else if (e.key === "Enter" && st.shown) { e.preventDefault(); turnToRow(0); }
+    else if (e.key >= "1" && e.key <= "9" && e.key.length === 1 && st.shown) { e.preventDefault(); turnToRow(Number(e.key) - 1); }
   });
   document.addEventListener("keyup", (e) => { if (e.code === "Space") { e.preventDefault(); setHold(false); } });
   // A key held while the page loses focus never sees its keyup: letting go is the safe reading.
