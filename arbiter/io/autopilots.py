@@ -19,7 +19,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from pymavlink.dialects.v20 import common as _mav  # the dialect's constants only: no I/O
+from .mavlink import mavlink as _mav  # the dialect's constants, from the one dialect loaded (a second, common,
+# was a second copy of every message class: 4 MiB and 28 ms of import)
 
 __all__ = [
     "PX4", "ARDUPILOT", "GENERIC", "AUTOPILOT_IDS", "MAV_TYPE_QUADROTOR", "ARMED_FLAG", "CUSTOM_MODE_FLAG",
