@@ -183,6 +183,23 @@ class Stack:
         return stats_line(self.arbiter, "arbiter")
 
 
+def fly_fleet(arbiter_args: list[str], peers: list[tuple[str, list[str]]], n: int, base: int,
+              timeout: float) -> tuple[Child, list[dict]]:
+    """``flipteam arbiter ARBITER_ARGS`` (``--fleet n``, udpin from port ``base``), the Zenoh ``peers``
+    ((name, flipteam arguments): the operators) and a lockstep plant per vehicle: run until the arbiter
+    exits 0, stop everything; the arbiter and its per-vehicle exit stats."""
+    procs = [Child("arbiter", ["arbiter", *arbiter_args])]
+    try:
+        procs += [Child(name, argv) for name, argv in peers]
+        procs += [Child(f"plant{i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i - 1}", "--clock", "lockstep",
+                                      "--setpoint-timeout", "5", "--quiet"]) for i in range(1, n + 1)]
+        assert procs[0].proc.wait(timeout) == 0, procs[0].tail(10)
+    finally:
+        for c in reversed(procs):
+            c.stop()
+    return procs[0], [json.loads(ln.split(" stats ", 1)[1]) for ln in procs[0].lines if " stats " in ln]
+
+
 @contextlib.contextmanager
 def client(endpoint: str, timeout: float = 30.0):
     """A client session to the arbiter's embedded Zenoh (or a router), once it listens."""

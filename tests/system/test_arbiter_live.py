@@ -16,7 +16,7 @@ from arbiter.wire import protocol as P
 from arbiter.core.arbitration import Forward, Liveliness
 from arbiter.tools.processes import Child, free_port, free_ports
 from arbiter.io.recording import EVENTS
-from tests.support.stack import Refusals, Stack, client, published, wait_until
+from tests.support.stack import Refusals, Stack, client, fly_fleet, published, wait_until
 
 PY = [sys.executable, "-m", "arbiter"]
 
@@ -263,20 +263,11 @@ def test_one_arbiter_serves_a_fleet_each_vehicle_on_its_own_port_subtree_and_rec
     base = free_ports(n)
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     rec = tmp_path / "fleet"
-    procs = [Child("arbiter", ["arbiter", "--fleet", str(n), "--mavlink", f"udpin:127.0.0.1:{base}",
-                               "--listen", endpoint, "--reset-vehicle", "--await-operator", "10",
-                               "--episodes", str(episodes), "--operator-timeout", "2", "--record", str(rec)])]
-    try:
-        for i in range(1, n + 1):
-            procs.append(Child(f"operator{i}", ["operator", "--vehicle", f"v{i}", "--connect", endpoint,
-                                                 "--seed", str(i), "--quiet"]))
-            procs.append(Child(f"plant{i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i - 1}",
-                                              "--clock", "lockstep", "--setpoint-timeout", "5", "--quiet"]))
-        assert procs[0].proc.wait(120) == 0, procs[0].tail(5)
-    finally:
-        for c in reversed(procs):
-            c.stop()
-    stats = [json.loads(ln.split(" stats ", 1)[1]) for ln in procs[0].lines if " stats " in ln]
+    _, stats = fly_fleet(["--fleet", str(n), "--mavlink", f"udpin:127.0.0.1:{base}", "--listen", endpoint,
+                          "--reset-vehicle", "--await-operator", "10", "--episodes", str(episodes),
+                          "--operator-timeout", "2", "--record", str(rec)],
+                         [(f"operator{i}", ["operator", "--vehicle", f"v{i}", "--connect", endpoint, "--seed", str(i),
+                                            "--quiet"]) for i in range(1, n + 1)], n, base, 120)
     assert sorted(s["vehicle"] for s in stats) == ["v1", "v2", "v3"]
     assert all(s["episodes"] == episodes and s["failsafes"] == 0 for s in stats), stats
     first_x = []

@@ -6,7 +6,6 @@ person's attention; each recording replays identically."""
 
 from __future__ import annotations
 
-import json
 import socket
 from pathlib import Path
 
@@ -15,7 +14,8 @@ import pytest
 from arbiter.io.recording import read
 from arbiter.service.replay import replay
 from arbiter.wire import protocol as P
-from arbiter.tools.processes import Child, free_port, free_ports
+from arbiter.tools.processes import free_port, free_ports
+from tests.support.stack import fly_fleet
 
 OVERRIDE_PRONE = Path(__file__).parents[1] / "scenarios" / "override-prone.toml"  # many calls: contention
 
@@ -43,22 +43,12 @@ def test_one_person_never_holds_two_vehicles_of_a_live_fleet(tmp_path, person):
     base = free_ports(n)
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     rec = tmp_path / "fleet"
-    procs = [Child("arbiter", ["arbiter", "--fleet", str(n), "--mavlink", f"udpin:127.0.0.1:{base}",
-                               "--listen", endpoint, "--reset-vehicle", "--await-operator", "20",
-                               "--episodes", str(episodes), "--operator-timeout", "2", "--policy", "state",
-                               "--scenario", str(OVERRIDE_PRONE),
-                               "--person", person, "--record", str(rec)])]
-    try:
-        procs.append(Child("person", ["operator", "--fleet", str(n), "--people", "1", "--switch-time", "0.05",
-                                      "--connect", endpoint, "--seed", "3", "--quiet"]))
-        for i in range(1, n + 1):
-            procs.append(Child(f"plant{i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i - 1}",
-                                              "--clock", "lockstep", "--setpoint-timeout", "5", "--quiet"]))
-        assert procs[0].proc.wait(600) == 0, procs[0].tail(10)
-    finally:
-        for c in reversed(procs):
-            c.stop()
-    stats = [json.loads(ln.split(" stats ", 1)[1]) for ln in procs[0].lines if " stats " in ln]
+    _, stats = fly_fleet(["--fleet", str(n), "--mavlink", f"udpin:127.0.0.1:{base}", "--listen", endpoint,
+                          "--reset-vehicle", "--await-operator", "20", "--episodes", str(episodes),
+                          "--operator-timeout", "2", "--policy", "state", "--scenario", str(OVERRIDE_PRONE),
+                          "--person", person, "--record", str(rec)],
+                         [("person", ["operator", "--fleet", str(n), "--people", "1", "--switch-time", "0.05",
+                                      "--connect", endpoint, "--seed", "3", "--quiet"])], n, base, 600)
     assert sorted(s["vehicle"] for s in stats) == sorted(f"v{i}" for i in range(1, n + 1))
     assert all(s["episodes"] == episodes for s in stats), stats
     held, attention = [], 0
