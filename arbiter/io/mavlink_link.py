@@ -30,26 +30,19 @@ from __future__ import annotations
 import math
 import time
 
-from ..core.events import (ArmRequest, CommandAck, Forward, LandedState, MavlinkRefused, ModeRequest, ResetAck,
-                           ResetVehicle, StatusText, TakeoffRequest, Telemetry, VehicleHeartbeat)
-from .autopilots import GENERIC, autopilot_of, is_armed, mode_name, set_mode_command
+from ..core.events import ArmRequest, Forward, MavlinkRefused, ModeRequest, ResetVehicle, TakeoffRequest
+from .autopilots import set_mode_command
 from .cli import ConfigError
-from .mavlink import (LOCAL_POSITION_NED, MAV_CMD_SIM_RESET, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY,
-                      SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, guard_stream_timestamps, mavlink, mavutil,
-                      parse_udp_url, peer_for, probe_bind, StrangerFilter, udp_sender)
-from .mavlink_reader import FOREIGN, FOREIGN_SOURCE, MOVED, SOCKET_ERROR, VALID, FrameReader, Handler
+from .mavlink import (MAV_CMD_SIM_RESET, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, guard_stream_timestamps,
+                      mavlink, mavutil, parse_udp_url, peer_for, probe_bind, StrangerFilter, udp_sender)
+from .mavlink_reader import FOREIGN, FOREIGN_SOURCE, MOVED, SOCKET_ERROR, VALID, FrameReader
 from .tlog import TlogWriter
+from .vehicle_events import VEHICLE_COMPONENT, VehicleEvents
 
 COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 #: a standby arbiter's default (issue 27): the vehicle's tlog tells the two arbiters' setpoints apart
 STANDBY_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER2  # 192
-VEHICLE_COMPONENT = 1
 _DRAIN_LIMIT = 256  # datagrams per call, so the loop is never starved by a flood
-#: the messages the arbiter acts on (LOCAL_POSITION_NED, HEARTBEAT, COMMAND_ACK, STATUSTEXT: the
-#: reader's table, MavlinkLink._handlers); the others are recorded as received and not decoded
-LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-#: where a sample's fields are in LOCAL_POSITION_NED's values as read from its frame
-_MS, _Z, _VZ = (LOCAL_POSITION_NED.wire_index(f) for f in ("time_boot_ms", "z", "vz"))
 
 
 class MavlinkLink:
@@ -93,22 +86,14 @@ class MavlinkLink:
             guard_stream_timestamps(conn.mav)
         self.conn = conn
         self.frames_out = 0
-        self.autopilot = GENERIC  # the vehicle's, from its last HEARTBEAT (issue 25)
         self.frames_foreign = 0  # datagrams refused unread: not from the vehicle's address
         # A listening link has the kernel set strangers aside once it has a vehicle (issue 14):
         # its socket connect()-ed to the vehicle, the others' datagrams on a second socket.
         self.filter = StrangerFilter(self.sock) if server else None
         # The vehicle's frames judged (address, source, signature) and read: mavlink_reader.
-        self.reader = FrameReader(conn.mav, self.peer, self._handlers(), signed=signing_key is not None,
+        self.vehicle = VehicleEvents(log)  # its frames' events: its autopilot, from its last HEARTBEAT
+        self.reader = FrameReader(conn.mav, self.peer, self.vehicle.handlers(), signed=signing_key is not None,
                                   refuse=self._refuse, source=(system_id, VEHICLE_COMPONENT), tlog=self.tlog)
-
-    def _handlers(self) -> dict:
-        m = mavlink
-        return {LPN: Handler(self._position_message, LOCAL_POSITION_NED, self._position),
-                m.MAVLINK_MSG_ID_HEARTBEAT: Handler(self._heartbeat),
-                m.MAVLINK_MSG_ID_COMMAND_ACK: Handler(self._ack),
-                m.MAVLINK_MSG_ID_STATUSTEXT: Handler(self._statustext),
-                m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: Handler(self._landed)}
 
     @property
     def frames_in(self) -> int:
@@ -212,61 +197,6 @@ class MavlinkLink:
                      + ("" if old is None else f" (was {old[0]}:{old[1]}, silent)"))
         if self.filter is not None:
             self._set_aside(self.filter.attach(addr), 0, now, events)
-
-    # the reader's handlers (mavlink_reader.Handler): the vehicle's frames, judged (source, signature)
-
-    @staticmethod
-    def _position(system: int, component: int, values: tuple, now: float, events: list) -> bool:
-        """The Telemetry event of one LOCAL_POSITION_NED, its values read from its frame (or
-        decoded by pymavlink: :meth:`_position_message`), or its refusal."""
-        z, vz = float(values[_Z]), float(values[_VZ])
-        if not (math.isfinite(z) and math.isfinite(vz)):
-            events.append(MavlinkRefused(now=now, reason="non-finite"))
-            return False
-        if abs(z) > MAX_ABS_ALTITUDE or abs(vz) > MAX_ABS_VELOCITY:
-            events.append(MavlinkRefused(now=now, reason="absurd"))
-            return False
-        events.append(Telemetry(now=now, time_boot_ms=int(values[_MS]), altitude=-z, velocity=-vz))
-        return True
-
-    def _position_message(self, m, now: float, events: list) -> bool:
-        return self._position(m.get_srcSystem(), m.get_srcComponent(), LOCAL_POSITION_NED.values_of(m), now, events)
-
-    def _heartbeat(self, m, now: float, events: list) -> bool:
-        """A generic vehicle's HEARTBEAT is its custom_mode only (as before issue 25); a PX4 or
-        ArduPilot vehicle's carries its autopilot, the armed bit and the mode's pymavlink name."""
-        custom = int(m.custom_mode)
-        self.autopilot = kind = autopilot_of(m.autopilot)
-        if kind == GENERIC:
-            events.append(VehicleHeartbeat(now=now, mode=custom))
-        else:
-            name = mode_name(kind, custom)
-            events.append(VehicleHeartbeat(now=now, mode=custom, autopilot=kind, armed=is_armed(m.base_mode),
-                                           mode_name=f"custom {custom}" if name is None else name))
-        return True
-
-    def _ack(self, m, now: float, events: list) -> bool:
-        if m.command == MAV_CMD_SIM_RESET:
-            events.append(ResetAck(now=now, accepted=m.result == mavlink.MAV_RESULT_ACCEPTED))
-            return True
-        if self.autopilot == GENERIC:
-            return False
-        events.append(CommandAck(now=now, command=int(m.command), result=int(m.result)))
-        return True
-
-    def _statustext(self, m, now: float, events: list) -> bool:
-        if self.log is not None and m.severity <= mavlink.MAV_SEVERITY_WARNING:
-            self.log(f"vehicle: {m.text}")
-        if self.autopilot == GENERIC:
-            return False
-        events.append(StatusText(now=now, text=str(m.text)))
-        return True
-
-    def _landed(self, m, now: float, events: list) -> bool:
-        if self.autopilot == GENERIC:
-            return False
-        events.append(LandedState(now=now, state=int(m.landed_state)))
-        return True
 
     @staticmethod
     def _refuse(reason: str, now: float, events: list) -> None:

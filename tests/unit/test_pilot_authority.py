@@ -131,19 +131,20 @@ def test_the_io_links_events_and_mode_request():
     from arbiter.core.events import CommandAck, ModeRequest as Mode
     from arbiter.io.autopilots import AUTOPILOT_IDS, set_mode_command
     from arbiter.io.mavlink_link import MavlinkLink
+    from arbiter.io.vehicle_events import VehicleEvents
 
-    link = NS(autopilot="generic", log=None)
+    vehicle = VehicleEvents()
     events = []
-    MavlinkLink._heartbeat(link, NS(autopilot=0, base_mode=128, custom_mode=1), 1.0, events)
+    vehicle._heartbeat(NS(autopilot=0, base_mode=128, custom_mode=1), 1.0, events)
     assert events == [VehicleHeartbeat(now=1.0, mode=1)]
-    assert not MavlinkLink._statustext(link, NS(severity=6, text="x"), 1.0, events)
-    assert not MavlinkLink._landed(link, NS(landed_state=2), 1.0, events) and len(events) == 1
-    MavlinkLink._heartbeat(link, NS(autopilot=AUTOPILOT_IDS["px4"], base_mode=129,
-                                    custom_mode=custom_mode("px4", "POSCTL")), 2.0, events)
+    assert not vehicle._statustext(NS(severity=6, text="x"), 1.0, events)
+    assert not vehicle._landed(NS(landed_state=2), 1.0, events) and len(events) == 1
+    vehicle._heartbeat(NS(autopilot=AUTOPILOT_IDS["px4"], base_mode=129, custom_mode=custom_mode("px4", "POSCTL")),
+                       2.0, events)
     assert events[-1] == heartbeat(2.0, "POSCTL")
-    MavlinkLink._landed(link, NS(landed_state=2), 2.1, events)
-    MavlinkLink._statustext(link, NS(severity=6, text="Pilot took over using sticks"), 2.2, events)
-    MavlinkLink._ack(link, NS(command=176, result=1), 2.3, events)
+    vehicle._landed(NS(landed_state=2), 2.1, events)
+    vehicle._statustext(NS(severity=6, text="Pilot took over using sticks"), 2.2, events)
+    vehicle._ack(NS(command=176, result=1), 2.3, events)
     assert events[-3:] == [LandedState(now=2.1, state=2), StatusText(now=2.2, text="Pilot took over using sticks"),
                            CommandAck(now=2.3, command=176, result=1)]
     sent = []
