@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import os
 import queue
+import threading
 import time
 
 import zenoh
@@ -23,6 +24,11 @@ from .zenoh_session import ZenohOptions, close_session, on_zenoh_thread, open_se
 #: how long a primary waits for Zenoh to say whether the lease is held before its first event
 #: (immediate with no peer; a round trip through a router)
 LEASE_PROBE_S = 1.0
+#: how long after the lease went a client looks whether its router went with it
+CUT_OFF_S = 0.05
+#: how long a standby cut off from its router waits once it is back before it asks for the lease
+#: again: the active arbiter, cut off too, may still be reconnecting (zenoh's retry: about a second)
+REJOIN_S = 3.0
 #: how long a primary that connects to peers waits for one of them first (a loaded host took over
 #: a second): a lone primary whose peers are all down starts this much later
 PEERS_S = 5.0
@@ -48,6 +54,8 @@ class ZenohLink:
         self.persons = [v for v in vehicles if v in set(persons)]
         self.roles = dict(roles or {})
         self._held: dict[str, list] = {}  # vehicle -> [role, its declarations, ready]: "active" | "standby" | "held"
+        self._cut_off: set[str] = set()  # following vehicles whose lease went with the router (_on_lease)
+        self._back: float | None = None  # since when the router is back (monotonic), for recheck
         self.options = options
         self.clock = clock
         self.wake_fd = wake_fd
@@ -121,7 +129,7 @@ class ZenohLink:
             for d in held[1]:
                 d.undeclare()
             held[1] = [lv.declare_token(keys.arbiter_active)] if active else [
-                lv.declare_subscriber(keys.arbiter_active, on_zenoh_thread(functools.partial(self._on_alive, vehicle)),
+                lv.declare_subscriber(keys.arbiter_active, on_zenoh_thread(functools.partial(self._on_lease, vehicle)),
                                       history=True)]
             held[0], held[2] = want, False
         if not active and ready != held[2]:
@@ -143,6 +151,48 @@ class ZenohLink:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         self._deliver(vehicle, Sample(now=self.clock(), key=str(sample.key_expr), payload=sample.payload.to_bytes()))
+
+    def _on_lease(self, vehicle: str, sample: zenoh.Sample) -> None:
+        """The lease, watched by a following core. A client whose router is gone sees every token go
+        at once, the lease's too, while the active arbiter may fly on: that is not the lease's loss,
+        and the core is not told (:meth:`recheck` asks again once the router is back). Which it is
+        shows a moment later (measured: the router is still listed when the callback runs, and gone
+        a few ms after): the loss is told after CUT_OFF_S unless the router went."""
+        if sample.kind == zenoh.SampleKind.PUT or self.options.mode != "client":
+            self._cut_off.discard(vehicle)
+            self._on_alive(vehicle, sample)
+            return
+        key = str(sample.key_expr)
+
+        def told() -> None:
+            if self.session is None:
+                return
+            if not list(self.session.info.routers_zid()):
+                self._cut_off.add(vehicle)
+            else:
+                self._deliver(vehicle, Liveliness(now=self.clock(), key=key, alive=False))
+
+        timer = threading.Timer(CUT_OFF_S, told)
+        timer.daemon = True
+        timer.start()
+
+    def recheck(self) -> None:
+        """Due at 1 Hz (the loop's HEARTBEAT turns): a following core cut off from its router is told
+        the lease's state once the router is back: held (the history's PUT comes too), or gone."""
+        if not self._cut_off:
+            return
+        if not list(self.session.info.routers_zid()):
+            self._back = None
+            return
+        now = time.monotonic()
+        self._back = now if self._back is None else self._back
+        if now - self._back < REJOIN_S:
+            return  # the active arbiter's session reconnects too, at its own pace
+        for vehicle in list(self._cut_off):
+            self._cut_off.discard(vehicle)
+            key = self.keys[vehicle].arbiter_active
+            held = any(r.ok is not None for r in self.session.liveliness().get(key, timeout=LEASE_PROBE_S))
+            self._deliver(vehicle, Liveliness(now=self.clock(), key=key, alive=held))
 
     def _on_alive(self, vehicle: str, sample: zenoh.Sample) -> None:
         self._deliver(vehicle, Liveliness(now=self.clock(), key=str(sample.key_expr),

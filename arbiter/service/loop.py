@@ -229,7 +229,10 @@ class Service:
                 if end is not None and mono >= end:
                     break
                 events = []
-                for i in beats.due(mono):
+                turns = beats.due(mono)
+                if turns and self.zen.roles:
+                    self.zen.recheck()  # a standby cut off from its router: the lease asked again
+                for i in turns:
                     lane = self.lanes[i]
                     if lane.sends:
                         lane.mav.heartbeat()

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from tests.support.failover import (Pair, senders_per_step, takeovers, tlog_failsafes, tlog_heartbeats,
                                     tlog_setpoints)
+from arbiter.tools.processes import Child
 from tests.support.stack import forwards, notes, published, stats_line, wait_until
 
 KILLS = 4
@@ -103,3 +104,28 @@ def test_the_standby_behind_the_routers_access_control(tmp_path):
     assert all(len(c) == 1 for c in senders_per_step(setpoints).values())
     assert {c for _, _, c in setpoints} == {191, 192}
     assert all("the lease is held by an active arbiter" in k.back for k in pair.kills)
+
+
+def test_a_router_restart_is_not_the_lease_s_loss(tmp_path):
+    """Both arbiters clients of one router, which is killed and started again: every token goes at
+    once for the standby, the lease's too, while the active arbiter flies on over MAVLink. The
+    standby does not take over (it was cut off, not the active); once the router is back it follows
+    again, and a kill -9 of the active is then taken over as before. One sender per step throughout."""
+    pair = Pair(tmp_path, router=True)
+    try:
+        pair.wait_line("b", "standby: following")
+        pair.wait_line("b", "operator alive")
+        pair.hub.proc.kill()
+        pair.hub.proc.wait(10)
+        wait_until(lambda: any("operator lost" in ln for ln in pair.children["b"].lines), 30, "b cut off")
+        pair.hub = Child("router", ["router", "--listen", pair.hub_endpoint])
+        mark = len(pair.children["b"].lines)
+        pair.wait_line("b", "operator alive", after=mark)
+        kill = pair.cycle()
+    finally:
+        pair.stop()
+    setpoints = tlog_setpoints(pair.tlog)
+    assert all(len(c) == 1 for c in senders_per_step(setpoints).values())
+    took = [ln for ln in pair.children["b"].lines if "FAILOVER" in ln]
+    assert len(took) == 1 and kill.heir == "b", took  # the kill's, not the router's
+    assert stats_line(pair.plant, "plant")["failsafe_engagements"] == 0
