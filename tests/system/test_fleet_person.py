@@ -14,7 +14,7 @@ import pytest
 from arbiter.io.recording import read
 from arbiter.service.replay import replay
 from arbiter.wire import protocol as P
-from arbiter.tools.processes import free_port, free_ports
+from arbiter.tools.processes import Child, free_port, free_ports
 from tests.support.stack import fly_fleet
 
 OVERRIDE_PRONE = Path(__file__).parents[1] / "scenarios" / "override-prone.toml"  # many calls: contention
@@ -72,3 +72,61 @@ def test_one_person_never_holds_two_vehicles_of_a_live_fleet(tmp_path, person):
     print(f"\n{person}: {n} vehicles x {episodes} episodes, {attention} decisions with a value, "
           f"{len(held)} holds on {len({v for _, _, v in held})} vehicles; refused "
           f"{sum(s.get('refused', {}).get('person/busy-elsewhere', 0) for s in stats)} takeovers")
+
+
+def test_one_person_for_vehicles_served_by_two_arbiter_processes_through_a_router(tmp_path):
+    """Issue 27 section 2 with issue 26: vehicles v1-v3 served by one arbiter process and v4-v6 by
+    another (``--fleet 3 --fleet-start 4``), both Zenoh clients of a router, and one simulated person
+    for all six: the person's state reaches both processes through the router, and authority H is
+    never on two vehicles at once across them."""
+    from tests.support.processes import free_endpoint, start_router, stop_checked
+
+    n, episodes = 3, 12
+    router_ep = free_endpoint()
+    router = start_router(["--listen", router_ep, "--quiet"], router_ep)
+    bases = [free_ports(n), free_ports(n)]
+    rec = tmp_path / "fleet"
+    zenoh = ["--mode", "client", "--connect", router_ep]
+    procs = []
+    try:
+        for j, base in enumerate(bases):
+            procs.append(Child(f"arbiter{j + 1}", [
+                "arbiter", "--fleet", str(n), "--fleet-start", str(1 + n * j), "--mavlink", f"udpin:127.0.0.1:{base}",
+                *zenoh, "--reset-vehicle", "--await-operator", "30", "--episodes", str(episodes),
+                "--operator-timeout", "2", "--policy", "state", "--scenario", str(OVERRIDE_PRONE), "--person", "aware",
+                "--record", str(rec / f"p{j + 1}")]))
+        procs.append(Child("person", ["operator", "--fleet", str(2 * n), "--people", "1", "--switch-time", "0.05",
+                                      *zenoh, "--seed", "4", "--quiet"]))
+        for j, base in enumerate(bases):
+            procs += [Child(f"plant{1 + n * j + i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i}", "--clock",
+                                                      "lockstep", "--setpoint-timeout", "5", "--quiet"])
+                      for i in range(n)]
+        for arbiter in procs[:2]:
+            assert arbiter.proc.wait(600) == 0, arbiter.tail(10)
+    finally:
+        for c in reversed(procs):
+            c.stop()
+        stop_checked(router)
+    held, elsewhere = [], [set(), set()]  # the vehicles each process's cores saw the person hold
+    for j in range(2):
+        for i in range(1 + n * j, 1 + n * (j + 1)):
+            header, records, cut = read(rec / f"p{j + 1}" / f"v{i}")
+            assert cut is None and header.config.person == "aware"
+            persons = [P.decode(r.event.payload) for r in records
+                       if type(r.event).__name__ == "Sample" and r.event.key == f"flipteam/v{i}/person"]
+            assert persons, f"v{i}: no person's state reached its arbiter"
+            elsewhere[j] |= {m.holding for m in persons if m.holding is not None} - {f"v{i}"}
+            held += [(start, end, f"v{i}") for start, end in held_intervals(records, f"v{i}")]
+            assert replay(rec / f"p{j + 1}" / f"v{i}").difference is None
+    held.sort()
+    assert held
+    theirs = [{f"v{i}" for i in range(1 + n * (1 - j), 1 + n * (2 - j))} for j in range(2)]
+    # the person's state crossed the router: a process's cores saw the person hold the other's vehicles
+    assert elsewhere[0] & theirs[0] or elsewhere[1] & theirs[1], elsewhere
+    end, last = held[0][1], held[0][2]
+    for start, stop, vehicle in held[1:]:
+        assert start >= end, f"authority H on {last} until {end:.3f} and on {vehicle} from {start:.3f}"
+        if stop > end:
+            end, last = stop, vehicle
+    print(f"\ntwo processes: {2 * n} vehicles x {episodes} episodes, {len(held)} holds on "
+          f"{len({v for _, _, v in held})} vehicles")
