@@ -181,6 +181,9 @@ class Follower:
         if p is not None and now >= p.t_decided + a.sources.wait_limit():
             c.abort()  # its answers are long overdue (a hung active arbiter): step k is decided afresh
         a.phase = _phase(a, c.pending is not None)
+        led = c.ledger
+        if c.pending is None and led.results and led.results[-1].episode == c.episode:
+            a._start_episode(now)  # the active closed the episode: the next begins (or none, --episodes)
         text = (f"failover: the lease of {self.leader or 'the active arbiter'} went; continuing episode "
                 f"{c.episode} at step {c.k}, authority {'H' if c.is_H else 'A'}")
         a.out = [Note(text=f"FAILOVER {text}"), c.alert(now, text[:256])]

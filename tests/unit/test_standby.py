@@ -29,7 +29,9 @@ class Duo:
     """Cores by name (their sender ids), one vehicle, one operator; ``kill(name)`` stops a core
     (kill -9: it handles nothing more) and tells the others its lease went."""
 
-    def __init__(self, roles: dict[str, str], policy="theorem", human_seed=1, scenario=OVERRIDE_PRONE):
+    def __init__(self, roles: dict[str, str], policy="theorem", human_seed=1, scenario=OVERRIDE_PRONE,
+                 episodes=None):
+        self.episodes = episodes
         self.sc = sc = load(scenario)
         self.cores: dict[str, Arbiter] = {}
         self.keys = P.VehicleKeys("v1")
@@ -48,7 +50,8 @@ class Duo:
 
     def start(self, name: str, role: str, lease_held: bool = False) -> Arbiter:
         """A core; ``lease_held``: the lease is held when it starts (what its shell tells it first)."""
-        self.cores[name] = Arbiter(self.sc, ArbiterConfig(policy=self.policy, role=role, autopilot="generic"), name)
+        self.cores[name] = Arbiter(self.sc, ArbiterConfig(policy=self.policy, role=role, autopilot="generic",
+                                                               episodes=self.episodes), name)
         self.out[name] = []
         if lease_held:  # its shell asks before anything else reaches the core
             self.push(name, Liveliness, key=self.keys.arbiter_active, alive=True)
@@ -269,3 +272,17 @@ def test_a_primary_that_missed_the_lease_yields_to_the_arbiter_further_along():
     duo.until(lambda: a.episode == 3)
     assert len(duo.forwards("arbiter-a")) > mark and newcomer.follow.active is False
     assert [x for x in duo.forwards("arbiter-0")] == []  # it had sent nothing: its first step awaited the operator
+
+
+def test_an_active_that_ran_its_episodes_and_stopped_leaves_none_to_close_again():
+    """``--episodes 2``: the primary closes episode 2 and stops (its lease goes as it exits); the
+    standby takes over after the last summary: it does not close episode 2 again, and is done."""
+    duo = Duo({"arbiter-a": "primary", "arbiter-b": "standby"}, episodes=2)
+    duo.push("arbiter-b", Liveliness, key=duo.keys.arbiter_active, alive=True)
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    duo.until(lambda: a.done)
+    duo.until(lambda: len(b.results) == 2, limit=100)
+    duo.kill("arbiter-a")
+    duo.until(lambda: b.follow.active)
+    duo.until(lambda: b.done, limit=1000)
+    assert [e.episode for e in b.results] == [1, 2] and duo.forwards("arbiter-b") == []
