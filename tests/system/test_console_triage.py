@@ -111,14 +111,18 @@ def _snaps(pg) -> list[dict]:
     return pg.evaluate("window.__snaps")
 
 
-def _checked(pg, reader: Reader, watch: FleetWatch) -> tuple[list[dict], set]:
+def _decisions_of(snaps: list[dict]) -> set:
+    return {(v, int(e), int(k)) for sn in snaps for v, e, k, _, _ in sn["rows"] if e != ""}
+
+
+def _checked(snaps: list[dict], reader: Reader, watch: FleetWatch) -> set:
     """The page's renderings and the fleet messages a page received, each held to the published
-    values (the messages one decision at a time: one is sent at every decision); the snapshots
-    and the decisions the messages showed."""
-    snaps, messages = _snaps(pg), fleet_snapshots(reader.of("fleet"))
+    values (the messages one decision at a time: one is sent at every decision); the decisions
+    the messages showed."""
+    messages = fleet_snapshots(reader.of("fleet"))
     bad = triage_mismatches(messages, watch, one_at_a_time=True) + triage_mismatches(snaps, watch)
     assert not bad, bad[:5]
-    return snaps, {(v, int(e), int(k)) for sn in messages for v, e, k, _, _ in sn["rows"] if e != ""}
+    return _decisions_of(messages)
 
 
 def _press(pg, key: str) -> list[str]:
@@ -185,7 +189,8 @@ def test_the_fleet_view_shows_the_published_order_and_enter_turns_to_the_top(bro
                        and all(r[2] == "40" for r in _snaps(pg)[-1]["rows"]), DEADLINE, "the last round shown")
             wait_until(lambda: len(reader.of("fleet")) >= 4 * 40, DEADLINE, "the second page's messages")
             assert not watch.refused
-            snaps, shown = _checked(pg, reader, watch)
+            snaps = _snaps(pg)
+            shown = _checked(snaps, reader, watch)
             assert shown == set(watch.decisions)  # a message at every decision, none skipped
             assert snaps[-1] == fleet_snapshots(reader.of("fleet"))[-1:][0]  # the page shows the latest
             assert any(sn["pending"][2] for sn in snaps)  # the person's queue was shown
@@ -305,11 +310,13 @@ def live_run(tmp_path, browser, arbiter_args, *, values: bool, n: int = 3, per_v
             shown = {(r["vehicle"], r["episode"], r["k"]) for m in reader.of("fleet") for r in m["rows"]
                      if r["episode"] is not None}
             wait_until(lambda: shown <= set(watch.decisions), DEADLINE, "the decisions shown at the test's session")
-            wait_until(lambda: {(v, int(e), int(k)) for sn in _snaps(pg) for v, e, k, _, _ in sn["rows"] if e != ""}
-                       <= set(watch.decisions), DEADLINE, "the decisions the page showed at the test's session")
+            got = []  # the renderings until now, once the test's session has their decisions
+            wait_until(lambda: got.append(_snaps(pg)) or _decisions_of(got[-1]) <= set(watch.decisions), DEADLINE,
+                       "the decisions the page showed at the test's session")
             watch.close()  # what it holds stays as it is from here
             assert not watch.refused, watch.refused[:3]
-            snaps, shown = _checked(pg, reader, watch)
+            snaps = got[-1]
+            shown = _checked(snaps, reader, watch)
             # At every decision: each vehicle's decisions between the first and the last shown were shown.
             for v in fleet:
                 its = sorted((e, k) for w, e, k in shown if w == v)
