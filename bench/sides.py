@@ -63,12 +63,16 @@ def main(argv=None) -> int:
     print(f"bench.sides: {' '.join(command)}; {args.rounds} rounds alternated; this: {args.this or checkout()}, "
           f"base: {args.base}; {conditions()}; {load}")
     for name in patterns:
-        per = {side: [statistics.median(r[name]) if r[name] else float("nan") for r in got[side]] for side in trees}
-        ratios = [a / b for a, b in zip(per["this"], per["base"]) if b]
-        m = {side: statistics.median(v) for side, v in per.items()}
-        print(f"  {name}: this {median_range(per['this'], '{:.4g}')}, base {median_range(per['base'], '{:.4g}')}; "
+        # a round whose run did not print the figure (it failed: its output above) is left out, and said
+        per = {side: [statistics.median(r[name]) if r[name] else None for r in got[side]] for side in trees}
+        ratios = [a / b for a, b in zip(per["this"], per["base"]) if a is not None and b]
+        held = {side: [v for v in vs if v is not None] for side, vs in per.items()}
+        m = {side: statistics.median(v) if v else float("nan") for side, v in held.items()}
+        missing = {side: args.rounds - len(v) for side, v in held.items() if len(v) < args.rounds}
+        print(f"  {name}: this {median_range(held['this'], '{:.4g}')}, base {median_range(held['base'], '{:.4g}')}; "
               f"this/base {m['this'] / m['base'] if m['base'] else float('nan'):.3f} (medians), "
-              f"rounds' ratios {median_range(ratios, '{:.3f}')}")
+              f"rounds' ratios {median_range(ratios, '{:.3f}')}"
+              + "".join(f"; not in {k} of {side}'s rounds" for side, k in missing.items()))
     return 0
 
 
