@@ -24,8 +24,10 @@ MAVLink and core work: the fleet breaks when it nears a core), the arbiter's cos
 vehicle-second (its CPU, all threads, over N), the latency p50/p99, drops, and the arbiter's own
 counts. ``--repeat R`` runs the sizes R times, round after round (each process fresh), and ends
 with the median and spread of each size's runs; ``--baseline DIR`` runs, in every round, the
-arbiter of another checkout (e.g. ``git worktree add /tmp/base COMMIT``) right after this one's,
-the same vehicles and operators driving both: side by side in one run, on the same host.
+arbiter of another checkout (e.g. ``git worktree add /tmp/base COMMIT``) beside this one's, which
+goes first alternating from round to round (the whole round's order reversed: a seat after a busy
+run, or a load that falls over the run, falls on each alike), the same vehicles and operators
+driving both: side by side in one run, on the same host.
 
     .venv/bin/python -m bench.fleet [--vehicles 1,10,50,100,200] [--seconds 20] [--repeat 3] [--baseline DIR]
                                     [--router] [--steal 0,0.1] [--starts period,episode]
@@ -354,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=1,
                     help="rounds of the sizes, each process fresh; with more than one, the median of each size's runs")
     ap.add_argument("--baseline", metavar="DIR",
-                    help="another checkout whose arbiter runs after this one's in every round (side by side)")
+                    help="another checkout whose arbiter runs beside this one's in every round, which goes first alternating")
     args = ap.parse_args(argv)
     if args.mode == "vehicles":
         print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup, args.starts)))
@@ -385,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"conditions: {conditions()}; loopback; per vehicle 50 Hz telemetry (one datagram of 3 frames) and a 1 Hz HEARTBEAT, "
           f"10 Hz control, optimal policy, an operator answering every decision; {args.seconds:g} s "
           f"measured after {args.warmup:g} s; vehicle i's first sample at i/N of {' then of '.join(STARTS[k] for k in starts)}; {args.arbiters} arbiter process(es){', learning on (--learn)' if args.learn else ', learning off'}, {'through a Zenoh router (all clients of it)' if args.router else 'operators connected to the arbiters as Zenoh peers'}, {' then '.join(str(Steal(f)) for f in steals)}, {'arbiter flags ' + ' '.join(args.arbiter_flag) + ', ' if args.arbiter_flag else ''}Kalman filter at the {args.estimator_rate} rate; "
-          f"{args.repeat} round(s) of the sizes{'' if args.baseline is None else f', in each round this checkout (this) then {trees[1]} (base)'}; "
+          f"{args.repeat} round(s) of the sizes{'' if args.baseline is None else f', in each round this checkout (this) and {trees[1]} (base), each other round in reverse order'}; "
           "CPU in cores (arbiter: all of its threads; loop: the arbiter's loop thread); ms/veh-s: the arbiter's CPU per "
           "vehicle-second; latency: sample sent -> setpoint's arrival (kernel stamp), (seen): p99 as the vehicles "
           f"process read it; close: p50 of the steps that close an episode (each vehicle's every "
@@ -415,8 +417,10 @@ def main(argv: list[str] | None = None) -> int:
               + (f"  refused: {r['reasons']}" if r["reasons"] else ""), flush=True)
         return r
 
-    # every round: each size, and for each the starts, the steals and the trees in turn
-    runs = alternate(args.repeat, [(n, a, f, t) for n in sizes for a in starts for f in steals for t in trees], run)
+    # every round: each size, and for each the starts, the steals and the trees in turn; every other
+    # round in the reverse order, so that this tree does not always run first
+    runs = alternate(args.repeat, [(n, a, f, t) for n in sizes for a in starts for f in steals for t in trees], run,
+                     "reverse")
     if args.repeat > 1:
         for (n, start, steal, tree), rs in runs.items():
             name = ("" if args.baseline is None else (" this" if tree is None else " base")) + \
