@@ -36,6 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: one vehicle, --vehicle)")
     ap.add_argument("--fleet-start", type=positive_int, default=1, metavar="S",
                     help="with --fleet: the vehicles are vS..vS+N-1 (default 1)")
+    ap.add_argument("--discover", action="store_true",
+                    help="serve every vehicle whose arbiter the Zenoh session sees (the liveliness of "
+                         "flipteam/*/arbiter/alive), added as they appear, marked gone when they go; "
+                         "not with --vehicle or --fleet")
     ap.add_argument("--scenario", default="quadrotor-altitude",
                     help="packaged scenario name or TOML file, the arbiter's (default quadrotor-altitude)")
     add_zenoh_flags(ap, connect=f"Zenoh endpoint to connect to (default {DEFAULT_CONNECT} when no --listen is given)",
@@ -80,6 +84,10 @@ def _main(argv: list[str], stop: threading.Event) -> int:
     from ...io.scenario_file import load
 
     vehicles = fleet_vehicles(args, argv)
+    if args.discover and (args.fleet is not None or "--vehicle" in argv or args.recording is not None):
+        raise ConfigError("--discover finds the vehicles itself: not with --vehicle, --fleet or --recording")
+    if args.discover:
+        vehicles = []
     try:
         scenario = load(args.scenario)
     except (ValueError, OSError) as exc:
@@ -117,7 +125,7 @@ def _main(argv: list[str], stop: threading.Event) -> int:
         vehicles = console.vehicles
     else:
         console = Console(vehicles, opts, model=scenario.model, target=scenario.target_altitude, u_limit=u_limit,
-                          page_timeout=args.page_timeout, log=log)
+                          page_timeout=args.page_timeout, log=log, discover=args.discover)
         try:
             console.open()
         except ZenohSetupError:
@@ -140,7 +148,8 @@ def _main(argv: list[str], stop: threading.Event) -> int:
                   f"can open the page and fly {', '.join(vehicles)}", file=sys.stderr, flush=True)
         # The one line a person needs, on stderr like every command's startup line (printed even
         # with --quiet: it is the console's address).
-        who = f"vehicle {vehicles[0]}" if len(vehicles) == 1 else f"vehicles {vehicles[0]}..{vehicles[-1]}"
+        who = ("discovering the vehicles (flipteam/*/arbiter/alive)" if args.discover else f"vehicle {vehicles[0]}"
+               if len(vehicles) == 1 else f"vehicles {vehicles[0]}..{vehicles[-1]}")
         print(f"{PROG}: {who}: open http://{host}:{port}/", file=sys.stderr, flush=True)
         stop.wait(args.duration)
     finally:
@@ -157,8 +166,11 @@ def _main(argv: list[str], stop: threading.Event) -> int:
             zenoh[k] = zenoh.get(k, 0) + v
         for k, v in lane.get("person_refused", {}).items():  # the fleet's person (the fleet view)
             zenoh[f"person {k}"] = zenoh.get(f"person {k}", 0) + v
+    found = st.get("discovery")
     log(f"{PROG}: {st['counters']['pages']} pages, {answers} decisions answered, "
-        f"refused {({k: v for k, v in st['refused'].items() if v}) or 0}, "
+        + ("" if found is None else f"{found['vehicles']} vehicles discovered ({len(found['gone'])} gone), "
+           f"discovery refused {found['refused'] or 0}, ")
+        + f"refused {({k: v for k, v in st['refused'].items() if v}) or 0}, "
         f"{st['counters'].get('dropped', 0)} page messages dropped, zenoh refused {zenoh or 0}")
     return 0
 

@@ -46,13 +46,16 @@ def build_app(console, origins: set[str]) -> Starlette:
             console.refuse("foreign-origin")
             await ws.close(code=1008)  # before accept: the handshake is answered 403
             return
-        vehicle = ws.query_params.get("vehicle", console.vehicles[0])
-        if vehicle not in console.lanes:
+        vehicle = ws.query_params.get("vehicle")
+        if vehicle is not None and vehicle not in console.lanes:
             console.refuse("unknown-vehicle")
             await ws.close(code=1008)
             return
         console.loop = asyncio.get_running_loop()
         await ws.accept()
+        while not console.vehicles:  # discovery (bridge.Console): none yet; the page waits for the first
+            await asyncio.sleep(0.1)
+        vehicle = console.vehicles[0] if vehicle is None else vehicle
         page = console.join(ws, vehicle, await _other_operator(vehicle))
         sender = asyncio.create_task(_send(page))
         try:

@@ -38,6 +38,7 @@ from arbiter.io.zenoh_session import ZenohOptions, close_session, on_zenoh_threa
 from operator_sim.operator import OperatorNode
 
 from .pilot import REFUSALS, Input, Person, Select, parse
+from .discovery import Discovery, fleet_key
 from .triage import PersonInbox, Triage
 
 SHOWN = (P.State, P.Decision, P.Alert, P.Diagnostics, P.Episode)
@@ -131,6 +132,7 @@ class ConsoleVehicle:
         self.inbox = _ArbiterInbox(self, SHOWN)
         self.person_inbox = PersonInbox(self.vehicle)  # the fleet's person (triage.py), its sender pinned too
         self._inbox_lock = threading.Lock()  # the five subscribers' callbacks may run on several Zenoh threads
+        self.gone = False  # discovery: its arbiter's liveliness token went (discovery.py)
         self.arbiter: str | None = None  # the sender id of the arbiter shown (ConsoleVehicle.admit)
         self._t_arbiter = 0.0  # when it was last heard (unix time)
         self._pin_lock = threading.Lock()  # admit: the subscribers' threads and the pilot node's
@@ -303,13 +305,16 @@ def checked(console, page: Page, raw: str | bytes) -> Input | str | None:
 
 class Console:
     def __init__(self, vehicles: list[str], zopts: ZenohOptions, *, model, target: float, u_limit: float,
-                 page_timeout: float = 0.25, log=None):
+                 page_timeout: float = 0.25, log=None, discover: bool = False):
+        """``discover``: no ``vehicles``; those whose arbiter token the session sees (discovery.py)."""
         self.zopts = zopts
         self.model, self.target = model, float(target)
         self.u_limit, self.page_timeout = float(u_limit), float(page_timeout)
         self.log = log
-        # The fleet view (triage.py): with more than one vehicle.
-        self.triage = Triage(list(vehicles), self._push_all) if len(vehicles) > 1 else None
+        # The fleet view (triage.py): with more than one vehicle, or discovering them.
+        self.triage = Triage(list(vehicles), self._push_all) if len(vehicles) > 1 or discover else None
+        self.discovery = Discovery(self) if discover else None
+        self.roster = 0  # discovery: changes of the vehicles served (the pages keep the latest list)
         self.lanes = {v: ConsoleVehicle(self, v) for v in vehicles}
         self.vehicles = list(self.lanes)
         self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
@@ -326,8 +331,46 @@ class Console:
         self.session = open_session(self.zopts)
         for lane in self.lanes.values():
             lane.subscribe(self.session)
+        if self.discovery is not None:
+            self.discovery.open(self.session)
+
+    def add_vehicle(self, vehicle: str) -> None:
+        """Discovery (its thread): serve ``vehicle`` from now on, in the fleet view and the selector."""
+        lane = ConsoleVehicle(self, vehicle)
+        self.triage.add(vehicle, fleet_key, time.time())  # before its first decision reaches it
+        lane.subscribe(self.session)
+        with self._lock:
+            self.lanes = {**self.lanes, vehicle: lane}  # a new dict: the other threads iterate the old one
+            self.vehicles = sorted(self.lanes, key=fleet_key)
+        self._roster_changed()
+
+    def mark_gone(self, vehicle: str, gone: bool) -> None:
+        """Discovery: ``vehicle``'s arbiter token went (or is back): marked, nothing of it deleted."""
+        lane = self.lanes[vehicle]
+        if lane.gone == gone:
+            return  # (a vehicle just added is not gone)
+        lane.gone = gone
+        self.say(f"console {vehicle}: " + ("gone (its arbiter's token went)" if gone else "back"))
+        self.triage.mark_gone(vehicle, gone, time.time())
+        self._roster_changed()
+
+    def _roster_changed(self) -> None:
+        with self._lock:
+            self.roster += 1
+            message = self.roster_message()
+        self._push_all(message)
+
+    def roster_message(self) -> dict[str, Any]:
+        return {"type": "vehicles", "vehicles": self.vehicles, "roster": self.roster,
+                "gone": [v for v, lane in self.lanes.items() if lane.gone], "discover": self.discovery is not None}
+
+    def say(self, text: str) -> None:
+        if self.log is not None:
+            self.log(text)
 
     def close(self) -> None:
+        if self.discovery is not None:
+            self.discovery.close()
         with self._lock:
             for lane in self.lanes.values():
                 lane.detach()
@@ -383,7 +426,7 @@ class Console:
         self.refused[reason] += 1
 
     def hello(self, page: Page, why: str = "") -> str:
-        return json.dumps({"type": "hello", "vehicle": page.lane.vehicle, "vehicles": self.vehicles,
+        return json.dumps({**self.roster_message(), "type": "hello", "vehicle": page.lane.vehicle,
                            "role": page.role, "why": why, "u_limit": self.u_limit, "target": self.target,
                            "L": self.model.L, "page_timeout": self.page_timeout})
 
@@ -461,6 +504,9 @@ class Console:
                     loop.call_soon_threadsafe(self._to_page, page, text)
 
     def status(self) -> dict[str, Any]:
-        return {"vehicles": {v: lane.status() for v, lane in self.lanes.items()}, "refused": dict(self.refused),
-                "counters": dict(self.counters), "pages": len(self.pages), "queries": self.queries.status(),
-                "queued": max((len(p.queue) for p in list(self.pages)), default=0)}
+        out = {"vehicles": {v: lane.status() for v, lane in self.lanes.items()}, "refused": dict(self.refused),
+               "counters": dict(self.counters), "pages": len(self.pages), "queries": self.queries.status(),
+               "queued": max((len(p.queue) for p in list(self.pages)), default=0)}
+        if self.discovery is not None:
+            out["discovery"] = self.discovery.status()
+        return out

@@ -56,13 +56,14 @@ class _Lane:
     """What the fleet view keeps of one vehicle: its last decision (and when it was heard), the
     start of its unbroken run of calls, and whether its last state says the safety pilot holds H."""
 
-    __slots__ = ("decision", "t_heard", "calling_since", "pilot")
+    __slots__ = ("decision", "t_heard", "calling_since", "pilot", "gone")
 
     def __init__(self):
         self.decision: P.Decision | None = None
         self.t_heard = 0.0
         self.calling_since: float | None = None
         self.pilot = False
+        self.gone = False  # discovery: its arbiter's token went (the row is kept, silent)
 
 
 class Triage:
@@ -79,6 +80,23 @@ class Triage:
         self._shape = None
         self.seq = 0
         self._lock = threading.Lock()
+
+    def add(self, vehicle: str, place, now: float) -> None:
+        """Discovery: a vehicle joins the fleet at its place (``place``: the sort key of the
+        fleet's order, discovery.fleet_key), and the pages get the rows with it."""
+        with self._lock:
+            if vehicle not in self.lanes:
+                self.lanes[vehicle] = _Lane()
+                self.fleet = sorted([*self.fleet, vehicle], key=place)
+                self._send(now)
+
+    def mark_gone(self, vehicle: str, gone: bool, now: float) -> None:
+        """Discovery: the vehicle's arbiter token went (``gone``) or is back; its row is kept."""
+        with self._lock:
+            lane = self.lanes[vehicle]
+            if lane.gone != gone:
+                lane.gone = gone
+                self._send(now)
 
     def decision(self, d: P.Decision, now: float) -> None:
         with self._lock:
@@ -118,13 +136,13 @@ class Triage:
         values, rows = {}, {}
         for v, lane in self.lanes.items():
             d = lane.decision
-            silent = d is None or now - lane.t_heard > SILENT
+            silent = d is None or now - lane.t_heard > SILENT or lane.gone
             values[v] = None if silent else attention_of(d)
             queued = place.get(v)
             rows[v] = {
                 "vehicle": v, "episode": None if d is None else d.episode, "k": None if d is None else d.k,
                 "authority": None if d is None else d.authority, "pilot": lane.pilot,
-                "attention": values[v], "silent": silent,
+                "attention": values[v], "silent": silent, "gone": lane.gone,
                 "calling": not silent and calls(d),
                 # The person's own account of the call when it lists it, else the arbiter's (the
                 # stamp of the first decision of the run).

@@ -7,7 +7,7 @@
   const HEARTBEAT_MS = 50;
   const $ = (id) => document.getElementById(id);
   const st = { vehicle: null, role: "-", uLimit: 20, target: 0, hold: false, u: 0, authority: "-", decision: null,
-    fleet: null, shown: null };  // the last "fleet" message (its rows in the console's triage order,
+    fleet: null, shown: null, roster: -1 };  // the last "fleet" message (its rows in the console's triage order,
   // triage.py) and the one the fleet view shows (rendered once per animation frame, the latest)
 
   // ---------------------------------------------------------------- charts
@@ -124,11 +124,12 @@
       set(d, "episode", r.episode === null ? "" : String(r.episode)); set(d, "k", r.k === null ? "" : String(r.k));
       set(d, "attention", r.attention === null ? "" : String(r.attention));
       set(d, "calling", r.calling ? "1" : "0"); set(d, "silent", r.silent ? "1" : "0");
+      set(d, "gone", r.gone ? "1" : "0");
       set(tr, "className", (r.vehicle === st.vehicle ? "here " : "") + (r.calling ? "calling" : ""));
       const auth = r.authority === null ? "-" : r.authority + (r.pilot ? " (pilot)" : "");
       const since = r.since === null ? "" : (r.pending !== null ? `#${r.pending}, ` : "") + ago(m.now, r.since);
       const cells = [i < 9 ? String(i + 1) : "", r.vehicle, auth,
-        r.attention === null ? dash : r.attention.toFixed(2), r.calling ? "CALLING" : (r.silent ? "silent" : ""),
+        r.attention === null ? dash : r.attention.toFixed(2), r.calling ? "CALLING" : (r.gone ? "gone" : (r.silent ? "silent" : "")),
         since, r.person === null ? dash : r.person];
       cells.forEach((c, j) => set(tr.cells[j], "textContent", c));
       return tr;
@@ -158,6 +159,21 @@
     $("hold").disabled = role !== "pilot";
     $("u").disabled = role !== "pilot";
     if (role !== "pilot") setHold(false);
+  }
+
+  // The selector: the vehicles served (discovery: those seen so far, the gone ones marked), the
+  // latest list by its roster number (a hello and a "vehicles" message may cross).
+  function roster(m) {
+    const sel = $("vehicles"), gone = new Set(m.gone || []), latest = m.roster === undefined || m.roster >= st.roster;
+    if (latest && m.roster !== undefined) st.roster = m.roster;
+    if (latest && (m.vehicles.length > 1 || m.discover)) {
+      if (Array.from(sel.options, (o) => o.value).join() !== m.vehicles.join()) {
+        sel.innerHTML = "";
+        for (const v of m.vehicles) sel.add(new Option(v, v));
+      }
+      for (const o of sel.options) { o.dataset.gone = gone.has(o.value) ? "1" : "0"; o.textContent = o.value + (gone.has(o.value) ? " (gone)" : ""); }
+    }
+    sel.hidden = sel.options.length < 2 && !m.discover; if (st.vehicle !== null) sel.value = st.vehicle;
   }
 
   function dispatch(m) { (handlers[m.type] || (() => {}))(m); }
@@ -202,19 +218,16 @@
       if (m.vehicle !== st.vehicle) clearViews();
       st.vehicle = m.vehicle;
       $("vehicle").textContent = m.vehicle;
-      const sel = $("vehicles");
-      if (m.vehicles.length > 1 && sel.options.length !== m.vehicles.length) {
-        sel.innerHTML = "";
-        for (const v of m.vehicles) sel.add(new Option(v, v));
-      }
-      sel.hidden = m.vehicles.length < 2; sel.value = m.vehicle;
-      $("fleet-view").hidden = m.vehicles.length < 2 || m.role === "playback"; st.uLimit = m.u_limit; st.target = m.target;
+      roster(m);
+      $("fleet-view").hidden = (m.vehicles.length < 2 && !m.discover) || m.role === "playback";
+      st.uLimit = m.u_limit; st.target = m.target;
       $("target").textContent = m.target.toFixed(1);
       $("u").min = -m.u_limit; $("u").max = m.u_limit;
       $("playback").hidden = m.role !== "playback";
       setRole(m.role, m.why);
       renderFleet();
     },
+    vehicles(m) { roster(m); },   // discovery: a vehicle appeared, went, or is back
     fleet(m) {
       if (st.fleet && m.seq <= st.fleet.seq) return;  // queued from two Zenoh threads: the latest wins
       st.fleet = m;

@@ -1,0 +1,160 @@
+"""``flipteam console --discover`` (issue 27 section 2): one console serves every vehicle of every
+arbiter its Zenoh session reaches, by the liveliness of ``flipteam/*/arbiter/alive``.
+
+Live: two real ``flipteam arbiter`` processes serving v1, v2 and v3, v4, each a Zenoh client of a
+real ``flipteam router``, a plant per vehicle on the wall clock, and a console connected to the
+router with ``--discover`` (started after the arbiters: their tokens come from the subscriber's
+history), in headless Chromium: the page lists v1..v4 and shows each one's decisions; tokens on
+keys whose vehicle id is not the wire's are refused, counted, said once and never shown; stopping
+one arbiter marks its vehicles gone (kept, not deleted); an arbiter started later (v4, v5) brings
+v4 back and adds v5.
+"""
+
+from __future__ import annotations
+
+from arbiter.tools.console.discovery import MAX_VEHICLES, Roster, fleet_key, vehicle_of
+from arbiter.tools.processes import Child, free_endpoint, free_ports
+from arbiter.io.zenoh_session import ZenohOptions, session
+from tests.support.console import ConsoleProcess, NoBrowser
+from tests.support.processes import start_router, stop_checked
+from tests.support.stack import wait_until
+from tests.system.test_console_browser import browser  # noqa: F401 - the module's chromium, or a NoBrowser
+
+DEADLINE = 60.0
+BAD = ("flipteam/v.1/arbiter/alive", "flipteam/" + "x" * 65 + "/arbiter/alive", "flipteam/v 2/arbiter/alive")
+
+
+# ---------------------------------------------------------------- the rule, pure
+
+
+def test_the_roster_takes_the_wires_vehicle_ids_up_to_the_cap_and_keeps_the_gone():
+    r = Roster()
+    assert r.seen("flipteam/v1/arbiter/alive", True) == ("new", "v1")
+    assert r.seen("flipteam/v1/arbiter/alive", True) is None  # known already
+    assert r.seen("flipteam/v1/arbiter/alive", False) == ("gone", "v1")
+    assert r.seen("flipteam/v1/arbiter/alive", False) is None
+    assert r.alive == {"v1": False}  # gone, not deleted
+    assert r.seen("flipteam/v1/arbiter/alive", True) == ("back", "v1")
+    for key in (*BAD, "flipteam/v1/arbiter/active", "other/v1/arbiter/alive", "flipteam/v1/x/arbiter/alive"):
+        assert r.seen(key, True) == "bad-key", key
+        assert r.seen(key, False) is None  # a token never admitted goes unremarked
+    assert vehicle_of("flipteam/" + "x" * 64 + "/arbiter/alive") == "x" * 64
+    assert r.refusals["bad-key"] == 6 and list(r.alive) == ["v1"]
+    for i in range(2, MAX_VEHICLES + 1):
+        assert r.seen(f"flipteam/v{i}/arbiter/alive", True) == ("new", f"v{i}")
+    assert r.seen("flipteam/v1025/arbiter/alive", True) == "over-cap"
+    assert r.seen("flipteam/v1025/arbiter/alive", False) is None
+    assert r.refusals["over-cap"] == 1 and len(r.alive) == MAX_VEHICLES
+    assert r.seen("flipteam/v7/arbiter/alive", False) == ("gone", "v7")
+    assert r.seen("flipteam/v7/arbiter/alive", True) == ("back", "v7")  # a known one comes back at the cap
+    assert sorted(["v10", "v2", "v1", "a", "v1b"], key=fleet_key) == ["a", "v1", "v1b", "v2", "v10"]
+
+
+# ---------------------------------------------------------------- live, in the browser
+
+
+class Arbiter:
+    """``flipteam arbiter --fleet N --fleet-start S``, a Zenoh client of ``router``, and a plant
+    per vehicle on the wall clock."""
+
+    def __init__(self, router: str, n: int, start: int):
+        base = free_ports(n)
+        self.vehicles = [f"v{i}" for i in range(start, start + n)]
+        self.arbiter = Child(f"arbiter-v{start}", [
+            "arbiter", "--mavlink", f"udpin:127.0.0.1:{base}", "--mode", "client", "--connect", router,
+            "--fleet", str(n), "--fleet-start", str(start), "--policy", "theorem", "--reset-vehicle",
+            "--await-operator", "0", "--operator-timeout", "2"])
+        self.plants = [Child(f"plant-{v}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i}", "--clock", "realtime"])
+                       for i, v in enumerate(self.vehicles)]
+
+    def stop(self):
+        for c in (*self.plants, self.arbiter):
+            c.stop()
+
+
+def _rows(pg) -> dict[str, dict]:
+    """The fleet table as the page shows it: per vehicle, its data attributes and calling cell."""
+    return pg.evaluate("""Array.from(document.querySelectorAll('#fleet tbody tr')).map((tr) =>
+        [tr.dataset.vehicle, { k: tr.dataset.k, gone: tr.dataset.gone, cell: tr.querySelector('td.calling').textContent }])
+        .reduce((o, [v, r]) => { o[v] = r; return o; }, {})""")
+
+
+def _options(pg) -> list[list[str]]:
+    return pg.evaluate("Array.from(document.querySelectorAll('#vehicles option')).map((o) => [o.value, o.textContent])")
+
+
+def _served(pg, vehicles, gone=()):
+    """The selector lists exactly ``vehicles`` (those in ``gone`` marked so), and each row of the
+    fleet view shows a decision, the gone ones marked gone."""
+    opts, rows = _options(pg), _rows(pg)
+    want = [[v, v + (" (gone)" if v in gone else "")] for v in vehicles]
+    return (opts == want and sorted(rows) == sorted(vehicles)
+            and all(rows[v]["k"] and (rows[v]["gone"] == "1") == (v in gone)
+                    and (rows[v]["cell"] == "gone") == (v in gone) for v in vehicles))
+
+
+def test_one_console_discovers_every_vehicle_of_every_arbiter_through_the_router(browser):
+    if isinstance(browser, NoBrowser):
+        browser.new_context()
+    ep = free_endpoint()
+    router = start_router(["--listen", ep, "--quiet"], ep)
+    arbiters, con, ctx = [], None, None
+    try:
+        arbiters += [Arbiter(ep, 2, 1), Arbiter(ep, 2, 3)]
+        with session(ZenohOptions(mode="client", connect=(ep,))) as s:
+            # Wait until both arbiters hold their tokens: the console, started after, sees them by history.
+            wait_until(lambda: {str(r.ok.key_expr) for r in s.liveliness().get("flipteam/*/arbiter/alive", timeout=5)
+                                if r.ok is not None} >= {f"flipteam/v{i}/arbiter/alive" for i in range(1, 5)},
+                       DEADLINE, "the arbiters' tokens at the router")
+            bad = [s.liveliness().declare_token(k) for k in BAD]
+            con = ConsoleProcess(ep, "--mode", "client", "--discover", "--page-timeout", "30")
+            ctx = browser.new_context()
+            pg = ctx.new_page()
+            pg.goto(con.url)
+            wait_until(lambda: _served(pg, ["v1", "v2", "v3", "v4"]), DEADLINE, "v1..v4 served on the page")
+            assert pg.is_visible("#fleet-view")
+            st = con.status()["discovery"]
+            assert st == {"vehicles": 4, "gone": [], "refused": {"bad-key": len(BAD)}}, st
+            assert sum("refused (bad-key)" in ln for ln in con.console.lines) == 1, con.console.lines
+            # The selector turns the page to a vehicle of the other arbiter, and its steps are shown.
+            pg.select_option("#vehicles", "v3")
+            wait_until(lambda: pg.text_content("#vehicle") == "v3" and con.lane("v3")["pilot"], DEADLINE, "the page on v3")
+            first = pg.text_content("#step")
+            wait_until(lambda: pg.text_content("#step") not in ("-", first), DEADLINE, "v3's steps on the page")
+
+            arbiters[1].stop()  # v3, v4: their tokens go
+            wait_until(lambda: _served(pg, ["v1", "v2", "v3", "v4"], gone={"v3", "v4"}), DEADLINE,
+                       "v3, v4 marked gone, kept")
+            assert con.status()["discovery"]["gone"] == ["v3", "v4"]
+            assert pg.text_content("#vehicle") == "v3"  # the page stays where it was
+
+            arbiters.append(Arbiter(ep, 2, 4))  # later: v4 back, v5 new
+            wait_until(lambda: _served(pg, ["v1", "v2", "v3", "v4", "v5"], gone={"v3"}), DEADLINE,
+                       "v4 back and v5 added")
+            for tok in bad:
+                tok.undeclare()
+            opts = [v for v, _ in _options(pg)]
+            assert not any(b.split("/")[1] in opts for b in BAD)
+            st = con.status()["discovery"]
+            assert st == {"vehicles": 5, "gone": ["v3"], "refused": {"bad-key": len(BAD)}}, st
+            assert con.lane("v3")["arbiter"] is not None  # the gone vehicle's lane is kept
+            con.stop()
+            assert any(f"5 vehicles discovered (1 gone), discovery refused {{'bad-key': {len(BAD)}}}" in ln
+                       for ln in con.console.lines), con.console.tail(3)
+    finally:
+        if ctx is not None:
+            ctx.close()
+        if con is not None:
+            con.stop()
+        for a in arbiters:
+            a.stop()
+        stop_checked(router)
+
+
+def test_discover_with_vehicle_or_fleet_is_one_line_and_exit_2(capsys):
+    from arbiter.tools.console import main
+
+    for argv in (["--discover", "--vehicle", "v1"], ["--discover", "--fleet", "2"]):
+        assert main([*argv, "--port", "0"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("flipteam console: error: --discover"), err
