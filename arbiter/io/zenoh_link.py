@@ -51,7 +51,8 @@ class ZenohLink:
         vehicles = [vehicles] if isinstance(vehicles, str) else list(vehicles)
         self.keys = {v: P.VehicleKeys(v) for v in vehicles}
         # the vehicles whose core reads the fleet's person (issue 26, `--person`): its state subscribed to
-        self.persons = [v for v in vehicles if v in set(persons)]
+        persons = set(persons)
+        self.persons = [v for v in vehicles if v in persons]
         self.roles = dict(roles or {})
         self._held: dict[str, list] = {}  # vehicle -> [role, its declarations, ready]: "active" | "standby" | "held"
         self._cut_off: set[str] = set()  # following vehicles whose lease went with the router (_on_lease)
