@@ -47,12 +47,15 @@ class ZenohLink:
     Zenoh whether the lease is held before its first event: if it is, that is its first event."""
 
     def __init__(self, options: ZenohOptions, vehicles, wake_fd: int | None = None, clock=time.time,
-                 roles: dict[str, str] | None = None, persons=()):
+                 roles: dict[str, str] | None = None, persons=(), board=()):
         vehicles = [vehicles] if isinstance(vehicles, str) else list(vehicles)
         self.keys = {v: P.VehicleKeys(v) for v in vehicles}
         # the vehicles whose core reads the fleet's person (issue 26, `--person`): its state subscribed to
         persons = set(persons)
         self.persons = [v for v in vehicles if v in persons]
+        # the fleet's lockstep board (issue 26, `--board`): every vehicle's request, to each of our
+        # cores but the one of that vehicle (its own entry is filed by the core itself)
+        self.board = list(board)
         self.roles = dict(roles or {})
         self._held: dict[str, list] = {}  # vehicle -> [role, its declarations, ready]: "active" | "standby" | "held"
         self._cut_off: set[str] = set()  # following vehicles whose lease went with the router (_on_lease)
@@ -96,6 +99,10 @@ class ZenohLink:
                 self._decls.append(s.declare_subscriber(keys.person, on_zenoh_thread(on_sample)))
             self._decls.append(s.liveliness().declare_subscriber(
                 keys.operator_alive, on_zenoh_thread(functools.partial(self._on_alive, vehicle)), history=True))
+        for w in self.board:
+            self._keyexprs.append(s.declare_keyexpr(P.key(w, "request")))
+            self._decls.append(s.declare_subscriber(P.key(w, "request"),
+                                                    on_zenoh_thread(functools.partial(self._on_board, w))))
         for keys in self.keys.values():
             self._decls.append(s.liveliness().declare_token(keys.arbiter_alive))
         for vehicle, role in self.roles.items():
@@ -152,6 +159,15 @@ class ZenohLink:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         self._deliver(vehicle, Sample(now=self.clock(), key=str(sample.key_expr), payload=sample.payload.to_bytes()))
+
+    def _on_board(self, sender: str, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        ev = Sample(now=self.clock(), key=str(sample.key_expr), payload=sample.payload.to_bytes())
+        for vehicle in self.keys:
+            if vehicle != sender:
+                self.queue.put((vehicle, ev))
+        self._wake()
 
     def _on_lease(self, vehicle: str, sample: zenoh.Sample) -> None:
         """The lease, watched by a following core. A client whose router is gone sees every token go
