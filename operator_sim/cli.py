@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --people 1: seconds of attention switch before the person can take another "
                          "vehicle after a hold ends (default 0)")
     ap.add_argument("--person", metavar="ID", help="with --people 1: the person's id on the wire (default p1)")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="with --people 1: answer each step once every vehicle's decision of it is in, by the offline "
+                         "fleet's person (flipteam.person.resolve), for arbiters with --board N (default: as they come)")
     ap.add_argument("--scenario", default="quadrotor-altitude",
                     help="packaged scenario name or TOML file (default quadrotor-altitude)")
     add_zenoh_flags(ap, connect=f"Zenoh endpoint to connect to (default {DEFAULT_CONNECT} when no --listen is given)",
@@ -69,8 +72,8 @@ def _people(args, argv) -> list[str]:
 
     vehicles = fleet_vehicles(args, argv)
     if args.people is None:
-        for flag in ("--switch-time", "--person"):
-            if getattr(args, flag[2:].replace("-", "_")) is not None:
+        for flag in ("--switch-time", "--person", "--lockstep"):
+            if getattr(args, flag[2:].replace("-", "_")) not in (None, False):
                 raise ConfigError(f"{flag} needs --people 1")
     elif args.fleet is None:
         raise ConfigError("--people needs --fleet N: the vehicles the person answers")
@@ -91,7 +94,7 @@ def _configure(argv):
 
     from .human import HumanModel, validate_profile
     from .operator import FleetOperator, OperatorNode, stderr_log
-    from .person import Person
+    from .person import LockstepPerson, Person
 
     args = build_parser().parse_args(argv)
     vehicles = _people(args, argv)
@@ -133,6 +136,16 @@ def _configure(argv):
         node = OperatorNode(humans[vehicles[0]], vehicles[0], opts, response_delay=args.response_delay,
                             max_age=args.max_age, log=log)
         return node, args.duration, args.quiet
+    if args.lockstep:
+        from arbiter.flipteam.person import switch_steps
+
+        if args.response_delay or args.spontaneous_rate:
+            raise ConfigError("--lockstep: not with --response-delay or --spontaneous-rate (the offline person has neither)")
+        if scenario.dt is None:
+            raise ConfigError(f"--lockstep: scenario {scenario.name} has no dt (the switch time in steps)")
+        steps = switch_steps(args.switch_time or 0.0, scenario.dt)
+        lock = LockstepPerson(humans, steps, person_id=args.person or "p1")
+        return FleetOperator.build_lockstep(lock, opts, max_age=args.max_age, log=log), args.duration, args.quiet
     person = None
     if args.people is not None:  # calls expire after the decisions' max age: the arbiter is gone
         person = Person(humans, switch_time=args.switch_time or 0.0, request_timeout=args.max_age,

@@ -104,6 +104,18 @@ class Seat:
         return self.person.respond_to(decision, now)
 
 
+class BoardSeat:
+    """The lockstep person's place at one vehicle (:class:`operator_sim.person.LockstepPerson`):
+    ``nodes`` the fleet's nodes by vehicle, which answer together once the step's board is whole."""
+
+    def __init__(self, person, nodes: dict):
+        self.person, self.nodes = person, nodes
+
+    @property
+    def seed(self) -> str:
+        return "the fleet's"
+
+
 class OperatorNode:
     """One simulated operator for one vehicle. ``response_delay``: seconds between receiving a
     decision and answering it (the human's reaction time), unless a shared ``desk`` is given
@@ -194,15 +206,23 @@ class OperatorNode:
             self._answer(msg)
 
     def _answer(self, d: P.Decision) -> None:
-        pub_intent, pub_setpoint = self._pubs
         now = self.clock()  # the person's time of the answer is its messages' stamp
         try:
+            if isinstance(self.human, BoardSeat):  # the lockstep person: every vehicle's answer at once
+                for dd, r in self.human.person.hear(d):
+                    self.human.nodes[dd.vehicle]._send(dd, r, now)
+                return
             r = self.human.respond_to(d, now) if isinstance(self.human, Seat) else self.human.respond_to(d)
         except ValueError as exc:
             # Cannot model this step (scenario mismatch): still answer, idle, so nobody waits.
             self.stats.errors += 1
             self._say(f"decision k={d.k}: {exc}; answering idle")
             r = None
+        self._send(d, r, now)
+
+    def _send(self, d: P.Decision, r, now: float) -> None:
+        """The answer ``r`` (None: idle) to decision ``d``: the setpoint if the human holds, the intent."""
+        pub_intent, pub_setpoint = self._pubs
         if r is not None and r.holds_authority:
             pub_setpoint.put(P.encode(self.outbox.make(
                 P.Setpoint, k=d.k, episode=d.episode, stamp=now, u=list(r.u), source="operator")))
@@ -232,6 +252,7 @@ class FleetOperator:
     def __init__(self, nodes: list[OperatorNode], zenoh_options: ZenohOptions, desk: Desk, *,
                  person: Person | None = None, log=None):
         self.nodes, self.options, self.desk, self.person, self.log = nodes, zenoh_options, desk, person, log
+        self.lockstep = None  # the lockstep person (build_lockstep), else None
         self.published = 0
         self._shape = None
         self._t_published = float("-inf")
@@ -250,6 +271,21 @@ class FleetOperator:
         nodes = [OperatorNode(humans[v] if person is None else Seat(person), v, zenoh_options,
                               max_age=max_age, log=log, clock=clock, desk=desk, role=role) for v in humans]
         return cls(nodes, zenoh_options, desk, person=person, log=log)
+
+    @classmethod
+    def build_lockstep(cls, person, zenoh_options: ZenohOptions, *, max_age: float = 2.0, log=None,
+                       clock=time.time) -> "FleetOperator":
+        """The fleet answered by the lockstep person (:class:`operator_sim.person.LockstepPerson`):
+        no response delay (each step's answers go out as its board is whole), no person's state
+        published (the arbiters compute it from their board)."""
+        desk, by_vehicle = Desk(0.0, clock=clock), {}
+        seat = BoardSeat(person, by_vehicle)
+        nodes = [OperatorNode(seat, v, zenoh_options, max_age=max_age, log=log, clock=clock, desk=desk,
+                              role=f"person-{person.person_id}") for v in person.fleet]
+        by_vehicle.update({n.keys.vehicle: n for n in nodes})
+        fleet = cls(nodes, zenoh_options, desk, log=log)
+        fleet.lockstep = person
+        return fleet
 
     def publish(self, now: float, force: bool = False) -> None:
         """The person's state on every vehicle's key, if it changed or :data:`REFRESH` has passed
@@ -299,6 +335,10 @@ class FleetOperator:
 
     def summary(self) -> str:
         lines = [n.summary() for n in self.nodes]
+        if self.lockstep is not None:
+            st = self.lockstep.stats
+            lines.append(f"person {self.lockstep.person_id} (lockstep board): {st.takes} takes, {st.switches} switches, "
+                         f"{st.contention} calls unanswered")
         if self.person is not None:
             st = self.person.stats
             lines.append(f"person {self.person.person_id}: {st.takes} takes, {st.switches} switches, "

@@ -222,3 +222,75 @@ class Person:
         return self.respond(decision.vehicle, k=decision.k, episode=decision.episode,
                             authority=decision.authority, pi_H=decision.pi_H, pi_A=decision.pi_A,
                             x_hat=decision.x_hat, now=now, attention=value)
+
+
+class LockstepPerson:
+    """The person of a fleet's lockstep board (issue 26, ``flipteam operator --fleet N --people 1
+    --lockstep``): the offline fleet's person, live. It waits until it holds the decision of every
+    vehicle of the fleet for (episode, k), then answers them all at once by
+    :func:`arbiter.flipteam.person.resolve` on that board, as
+    :func:`arbiter.evaluation.fleet.simulate_fleet_loop` does: the flown vehicle's handoff is a
+    release; the person's choice rule picks one caller (largest value of attention, ties to the
+    lowest place in the fleet), exercised iff vehicle j's own draw says so (its HumanModel's
+    uniform of (episode, k) below its p_k: the draws of ``--seed`` + j); every other call is
+    answered ``idle`` (contention). The answers of the vehicle flown and of the one picked are
+    their HumanModels' (u_k = K_k x_hat under H). The person state starts afresh at each episode's
+    k = 1. ``switch`` is S in whole steps (:func:`arbiter.flipteam.person.switch_steps`)."""
+
+    def __init__(self, humans: dict[str, HumanModel], switch: int, person_id: str = "p1"):
+        from arbiter.flipteam.person import PersonState
+
+        if not humans:
+            raise ValueError("a person needs at least one vehicle")
+        self.humans = dict(humans)
+        self.fleet = list(self.humans)
+        self.order = {v: i for i, v in enumerate(self.fleet)}
+        self.switch, self.person_id = switch, person_id
+        self.state = PersonState(switch=switch)
+        self.waiting: dict[tuple[int, int], dict] = {}  # (episode, k) -> vehicle -> Decision
+        self.answered: tuple[int, int] = (0, 0)
+        self.stats = PersonStats()
+
+    def hear(self, decision) -> list[tuple[object, Response]]:
+        """File one vehicle's decision; once the step's board is whole, every vehicle's (decision,
+        answer), in the fleet's order; else nothing. ValueError for a vehicle not in the fleet."""
+        from arbiter.flipteam.person import PersonState, Request, resolve
+        from arbiter.flipteam.policy import Choice
+        from arbiter.flipteam.regime import Regime
+
+        if decision.vehicle not in self.order:
+            raise ValueError(f"vehicle {decision.vehicle!r} is not in the person's fleet")
+        step = (decision.episode, decision.k)
+        if step <= self.answered:
+            return []  # a late copy: that step is answered
+        got = self.waiting.setdefault(step, {})
+        got[decision.vehicle] = decision
+        if len(got) < len(self.fleet):
+            return []
+        del self.waiting[step]
+        self.answered = step
+        episode, k = step
+        if k == 1:
+            self.state = PersonState(switch=self.switch)
+        ds = [got[v] for v in self.fleet]
+        choices = [Choice.of(Regime.RETAIN if not d.pi_H else Regime.HANDOFF if d.pi_A else Regime.OVERRIDE)
+                   for d in ds]
+        value = [d.attention if isinstance(d.attention, float) else 0.0 for d in ds]
+        board = [Request(j, d.authority, c, value[j], 0.0) for j, (d, c) in enumerate(zip(ds, choices))]
+        exercised = [self.humans[v].uniform(episode, k) < self.humans[v].p_at(episode)[k - 1] for v in self.fleet]
+        res = resolve(k, self.state, board, choices, exercised)
+        self.stats.contention += len(res.unanswered)
+        answers = []
+        for j, (v, d) in enumerate(zip(self.fleet, ds)):
+            if d.authority == "H" or j == res.answered:
+                r = self.humans[v].respond_to(d)
+            else:
+                r = IDLE
+            if r.holds_authority != res.after[j]:  # the board's answer is the HumanModel's
+                raise AssertionError(f"{v} step {k}: the person's answer {r.intent} against resolve's alpha_k+1")
+            if res.after[j] and d.authority == "A":
+                self.stats.takes += 1
+                self.stats.switches += self.state.attending not in (None, j)
+            answers.append((d, r))
+        self.state = res.person
+        return answers

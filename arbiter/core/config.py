@@ -23,8 +23,9 @@ RETIRED_FIELDS = frozenset({"adapt_directions"})
 #: ``autopilot`` and ``engage`` (issue 25): before them the arbiter flew only the generic vehicle.
 #: ``role`` (issue 27): before it every arbiter was alone with its vehicle (``solo``: no lease).
 #: ``person`` (issue 26): before it no arbiter knew of a person answering several vehicles.
+#: ``board``, ``switch_time`` (issue 26, the lockstep board): before them no arbiter decided on a board.
 ADDED_FIELDS = {"episode_forgetting": 1.0, "autopilot": "generic", "engage": "auto", "role": "solo",
-                "person": "none"}
+                "person": "none", "board": (), "switch_time": 0.0}
 
 
 class ConfigurationError(ValueError):
@@ -87,6 +88,12 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # ``blind`` the value of attention published and the one-vehicle-at-a-time invariant kept;
     # ``aware`` the choice conditioned on the person's availability too.
     person: Literal["none", "blind", "aware"] = "none"
+    # The fleet's lockstep board (issue 26, :mod:`.board`): the person's fleet in its order (empty:
+    # no board, the decisions of :mod:`.attention`); each step is decided on every vehicle's
+    # request of the step, by :func:`arbiter.flipteam.person.decide` with ``person`` the rule, and
+    # ``switch_time`` the person's attention switch S [s] (whole steps of dt).
+    board: tuple[str, ...] = ()
+    switch_time: float = 0.0
 
 
 def check(config: ArbiterConfig, scenario: Scenario) -> None:
@@ -119,3 +126,12 @@ def check(config: ArbiterConfig, scenario: Scenario) -> None:
         raise ConfigurationError(f"forgetting: must lie in (0, 1], got {config.forgetting!r}")
     if config.learn and config.learn_directions < 2:
         raise ConfigurationError("learn-directions: must be >= 2")
+    if config.board:
+        if config.person == "none":
+            raise ConfigurationError("board: needs person blind or aware (the rule decided on the board)")
+        if config.vehicle not in config.board or len(set(config.board)) != len(config.board):
+            raise ConfigurationError(f"board: {config.vehicle} must be one of the board's vehicles, each once")
+        if config.policy not in (LivePolicy.STATE, LivePolicy.OPTIMAL) or config.learn or config.adaptive:
+            raise ConfigurationError("board: needs a table policy (state or optimal), without learn or adaptive")
+    if not (math.isfinite(config.switch_time) and config.switch_time >= 0):
+        raise ConfigurationError(f"switch-time: must be a number of seconds >= 0, got {config.switch_time!r}")

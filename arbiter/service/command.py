@@ -61,6 +61,11 @@ def build_parser() -> OneLineParser:
       help="one person answering a fleet (flipteam operator --people 1; issue 26): blind publishes the value of "
            "the person's attention and refuses a takeover while the person holds another vehicle; aware also "
            "conditions the policy on the person's availability (default none)")
+    a("--board", type=positive_int, metavar="M",
+      help="with --person: decide each step on the lockstep board of the person's fleet v1..vM (every vehicle's "
+           "request of the step, published on flipteam/<v>/request): the offline fleet's rule, live (default: no board)")
+    a("--switch-time", type=non_negative, metavar="S",
+      help="with --board: the person's attention switch, seconds (whole control steps; default 0)")
     a("--mavlink", default="udpin:127.0.0.1:14540", metavar="URL", help="pymavlink UDP URL (default %(default)s)")
     a("--system-id", type=int, default=1, help="the vehicle's MAVLink system id (default 1)")
     a("--role", choices=("primary", "standby", "solo"),
@@ -110,6 +115,11 @@ def _configure(argv):
     for n, default in LEARN_FLAGS.items():
         setattr(args, n, default if getattr(args, n) is None else getattr(args, n))
     vehicles = fleet_vehicles(args, argv)
+    if args.switch_time is not None and args.board is None:
+        raise ConfigError("--switch-time needs --board M (the person's switch on the board)")
+    board = () if args.board is None else tuple(f"v{i}" for i in range(1, args.board + 1))
+    if board and not set(vehicles) <= set(board):
+        raise ConfigError(f"--board {args.board}: the vehicles {vehicles[0]}..{vehicles[-1]} are not all in v1..v{args.board}")
     if args.role is None:
         args.role = "solo" if args.fleet is not None else "primary"
     if args.component_id is None:
@@ -126,7 +136,7 @@ def _configure(argv):
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,
         estimator_rate=args.estimator_rate, autopilot=args.autopilot, engage=args.engage, role=args.role,
-        person=args.person)
+        person=args.person, **({} if not board else {"board": board, "switch_time": args.switch_time or 0.0}))
     try:
         check(ArbiterConfig(**cfg), scenario)
         # The tables (the policy, with --learn the grid, solved before the first event) are solved
@@ -213,7 +223,8 @@ def _main(argv, stop) -> int:
         raise ConfigError(str(exc).splitlines()[0]) from None
     zen = ZenohLink(zopts, [core.keys.vehicle for core in cores],
                     roles=None if args.role == "solo" else {core.keys.vehicle: args.role for core in cores},
-                    persons=[] if args.person == "none" else [core.keys.vehicle for core in cores])
+                    persons=[] if args.person == "none" else [core.keys.vehicle for core in cores],
+                    board=cores[0].config.board)
     service = Service(lanes, zen, log, progress=not args.quiet)
     if not args.quiet:
         who = f"vehicle {cores[0].keys.vehicle}" if not fleet else \

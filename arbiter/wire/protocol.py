@@ -16,6 +16,7 @@ Key expressions (one subtree per vehicle, see :class:`VehicleKeys`)::
     flipteam/<vehicle>/arbiter/active      liveliness token of the active arbiter: the lease
     flipteam/<vehicle>/arbiter/standby     liveliness token of a warm standby arbiter
     flipteam/<vehicle>/person              Person       person   -> arbiters (one copy per vehicle)
+    flipteam/<vehicle>/request             StepRequest  arbiter  -> the fleet's arbiters, the person
 
 Payloads are JSON objects. Every message carries the header ``kind`` (the message type, the tag),
 ``schema`` (= :data:`SCHEMA_VERSION`), ``vehicle``, ``sender``, ``seq``, ``k``, ``episode`` and
@@ -87,7 +88,7 @@ def validate_vehicle(vehicle: str) -> str:
 
 
 CHANNELS = ("state", "decision", "alert", "diagnostics", "episode",
-            "operator/intent", "operator/setpoint", "autonomy/setpoint", "person")
+            "operator/intent", "operator/setpoint", "autonomy/setpoint", "person", "request")
 LIVELINESS = ("operator/alive", "arbiter/alive", "arbiter/active", "arbiter/standby")
 
 
@@ -141,6 +142,7 @@ class VehicleKeys:
     arbiter_active = functools.cached_property(lambda self: key(self.vehicle, "arbiter/active"))
     arbiter_standby = functools.cached_property(lambda self: key(self.vehicle, "arbiter/standby"))
     person = functools.cached_property(lambda self: key(self.vehicle, "person"))
+    request = functools.cached_property(lambda self: key(self.vehicle, "request"))
 
     @functools.cached_property
     def input_subscriptions(self) -> tuple[str, ...]:
@@ -284,6 +286,28 @@ class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
     # encoded) in an episode without one, so that the summaries of every earlier recording keep
     # their bytes and replay identically.
     release_steps: Steps | msgspec.UnsetType = msgspec.UNSET
+    # With the fleet's board (``--board``): the calls of this vehicle in the episode that the person
+    # did not answer (busy, or answering another: :func:`arbiter.flipteam.person.resolve`'s
+    # ``unanswered``). Absent otherwise: today's bytes.
+    contention: Annotated[int, msgspec.Meta(ge=0)] | msgspec.UnsetType = msgspec.UNSET
+
+
+class StepRequest(_Message, kw_only=True, frozen=True, tag="request"):
+    """One vehicle's entry on the fleet's board at its step k (issue 26, the lockstep board,
+    ``flipteam arbiter --board M``): :func:`arbiter.flipteam.person.request`'s fields, published by
+    the vehicle's arbiter before it decides step k, which it does only once it holds the entry of
+    every vehicle of the person's fleet for (``episode``, k): then every arbiter, in any process,
+    computes :func:`arbiter.flipteam.person.decide` and the person's state from the same board.
+
+    ``authority`` alpha_k; ``regime`` the vehicle's own single-vehicle choice (eqs. 11-14 at x_hat);
+    ``value`` the value of the person's attention; ``saving`` the same against the single-vehicle
+    values; ``arrival`` the saving at the person's arrival (null: none, -inf in the rule)."""
+
+    authority: Authority
+    regime: Literal["retain", "override", "handoff"]
+    value: Finite
+    saving: Finite
+    arrival: Finite | None = None
 
 
 class Request(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
@@ -367,11 +391,11 @@ class Person(_Message, kw_only=True, frozen=True, tag="person"):
                 or (self.switch_to is not None and self.switch_to != vehicle))
 
 
-Message = Union[State, Decision, Intent, Setpoint, Alert, Diagnostics, Episode, Person]
+Message = Union[State, Decision, Intent, Setpoint, Alert, Diagnostics, Episode, Person, StepRequest]
 CHANNEL_KIND: dict[str, type] = {
     "state": State, "decision": Decision, "alert": Alert, "diagnostics": Diagnostics,
     "episode": Episode, "operator/intent": Intent, "operator/setpoint": Setpoint,
-    "autonomy/setpoint": Setpoint, "person": Person}
+    "autonomy/setpoint": Setpoint, "person": Person, "request": StepRequest}
 """The one message type each channel carries."""
 
 
