@@ -5,7 +5,9 @@ host's load does not move, for a shared host where timings of a few percent are 
 - ``receive``: the arbiter's ``MavlinkLink.receive(1)`` of one telemetry datagram (bench.mavlink_rx's);
 - ``plant``: the generic vehicle reading one lockstep setpoint and sending the echo and the next sample;
 - ``decide``: ``Policy.decide`` of the theorem, state and optimal policies (mean of three states);
-- ``handle``: ``Arbiter.handle`` per event kind over recordings (``--recording DIR``, repeatable).
+- ``handle``: ``Arbiter.handle`` per event kind over recordings (``--recording DIR``, repeatable),
+  and ``next_deadline`` (the loop asks it after every event) per event; the recordings are replayed
+  once uncounted first, so that the process-wide caches are warm (a fleet's, after its first seconds).
 
 ``--baseline DIR`` counts the same in another checkout (each tree in a child process of its own)::
 
@@ -126,17 +128,25 @@ def handle(directories: list[str]) -> dict:
         from arbiter.io.recording import build_core
 
     counts, events = collections.Counter(), collections.Counter()
-    for d in directories:
-        header, records, _ = read(d)
-        compute = Recorded()
-        core = build_core(header, compute)
-        for rec in records:
-            compute.load(rec.computed)
-            kind = _kind(rec)
-            with Count() as c:
-                core.handle(rec.event)
-            counts[kind] += c.total
-            events[kind] += 1
+    for counted in (False, True):  # first uncounted: the process-wide caches warm, as a fleet's are
+        for d in directories:  # after its first seconds (the covariance chain, core/estimation.py)
+            header, records, _ = read(d)
+            compute = Recorded()
+            core = build_core(header, compute)
+            for rec in records:
+                compute.load(rec.computed)
+                if not counted:
+                    core.handle(rec.event)
+                    continue
+                kind = _kind(rec)
+                with Count() as c:
+                    core.handle(rec.event)
+                counts[kind] += c.total
+                events[kind] += 1
+                with Count() as c:  # what the service's loop asks after every event
+                    core.next_deadline()
+                counts["next_deadline"] += c.total
+                events["next_deadline"] += 1
     return {k: round(counts[k] / events[k]) for k in events}
 
 
