@@ -35,9 +35,12 @@ class Offboard:
         self.dt_ms, self.u_limit, self.W = dt_ms, u_limit, W
         self.stream_ms: int | None = None  # the last stream setpoint's sample
         self.vehicle_mode: int | None = None  # HEARTBEAT's custom_mode (the diagnostics')
+        # A PX4 or ArduPilot vehicle: an attribute, not a property, because the Arbiter asks it at every
+        # event (16-24 bytecodes a sample as a property, bench/opcodes.py); the engagement's kind is set
+        # at its start or by the first HEARTBEAT (on_event), and never changes after.
+        self.active = self._kind_active()
 
-    @property
-    def active(self) -> bool:
+    def _kind_active(self) -> bool:
         return self.engagement.kind in (PX4, ARDUPILOT)
 
     @property
@@ -60,6 +63,7 @@ class Offboard:
         if isinstance(ev, VehicleHeartbeat):
             self.vehicle_mode = ev.mode
             out = e.on_heartbeat(now, ev.autopilot, ev.armed, ev.mode_name)
+            self.active = self._kind_active()
         elif isinstance(ev, LandedState):
             out = e.on_landed_state(now, ev.state)
         elif isinstance(ev, StatusText):
