@@ -141,6 +141,31 @@ def task_cpu_seconds(pid: int, tid: int | None = None) -> float | None:
     return stat_cpu_seconds(f"/proc/{pid}/task/{pid if tid is None else tid}/stat")
 
 
+def tcp_traffic(ports) -> dict:
+    """What the established TCP connections whose local port is one of ``ports`` (listeners: a
+    Zenoh router's, or the arbiters' own) have carried so far, summed: ``bytes_in``/``bytes_out``
+    (received / sent by the listening side) and ``segments_in``/``segments_out`` (their data
+    segments), from the kernel's per-socket counters (``ss -ti``, Linux); NaN each where ``ss``
+    is not there. A connection closed between two readings takes its counts with it."""
+    out = dict.fromkeys(("bytes_in", "bytes_out", "segments_in", "segments_out"), 0)
+    ports = sorted(set(ports))
+    if not ports:
+        return out
+    where = "( " + " or ".join(f"sport = :{p}" for p in ports) + " )"
+    try:
+        text = subprocess.run(["ss", "-tinHn", "state", "established", where], capture_output=True, text=True,
+                              timeout=10).stdout
+    except (OSError, subprocess.TimeoutExpired):
+        return dict.fromkeys(out, float("nan"))
+    names = {"bytes_received": "bytes_in", "bytes_sent": "bytes_out", "data_segs_in": "segments_in",
+             "data_segs_out": "segments_out"}
+    for field in text.split():
+        key, _, value = field.partition(":")
+        if key in names and value.isdigit():
+            out[names[key]] += int(value)
+    return out
+
+
 # ---------------------------------------------------------------------- child processes
 
 
