@@ -120,14 +120,22 @@ class TablePolicy(Policy):
         # Where each group of columns starts (V^H pieces, V^A pieces, H_k, A_k): one
         # np.minimum.reduceat gives min V^H, min V^A, h and a of one state.
         self._groups = [np.array([0, m, f.shape[1] - 2, f.shape[1] - 1]) for m, f in zip(self._split, self._forms)]
-        # The rows of each step's forms, for :meth:`decide`'s element-wise sum; and, where a step
-        # has few forms (StatePolicy: 4), its columns as Python floats, whose arithmetic there
-        # costs less than numpy's per-call overhead (the same operations in the same order: the
-        # same bits).
-        self._rows = [tuple(f[r].copy() for r in range(f.shape[0])) for f in self._forms]
+        # Where a step has few forms (StatePolicy: 4), its columns as Python floats, whose
+        # arithmetic there costs less than numpy's per-call overhead (the same operations in the
+        # same order: the same bits).
         self._columns = [tuple(tuple(c) for c in f.T.tolist()) if f.shape[1] <= _FEW_FORMS else None
                          for f in self._forms]
+        # Where a step has many forms (OptimalPolicy: up to ~170), :meth:`quantities` works in these
+        # buffers: vec(x x') as a column, the products, their rows (views) and the sum; one product
+        # ufunc for every row and no array allocated per call, for the same products and sums in
+        # the same order as ``rows[0] * xx[0] + rows[1] * xx[1] + ...`` (the same bits).
+        self._buffers = [None if c is not None else self._buffer(f) for c, f in zip(self._columns, self._forms)]
         self._p = self.model.p.tolist()
+
+    @staticmethod
+    def _buffer(form: np.ndarray) -> tuple:
+        products = np.empty_like(form)
+        return np.empty((form.shape[0], 1)), products, tuple(products), np.empty(form.shape[1])
 
     @classmethod
     def restored(cls, model: TeamModel, forms: list[np.ndarray], split: list[int]) -> "TablePolicy":
@@ -188,8 +196,13 @@ class TablePolicy(Policy):
         whose kernels (SIMD width, FMA, the order of the sum) differ between CPUs and builds:
         the same state then gave another last bit elsewhere, and a recording did not replay."""
         i = k - 1
-        xs = [float(v) for v in x]
-        xx = [a * b for a in xs for b in xs]  # vec(x x') in outer_flat's order: x_a x_b, b fastest
+        # x_hat's Python floats (tolist: the same values as float() of each, without a call per entry)
+        xs = x.tolist() if type(x) is np.ndarray and x.dtype.kind == "f" else [float(v) for v in x]
+        if len(xs) == 2:  # the paper's state (eq. 26): vec(x x') unrolled, the same four products
+            x0, x1 = xs
+            xx = [x0 * x0, x0 * x1, x1 * x0, x1 * x1]
+        else:
+            xx = [a * b for a in xs for b in xs]  # vec(x x') in outer_flat's order: x_a x_b, b fastest
         columns = self._columns[i]
         if columns is not None:  # few forms: each column's sum in floats, in the rows' order
             q = []
@@ -200,10 +213,15 @@ class TablePolicy(Policy):
                 q.append(total)
             g = self._groups[i].tolist()
             return min(q[g[0]:g[1]]), min(q[g[1]:g[2]]), q[g[2]], q[g[3]]
-        rows = self._rows[i]
-        q = rows[0] * xx[0]
-        for r in range(1, len(xx)):
-            q = q + rows[r] * xx[r]
+        xx_column, products, rows, q = self._buffers[i]  # rows: the products' rows, xx_r F_r each
+        xx_column[:, 0] = xx
+        np.multiply(self._forms[i], xx_column, out=products)
+        if len(xx) == 1:
+            q = rows[0]
+        else:
+            np.add(rows[0], rows[1], out=q)
+            for r in range(2, len(xx)):
+                np.add(q, rows[r], out=q)
         vH, vA, h, a_ = np.minimum.reduceat(q, self._groups[i]).tolist()
         return vH, vA, h, a_
 
