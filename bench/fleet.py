@@ -503,17 +503,18 @@ def sizing_text(s: dict, m: Measured, a: Assume) -> str:
 
     lim = "; ".join(f"{name} {'-' if not math.isfinite(v) else f'{v:,.0f}'}" for name, v in s["limits"])
     def traffic(t) -> str:
-        return f"{fig(t[0])} Mbit/s ({'-' if t[1] is None else t[1]} link(s) of {a.link_mbps:g} Mbit/s)"
+        return "not measured" if t[1] is None else f"{t[0]:.1f} Mbit/s ({t[1]} link(s) of {a.link_mbps:g} Mbit/s)"
 
     return "\n".join([
-        f"  from: arbiter {m.arbiter_ms:.2f} ms, loop {m.loop_ms:.2f} ms, router {fig(m.router_ms, '{:.2f}')} ms "
-        f"of CPU per vehicle-second; MAVLink {fig(m.mavlink_datagrams)} datagrams, {fig(m.mavlink_bytes, '{:.0f}')} "
-        f"bytes and Zenoh {fig(m.zenoh_bytes, '{:.0f}')} bytes in {fig(m.zenoh_segments)} segments (router in + out) "
-        f"per vehicle-second (payloads; the links' figures add the IP headers); held per process: "
+        f"  from, per vehicle-second: CPU arbiter {m.arbiter_ms:.2f} ms, loop {m.loop_ms:.2f} ms, router "
+        f"{fig(m.router_ms, '{:.2f} ms')}; MAVLink {fig(m.mavlink_datagrams, '{:.1f} datagrams')}, "
+        f"{fig(m.mavlink_bytes, '{:.0f} bytes')}; Zenoh (router in + out) {fig(m.zenoh_bytes, '{:.0f} bytes')}"
+        + ("" if m.zenoh_bytes != m.zenoh_bytes else f" in {fig(m.zenoh_segments, '{:.1f} segments')}")
+        + f" (payloads; the links' figures add the IP headers); held per process: "
         f"{m.held or 'none shown'}; assumed: {', '.join(f'{k} {v:g}' for k, v in dataclasses.asdict(a).items())}",
         f"  {s['n']:,} vehicles: {s['processes']:,} arbiter processes of {s['per_process']} vehicles "
         f"({s['arbiter_cores']:.1f} cores), {s['processes_per_host']} a host: {s['hosts']:,} hosts of {a.cores:g} cores; "
-        f"{s['routers']} router(s) ({fig(s['router_cores'])} cores, {s['sessions']:,} sessions), a router mesh of "
+        f"{s['routers']} router(s) ({fig(s['router_cores'], '{:.1f} cores')}, {s['sessions']:,} sessions), a router mesh of "
         f"{s['mesh_full']} links full or {s['mesh_ring']} as a ring",
         f"  links: {s['mavlink_links']:,} MAVLink (one a vehicle; {fig(s['mavlink_datagrams_s'], '{:,.0f}')} datagrams/s "
         f"in all), {s['sessions']:,} Zenoh sessions to the routers; an arbiter host's MAVLink "
