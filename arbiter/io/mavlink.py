@@ -422,3 +422,6 @@ ALTITUDE = FrameCodec(mavlink.MAVLink_altitude_message)
 GLOBAL_POSITION_INT = FrameCodec(mavlink.MAVLink_global_position_int_message)
 SET_POSITION_TARGET_LOCAL_NED = FrameCodec(mavlink.MAVLink_set_position_target_local_ned_message)
 POSITION_TARGET_LOCAL_NED = FrameCodec(mavlink.MAVLink_position_target_local_ned_message)
+#: The arbiter's 1 Hz HEARTBEAT to each vehicle: pymavlink's packing of it was 3 % of a 200-vehicle
+#: fleet's loop thread (py-spy, issue 27); the same frame (tests/system/test_fuzz.py).
+HEARTBEAT = FrameCodec(mavlink.MAVLink_heartbeat_message)

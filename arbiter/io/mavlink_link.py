@@ -33,8 +33,9 @@ import time
 from ..core.events import ArmRequest, Forward, MavlinkRefused, ModeRequest, ResetVehicle, TakeoffRequest
 from .autopilots import set_mode_command
 from .cli import ConfigError
-from .mavlink import (MAV_CMD_SIM_RESET, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION, guard_stream_timestamps,
-                      mavlink, mavutil, parse_udp_url, peer_for, probe_bind, StrangerFilter, udp_sender)
+from .mavlink import (HEARTBEAT, MAV_CMD_SIM_RESET, SET_POSITION_TARGET_LOCAL_NED, TYPE_MASK_ACCELERATION,
+                      guard_stream_timestamps, mavlink, mavutil, parse_udp_url, peer_for, probe_bind, StrangerFilter,
+                      udp_sender)
 from .mavlink_reader import FOREIGN, FOREIGN_SOURCE, MOVED, SOCKET_ERROR, VALID, FrameReader
 from .tlog import TlogWriter
 from .vehicle_events import VEHICLE_COMPONENT, VehicleEvents
@@ -227,6 +228,6 @@ class MavlinkLink:
         self.frames_out += 1
 
     def heartbeat(self) -> None:
-        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
-                                     0, 0, mavlink.MAV_STATE_ACTIVE)
+        HEARTBEAT.send(self.conn.mav, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                       0, 0, mavlink.MAV_STATE_ACTIVE, 3)  # 3: MAVLink's version, pymavlink's default
         self.frames_out += 1

@@ -30,8 +30,9 @@ from arbiter.wire import protocol as P
 from arbiter.core.arbitration import Arbiter, ArbiterConfig, Forward, Liveliness, MavlinkRefused, Sample, Telemetry
 from arbiter.tools.demo import free_port
 from arbiter.io.scenario_file import load
-from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, MAX_ABS_ALTITUDE, MAX_ABS_VELOCITY,
-                                POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED, mavlink, parse_datagram)
+from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, HEARTBEAT, LOCAL_POSITION_NED, MAX_ABS_ALTITUDE,
+                                MAX_ABS_VELOCITY, POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_LOCAL_NED, mavlink,
+                                parse_datagram)
 from arbiter.io.mavlink_link import MavlinkLink
 from tests.support.stack import report
 
@@ -168,7 +169,8 @@ def test_bad_mavlink_input_is_refused_counted_and_never_forwarded(wire, inputs):
     _tally("mavlink", len(inputs), counted, sum(isinstance(a, Forward) for a in actions))
 
 
-CODECS = (LOCAL_POSITION_NED, ALTITUDE, GLOBAL_POSITION_INT, SET_POSITION_TARGET_LOCAL_NED, POSITION_TARGET_LOCAL_NED)
+CODECS = (LOCAL_POSITION_NED, ALTITUDE, GLOBAL_POSITION_INT, SET_POSITION_TARGET_LOCAL_NED, POSITION_TARGET_LOCAL_NED,
+          HEARTBEAT)
 _INTS = {"B": (0, 2**8 - 1), "b": (-2**7, 2**7 - 1), "H": (0, 2**16 - 1), "h": (-2**15, 2**15 - 1),
          "I": (0, 2**32 - 1), "i": (-2**31, 2**31 - 1), "Q": (0, 2**64 - 1), "q": (-2**63, 2**63 - 1)}
 

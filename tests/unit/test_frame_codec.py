@@ -16,10 +16,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from arbiter.io import mavlink as M
-from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, SET_POSITION_TARGET_LOCAL_NED,
+from arbiter.io.mavlink import (ALTITUDE, GLOBAL_POSITION_INT, HEARTBEAT, LOCAL_POSITION_NED, SET_POSITION_TARGET_LOCAL_NED,
                                 frame_spans, mavlink, parse_datagram, split_frames)
 
-CODECS = (LOCAL_POSITION_NED, ALTITUDE, GLOBAL_POSITION_INT, SET_POSITION_TARGET_LOCAL_NED)
+CODECS = (LOCAL_POSITION_NED, ALTITUDE, GLOBAL_POSITION_INT, SET_POSITION_TARGET_LOCAL_NED, HEARTBEAT)
 _INTS = {"B": (0, 2**8 - 1), "H": (0, 2**16 - 1), "h": (-2**15, 2**15 - 1), "I": (0, 2**32 - 1),
          "i": (-2**31, 2**31 - 1), "Q": (0, 2**64 - 1)}
 
