@@ -612,8 +612,7 @@ def _label(arbiters: int, n: int, layouts: bool) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = _parser()
-    args = ap.parse_args(argv)
+    args = _parser().parse_args(argv)
     if args.mode == "vehicles":
         print(json.dumps(run_vehicles(args.n, args.base_port, args.seconds, args.warmup, args.starts)))
         return 0
@@ -657,13 +656,15 @@ def main(argv: list[str] | None = None) -> int:
     layouts = args.layouts is not None
     starts = ["aligned"] if args.aligned else args.starts.split(",")
     if not set(starts) <= set(STARTS):
-        ap.error(f"--starts {args.starts}: each must be one of {', '.join(STARTS)}")
+        return _fail(f"--starts {args.starts}: each must be one of {', '.join(STARTS)}")
     try:
         steals = [float(v) for v in args.steal.split(",")]
     except ValueError:
-        ap.error(f"--steal {args.steal!r}: not a comma-separated list of shares")
+        return _fail(f"--steal {args.steal!r}: not a comma-separated list of shares")
     if not all(0.0 <= f < 0.95 for f in steals):
-        ap.error(f"--steal {args.steal}: each share must be in [0, 0.95)")
+        return _fail(f"--steal {args.steal}: each share must be in [0, 0.95)")
+    if args.repeat < 1:
+        return _fail(f"--repeat {args.repeat}: at least one round")
     if any(steals):
         try:
             with Steal(max(steals), DEFAULT_PERIOD_MS):  # fail now, not after the first size's start-up

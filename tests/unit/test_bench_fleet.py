@@ -42,6 +42,14 @@ def test_layouts_replace_vehicles_and_arbiters(capsys):
         assert out == "" and err.count("\n") == 1 and "--layouts replaces" in err
 
 
+@pytest.mark.parametrize("argv", [["--starts", "sideways"], ["--steal", "lots"], ["--steal", "0.99"],
+                                  ["--repeat", "0"], ["--vehicles", "ten"], ["--vehicles", "1", "--arbiters", "2"]])
+def test_other_bad_flags_are_refused_in_one_line(argv, capsys):
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and err.startswith(f"bench.fleet: {argv[-2]}"), err
+
+
 def test_sizing_by_hand():
     s = sizing(10000, FIGURES)
     limits = dict(s["limits"])
