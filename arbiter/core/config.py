@@ -84,6 +84,9 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # and every recording before it); ``primary`` takes the lease unless an active arbiter holds it;
     # ``standby`` follows the active arbiter's stream and takes over when its lease goes.
     role: Literal["solo", "primary", "standby"] = "solo"
+    # s of the vehicle's time with no decision of the active arbiter: a standby takes over (a hung
+    # active keeps its lease); None: on the lease's loss only (:mod:`.standby`, ``Silence``)
+    silence: float | None = 0.5
     # One person, many vehicles (issue 26, :mod:`.attention`): ``none`` no person's state is read;
     # ``blind`` the value of attention published and the one-vehicle-at-a-time invariant kept;
     # ``aware`` the choice conditioned on the person's availability too.
@@ -114,6 +117,10 @@ def check(config: ArbiterConfig, scenario: Scenario) -> None:
             raise ConfigurationError(f"{name.replace('_', '-')}: must be a positive number, got {v!r}")
     if not (0.0 <= config.diagnostics_phase < config.diagnostics_period):
         raise ConfigurationError(f"diagnostics-phase: must lie in [0, diagnostics-period), got {config.diagnostics_phase!r}")
+    if config.silence is not None and config.role != "solo" and not (
+            math.isfinite(config.silence) and config.silence * 1000 >= 2 * round(scenario.dt * 1000)):
+        raise ConfigurationError(f"silence: must be at least two control steps ({2 * scenario.dt:g} s), "
+                                 f"got {config.silence!r}")
     if config.episodes is not None and config.episodes < 1:
         raise ConfigurationError("episodes: must be >= 1")
     if config.adaptive and config.adapt_every < 1:

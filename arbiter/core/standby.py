@@ -67,6 +67,10 @@ RECENT_SAMPLES = 64
 TRUSTED = 0.01
 #: answers filed early (the operator's intent or setpoint before the active's decision reached us)
 EARLY_ANSWERS = 16
+#: how fast the least offset of the vehicle's clock (arrival - time_boot_ms) may rise, in s per s of
+#: the vehicle's time: the vehicle's crystal and the host's clock drift apart (tens of ppm) and the
+#: host's clock may be stepped; a sample read S late after an absence rose it by only 0.1 S
+OFFSET_RISE = 0.1
 _CHOICES = {(c.pi_H, c.pi_A): c for c in (Choice.of(r) for r in Regime)}
 _CHOICES.setdefault((0, 1), Choice(Regime.RETAIN, 0, 1))  # a wire pair no policy gives, kept as sent
 
@@ -102,6 +106,9 @@ class Follower:
         self.took_over = False
         self.shadowed = 0  # steps resolved while following: counted as forwarded by the cycle, never sent
         self.takeovers = self.yields = self.followed = self.foreign = 0
+        self.silent_takeovers = self.steps_back = 0  # of the takeovers, on the active's silence; absent, stepped back
+        self.silence = Silence(c.silence, a.cycle.dt_ms)
+        self.standby_key = a.keys.arbiter_standby
 
     @property
     def ready(self) -> bool:
@@ -113,15 +120,24 @@ class Follower:
 
     def handle(self, a, ev) -> list | None:
         """The actions of ``ev``, or None: an active core's event for the Arbiter's own dispatch."""
-        if isinstance(ev, Liveliness) and ev.key == self.lease_key:
+        quiet = self.silence
+        quiet.event(ev.now)
+        if isinstance(ev, Telemetry):
+            quiet.sample(ev.now, ev.time_boot_ms)
+        elif isinstance(ev, Liveliness) and ev.key == self.lease_key:
             return self._lease(a, ev)
+        # an active core that was absent follows from this event on, whichever it is
+        stepped_back = self._step_back(a, ev.now) if self.active and quiet.absent(a, ev) else []
+        if isinstance(ev, Liveliness) and ev.key == self.standby_key:
+            quiet.standby(ev.alive, self.active)
+            return stepped_back
         stream = isinstance(ev, Sample) and ev.key in self.stream
         if self.active and not stream:
             return None
         failsafes = a.cycle.failsafes
-        out = self._from_stream(a, ev) if stream else self._follow(a, ev)
+        out = stepped_back + (self._from_stream(a, ev) if stream else self._follow(a, ev))
         if self.handing and a.cycle.pending is None:  # the step decided there is resolved here: ours from now
-            out = out + self._take_over(a, ev.now)
+            out = out + self._take_over(a, ev.now, "lease")
         if not self.active:  # the run's count is of the steps this core flew: a standby that has not
             a.cycle.failsafes = failsafes  # yet heard the operator resolves its steps as failsafes
         return out
@@ -129,7 +145,8 @@ class Follower:
     def _follow(self, a, ev) -> list:
         a.out = []
         if isinstance(ev, Telemetry):
-            _telemetry(self, a, ev)
+            if _telemetry(self, a, ev):
+                return self._silent(a, []) + self._take_over(a, ev.now, "silent")
         elif isinstance(ev, Sample):
             self._answer(a, ev)
         elif isinstance(ev, Liveliness):
@@ -170,9 +187,9 @@ class Follower:
             # step is ours. (Sent again, the vehicle would have two senders' setpoints for k.)
             self.handing = True
             return []
-        return self._take_over(a, ev.now)
+        return self._take_over(a, ev.now, "lease")
 
-    def _take_over(self, a, now: float) -> list:
+    def _take_over(self, a, now: float, cause: str = "lease") -> list:
         c = a.cycle
         self.active = self.took_over = True
         self.handing = False
@@ -184,13 +201,29 @@ class Follower:
         led = c.ledger
         if c.pending is None and led.results and led.results[-1].episode == c.episode:
             a._start_episode(now)  # the active closed the episode: the next begins (or none, --episodes)
-        text = (f"failover: the lease of {self.leader or 'the active arbiter'} went; continuing episode "
-                f"{c.episode} at step {c.k}, authority {'H' if c.is_H else 'A'}")
+        who = self.leader or "the active arbiter"
+        why = f"the lease of {who} went" if cause == "lease" else \
+            f"{who} silent for {self.silence.quiet_ms(a.clock.last_ms)} ms of the vehicle's time"
+        text = f"failover: {cause}: {why}; continuing episode {c.episode} at step {c.k}, authority {'H' if c.is_H else 'A'}"
+        self.silence.taken_over()
+        self.silent_takeovers += cause == "silent"
         a.out = [Note(text=f"FAILOVER {text}"), c.alert(now, text[:256])]
         ms = a.clock.last_ms
         if a.phase == "idle" and ms is not None and c.due(ms) and a.estimator.initialised:
             a._step(now, ms, a.estimator.x_hat)  # step k is due on the last sample: decided now, not at the next
         return a.out
+
+    def _step_back(self, a, now: float) -> list:
+        """This active core was absent (stopped, or cut off from the vehicle) for S - dt of the
+        vehicle's time, with a standby beside it: the standby takes over after S (or has), so this
+        one follows; it flies again by the same rule if no one else does (:class:`Silence`)."""
+        q = self.silence
+        gone = q.late if q.gap >= q.absence else now - (a.clock.t_heard or now)
+        out = self._yield(a, now, f"silent for {1000 * max(q.gap, gone):.0f} ms (this arbiter was stopped or cut "
+                                  f"off from the vehicle): its standby takes over")
+        q.stepped_back()
+        self.steps_back += 1
+        return out
 
     def _yield(self, a, now: float, why: str, alert: bool = True) -> list:
         """Follow from now on; ``alert``: a split brain resolved (a primary that starts beside an
@@ -216,8 +249,8 @@ class Follower:
             return []
         out = []
         if self.active:
-            if (-msg.episode, msg.sender) > (-a.cycle.episode, a.outbox.sender):
-                self.foreign += 1  # two active arbiters: the other one yields (an earlier episode, or the greater id)
+            if _behind(a, msg):
+                self.foreign += 1  # two active arbiters: the other one yields
                 return []
             out = self._yield(a, ev.now, f"another active arbiter ({msg.sender})")
         if msg.sender != self.leader:
@@ -251,7 +284,7 @@ class Follower:
         if (d.episode, d.k) <= _at(a):
             return  # late
         c = a.cycle
-        ms = self._sample_at(d.stamp)[0]
+        ms = _sample_at(self.samples, d.stamp)[0]
         self._align(a, d.episode, d.k, ms, now)
         c.is_H = d.authority == "H"
         if d.p_hat is not None:
@@ -259,6 +292,7 @@ class Follower:
         if self.based[0] == d.episode:
             ms = c.t_k()  # the grid's: the state that follows says it exactly
         c.pending = _pending(d, now, ms)
+        self.silence.heard(a.clock.last_ms, c.t_k() if self.based[0] == d.episode else None)
         a.phase = _phase(a, True)
         a._resolve(now)  # none of its answers is awaited here either (no operator, internal autonomy)
         early = [m for m in self.early if (m.episode, m.k) == (d.episode, d.k)]
@@ -271,7 +305,7 @@ class Follower:
         if (s.episode, s.k) < at:
             return  # late
         c = a.cycle
-        ms, delta = self._sample_at(s.stamp)
+        ms, delta = _sample_at(self.samples, s.stamp)
         if (s.episode, s.k) > at:  # its decision did not reach us
             self._align(a, s.episode, s.k, ms, s.stamp)
             c.is_H = s.authority == "H"
@@ -283,16 +317,7 @@ class Follower:
             c.t0_ms, self.based = ms - round(s.t * 1000), (s.episode, delta)
         if c.pending is not None and c.pending.k == s.k:
             c.pending.time_boot_ms = c.t0_ms + round(s.t * 1000)  # the step's time there
-
-    def _sample_at(self, stamp: float) -> tuple[int, float]:
-        """time_boot_ms of this link's sample that arrived nearest ``stamp`` (the active's arrival
-        time of the sample it decided on: the vehicle sends both links the same sample at once),
-        and how far from it."""
-        best, ms = float("inf"), 0
-        for t, m in self.samples:
-            if abs(t - stamp) < best:
-                best, ms = abs(t - stamp), m
-        return ms, best
+        self.silence.heard(a.clock.last_ms, c.t0_ms + round(s.t * 1000))  # t_1 just matched, or before
 
     # ------------------------------------------------------------------ own inputs, while following
 
@@ -307,30 +332,47 @@ class Follower:
         a._file(msg, ev.now)
 
 
-def _telemetry(f: Follower, a, ev: Telemetry) -> None:
-    """A sample while following: the vehicle's clock and the Kalman filter, as the active keeps them."""
+def _sample_at(samples, stamp: float) -> tuple[int, float]:
+    """time_boot_ms of this link's sample that arrived nearest ``stamp`` (the active's arrival
+    time of the sample it decided on: the vehicle sends both links the same sample at once),
+    and how far from it."""
+    best, ms = float("inf"), 0
+    for t, m in samples:
+        if abs(t - stamp) < best:
+            best, ms = abs(t - stamp), m
+    return ms, best
+
+
+def _telemetry(f: Follower, a, ev: Telemetry) -> bool:
+    """A sample while following: the vehicle's clock and the Kalman filter, as the active keeps them.
+    True: the active arbiter has been silent for S of the vehicle's time (:class:`Silence`)."""
     a.own["telemetry"] += 1
     a.clock.t_heard = ev.now
     if a.phase == "lost":
         a.clock.restart()
         a.estimator.restart()
         a.phase = _phase(a, a.cycle.pending is not None)
+        f.silence.rebase()
     verdict = a.clock.observe(ev.time_boot_ms)
     if verdict is Verdict.REPEAT:
         a.own["telemetry_repeats"] += 1
-        return
+        return False
     if verdict is Verdict.STALE:
         a._refuse("telemetry/stale")
-        return
+        return False
     if verdict is Verdict.RESTARTED:
         a._refuse("telemetry/time-went-back")
         a.estimator.restart()
         a.clock.observe(ev.time_boot_ms)
+        f.silence.rebase()
     f.samples.append((ev.now, ev.time_boot_ms))
     c, ms, est = a.cycle, ev.time_boot_ms, a.estimator
     if a.phase == "idle" and c.due(ms) and ms > c.t_k() and est.initialised and a.config.estimator_rate == "telemetry":
         est.predict_to(c.t_k(), c.u_applied)  # as the active does for its step k on the grid
     est.take(ms, c.u_applied, ev.altitude, ev.velocity)
+    led, episodes = c.ledger, a.config.episodes
+    flying = (not a.offboard.active or a.offboard.flying) and (episodes is None or led.episodes_done < episodes)
+    return f.silence.judge(ms, flying) and est.initialised
 
 
 def _tick(a, ev: Tick) -> None:
@@ -348,6 +390,15 @@ def _tick(a, ev: Tick) -> None:
         a.phase = "lost"
     if a.next_diagnostics is not None and now >= a.next_diagnostics:  # published by the active only
         a.next_diagnostics = max(a.next_diagnostics + a.config.diagnostics_period, now)
+
+
+def _behind(a, msg) -> bool:
+    """Two active arbiters: ``msg``'s sender is the one to yield. The one further along by more
+    than a step stays (a hung arbiter that woke, its messages in flight, or a newcomer at episode 1);
+    within a step, the one in the earlier episode yields, then the one whose sender id is the greater."""
+    e, k = _at(a)
+    d = (msg.episode - e) * a.L + msg.k - k
+    return d < -1 or -1 <= d <= 1 and (-msg.episode, msg.sender) > (-e, a.outbox.sender)
 
 
 def _at(a) -> tuple[int, int]:
@@ -368,3 +419,103 @@ def _phase(a, pending: bool):
     if pending:
         return Phase.AWAITING
     return Phase.IDLE if a.cycle.episode else Phase.STARTING
+
+
+class Silence:
+    """The active arbiter's silence on the vehicle's clock (issue 27 §1, a hung active): its lease,
+    a liveliness token, outlives a stopped process by Zenoh's lease (10 s by default), and the
+    vehicle's setpoint timeout is 1 s (PX4's COM_OF_LOSS_T). Fed events only: the vehicle's time
+    comes with its samples (time_boot_ms), and no clock is read here.
+
+    - A following core takes over when its own samples' vehicle time passes ``S`` (``--silence``)
+      beyond that of the active's last decision or state (the later of the step's grid time t_k
+      and this link's last sample as it came), the lease still held.
+    - It judges on fresh samples only. A sample's lateness is its arrival behind the vehicle's
+      clock, against the least offset (arrival - time_boot_ms) seen (:data:`OFFSET_RISE`). One a
+      control step dt late or more is of a backlog: this core was behind, and the active's messages
+      of that time may still be queued; one S - dt late or more (this core was absent itself)
+      restarts the count at the next fresh sample.
+    - An active core that was absent, with a standby beside it (the standby's token seen while
+      active), steps back and follows: an event S - dt after the one before, with no sample for as
+      long (a sample: read S - dt late). The standby took over, or is about to (S - dt leaves a
+      step's margin), and this core takes over again by the rule above if no one flies. Without a
+      standby seen it flies on, as before this rule.
+
+    Not judged: before the first decision heard, while the vehicle is not engaged (PX4/ArduPilot),
+    after the last of ``--episodes``; ``S`` None (a recording made before the rule): never."""
+
+    def __init__(self, seconds: float | None, dt_ms: int):
+        self.s_ms = None if seconds is None else round(seconds * 1000)
+        self.fresh = dt_ms / 1000  # s: a sample later than this is of a backlog
+        self.absence = float("inf") if seconds is None else seconds - dt_ms / 1000
+        self.ref: float | None = None  # the least offset of the vehicle's clock (s)
+        self.prev_ms: int | None = None
+        self.late = 0.0  # the last sample's lateness (s)
+        self.gap = 0.0  # s since the event before
+        self.last_now: float | None = None
+        self.heard_ms: int | None = None  # None: counted from the next fresh sample
+        self.armed = False  # judged: a decision was heard, or this core stepped back
+        self.standby_seen = False
+
+    def event(self, now: float) -> None:
+        self.gap = 0.0 if self.last_now is None else now - self.last_now
+        self.last_now = now
+
+    def sample(self, now: float, ms: int) -> None:
+        o, prev = now - ms / 1000, self.prev_ms
+        if self.ref is None or prev is None or ms < prev:
+            self.ref = o  # the first sample, or the vehicle's clock restarted
+        elif ms > prev:
+            self.ref = min(o, self.ref + OFFSET_RISE * (ms - prev) / 1000)
+        self.prev_ms = ms
+        self.late = o - self.ref
+
+    def standby(self, alive: bool, active: bool) -> None:
+        """The standby's token (``arbiter/standby``), watched while active (else it is our own)."""
+        if active and alive:
+            self.standby_seen = True
+        elif active and self.gap < self.absence:
+            self.standby_seen = False  # gone as we watched; after an absence it may have taken over
+
+    def absent(self, a, ev) -> bool:
+        """This active core was absent for S - dt in an episode, a standby beside it."""
+        if not self.standby_seen or self.gap < self.absence or a.phase not in ("idle", "awaiting"):
+            return False
+        if isinstance(ev, Telemetry):
+            return self.late >= self.absence
+        return a.clock.t_heard is not None and ev.now - a.clock.t_heard >= self.absence
+
+    def heard(self, last_ms: int | None, t_ms: int | None) -> None:
+        """The active's decision or state of the step at vehicle time ``t_ms`` (None: its episode's
+        time base not known yet), this link's last sample at ``last_ms``."""
+        self.armed = True
+        if last_ms is None or t_ms is None:
+            self.heard_ms = last_ms  # None: from the next fresh sample
+        else:
+            self.heard_ms = max(last_ms, t_ms)
+
+    def judge(self, ms: int, flying: bool) -> bool:
+        """A new sample of this link at ``ms`` while following: True, the active has been silent for S."""
+        if not self.armed or self.s_ms is None:
+            return False
+        if not flying or self.late >= self.absence:
+            self.heard_ms = None
+            return False
+        if self.late >= self.fresh:
+            return False
+        if self.heard_ms is None:
+            self.heard_ms = ms
+            return False
+        return ms - self.heard_ms >= self.s_ms
+
+    def quiet_ms(self, ms: int | None) -> int | None:
+        return None if ms is None or self.heard_ms is None else ms - self.heard_ms
+
+    def rebase(self) -> None:
+        self.heard_ms = None  # the vehicle's clock restarted, or this link's telemetry came back
+
+    def stepped_back(self) -> None:
+        self.armed, self.heard_ms = True, None
+
+    def taken_over(self) -> None:
+        self.armed, self.heard_ms = False, None

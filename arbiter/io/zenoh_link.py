@@ -110,6 +110,9 @@ class ZenohLink:
             # the active arbiter's stream; not our own puts (a core that is active ignores the rest)
             self._decls += [s.declare_subscriber(k, on_zenoh_thread(on_sample), allowed_origin=zenoh.Locality.REMOTE)
                             for k in (keys.state, keys.decision, keys.episode)]
+            # the standby's token: an active core that was stopped steps back if one is there (Silence)
+            self._decls.append(s.liveliness().declare_subscriber(
+                keys.arbiter_standby, on_zenoh_thread(functools.partial(self._on_alive, vehicle)), history=True))
             if role == "primary":
                 self.set_role(vehicle, True)  # the lease was free (held: the core's answer first)
 

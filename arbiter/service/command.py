@@ -72,6 +72,10 @@ def build_parser() -> OneLineParser:
       help="primary: take the lease (flipteam/<vehicle>/arbiter/active) unless an active arbiter holds it, "
            "then be its standby; standby: follow the active arbiter's stream, send nothing, take over when its "
            "lease goes; solo: no lease (default primary; solo with --fleet)")
+    a("--silence", type=positive, default=0.5, metavar="S",
+      help="with a lease: a standby takes over when S s of the vehicle's time (its telemetry) pass with no "
+           "decision of the active arbiter, whose lease a hung process keeps; at least two control steps, "
+           "under the vehicle's setpoint timeout (PX4 COM_OF_LOSS_T 1 s; default 0.5)")
     a("--component-id", type=int, metavar="N",
       help="this arbiter's MAVLink component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER; 192 with --role "
            "standby: the vehicle's tlog tells the two arbiters apart)")
@@ -136,7 +140,7 @@ def _configure(argv):
         telemetry_timeout=args.telemetry_timeout, await_operator=args.await_operator, episodes=args.episodes,
         reset_vehicle=args.reset_vehicle, seed=args.seed, target_altitude=args.target_altitude,
         estimator_rate=args.estimator_rate, autopilot=args.autopilot, engage=args.engage, role=args.role,
-        person=args.person, **({} if not board else {"board": board, "switch_time": args.switch_time or 0.0}))
+        person=args.person, silence=args.silence, **({} if not board else {"board": board, "switch_time": args.switch_time or 0.0}))
     try:
         check(ArbiterConfig(**cfg), scenario)
         # The tables (the policy, with --learn the grid, solved before the first event) are solved
@@ -180,7 +184,7 @@ def _lease_stats(core) -> dict:
     if f is None:
         return {}
     return {"lease": {"active": f.active, "takeovers": f.takeovers, "yields": f.yields, "followed": f.followed,
-                      "steps_followed": f.shadowed}}
+                      "steps_followed": f.shadowed, "silent_takeovers": f.silent_takeovers, "steps_back": f.steps_back}}
 
 
 def main(argv: list[str] | None = None) -> int:

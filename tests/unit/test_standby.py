@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections import deque
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -156,6 +157,19 @@ def test_the_standby_follows_the_active_and_sends_nothing():
     assert b.follow.active is False and b.follow.ready and a.follow.active
 
 
+def _taken_over(duo, holding: bool, stop) -> tuple:
+    """Mid-episode (under H or A), ``stop`` the active arbiter-a; once arbiter-b took over, it is at
+    the step after a's last with its authority and counts. (episode, k, is_H, a's last setpoint)."""
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    duo.until(lambda: a.episode >= 2 and a.k >= (9 if holding else 2) and a.is_H == holding and _same_step(a, b))
+    episode, k, is_H, counts = a.episode, a.k, a.is_H, _counts(a)
+    last = duo.forwards("arbiter-a")[-1]
+    stop("arbiter-a")
+    duo.until(lambda: b.follow.active)
+    assert (b.episode, b.k, b.is_H) == (episode, k, is_H) and _counts(b) == counts
+    return episode, k, is_H, last
+
+
 @pytest.mark.parametrize("holding", [True, False], ids=["under-H", "under-A"])
 def test_the_standby_takes_over_at_the_same_step_with_the_same_authority_and_counts(holding):
     """The primary is killed mid-episode; the lease's loss makes the standby active at once: its
@@ -165,12 +179,7 @@ def test_the_standby_takes_over_at_the_same_step_with_the_same_authority_and_cou
     duo = Duo({"arbiter-a": "primary", "arbiter-b": "standby"})
     duo.push("arbiter-b", Liveliness, key=duo.keys.arbiter_active, alive=True)
     a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
-    duo.until(lambda: a.episode >= 2 and a.k >= (9 if holding else 2) and a.is_H == holding and _same_step(a, b))
-    episode, k, is_H, counts = a.episode, a.k, a.is_H, _counts(a)
-    last = duo.forwards("arbiter-a")[-1]
-    duo.kill("arbiter-a")
-    duo.until(lambda: b.follow.active)
-    assert (b.episode, b.k, b.is_H) == (episode, k, is_H) and _counts(b) == counts
+    episode, k, is_H, last = _taken_over(duo, holding, duo.kill)
     duo.until(lambda: b.cycle.ledger.episodes_done >= episode + 1)
     out = duo.out["arbiter-b"]
     i = next(i for i, x in enumerate(out) if isinstance(x, Note) and x.text.startswith("FAILOVER"))
@@ -286,3 +295,152 @@ def test_an_active_that_ran_its_episodes_and_stopped_leaves_none_to_close_again(
     duo.until(lambda: b.follow.active)
     duo.until(lambda: b.done, limit=1000)
     assert [e.episode for e in b.results] == [1, 2] and duo.forwards("arbiter-b") == []
+
+
+# ---------------------------------------------------------------------- a hung active (its silence)
+
+SAMPLE_MS = 20  # the realtime vehicle's telemetry: 50 Hz
+
+
+class Realtime(Duo):
+    """The vehicle realtime at 50 Hz, as PX4 or plant_sim --clock realtime: its clock runs whether a
+    setpoint comes or not (the last one is flown on), and a sample every 20 ms reaches every core.
+    ``hang(name)`` stops a core as SIGSTOP does: its events wait (its shell reads nothing) and it gets
+    no Tick; ``wake(name)`` hands them over as its shell reads them then, stamped at that time."""
+
+    def __init__(self, roles, **kw):
+        self.u, self.hung, self.held = 0.0, set(), {}
+        super().__init__(roles, **kw)
+        self.t_sample = self.now + SAMPLE_MS / 1000
+
+    def react(self, name, a):
+        if isinstance(a, Forward):
+            self.u = a.u[0]  # flown from now on: the vehicle does not wait for it
+        elif isinstance(a, Publish):
+            super().react(name, a)
+
+    def step(self) -> None:
+        if not self.queue:
+            deadlines = [d for n, c in self.cores.items() if n not in self.hung and (d := c.next_deadline()) is not None]
+            t = min(deadlines, default=self.t_sample)
+            if self.t_sample <= t:
+                self.now = max(self.now + LATENCY, self.t_sample)
+                self.t_sample += SAMPLE_MS / 1000
+                self.dyn.step(self.u, SAMPLE_MS / 1000)
+                self.ms += SAMPLE_MS
+                self.telemetry()
+            else:
+                self.now = max(self.now + LATENCY, t)
+                self.queue.extend((n, Tick(now=self.now)) for n in self.cores if n not in self.hung)
+        name, ev = self.queue.popleft()
+        if name in self.hung:
+            self.held[name].append(ev)
+            return
+        if name in self.cores:
+            out = self.cores[name].handle(ev)
+            self.out[name].extend(out)
+            for a in out:
+                self.react(name, a)
+
+    def hang(self, name):
+        self.hung.add(name)
+        self.held[name] = []
+
+    def wake(self, name, samples_first=False):
+        """``samples_first``: its link's backlog is read before the Zenoh samples that came meanwhile."""
+        self.hung.discard(name)
+        backlog, held = [], self.held.pop(name)
+        if samples_first:
+            held.sort(key=lambda ev: not isinstance(ev, Telemetry))
+        for ev in held:  # read now, in the order they came, before anything newer
+            self.now += LATENCY / 10
+            backlog.append((name, msgspec.structs.replace(ev, now=self.now)))
+        self.queue = deque(backlog + list(self.queue))
+
+
+def _realtime_pair(**kw) -> Realtime:
+    """A primary and its standby; each has seen the other (the lease held, the standby's token)."""
+    duo = Realtime({"arbiter-a": "primary", "arbiter-b": "standby"}, **kw)
+    duo.push("arbiter-b", Liveliness, key=duo.keys.arbiter_active, alive=True)
+    duo.push("arbiter-a", Liveliness, key=duo.keys.arbiter_standby, alive=True)
+    return duo
+
+
+def _failover(out) -> str:
+    return next(x.text for x in out if isinstance(x, Note) and x.text.startswith("FAILOVER"))
+
+
+@pytest.mark.parametrize("samples_first", [False, True], ids=["in-order", "samples-first"])
+@pytest.mark.parametrize("holding", [True, False], ids=["under-H", "under-A"])
+def test_a_hung_active_is_taken_over_on_its_silence_and_steps_back_when_it_wakes(holding, samples_first):
+    """SIGSTOP of the active mid-episode: its lease stays held, its decisions stop. Once S (0.5 s) of
+    the vehicle's time passed without one, the standby takes over (FAILOVER, cause silent), before the
+    vehicle's setpoint timeout (1 s), at the step after the active's last, with its authority and
+    counts. Woken, the old active finds it was absent and steps back before it sends anything, its
+    backlog read in order or its link's first; it follows, and no step is sent by both."""
+    duo = _realtime_pair()
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    episode, k, _, last = _taken_over(duo, holding, duo.hang)
+    assert b.follow.silent_takeovers == 1 and "failover: silent: arbiter-a silent for" in _failover(duo.out["arbiter-b"])
+    duo.until(lambda: duo.forwards("arbiter-b"), limit=1000)
+    first = duo.forwards("arbiter-b")[0]
+    assert (first.episode, first.k) == (last.episode, last.k + 1)
+    assert 500 <= first.time_boot_ms - last.time_boot_ms < 1000  # the vehicle's clock: S passed, not its timeout
+    mark = len(duo.out["arbiter-a"])
+    duo.wake("arbiter-a", samples_first)
+    duo.until(lambda: not a.follow.active, limit=1000)
+    duo.until(lambda: b.cycle.ledger.episodes_done >= episode + 1)
+    assert [x for x in duo.out["arbiter-a"][mark:] if isinstance(x, (Forward, Publish)) and "alert" not in getattr(x, "key", "")] == []
+    assert a.follow.steps_back == 1 and a.follow.takeovers == 0 and a.follow.leader == "arbiter-b" and b.follow.active
+    steps_a = {(f.episode, f.k) for f in duo.forwards("arbiter-a")}
+    steps_b = [(f.episode, f.k) for f in duo.forwards("arbiter-b")]
+    assert not steps_a & set(steps_b) and len(steps_b) == len(set(steps_b))
+    assert [e.episode for e in b.results] == list(range(1, episode + 2))
+
+
+def test_a_slow_active_within_the_silence_is_not_taken_over():
+    """The active stops for 0.3 s of the vehicle's time (under S - dt), five times, and decides the
+    steps it missed as it wakes: the standby never takes over, the active never steps back."""
+    duo = _realtime_pair()
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    for _ in range(5):
+        n = len(duo.forwards("arbiter-a"))
+        duo.until(lambda: len(duo.forwards("arbiter-a")) >= n + 4 and _same_step(a, b))
+        end = duo.ms + 300
+        duo.hang("arbiter-a")
+        duo.until(lambda: duo.ms >= end)
+        duo.wake("arbiter-a", samples_first=True)
+    n = len(duo.forwards("arbiter-a"))
+    duo.until(lambda: len(duo.forwards("arbiter-a")) >= n + 20)
+    assert b.follow.takeovers == 0 and not b.follow.active and duo.sent("arbiter-b") == []
+    assert a.follow.active and a.follow.steps_back == 0 and b.follow.followed > 60
+
+
+def test_a_hung_standby_that_wakes_does_not_take_over():
+    """The standby stops for 1 s; woken, it reads its link's backlog first (the active's decisions of
+    that second come after): it was behind, not the active silent, and it follows on."""
+    duo = _realtime_pair()
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    duo.until(lambda: a.episode >= 2 and _same_step(a, b))
+    end = duo.ms + 1000
+    duo.hang("arbiter-b")
+    duo.until(lambda: duo.ms >= end)
+    duo.wake("arbiter-b", samples_first=True)
+    n = len(duo.forwards("arbiter-a"))
+    duo.until(lambda: len(duo.forwards("arbiter-a")) >= n + 20 and _same_step(a, b))
+    assert b.follow.takeovers == 0 and duo.sent("arbiter-b") == [] and a.follow.active
+
+
+def test_a_hung_active_without_a_standby_flies_on_when_it_wakes():
+    """No standby's token seen: an active that was stopped for 0.6 s has no one to step back for; it
+    flies on as it wakes (as before the rule)."""
+    duo = Realtime({"arbiter-a": "primary"})
+    a = duo.cores["arbiter-a"]
+    duo.until(lambda: a.episode >= 2 and a.pending is None)
+    end = duo.ms + 600
+    duo.hang("arbiter-a")
+    duo.until(lambda: duo.ms >= end)
+    n = len(duo.forwards("arbiter-a"))
+    duo.wake("arbiter-a", samples_first=True)
+    duo.until(lambda: len(duo.forwards("arbiter-a")) >= n + 10)
+    assert a.follow.active and a.follow.steps_back == 0
