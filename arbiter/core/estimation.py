@@ -170,12 +170,17 @@ class AltitudeEstimator:
             self.initialised = True
             return self.x_hat
         self._P, F, B, K = self.chain.transition(self._P, tau)
+        # the entries unpacked once (every sample of a fleet comes here: indexing each entry twice
+        # cost ~40 bytecodes a sample); the same products and sums in the same order
+        (k00, k01), (k10, k11) = K
         x0, x1 = self._x
         if tau > 0:  # prior mean: F x + B u (eq. 26)
-            x0, x1 = F[0][0] * x0 + F[0][1] * x1 + B[0] * u, F[1][0] * x0 + F[1][1] * x1 + B[1] * u
+            (f00, f01), (f10, f11) = F
+            b0, b1 = B
+            x0, x1 = f00 * x0 + f01 * x1 + b0 * u, f10 * x0 + f11 * x1 + b1 * u
         y0, y1 = z0 - x0, z1 - x1  # innovation (H = I)
-        self._x = (x0 + K[0][0] * y0 + K[0][1] * y1, x1 + K[1][0] * y0 + K[1][1] * y1)
-        return self.x_hat
+        self._x = (x0 + k00 * y0 + k01 * y1, x1 + k10 * y0 + k11 * y1)
+        return np.array(self._x)  # x_hat
 
     def take(self, ms: int, u: float, altitude: float, velocity: float) -> np.ndarray:
         """:meth:`step` on a sample stamped ``ms`` (the vehicle's boot time): tau is the gap to the

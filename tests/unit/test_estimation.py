@@ -13,17 +13,17 @@ SIGMA, Q = (0.01, 0.01), 1e-3
 TARGET = 10.0
 
 
-def full_filter():
+def full_filter(sigma=SIGMA):
     kf = KalmanFilter(dim_x=2, dim_z=2, dim_u=1)
     kf.H = np.eye(2)
-    kf.R = np.diag(np.square(SIGMA))
+    kf.R = np.diag(np.square(sigma))
     return kf
 
 
-def run_both(taus, seed=0):
+def run_both(taus, seed=0, sigma=SIGMA):
     """x_hat and P of both filters after each sample; a restart every 150 samples (an episode)."""
     rng = np.random.default_rng(seed)
-    est, kf = AltitudeEstimator(TARGET, SIGMA, Q), full_filter()
+    est, kf = AltitudeEstimator(TARGET, sigma, Q), full_filter(sigma)
     ours, theirs = [], []
     for n, tau in enumerate(taus):
         if n % 150 == 0:
@@ -50,6 +50,16 @@ def test_the_cached_gain_filter_gives_filterpys_estimates():
     dP = max(float(np.max(np.abs(a[1] - b[1]))) for a, b in zip(ours, theirs))
     assert dx < 1e-12, dx
     assert dP < 1e-15, dP  # P ~ 1e-4: the same to rounding
+
+
+def test_unequal_sigmas_give_filterpys_estimates():
+    """With sigma_h != sigma_v the gain K is not symmetric (with equal sigmas it is, and a transposed
+    K or F went unseen): its entries, and F's, each in their place."""
+    rng = np.random.default_rng(2)
+    taus = rng.choice([0.02, 0.02, 0.1, 0.0, 0.013], size=1500).tolist()
+    ours, theirs = run_both(taus, sigma=(0.05, 0.3))
+    dx = max(float(np.max(np.abs(a[0] - b[0]))) for a, b in zip(ours, theirs))
+    assert dx < 1e-12, dx
 
 
 def test_regular_samples_reuse_the_chain_across_episodes_and_estimators():
