@@ -32,7 +32,7 @@ COMPONENTS = {"a": 191, "b": 192}
 
 @dataclass
 class Kill:
-    """One kill -9 of the active arbiter: who, when (unix time), and the standby that took over."""
+    """One kill -9 (or SIGSTOP) of the active arbiter: who, when (unix time), and the standby that took over."""
 
     victim: str
     t: float
@@ -41,6 +41,7 @@ class Kill:
     victim_record: Path
     heir_record: Path
     back: str = ""  # the killed one's line as it came back: it found the lease held, or saw the heir's stream
+    woken: float | None = None  # a hung one's SIGCONT (unix time)
 
 
 @dataclass
@@ -117,11 +118,14 @@ class Pair:
             tail = self._tails[rec] = RecordTail(rec)
         return tail.records()
 
-    def cycle(self, under: str | None = None, steps: int = 5, phase: float = 0.0, timeout: float = 60.0) -> Kill:
+    def cycle(self, under: str | None = None, steps: int = 5, phase: float = 0.0, timeout: float = 60.0,
+              hang: bool = False) -> Kill:
         """Once the standby follows and the active has sent ``steps`` more setpoints (and, if
         ``under``, its last state has that authority), and ``phase`` s after that setpoint (where in
         the 0.1 s step the kill falls): kill -9 the active, wait for the standby's takeover, start
-        the killed one again as a primary and wait until it follows."""
+        the killed one again as a primary and wait until it follows. ``hang``: SIGSTOP instead (the
+        process hangs, its lease held), and once the standby took over, SIGCONT: the same process
+        wakes, and is waited for until it steps back."""
         victim, heir = self.active, "b" if self.active == "a" else "a"
         self.wait_line(heir, "standby: following", timeout)
         self.wait_line(heir, "operator alive", timeout)  # it hears the operator (a peer reconnects in seconds)
@@ -137,18 +141,28 @@ class Pair:
         last = wait_until(ready, timeout, f"{steps} steps of {victim}" + (f" under {under}" if under else ""), poll=0.005)
         time.sleep(phase)  # not for correctness: where the kill falls in the step
         mark = len(self.children[heir].lines)
-        t = time.time()
-        os.kill(self.children[victim].proc.pid, signal.SIGKILL)
-        self.children[victim].proc.wait(10)
+        t, proc = time.time(), self.children[victim].proc
+        os.kill(proc.pid, signal.SIGSTOP if hang else signal.SIGKILL)
+        if not hang:
+            proc.wait(10)
         self.wait_line(heir, "FAILOVER", timeout, after=mark)
         kill = Kill(victim, t, heir, last, rec, self.record_of[heir])
         self.kills.append(kill)
-        self.start(victim, "primary")
-        kill.back = self.children[victim].lines[self.wait_line(victim, "standby: ", timeout)]
+        if hang:
+            back = len(self.children[victim].lines)
+            kill.woken = time.time()
+            os.kill(proc.pid, signal.SIGCONT)
+        else:
+            back = 0
+            self.start(victim, "primary")
+        kill.back = self.children[victim].lines[self.wait_line(victim, "standby: ", timeout, after=back)]
         self.active = heir
         return kill
 
     def stop(self) -> None:
+        for c in self.children.values():  # one left hung (a failed cycle) would not hear SIGTERM
+            if c.proc.poll() is None:
+                os.kill(c.proc.pid, signal.SIGCONT)
         for c in (self.plant, self.operator, *self.children.values(), self.hub):
             if c is not None:
                 c.stop()

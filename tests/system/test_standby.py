@@ -13,7 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tests.support.failover import (Pair, senders_per_step, takeovers, tlog_failsafes, tlog_heartbeats,
+from tests.support.failover import (COMPONENTS, Pair, senders_per_step, takeovers, tlog_failsafes, tlog_heartbeats,
                                     tlog_setpoints)
 from arbiter.tools.processes import Child
 from tests.support.stack import forwards, notes, published, stats_line, wait_until
@@ -129,3 +129,53 @@ def test_a_router_restart_is_not_the_lease_s_loss(tmp_path):
     took = [ln for ln in pair.children["b"].lines if "FAILOVER" in ln]
     assert len(took) == 1 and kill.heir == "b", took  # the kill's, not the router's
     assert stats_line(pair.plant, "plant")["failsafe_engagements"] == 0
+
+
+HANGS = 4
+
+
+def test_sigstop_of_the_active_arbiter_alternating(tmp_path):
+    """A hung active arbiter (SIGSTOP): its process and its Zenoh session stay, so its lease stays held
+    (zenoh's 10 s), past the vehicle's 1 s setpoint timeout. The standby takes over on the active's
+    silence (--silence 0.5 s of the vehicle's time with no decision), in the same episode at the next
+    step with the authority it left; SIGCONT: the old one wakes, steps back before it sends a setpoint,
+    and is the standby of the next hang. From the vehicle's tlog: 0 failsafes, one sender per step."""
+    pair = Pair(tmp_path)
+    try:
+        pair.wait_line("b", "standby: following")
+        for i in range(HANGS):
+            pair.cycle(under="H" if i % 2 == 0 else None, phase=0.025 * i, hang=True)
+        rec = pair.record_of[pair.active]
+        n = len(forwards(pair.records_of(rec)))
+        wait_until(lambda: len(forwards(pair.records_of(rec))) >= n + 10, 60, "10 steps after the last takeover")
+    finally:
+        pair.stop()
+    plant = stats_line(pair.plant, "plant")
+    setpoints = tlog_setpoints(pair.tlog)
+    assert plant["failsafe_engagements"] == 0 and tlog_failsafes(pair.tlog) == 0, plant
+    by_step = senders_per_step(setpoints)
+    assert all(len(c) == 1 for c in by_step.values()), {ms: c for ms, c in by_step.items() if len(c) > 1}
+    assert {c for cs in by_step.values() for c in cs} == {191, 192}
+    ends = [k.t for k in pair.kills[1:]] + [float("inf")]
+    under = []
+    for kill, end in zip(pair.kills, ends):
+        # woken, it stepped back: no setpoint of it from its SIGSTOP until its own takeover at the next hang
+        sent = [t for t, _, c in setpoints if c == COMPONENTS[kill.victim] and kill.t < t < end]
+        assert sent == [], (kill, sent)
+        assert "silent for" in kill.back and "its standby takes over" in kill.back, kill.back
+        victim, heir = pair.records_of(kill.victim_record), pair.records_of(kill.heir_record)
+        text = next(t for now, t in notes(heir) if t.startswith("FAILOVER") and now > kill.t)
+        assert "failover: silent:" in text, text
+        got = FAILOVER.search(text).groups()
+        before = [r for r in victim if r.event.now < kill.t]
+        decided = [m for _, m in published(before, "decision")][-1]
+        assert (int(got[0]), int(got[1])) == (decided.episode, decided.k + 1), (text, decided)
+        last = forwards(before)[-1][1]
+        if (last.episode, last.k) == (decided.episode, decided.k):  # it sent the step: the authority it gave
+            assert got[2] == ("H" if last.source == "operator" else "A"), (text, last)
+        under.append(got[2])
+    assert "H" in under, under
+    r = subprocess.run([sys.executable, "-m", "arbiter", "replay", "--no-fresh", *map(str, pair.records)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.count("identical") == len(pair.records), r.stdout + r.stderr
+    assert f"{HANGS} takeovers" in r.stdout and "one episode stream" in r.stdout, r.stdout
