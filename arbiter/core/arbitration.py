@@ -109,16 +109,27 @@ def resend_due(a: Arbiter) -> float | None:
 
 
 def next_deadline(a: Arbiter) -> float | None:
-    """:meth:`Arbiter.next_deadline`: the earliest of the parts' deadlines."""
-    c, pending, due, earliest = a.config, a.cycle.pending, telemetry_due_since(a), None
-    for t in (a.next_diagnostics, resend_due(a),
-              None if pending is None else pending.t_decided + a.sources.wait_limit(),
-              a.t_reset + c.reset_timeout if a.phase is RESETTING and a.t_reset is not None else None,
-              a.t_first + c.await_operator if a.phase is WAITING and a.t_first is not None
-              and c.await_operator > 0 else None, None if due is None else due + c.telemetry_timeout,
-              a.offboard.next_deadline()):
-        if t is not None and (earliest is None or t < earliest):  # min() of a generator cost twice this
-            earliest = t
+    """:meth:`Arbiter.next_deadline`: the earliest of the parts' deadlines: the diagnostics, the resend
+    (IDLE), the pending step's answers, the reset's (RESETTING) or the operator's wait (WAITING), the
+    telemetry's, the offboard manager's. Written out, each only where its phase has one: the loop asks
+    it after every event of a fleet (a loop over a tuple of all seven cost 171 bytecodes an event)."""
+    c, phase, earliest = a.config, a.phase, a.next_diagnostics
+    if phase is IDLE and (t := a.cycle.resend_due(a.clock.last_ms)) is not None:
+        earliest = t if earliest is None or t < earliest else earliest
+    if (pending := a.cycle.pending) is not None:
+        t = pending.t_decided + a.sources.wait_limit()
+        earliest = t if earliest is None or t < earliest else earliest
+    if phase is RESETTING and a.t_reset is not None:
+        t = a.t_reset + c.reset_timeout
+        earliest = t if earliest is None or t < earliest else earliest
+    elif phase is WAITING and a.t_first is not None and c.await_operator > 0:
+        t = a.t_first + c.await_operator
+        earliest = t if earliest is None or t < earliest else earliest
+    if (due := telemetry_due_since(a)) is not None:
+        t = due + c.telemetry_timeout
+        earliest = t if earliest is None or t < earliest else earliest
+    if a.offboard.active and (t := a.offboard.next_deadline()) is not None:
+        earliest = t if earliest is None or t < earliest else earliest
     return earliest
 
 
