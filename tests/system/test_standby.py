@@ -32,6 +32,28 @@ def _expected(records):
     return last.episode, last.k + 1, "H" if last.source == "operator" else "A"
 
 
+def _alternate(pair, n: int, hang: bool) -> list:
+    """``n`` kills -9 (or hangs) of the active, alternating, an operator holding H at every other and
+    each at another phase of the step; then 10 steps, the pair stopped. What the vehicle saw: 0
+    failsafes (its stats, and no HEARTBEAT of it in failsafe mode in its .tlog), never two senders'
+    setpoints for one step, and both arbiters sent (the tlog's component ids). Its setpoints."""
+    try:
+        for i in range(n):
+            pair.cycle(under="H" if i % 2 == 0 else None, phase=0.025 * i, hang=hang)
+        rec = pair.record_of[pair.active]
+        count = len(forwards(pair.records_of(rec)))
+        wait_until(lambda: len(forwards(pair.records_of(rec))) >= count + 10, 60, "10 steps after the last takeover")
+    finally:
+        pair.stop()
+    plant = stats_line(pair.plant, "plant")
+    setpoints = tlog_setpoints(pair.tlog)
+    assert plant["failsafe_engagements"] == 0 and tlog_failsafes(pair.tlog) == 0, plant
+    by_step = senders_per_step(setpoints)
+    assert all(len(c) == 1 for c in by_step.values()), {ms: c for ms, c in by_step.items() if len(c) > 1}
+    assert {c for cs in by_step.values() for c in cs} == {191, 192}
+    return setpoints
+
+
 def test_kill_9_of_the_active_arbiter_alternating(tmp_path):
     pair = Pair(tmp_path)
     try:
@@ -40,21 +62,9 @@ def test_kill_9_of_the_active_arbiter_alternating(tmp_path):
         # the pair's health: an arbiter holds v1's lease, a standby is ready (flipteam health --failover)
         wait_until(lambda: subprocess.run(health, capture_output=True, timeout=60).returncode == 0, 60,
                    "flipteam health --failover v1")
-        for i in range(KILLS):  # an operator holding H keeps H; the kills at several phases of the step
-            pair.cycle(under="H" if i % 2 == 0 else None, phase=0.025 * i)
-        rec = pair.record_of[pair.active]
-        n = len(forwards(pair.records_of(rec)))
-        wait_until(lambda: len(forwards(pair.records_of(rec))) >= n + 10, 60, "10 steps after the last takeover")
+        setpoints = _alternate(pair, KILLS, hang=False)
     finally:
         pair.stop()
-    plant = stats_line(pair.plant, "plant")
-    setpoints = tlog_setpoints(pair.tlog)
-    # 0 vehicle failsafes: its stats, and no HEARTBEAT of it in failsafe mode in its .tlog
-    assert plant["failsafe_engagements"] == 0 and tlog_failsafes(pair.tlog) == 0, plant
-    # never two senders' setpoints for one step, and both arbiters sent (the tlog's component ids)
-    by_step = senders_per_step(setpoints)
-    assert all(len(c) == 1 for c in by_step.values()), {ms: c for ms, c in by_step.items() if len(c) > 1}
-    assert {c for cs in by_step.values() for c in cs} == {191, 192}
     # a standby sends the vehicle nothing, not even a HEARTBEAT: b's first frame came after the first kill
     assert pair.kills[0].heir == "b" and min(tlog_heartbeats(pair.tlog, 192)) > pair.kills[0].t
     # at most 2 steps resent or held per takeover (what the vehicle received)
@@ -143,19 +153,9 @@ def test_sigstop_of_the_active_arbiter_alternating(tmp_path):
     pair = Pair(tmp_path)
     try:
         pair.wait_line("b", "standby: following")
-        for i in range(HANGS):
-            pair.cycle(under="H" if i % 2 == 0 else None, phase=0.025 * i, hang=True)
-        rec = pair.record_of[pair.active]
-        n = len(forwards(pair.records_of(rec)))
-        wait_until(lambda: len(forwards(pair.records_of(rec))) >= n + 10, 60, "10 steps after the last takeover")
+        setpoints = _alternate(pair, HANGS, hang=True)
     finally:
         pair.stop()
-    plant = stats_line(pair.plant, "plant")
-    setpoints = tlog_setpoints(pair.tlog)
-    assert plant["failsafe_engagements"] == 0 and tlog_failsafes(pair.tlog) == 0, plant
-    by_step = senders_per_step(setpoints)
-    assert all(len(c) == 1 for c in by_step.values()), {ms: c for ms, c in by_step.items() if len(c) > 1}
-    assert {c for cs in by_step.values() for c in cs} == {191, 192}
     ends = [k.t for k in pair.kills[1:]] + [float("inf")]
     under = []
     for kill, end in zip(pair.kills, ends):
