@@ -4,7 +4,9 @@ arbiter its Zenoh session reaches, by the liveliness of ``flipteam/*/arbiter/ali
 Live: two real ``flipteam arbiter`` processes serving v1, v2 and v3, v4, each a Zenoh client of a
 real ``flipteam router``, a plant per vehicle on the wall clock, and a console connected to the
 router with ``--discover`` (started after the arbiters: their tokens come from the subscriber's
-history), in headless Chromium: the page lists v1..v4 and shows each one's decisions; tokens on
+history), in headless Chromium: the page lists v1..v4, and v9 whose token the test holds with no
+arbiter behind it (listed, its row without a decision), then shows a decision of each of v1..v4
+(two waits: a failure says which, and prints the page, /status and the processes' stderr); tokens on
 keys whose vehicle id is not the wire's are refused, counted, said once and never shown; stopping
 one arbiter marks its vehicles gone (kept, not deleted); an arbiter started later (v4, v5) brings
 v4 back and adds v5.
@@ -83,14 +85,33 @@ def _options(pg) -> list[list[str]]:
     return pg.evaluate("Array.from(document.querySelectorAll('#vehicles option')).map((o) => [o.value, o.textContent])")
 
 
-def _served(pg, vehicles, gone=()):
-    """The selector lists exactly ``vehicles`` (those in ``gone`` marked so), and each row of the
-    fleet view shows a decision, the gone ones marked gone."""
+def _listed(pg, vehicles, gone=()):
+    """The selector lists exactly ``vehicles`` (those in ``gone`` marked so), and the fleet view has
+    a row for each, the gone ones marked gone (whether or not a decision of it was heard)."""
     opts, rows = _options(pg), _rows(pg)
     want = [[v, v + (" (gone)" if v in gone else "")] for v in vehicles]
     return (opts == want and sorted(rows) == sorted(vehicles)
-            and all(rows[v]["k"] and (rows[v]["gone"] == "1") == (v in gone)
-                    and (rows[v]["cell"] == "gone") == (v in gone) for v in vehicles))
+            and all((rows[v]["gone"] == "1") == (v in gone) and (rows[v]["cell"] == "gone") == (v in gone)
+                    for v in vehicles))
+
+
+def _decided(pg, vehicles):
+    """The fleet view's row of each of ``vehicles`` shows a decision (its step k)."""
+    rows = _rows(pg)
+    return all(v in rows and rows[v]["k"] for v in vehicles)
+
+
+def _tell(pg, con, arbiters) -> None:
+    """On a failure: what the page showed, the console's /status, and what the console and the
+    arbiters said (stdout, shown by pytest with the failure)."""
+    if pg is not None:
+        print("page options:", _options(pg), "\npage rows:", _rows(pg))
+    if con is not None and con.console.proc.poll() is None:
+        st = con.status()
+        print("console status:", {k: st.get(k) for k in ("discovery", "counters", "queued", "refused")},
+              {v: (lane["arbiter"], lane["zenoh_refused"]) for v, lane in st["vehicles"].items()})
+    for child in ([] if con is None else [con.console]) + [a.arbiter for a in arbiters]:
+        print(f"--- {child.name} stderr:\n" + "\n".join(child.lines[-60:]))
 
 
 def test_one_console_discovers_every_vehicle_of_every_arbiter_through_the_router(browser):
@@ -98,7 +119,7 @@ def test_one_console_discovers_every_vehicle_of_every_arbiter_through_the_router
         browser.new_context()
     ep = free_endpoint()
     router = start_router(["--listen", ep, "--quiet"], ep)
-    arbiters, con, ctx = [], None, None
+    arbiters, con, ctx, pg = [], None, None, None
     try:
         arbiters += [Arbiter(ep, 2, 1), Arbiter(ep, 2, 3)]
         with session(ZenohOptions(mode="client", connect=(ep,))) as s:
@@ -107,14 +128,19 @@ def test_one_console_discovers_every_vehicle_of_every_arbiter_through_the_router
                                 if r.ok is not None} >= {f"flipteam/v{i}/arbiter/alive" for i in range(1, 5)},
                        DEADLINE, "the arbiters' tokens at the router")
             bad = [s.liveliness().declare_token(k) for k in BAD]
+            # v9: an arbiter's token and nothing else (an arbiter that has not stepped yet): listed
+            # all the same, with no decision.
+            idle = s.liveliness().declare_token("flipteam/v9/arbiter/alive")
             con = ConsoleProcess(ep, "--mode", "client", "--discover", "--page-timeout", "30")
             ctx = browser.new_context()
             pg = ctx.new_page()
             pg.goto(con.url)
-            wait_until(lambda: _served(pg, ["v1", "v2", "v3", "v4"]), DEADLINE, "v1..v4 served on the page")
+            wait_until(lambda: _listed(pg, ["v1", "v2", "v3", "v4", "v9"]), DEADLINE, "v1..v4 and v9 listed on the page")
+            wait_until(lambda: _decided(pg, ["v1", "v2", "v3", "v4"]), DEADLINE, "a decision of each of v1..v4 on the page")
+            assert _rows(pg)["v9"]["k"] == "" and _rows(pg)["v9"]["cell"] == "silent", _rows(pg)["v9"]
             assert pg.is_visible("#fleet-view")
             st = con.status()["discovery"]
-            assert st == {"vehicles": 4, "gone": [], "refused": {"bad-key": len(BAD)}}, st
+            assert st == {"vehicles": 5, "gone": [], "refused": {"bad-key": len(BAD)}}, st
             assert sum("refused (bad-key)" in ln for ln in con.console.lines) == 1, con.console.lines
             # The selector turns the page to a vehicle of the other arbiter, and its steps are shown.
             pg.select_option("#vehicles", "v3")
@@ -123,24 +149,30 @@ def test_one_console_discovers_every_vehicle_of_every_arbiter_through_the_router
             wait_until(lambda: pg.text_content("#step") not in ("-", first), DEADLINE, "v3's steps on the page")
 
             arbiters[1].stop()  # v3, v4: their tokens go
-            wait_until(lambda: _served(pg, ["v1", "v2", "v3", "v4"], gone={"v3", "v4"}), DEADLINE,
+            wait_until(lambda: _listed(pg, ["v1", "v2", "v3", "v4", "v9"], gone={"v3", "v4"}), DEADLINE,
                        "v3, v4 marked gone, kept")
+            assert _decided(pg, ["v3", "v4"])  # what the page had of them is kept
             assert con.status()["discovery"]["gone"] == ["v3", "v4"]
             assert pg.text_content("#vehicle") == "v3"  # the page stays where it was
 
             arbiters.append(Arbiter(ep, 2, 4))  # later: v4 back, v5 new
-            wait_until(lambda: _served(pg, ["v1", "v2", "v3", "v4", "v5"], gone={"v3"}), DEADLINE,
+            wait_until(lambda: _listed(pg, ["v1", "v2", "v3", "v4", "v5", "v9"], gone={"v3"}), DEADLINE,
                        "v4 back and v5 added")
+            wait_until(lambda: _decided(pg, ["v5"]), DEADLINE, "a decision of v5 on the page")
             for tok in bad:
                 tok.undeclare()
             opts = [v for v, _ in _options(pg)]
             assert not any(b.split("/")[1] in opts for b in BAD)
             st = con.status()["discovery"]
-            assert st == {"vehicles": 5, "gone": ["v3"], "refused": {"bad-key": len(BAD)}}, st
+            assert st == {"vehicles": 6, "gone": ["v3"], "refused": {"bad-key": len(BAD)}}, st
             assert con.lane("v3")["arbiter"] is not None  # the gone vehicle's lane is kept
             con.stop()
-            assert any(f"5 vehicles discovered (1 gone), discovery refused {{'bad-key': {len(BAD)}}}" in ln
+            assert any(f"6 vehicles discovered (1 gone), discovery refused {{'bad-key': {len(BAD)}}}" in ln
                        for ln in con.console.lines), con.console.tail(3)
+            idle.undeclare()
+    except AssertionError:
+        _tell(pg, con, arbiters)
+        raise
     finally:
         if ctx is not None:
             ctx.close()
@@ -158,3 +190,34 @@ def test_discover_with_vehicle_or_fleet_is_one_line_and_exit_2(capsys):
         assert main([*argv, "--port", "0"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("flipteam console: error: --discover"), err
+
+
+def test_a_lagging_page_drops_its_oldest_messages_never_the_roster():
+    """The roster ("vehicles": sent once per change) waits in the page's own slot, not in its queue
+    of QUEUE messages whose oldest a lagging page drops: a page that lags past the change still
+    gets the latest list (Console and Page as the console runs them, without Zenoh)."""
+    import asyncio
+    import json
+
+    from arbiter.io.scenario_file import load
+    from arbiter.tools.console.bridge import QUEUE, Console, ConsoleVehicle, Page
+
+    sc = load("quadrotor-altitude")
+    con = Console([], ZenohOptions(mode="client", connect=("tcp/127.0.0.1:7447",)), model=sc.model,
+                  target=sc.target_altitude, u_limit=20.0, discover=True)
+    loop = asyncio.new_event_loop()
+    try:
+        con.loop, page = loop, Page(None, ConsoleVehicle(con, "v1"))
+        con.pages.add(page)
+        con._roster_changed()
+        loop.run_until_complete(asyncio.sleep(0))  # the loop runs what the discovery thread handed it
+        for i in range(QUEUE + 10):  # the page reads nothing meanwhile
+            con._to_page(page, json.dumps({"type": "fleet", "seq": i}))
+        assert con.counters["dropped"] == 10 and len(page.queue) == QUEUE
+        assert all(json.loads(t)["type"] == "fleet" for t in page.queue)
+        assert json.loads(page.roster)["roster"] == 1 and page.ready.is_set()
+        con._roster_changed()
+        loop.run_until_complete(asyncio.sleep(0))
+        assert json.loads(page.roster)["roster"] == 2  # the later one replaces the one waiting
+    finally:
+        loop.close()

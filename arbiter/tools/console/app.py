@@ -115,8 +115,12 @@ def build_app(console, origins: set[str]) -> Starlette:
             while True:
                 await page.ready.wait()
                 page.ready.clear()
-                while page.queue:
-                    await page.ws.send_text(page.queue.popleft())
+                while page.roster is not None or page.queue:
+                    if page.roster is not None:  # discovery's roster first (bridge.Page.roster)
+                        text, page.roster = page.roster, None
+                    else:
+                        text = page.queue.popleft()
+                    await page.ws.send_text(text)
         except (WebSocketDisconnect, RuntimeError, OSError):
             pass  # the page went; receive() ends the session
 

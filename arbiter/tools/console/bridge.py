@@ -78,6 +78,10 @@ class Page:
         self.ws, self.lane = ws, lane
         self.role = "viewer"  # pilot | viewer | lapsed
         self.queue: deque[str] = deque(maxlen=QUEUE)
+        # Discovery: the latest "vehicles" message not yet sent, sent before the queue (app.py).
+        # Not queued: a lagging page's queue drops its oldest, and the roster is sent only when it
+        # changes, so a dropped one would leave the selector without a vehicle until the next change.
+        self.roster: str | None = None
         self.ready = asyncio.Event()
         # The page's turn to another vehicle being answered (app.py: one at a time per page), and
         # the vehicle it asked for since, if any (the latest select wins).
@@ -357,8 +361,21 @@ class Console:
     def _roster_changed(self) -> None:
         with self._lock:
             self.roster += 1
-            message = self.roster_message()
-        self._push_all(message)
+            text = json.dumps(self.roster_message(), separators=(",", ":"))
+        loop = self.loop
+        if loop is None or not self.pages:
+            return  # a page that joins later has the roster in its hello
+        try:
+            loop.call_soon_threadsafe(self._roster_all, text)
+        except RuntimeError:
+            pass  # the loop is closing
+
+    def _roster_all(self, text: str) -> None:
+        """The latest roster to every page, in its slot (:attr:`Page.roster`): never dropped, and
+        one waiting is replaced by this later one (the page keeps the latest by its number)."""
+        for page in list(self.pages):
+            page.roster = text
+            page.ready.set()
 
     def roster_message(self) -> dict[str, Any]:
         return {"type": "vehicles", "vehicles": self.vehicles, "roster": self.roster,

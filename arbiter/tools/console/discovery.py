@@ -125,10 +125,13 @@ class Discovery:
             if self._stop:
                 return
             for vehicle, alive in changes.items():
-                if vehicle not in self.console.lanes:
-                    self.console.add_vehicle(vehicle)
-                    self.console.say(f"console: discovered {vehicle} (its arbiter's token)")
-                self.console.mark_gone(vehicle, not alive)
+                try:
+                    if vehicle not in self.console.lanes:
+                        self.console.add_vehicle(vehicle)
+                        self.console.say(f"console: discovered {vehicle} (its arbiter's token)")
+                    self.console.mark_gone(vehicle, not alive)
+                except Exception as exc:  # noqa: BLE001 - this thread serves every later token too: said, and on
+                    self.console.say(f"console: discovery of {vehicle} failed: {type(exc).__name__}: {exc}")
 
     def status(self) -> dict:
         with self._lock:
