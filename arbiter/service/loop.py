@@ -35,25 +35,42 @@ def log(text: str) -> None:
 
 
 class Deadlines:
-    """The cores' next deadlines, earliest first: a heap with lazy deletion, O(log N) per change
-    and per look. (A scan of every core at every wake-up made a fleet's cost grow as N^2.)"""
+    """The cores' next deadlines, earliest first: a heap, O(log N) per change and per look. (A scan of
+    every core at every wake-up made a fleet's cost grow as N^2.) A deadline that moves later is not
+    pushed again: the lane's earlier entry stays, as a reminder, and when it comes first it is
+    replaced by the lane's deadline then. A fleet's telemetry deadline moves later at every sample:
+    pushed each time, as before issue 27, the heap took a push and a stale pop per event."""
 
     def __init__(self):
         self.at: dict[int, float | None] = {}  # lane index -> its current deadline
+        self._queued: dict[int, float] = {}  # lane index -> its earliest entry in the heap (<= its deadline)
         self._heap: list[tuple[float, int]] = []
 
     def set(self, i: int, deadline: float | None) -> None:
         if self.at.get(i) == deadline:
             return
         self.at[i] = deadline
-        if deadline is not None:
+        if deadline is not None and ((q := self._queued.get(i)) is None or deadline < q):
+            self._queued[i] = deadline
             heapq.heappush(self._heap, (deadline, i))
 
     def first(self) -> float | None:
-        heap = self._heap
-        while heap and self.at.get(heap[0][1]) != heap[0][0]:  # superseded entries
-            heapq.heappop(heap)
-        return heap[0][0] if heap else None
+        heap, at, queued = self._heap, self.at, self._queued
+        while heap:
+            t, i = heap[0]
+            if queued.get(i) != t:  # superseded by an earlier entry of the lane's
+                heapq.heappop(heap)
+                continue
+            d = at.get(i)
+            if d == t:
+                return t
+            if d is None:  # the lane has no deadline now
+                heapq.heappop(heap)
+                del queued[i]
+            else:  # a reminder: the lane's deadline moved later since
+                heapq.heapreplace(heap, (d, i))
+                queued[i] = d
+        return None
 
     def pop_due(self, now: float) -> list[int]:
         """The lanes whose deadline has passed, in deadline order; their deadlines are cleared."""
@@ -61,6 +78,7 @@ class Deadlines:
         while (d := self.first()) is not None and d <= now:
             i = heapq.heappop(self._heap)[1]
             self.at[i] = None
+            del self._queued[i]
             due.append(i)
         return due
 

@@ -250,3 +250,35 @@ def test_a_sample_queued_while_the_loop_drains_always_gets_its_wake_up():
         start.abort()
         loop.join(10.0)
     assert link.taken == rounds * producers * per_round and link.queue.empty()
+
+
+def test_the_deadline_heap_gives_what_a_scan_of_every_lane_gives():
+    """Random changes of 12 lanes' deadlines (earlier, later, none, unchanged) and looks at random
+    times: first() is the earliest deadline of all lanes, pop_due() the lanes due in (deadline, lane)
+    order, each cleared; as a scan of every lane gives them, whatever reminders the heap holds."""
+    import random
+
+    rng = random.Random(7)
+    d, truth = Deadlines(), {}
+    now = 0.0
+    for _ in range(20000):
+        i = rng.randrange(12)
+        r = rng.random()
+        if r < 0.1:
+            value = None
+        elif r < 0.2:
+            value = truth.get(i)  # unchanged
+        else:
+            value = now + rng.choice((0.01, 0.2, 1.5, 1.0)) * rng.random()
+        d.set(i, value)
+        truth[i] = value
+        pending = sorted((t, lane) for lane, t in truth.items() if t is not None)
+        if rng.random() < 0.3:
+            assert d.first() == (pending[0][0] if pending else None)
+        if rng.random() < 0.2:
+            now += rng.random() * 0.3
+            due = [lane for t, lane in pending if t <= now]
+            assert d.pop_due(now) == due
+            for lane in due:
+                truth[lane] = None
+    assert len(d._heap) < 200  # reminders and superseded entries do not pile up
