@@ -198,6 +198,7 @@ def test_a_lagging_page_drops_its_oldest_messages_never_the_roster():
     gets the latest list (Console and Page as the console runs them, without Zenoh)."""
     import asyncio
     import json
+    from concurrent.futures import ThreadPoolExecutor
 
     from arbiter.io.scenario_file import load
     from arbiter.tools.console.bridge import QUEUE, Console, ConsoleVehicle, Page
@@ -205,19 +206,24 @@ def test_a_lagging_page_drops_its_oldest_messages_never_the_roster():
     sc = load("quadrotor-altitude")
     con = Console([], ZenohOptions(mode="client", connect=("tcp/127.0.0.1:7447",)), model=sc.model,
                   target=sc.target_altitude, u_limit=20.0, discover=True)
-    loop = asyncio.new_event_loop()
-    try:
-        con.loop, page = loop, Page(None, ConsoleVehicle(con, "v1"))
-        con.pages.add(page)
-        con._roster_changed()
-        loop.run_until_complete(asyncio.sleep(0))  # the loop runs what the discovery thread handed it
-        for i in range(QUEUE + 10):  # the page reads nothing meanwhile
-            con._to_page(page, json.dumps({"type": "fleet", "seq": i}))
-        assert con.counters["dropped"] == 10 and len(page.queue) == QUEUE
-        assert all(json.loads(t)["type"] == "fleet" for t in page.queue)
-        assert json.loads(page.roster)["roster"] == 1 and page.ready.is_set()
-        con._roster_changed()
-        loop.run_until_complete(asyncio.sleep(0))
-        assert json.loads(page.roster)["roster"] == 2  # the later one replaces the one waiting
-    finally:
-        loop.close()
+
+    def lagging() -> None:  # on a thread of its own: the module's Playwright holds this thread's loop
+        loop = asyncio.new_event_loop()
+        try:
+            con.loop, page = loop, Page(None, ConsoleVehicle(con, "v1"))
+            con.pages.add(page)
+            con._roster_changed()
+            loop.run_until_complete(asyncio.sleep(0))  # the loop runs what the discovery thread handed it
+            for i in range(QUEUE + 10):  # the page reads nothing meanwhile
+                con._to_page(page, json.dumps({"type": "fleet", "seq": i}))
+            assert con.counters["dropped"] == 10 and len(page.queue) == QUEUE
+            assert all(json.loads(t)["type"] == "fleet" for t in page.queue)
+            assert json.loads(page.roster)["roster"] == 1 and page.ready.is_set()
+            con._roster_changed()
+            loop.run_until_complete(asyncio.sleep(0))
+            assert json.loads(page.roster)["roster"] == 2  # the later one replaces the one waiting
+        finally:
+            loop.close()
+
+    with ThreadPoolExecutor(1) as pool:
+        pool.submit(lagging).result()
