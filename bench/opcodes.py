@@ -7,7 +7,9 @@ host's load does not move, for a shared host where timings of a few percent are 
 - ``decide``: ``Policy.decide`` of the theorem, state and optimal policies (mean of three states);
 - ``handle``: ``Arbiter.handle`` per event kind over recordings (``--recording DIR``, repeatable),
   and ``next_deadline`` (the loop asks it after every event) per event; the recordings are replayed
-  once uncounted first, so that the process-wide caches are warm (a fleet's, after its first seconds).
+  once uncounted first, so that the process-wide caches are warm (a fleet's, after its first seconds);
+- ``feed``: the service loop's own bytecodes per event around the core (``Service.feed`` on a real lane,
+  the core's own left out).
 
 ``--baseline DIR`` counts the same in another checkout (each tree in a child process of its own)::
 
@@ -34,11 +36,13 @@ class Count:
 
     def __enter__(self) -> "Count":
         self.by = collections.Counter()
+        self.files = collections.Counter()  # by the file of the code
 
         def tracer(frame, event, arg):
             frame.f_trace_opcodes = True
             if event == "opcode":
                 self.by[frame.f_code.co_qualname] += 1
+                self.files[frame.f_code.co_filename] += 1
             return tracer
 
         sys.settrace(tracer)
@@ -150,6 +154,44 @@ def handle(directories: list[str]) -> dict:
     return {k: round(counts[k] / events[k]) for k in events}
 
 
+def feed(directories: list[str]) -> dict:
+    """The service loop's own bytecodes per event around the core (``Service.feed``: timing, the
+    actions carried out, the deadline heap; the setpoint's packing and sendto to a real socket), the
+    core's (arbiter/core, flipteam, wire) left out: the recordings' events fed to a real Service lane."""
+    import socket as _socket
+
+    from arbiter.core.computed import Recorded
+    from arbiter.io.mavlink_link import MavlinkLink
+    from arbiter.io.recording import read
+    from arbiter.service.loop import Lane, Service
+    from arbiter.service.replay import build_core
+
+    sink = _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    core_files = tuple(os.path.join("arbiter", d) + os.sep for d in ("core", "flipteam", "wire"))
+    counts, events = collections.Counter(), collections.Counter()
+    try:
+        for counted in (False, True):
+            for d in directories:
+                header, records, _ = read(d)
+                compute = Recorded()
+                mav = MavlinkLink(f"udpout:127.0.0.1:{sink.getsockname()[1]}", 1)
+                service = Service([Lane(build_core(header, compute), mav)], zen=None, progress=False)
+                for rec in records:
+                    compute.load(rec.computed)
+                    with Count() as c:
+                        service.feed(service.lanes[0], rec.event)
+                    service.outgoing.clear()
+                    if counted:
+                        kind = _kind(rec)
+                        counts[kind] += sum(v for f, v in c.files.items() if not any(p in f for p in core_files))
+                        events[kind] += 1
+                mav.close()
+    finally:
+        sink.close()
+    return {k: round(counts[k] / events[k]) for k in events}
+
+
 def _kind(rec) -> str:
     tag = rec.event.__struct_config__.tag
     keys = [getattr(a, "key", "") for a in rec.actions]
@@ -165,6 +207,10 @@ def measure(recordings: list[str]) -> dict:
     out.update({f"decide {k}": v for k, v in decide().items()})
     if recordings:
         out.update({f"handle {k}": v for k, v in handle(recordings).items()})
+        try:
+            out.update({f"feed {k}": v for k, v in feed(recordings).items()})
+        except ImportError:  # a tree without the service's Lane
+            pass
     return out
 
 

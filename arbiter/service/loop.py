@@ -190,20 +190,25 @@ class Service:
         self.zen.set_role(lane.core.keys.vehicle, lane.follow.active, lane.follow.ready)
 
     def feed(self, lane, ev) -> None:
-        t0 = time.perf_counter()
-        actions = lane.core.handle(ev)
-        dt = time.perf_counter() - t0
+        # every event of every vehicle comes here (60 a vehicle-second in a fleet): no call that
+        # is not needed (most samples cause no action), the core looked up once
+        core, clock = lane.core, time.perf_counter
+        t0 = clock()
+        actions = core.handle(ev)
+        dt = clock() - t0
         self.handle_times.append(dt)
-        self.worst_handle = max(self.worst_handle, dt)
+        if dt > self.worst_handle:
+            self.worst_handle = dt
         self.events += 1
-        computed = lane.core.compute.take() if lane.core.compute.entries else ()
+        computed = core.compute.take() if core.compute.entries else ()
         if lane.recorder is not None:
             lane.recorder.write(ev, actions, computed)
-        self._execute(lane, actions)
+        if actions:
+            self._execute(lane, actions)
         if lane.follow is not None:
             self._lease(lane)
-        self.deadlines.set(lane.index, lane.core.next_deadline())
-        if lane.core.done and not lane.finished:
+        self.deadlines.set(lane.index, core.next_deadline())
+        if not lane.finished and core.done:
             lane.finished = True
             self.running -= 1
 
