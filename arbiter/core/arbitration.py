@@ -232,9 +232,8 @@ class Arbiter:
             self._send_reset(now, again=True)
         if cycle.pending is not None and now >= cycle.pending.t_decided + self.sources.wait_limit():
             self._resolve(now)
-        resend = resend_due(self)
-        if resend is not None and now >= resend:
-            out.append(cycle.resend(now))
+        if self.phase is IDLE and (resend := cycle.resend_due(self.clock.last_ms)) is not None and now >= resend:
+            out.append(cycle.resend(now))  # resend_due(self), without its call at every event
         due = telemetry_due_since(self)
         if due is not None and now - due > c.telemetry_timeout:
             out.append(Note(text=f"telemetry lost: no sample for {c.telemetry_timeout:g} s; forwarding "
@@ -327,10 +326,11 @@ class Arbiter:
         elif self.phase is AWAITING and cycle.due(ms, ahead=1):
             self._resolve(now, force=True)  # realtime: the next step is due, decide without them
         u = cycle.u_applied  # flown until the vehicle has this sample's answer
-        while self.phase is IDLE and cycle.due(ms) and ms > cycle.t_k() and self.estimator.initialised \
+        control = self.phase is IDLE and cycle.due(ms)  # asked once a sample, and again after each step
+        while control and ms > cycle.t_k() and self.estimator.initialised \
                 and self.config.estimator_rate == "telemetry":  # a step's x_hat is at t_k, on the grid
             self._step(now, cycle.t_k(), self.estimator.predict_to(cycle.t_k(), u))
-        control = self.phase is IDLE and cycle.due(ms)
+            control = self.phase is IDLE and cycle.due(ms)
         if control or self.config.estimator_rate == "telemetry" or not self.estimator.initialised:
             x = self.estimator.take(ms, u, ev.altitude, ev.velocity)
             if control:
