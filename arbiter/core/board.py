@@ -26,7 +26,7 @@ checked by ``advance`` at every step: a violation is counted (``board/invariant`
 
 from __future__ import annotations
 
-from ..flipteam.person import (AWARE, BLIND, Autonomy, InvariantError, PersonState, Request, advance, decide,
+from ..flipteam.person import (AWARE, BLIND, InvariantError, PersonState, Request, advance, decide,
                                may_take, request, resolve, switch_steps)
 from ..flipteam.policy import Choice
 from ..flipteam.regime import Regime

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .processes import Child, free_endpoint, free_port
+from .processes import Child, free_endpoint, free_ports
 
 RULES = ("aware", "blind")
 
@@ -44,11 +44,7 @@ def run_fleet(N: int, episodes: int, scenario: str, seed: int, rule: str, switch
     from ..io.recording import read
     from ..wire import protocol as P
 
-    base = free_port()
-    for _ in range(20):  # N consecutive free UDP ports from base
-        if all(_udp_free(base + i) for i in range(N)):
-            break
-        base = free_port()
+    base = free_ports(N)  # N consecutive free UDP ports
     endpoint = free_endpoint()
     done = [0]
 
@@ -92,19 +88,6 @@ def run_fleet(N: int, episodes: int, scenario: str, seed: int, rule: str, switch
         out.append([P.decode(a.payload) for r in records for a in r.actions
                     if isinstance(a, Publish) and a.key == f"flipteam/v{i}/episode"])
     return out
-
-
-def _udp_free(port: int) -> bool:
-    import socket
-
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        s.bind(("127.0.0.1", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        s.close()
 
 
 def compare_fleet(live: list[list], scenario, seed: int, rule: str, switch_time: float, policy: str) -> dict:

@@ -200,6 +200,30 @@ def fly_fleet(arbiter_args: list[str], peers: list[tuple[str, list[str]]], n: in
     return procs[0], [json.loads(ln.split(" stats ", 1)[1]) for ln in procs[0].lines if " stats " in ln]
 
 
+def fly_split_fleet(arbiters: list[list[str]], person: list[str], bases: list[int], per: int, router,
+                    timeout: float = 600) -> None:
+    """A fleet served by several arbiter processes (``arbiters``: each one's flipteam arguments, its
+    vehicles on the udpin ports from ``bases[j]``, ``per`` each), one person (``person``: its flipteam
+    arguments) and a lockstep plant per vehicle: run until every arbiter exits 0, then stop
+    everything, the ``router`` process (its exit checked) last."""
+    from tests.support.processes import stop_checked
+
+    procs = []
+    try:
+        procs += [Child(f"arbiter{j + 1}", argv) for j, argv in enumerate(arbiters)]
+        procs.append(Child("person", person))
+        for j, base in enumerate(bases):
+            procs += [Child(f"plant{1 + per * j + i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i}", "--clock",
+                                                        "lockstep", "--setpoint-timeout", "5", "--quiet"])
+                      for i in range(per)]
+        for arbiter in procs[:len(arbiters)]:
+            assert arbiter.proc.wait(timeout) == 0, arbiter.tail(10)
+    finally:
+        for c in reversed(procs):
+            c.stop()
+        stop_checked(router)
+
+
 @contextlib.contextmanager
 def client(endpoint: str, timeout: float = 30.0):
     """A client session to the arbiter's embedded Zenoh (or a router), once it listens."""

@@ -14,8 +14,8 @@ import pytest
 from arbiter.io.recording import read
 from arbiter.service.replay import replay
 from arbiter.wire import protocol as P
-from arbiter.tools.processes import Child, free_port, free_ports
-from tests.support.stack import fly_fleet
+from arbiter.tools.processes import free_port, free_ports
+from tests.support.stack import fly_fleet, fly_split_fleet
 
 OVERRIDE_PRONE = Path(__file__).parents[1] / "scenarios" / "override-prone.toml"  # many calls: contention
 
@@ -79,7 +79,7 @@ def test_one_person_for_vehicles_served_by_two_arbiter_processes_through_a_route
     another (``--fleet 3 --fleet-start 4``), both Zenoh clients of a router, and one simulated person
     for all six: the person's state reaches both processes through the router, and authority H is
     never on two vehicles at once across them."""
-    from tests.support.processes import free_endpoint, start_router, stop_checked
+    from tests.support.processes import free_endpoint, start_router
 
     n, episodes = 3, 12
     router_ep = free_endpoint()
@@ -87,26 +87,12 @@ def test_one_person_for_vehicles_served_by_two_arbiter_processes_through_a_route
     bases = [free_ports(n), free_ports(n)]
     rec = tmp_path / "fleet"
     zenoh = ["--mode", "client", "--connect", router_ep]
-    procs = []
-    try:
-        for j, base in enumerate(bases):
-            procs.append(Child(f"arbiter{j + 1}", [
-                "arbiter", "--fleet", str(n), "--fleet-start", str(1 + n * j), "--mavlink", f"udpin:127.0.0.1:{base}",
-                *zenoh, "--reset-vehicle", "--await-operator", "30", "--episodes", str(episodes),
-                "--operator-timeout", "2", "--policy", "state", "--scenario", str(OVERRIDE_PRONE), "--person", "aware",
-                "--record", str(rec / f"p{j + 1}")]))
-        procs.append(Child("person", ["operator", "--fleet", str(2 * n), "--people", "1", "--switch-time", "0.05",
-                                      *zenoh, "--seed", "4", "--quiet"]))
-        for j, base in enumerate(bases):
-            procs += [Child(f"plant{1 + n * j + i}", ["plant", "--mavlink", f"udpout:127.0.0.1:{base + i}", "--clock",
-                                                      "lockstep", "--setpoint-timeout", "5", "--quiet"])
-                      for i in range(n)]
-        for arbiter in procs[:2]:
-            assert arbiter.proc.wait(600) == 0, arbiter.tail(10)
-    finally:
-        for c in reversed(procs):
-            c.stop()
-        stop_checked(router)
+    fly_split_fleet([["arbiter", "--fleet", str(n), "--fleet-start", str(1 + n * j), "--mavlink", f"udpin:127.0.0.1:{base}",
+                      *zenoh, "--reset-vehicle", "--await-operator", "30", "--episodes", str(episodes),
+                      "--operator-timeout", "2", "--policy", "state", "--scenario", str(OVERRIDE_PRONE), "--person",
+                      "aware", "--record", str(rec / f"p{j + 1}")] for j, base in enumerate(bases)],
+                    ["operator", "--fleet", str(2 * n), "--people", "1", "--switch-time", "0.05", *zenoh, "--seed", "4",
+                     "--quiet"], bases, n, router)
     held, elsewhere = [], [set(), set()]  # the vehicles each process's cores saw the person hold
     for j in range(2):
         for i in range(1 + n * j, 1 + n * (j + 1)):
