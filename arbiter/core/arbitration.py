@@ -47,7 +47,7 @@ from typing import Any
 from ..wire import protocol as P
 from .config import ArbiterConfig, ConfigurationError, check
 from .attention import BUSY_ELSEWHERE
-from .board import on_board
+from .board import on_request
 from .diagnostics import counters, snapshot
 from .episode import RECENT_EPISODES
 from .estimation import AltitudeEstimator
@@ -359,12 +359,8 @@ class Arbiter:
 
     def _on_sample(self, ev: Sample) -> None:
         if self.cycle.board is not None and ev.key.endswith("/request"):  # another vehicle's (.board)
-            refusal = self.cycle.board.receive(ev.payload, ev.key, ev.now)
-            if refusal is not None:
-                self._refuse(refusal)
-            elif self.phase is AWAITING:
-                self.out += on_board(self.cycle, ev.now)
-                self.phase = AWAITING if self.cycle.pending is not None else IDLE
+            on_request(self, ev, self.phase is AWAITING)
+            self.phase = IDLE if self.phase is AWAITING and self.cycle.pending is None else self.phase
             return
         msg = self.inbox.receive(ev.payload, ev.key, ev.now)
         if not isinstance(msg, P.Refusal):  # a refusal is counted by the inbox

@@ -164,5 +164,31 @@ def on_board(cycle, now: float) -> list[Action]:
         return []
     choice, note = board.decide(cycle.episode, p.k)
     actions: list[Action] = [] if note is None else [Note(text=note)]
-    return actions + cycle._decided(now, p.time_boot_ms, p.x, p.xs, "H" if cycle.is_H else "A", choice,
-                                    board.value, p)
+    cycle.pending = None  # nothing is filed before the decision: the operator answers the decision
+    return actions + cycle.decide(now, p.time_boot_ms, p.x, (choice, board.value))
+
+
+def on_request(a, ev, awaiting: bool) -> None:
+    """The Arbiter ``a``'s sample ``ev`` of another vehicle's request: filed on the board (or refused
+    and counted), and the pending step decided (``awaiting``: one is) if its board is now whole."""
+    refusal = a.cycle.board.receive(ev.payload, ev.key, ev.now)
+    if refusal is not None:
+        a.refused[refusal] = a.refused.get(refusal, 0) + 1
+    elif awaiting:
+        a.out += on_board(a.cycle, ev.now)
+
+
+def attention_for(config, model, dt: float) -> Attention | None:
+    """The core's view of the person (:mod:`.attention`), a :class:`Board` with ``config.board``;
+    None without a person."""
+    if config.person == "none":
+        return None
+    if not config.board:
+        return Attention(config.person, model, config.vehicle, config.max_age)
+    return Board(config.person, model, config.vehicle, config.max_age, config.board, config.switch_time, dt,
+                 config.future_tolerance)
+
+
+def episode_fields(board: Board | None) -> dict:
+    """The episode summary's fields of the board (:class:`arbiter.wire.protocol.Episode`): its contention."""
+    return {} if board is None else {"contention": board.contention}

@@ -26,8 +26,8 @@ import msgspec
 from ..wire import protocol as P
 from .config import ArbiterConfig
 from .diagnostics import StepStatus
-from .attention import BUSY_ELSEWHERE, Attention
-from .board import Board, request_step
+from .attention import BUSY_ELSEWHERE
+from .board import Board, attention_for, episode_fields, request_step
 from .episode import EpisodeAccount, Ledger
 from .events import Action, Forward, Note, Publish
 from .propensity import OperatorPropensity
@@ -62,13 +62,8 @@ class StepCycle:
         self.counters = dict.fromkeys(STEP_COUNTERS, 0)
         self.ledger = Ledger()  # the episodes closed
         # One person, many vehicles (issue 26): the person's state and the value of attention; None: no person
-        self.attention = None if config.person == "none" else Attention(config.person, model, config.vehicle,
-                                                                        config.max_age)
-        # The fleet's lockstep board (.board): each step decided on every vehicle's request of it
-        self.board = None
-        if config.board:
-            self.attention = self.board = Board(config.person, model, config.vehicle, config.max_age, config.board,
-                                                config.switch_time, dt, config.future_tolerance)
+        self.attention = attention_for(config, model, dt)  # None: no person; a Board: the fleet's lockstep board
+        self.board = self.attention if type(self.attention) is Board else None
         self.episode = 0  # episodes started
         self.k = 0
         self.is_H = False
@@ -127,10 +122,8 @@ class StepCycle:
     def finish(self, now: float, x) -> list[Action]:
         """The episode closed at x_{L+1} (the terminal cost) and recorded in the ledger: its summary
         to publish, its line for the log, and the adaptive policy's note if it was re-solved."""
-        board = {} if self.board is None else {"contention": self.board.contention}
-        e = self.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now,
-                             policy=self.policy_name, p_hat=self.propensity.p_hat, **self.account.close(x, self.is_H),
-                             **board)
+        e = self.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now, policy=self.policy_name,
+                             p_hat=self.propensity.p_hat, **self.account.close(x, self.is_H), **episode_fields(self.board))
         self.ledger.record(e)
         actions: list[Action] = [Publish(key=self.outbox.keys.episode, payload=P.encode(e)),
                                  Note(text=episode_line(e, self.episodes))]
@@ -162,27 +155,22 @@ class StepCycle:
         self.t_resent = now  # not t_forward: a resend does not make telemetry less overdue
         return msgspec.structs.replace(self.last_forward, resend=True)
 
-    def decide(self, now: float, ms: int, x) -> list[Action]:
+    def decide(self, now: float, ms: int, x, decided=None) -> list[Action]:
         """Step k's decision at x_hat_k and the state, to publish; then its answers are awaited
         (``pending``), unless none is to be (no operator, internal autonomy): then the step is
         resolved at once, and its setpoint follows (:meth:`resolve`)."""
-        if self.offboard is not None:
+        if self.offboard is not None and decided is None:
             self._pilot(self.offboard.pilot_holds)
         authority = "H" if self.is_H else "A"
         k, episode = self.k, self.episode
         policy = self.propensity.policy
-        if self.board is not None:  # the step's request first; decided once the board is whole
+        if self.board is not None and decided is None:  # the request first; decided on the whole board
             return request_step(self, now, ms, x, authority, policy)
-        choice, attention = policy.decide(k, x, authority), None
-        if self.attention is not None:  # the value of the person's attention, the person-aware choice
+        choice, attention = decided or (policy.decide(k, x, authority), None)  # decided: (choice, value) on the board
+        if self.attention is not None and decided is None:  # the value of attention, the person-aware choice
             choice, attention = self.attention.step(policy, k, x, authority, choice, now)
-        return self._decided(now, ms, x, x.tolist(), authority, choice, attention)
-
-    def _decided(self, now: float, ms: int, x, xs: list[float], authority: str, choice, attention,
-                 pending: PendingStep | None = None) -> list[Action]:
-        """The decision and the state published; the step's answers awaited, or resolved at once."""
-        k, episode = self.k, self.episode
         self.counters["decisions"] += 1
+        xs = x.tolist()
         # The decision first: the operator answers it, the state is for whoever watches. Both are
         # built from the core's own values, encoded once (P.Outbox.encode_decision).
         outbox = self.outbox
@@ -193,10 +181,7 @@ class StepCycle:
         decision = Publish(key=key_expr, payload=payload)
         key_expr, payload = outbox.encode_state(k, episode, now, authority, xs, (ms - self.t0_ms) / 1000.0,
                                                 *(("pilot",) if self.by_pilot else ()))
-        if pending is None:
-            self.pending = PendingStep(k, x, choice, now, ms, xs)
-        else:
-            pending.choice, pending.t_decided = choice, now
+        self.pending = PendingStep(k, x, choice, now, ms, xs)
         actions = [decision, Publish(key=key_expr, payload=payload)]
         resolved = self.resolve(now)
         return actions if resolved is None else actions + resolved
