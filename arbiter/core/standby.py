@@ -292,7 +292,7 @@ class Follower:
         if self.based[0] == d.episode:
             ms = c.t_k()  # the grid's: the state that follows says it exactly
         c.pending = _pending(d, now, ms)
-        self.silence.heard(a.clock.last_ms, c.t_k() if self.based[0] == d.episode else None)
+        self.silence.heard(a.clock.last_ms)
         a.phase = _phase(a, True)
         a._resolve(now)  # none of its answers is awaited here either (no operator, internal autonomy)
         early = [m for m in self.early if (m.episode, m.k) == (d.episode, d.k)]
@@ -317,7 +317,7 @@ class Follower:
             c.t0_ms, self.based = ms - round(s.t * 1000), (s.episode, delta)
         if c.pending is not None and c.pending.k == s.k:
             c.pending.time_boot_ms = c.t0_ms + round(s.t * 1000)  # the step's time there
-        self.silence.heard(a.clock.last_ms, c.t0_ms + round(s.t * 1000))  # t_1 just matched, or before
+        self.silence.heard(a.clock.last_ms)
 
     # ------------------------------------------------------------------ own inputs, while following
 
@@ -428,8 +428,8 @@ class Silence:
     comes with its samples (time_boot_ms), and no clock is read here.
 
     - A following core takes over when its own samples' vehicle time passes ``S`` (``--silence``)
-      beyond that of the active's last decision or state (the later of the step's grid time t_k
-      and this link's last sample as it came), the lease still held.
+      beyond that of its last sample as the active's last decision or state came, the lease still
+      held.
     - It judges on fresh samples only. A sample's lateness is its arrival behind the vehicle's
       clock, against the least offset (arrival - time_boot_ms) seen (:data:`OFFSET_RISE`). One a
       control step dt late or more is of a backlog: this core was behind, and the active's messages
@@ -485,14 +485,11 @@ class Silence:
             return self.late >= self.absence
         return a.clock.t_heard is not None and ev.now - a.clock.t_heard >= self.absence
 
-    def heard(self, last_ms: int | None, t_ms: int | None) -> None:
-        """The active's decision or state of the step at vehicle time ``t_ms`` (None: its episode's
-        time base not known yet), this link's last sample at ``last_ms``."""
+    def heard(self, last_ms: int | None) -> None:
+        """The active's decision or state, this link's last sample at ``last_ms``: counted from it,
+        or from the next fresh sample if that one was late (read from a backlog, its time is not now's)."""
         self.armed = True
-        if last_ms is None or t_ms is None:
-            self.heard_ms = last_ms  # None: from the next fresh sample
-        else:
-            self.heard_ms = max(last_ms, t_ms)
+        self.heard_ms = last_ms if self.late < self.fresh else None
 
     def judge(self, ms: int, flying: bool) -> bool:
         """A new sample of this link at ``ms`` while following: True, the active has been silent for S."""
