@@ -290,18 +290,22 @@ def frame_spans(data: bytes) -> list[tuple[int, int, int]] | None:
     uses, straight from the datagram (:meth:`FrameCodec.read`): pymavlink's decoding is most of
     a telemetry sample's cost, and a copy of each frame a third of what is left."""
     spans, i, n = [], 0, len(data)
-    while i < n:
-        magic = data[i]
-        if magic == 0xFD and i + 10 <= n:
-            end = i + 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
-            msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-        elif magic == 0xFE and i + 6 <= n:
-            end, msgid = i + 8 + data[i + 1], data[i + 5]
+    append = spans.append
+    while i < n:  # every telemetry datagram's frames (3 in a fleet's): few bytecodes a frame
+        if data[i] == 0xFD and i + 10 <= n:
+            end = i + 12 + data[i + 1]
+            if data[i + 2] & 0x01:  # signed: the signature's 13 bytes
+                end += 13
+            if end > n:
+                return None
+            append((data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16, i, end))
+        elif data[i] == 0xFE and i + 6 <= n:
+            end = i + 8 + data[i + 1]
+            if end > n:
+                return None
+            append((data[i + 5], i, end))
         else:
             return None
-        if end > n:
-            return None
-        spans.append((msgid, i, end))
         i = end
     return spans
 
@@ -404,6 +408,21 @@ class FrameCodec:
             values = self._struct.unpack_from(data, start + 10)
         else:
             values = self._struct.unpack(data[start + 10:start + 10 + length] + bytes(self.size - length))
+        return data[start + 5], data[start + 6], values
+
+    def read_span(self, data: bytes, start: int, end: int) -> tuple | None:
+        """:meth:`read_at` of a span of :func:`frame_spans` whose message id is this message's (what
+        :class:`~.mavlink_reader.FrameReader` reads): what the span already holds (the id, and the
+        end given by the length byte of an unsigned MAVLink 2 frame) is not checked again."""
+        length = end - start - 12
+        if data[start] != 0xFD or data[start + 2] != 0 or length > self.size:  # MAVLink 1, signed, too long
+            return None
+        if checksum(data[start + 1:end - 2] + self._extra) != data[end - 2] | data[end - 1] << 8:
+            return None
+        if length == self.size:
+            values = self._struct.unpack_from(data, start + 10)
+        else:
+            values = self._struct.unpack(data[start + 10:end - 2] + bytes(self.size - length))
         return data[start + 5], data[start + 6], values
 
     def values_of(self, m) -> tuple:

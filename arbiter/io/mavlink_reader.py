@@ -113,7 +113,7 @@ class FrameReader:
             spans = ()
         codecs, table, default, system_id, component_id, adopts, tlog, stamp = self._read
         for msgid, start, end in spans:
-            if (read := codecs.get(msgid)) is not None and (got := read[0].read_at(data, start, end)) is not None:
+            if (read := codecs.get(msgid)) is not None and (got := read[0].read_span(data, start, end)) is not None:
                 self.frames += 1  # its CRC checked, and the link is unsigned: authentic
                 if tlog is not None:
                     tlog.write(data[start:end], now if stamp else None, flush=False)

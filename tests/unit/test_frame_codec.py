@@ -96,6 +96,54 @@ def test_a_frame_with_a_flipped_byte_is_read_only_if_pymavlink_reads_it_the_same
                      [getattr(m, f) for f in codec.msg_class.fieldnames])
 
 
+@given(sample=datagrams(), where=st.integers(0, 10**6), flip=st.integers(0, 255), v1=st.booleans())
+def test_a_span_read_by_its_message_s_codec_is_what_read_at_gives(sample, where, flip, v1):
+    """FrameReader reads each span with the codec of the span's message id (``read_span``, which does
+    not check again what the span holds): the same verdict and values as ``read_at``'s full checks,
+    on every span of the datagram as received, one byte changed or not, a MAVLink 1 frame among them."""
+    data, _ = sample
+    if v1:
+        enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        enc.WIRE_PROTOCOL_VERSION = "1.0"
+        data = LOCAL_POSITION_NED.msg_class(1, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0).pack(enc, force_mavlink1=True) + data
+    bad = bytearray(data)
+    bad[where % len(bad)] ^= flip
+    bad = bytes(bad)
+    by_id = {c.id: c for c in CODECS}
+    for msgid, start, end in frame_spans(bad) or ():
+        if msgid in by_id:
+            span, full = by_id[msgid].read_span(bad, start, end), by_id[msgid].read_at(bad, start, end)
+            assert (span is None) == (full is None)
+            assert span is None or span[:2] == full[:2] and _same(span[2], full[2])
+
+
+def test_the_spans_of_signed_and_mavlink_1_frames_are_the_frames():
+    """A signed frame's span holds its 13 signature bytes, a MAVLink 1 frame's its 8-byte framing (a
+    wrong span is no refusal: the datagram goes to pymavlink whole, so only the spans show it)."""
+    signed = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    signed.signing.secret_key, signed.signing.sign_outgoing, signed.signing.link_id = bytes(32), True, 0
+    signed.signing.timestamp = 1
+    v1 = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    msg = LOCAL_POSITION_NED.msg_class(1, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)
+    frames = [msg.pack(signed), msg.pack(v1, force_mavlink1=True), msg.pack(signed)]
+    assert frames[0][2] & 0x01 and frames[1][0] == 0xFE
+    assert split_frames(b"".join(frames)) == [(LOCAL_POSITION_NED.id, f) for f in frames]
+
+
+def test_a_frame_with_an_incompatibility_flag_and_its_crc_right_is_not_read():
+    """An unknown incompat_flags bit (not the signature's) with the CRC computed over it: pymavlink's
+    business (it refuses the frame), not read in place by either read."""
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    frame = bytearray(LOCAL_POSITION_NED.msg_class(1, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0).pack(enc))
+    frame[2] = 0x02
+    frame[-2:] = struct.pack("<H", M.checksum(bytes(frame[1:-2]) + bytes((LOCAL_POSITION_NED.msg_class.crc_extra,))))
+    frame = bytes(frame)
+    (msgid, start, end), = frame_spans(frame)
+    assert msgid == LOCAL_POSITION_NED.id
+    assert LOCAL_POSITION_NED.read_at(frame, start, end) is None
+    assert LOCAL_POSITION_NED.read_span(frame, start, end) is None
+
+
 @given(data=st.binary(max_size=300))
 def test_the_python_crc_is_fastcrc_s(data):
     """The fallback where fastcrc is missing computes the same CRC-16/MCRF4XX."""
