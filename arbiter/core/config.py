@@ -118,8 +118,8 @@ def check(config: ArbiterConfig, scenario: Scenario) -> None:
     if not (0.0 <= config.diagnostics_phase < config.diagnostics_period):
         raise ConfigurationError(f"diagnostics-phase: must lie in [0, diagnostics-period), got {config.diagnostics_phase!r}")
     if config.silence is not None and config.role != "solo" and not (
-            math.isfinite(config.silence) and config.silence * 1000 >= 2 * round(scenario.dt * 1000)):
-        raise ConfigurationError(f"silence: must be at least two control steps ({2 * scenario.dt:g} s), "
+            math.isfinite(config.silence) and config.silence * 1000 >= 3 * round(scenario.dt * 1000)):
+        raise ConfigurationError(f"silence: must be at least three control steps ({3 * scenario.dt:g} s), "
                                  f"got {config.silence!r}")
     if config.episodes is not None and config.episodes < 1:
         raise ConfigurationError("episodes: must be >= 1")

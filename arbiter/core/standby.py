@@ -214,9 +214,9 @@ class Follower:
         return a.out
 
     def _step_back(self, a, now: float) -> list:
-        """This active core was absent (stopped, or cut off from the vehicle) for S - dt of the
-        vehicle's time, with a standby beside it: the standby takes over after S (or has), so this
-        one follows; it flies again by the same rule if no one else does (:class:`Silence`)."""
+        """This active core was absent (stopped, or cut off from the vehicle) for S - 2 dt, with a
+        standby beside it: the standby takes over after S (or has), so this one follows; it flies
+        again by the same rule if no one else does (:class:`Silence`)."""
         q = self.silence
         gone = q.late if q.gap >= q.absence else now - (a.clock.t_heard or now)
         out = self._yield(a, now, f"silent for {1000 * max(q.gap, gone):.0f} ms (this arbiter was stopped or cut "
@@ -310,11 +310,13 @@ class Follower:
             self._align(a, s.episode, s.k, ms, s.stamp)
             c.is_H = s.authority == "H"
             a.phase = _phase(a, False)
-        if s.episode != self.based[0] or delta < self.based[1] or s.k == 1 and delta <= TRUSTED:
+        t0 = ms - round(s.t * 1000)
+        if s.episode != self.based[0] or delta < self.based[1] or (s.k == 1 or t0 < c.t0_ms) and delta <= TRUSTED:
             # t_1: the sample of x_1 (step 1 is decided on it; a step k > 1 may be on the grid
             # between two samples, t_k = t_1 + (k - 1) dt), or the best match so far: the samples
-            # a core reads in a burst as it starts arrive long after the active's
-            c.t0_ms, self.based = ms - round(s.t * 1000), (s.episode, delta)
+            # a core reads in a burst as it starts arrive long after the active's; or an earlier
+            # one: a step is decided at its grid time or after it (steps caught up after a silence)
+            c.t0_ms, self.based = t0, (s.episode, delta)
         if c.pending is not None and c.pending.k == s.k:
             c.pending.time_boot_ms = c.t0_ms + round(s.t * 1000)  # the step's time there
         self.silence.heard(a.clock.last_ms)
@@ -365,7 +367,8 @@ def _telemetry(f: Follower, a, ev: Telemetry) -> bool:
         a.estimator.restart()
         a.clock.observe(ev.time_boot_ms)
         f.silence.rebase()
-    f.samples.append((ev.now, ev.time_boot_ms))
+    if f.silence.late < f.silence.fresh:  # a backlog's arrival times are not the vehicle's: matched to nothing
+        f.samples.append((ev.now, ev.time_boot_ms))
     c, ms, est = a.cycle, ev.time_boot_ms, a.estimator
     if a.phase == "idle" and c.due(ms) and ms > c.t_k() and est.initialised and a.config.estimator_rate == "telemetry":
         est.predict_to(c.t_k(), c.u_applied)  # as the active does for its step k on the grid
@@ -433,13 +436,14 @@ class Silence:
     - It judges on fresh samples only. A sample's lateness is its arrival behind the vehicle's
       clock, against the least offset (arrival - time_boot_ms) seen (:data:`OFFSET_RISE`). One a
       control step dt late or more is of a backlog: this core was behind, and the active's messages
-      of that time may still be queued; one S - dt late or more (this core was absent itself)
+      of that time may still be queued; one S - 2 dt late or more (this core was absent itself)
       restarts the count at the next fresh sample.
     - An active core that was absent, with a standby beside it (the standby's token seen while
-      active), steps back and follows: an event S - dt after the one before, with no sample for as
-      long (a sample: read S - dt late). The standby took over, or is about to (S - dt leaves a
-      step's margin), and this core takes over again by the rule above if no one flies. Without a
-      standby seen it flies on, as before this rule.
+      active), steps back and follows: an event S - 2 dt after the one before, with no sample for
+      as long (a sample: read S - 2 dt late). The standby took over, or is about to: its count began
+      at the active's last decision, which may be a step before the active's last event, and a
+      step's margin is left beside that. This core takes over again by the rule above if no one
+      flies. Without a standby seen it flies on, as before this rule.
 
     Not judged: before the first decision heard, while the vehicle is not engaged (PX4/ArduPilot),
     after the last of ``--episodes``; ``S`` None (a recording made before the rule): never."""
@@ -447,7 +451,8 @@ class Silence:
     def __init__(self, seconds: float | None, dt_ms: int):
         self.s_ms = None if seconds is None else round(seconds * 1000)
         self.fresh = dt_ms / 1000  # s: a sample later than this is of a backlog
-        self.absence = float("inf") if seconds is None else seconds - dt_ms / 1000
+        # an active's last event may be a step before the standby's count began: two steps' margin
+        self.absence = float("inf") if seconds is None else seconds - 2 * dt_ms / 1000
         self.ref: float | None = None  # the least offset of the vehicle's clock (s)
         self.prev_ms: int | None = None
         self.late = 0.0  # the last sample's lateness (s)
@@ -478,7 +483,7 @@ class Silence:
             self.standby_seen = False  # gone as we watched; after an absence it may have taken over
 
     def absent(self, a, ev) -> bool:
-        """This active core was absent for S - dt in an episode, a standby beside it."""
+        """This active core was absent for S - 2 dt in an episode, a standby beside it."""
         if not self.standby_seen or self.gap < self.absence or a.phase not in ("idle", "awaiting"):
             return False
         if isinstance(ev, Telemetry):

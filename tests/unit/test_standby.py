@@ -389,6 +389,10 @@ def test_a_hung_active_is_taken_over_on_its_silence_and_steps_back_when_it_wakes
     mark = len(duo.out["arbiter-a"])
     duo.wake("arbiter-a", samples_first)
     duo.until(lambda: not a.follow.active, limit=1000)
+    followed = a.follow.followed
+    duo.until(lambda: a.follow.followed >= followed + 24 and _same_step(b, a))
+    if b.episode == episode:  # its time base t_1 from fresh samples only: a backlog's arrival times are not the vehicle's
+        assert a.cycle.t0_ms == b.cycle.t0_ms
     duo.until(lambda: b.cycle.ledger.episodes_done >= episode + 1)
     assert [x for x in duo.out["arbiter-a"][mark:] if isinstance(x, (Forward, Publish)) and "alert" not in getattr(x, "key", "")] == []
     assert a.follow.steps_back == 1 and a.follow.takeovers == 0 and a.follow.leader == "arbiter-b" and b.follow.active
@@ -399,14 +403,14 @@ def test_a_hung_active_is_taken_over_on_its_silence_and_steps_back_when_it_wakes
 
 
 def test_a_slow_active_within_the_silence_is_not_taken_over():
-    """The active stops for 0.3 s of the vehicle's time (under S - dt), five times, and decides the
+    """The active stops for 0.2 s of the vehicle's time (under S - 2 dt), five times, and decides the
     steps it missed as it wakes: the standby never takes over, the active never steps back."""
     duo = _realtime_pair()
     a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
     for _ in range(5):
         n = len(duo.forwards("arbiter-a"))
         duo.until(lambda: len(duo.forwards("arbiter-a")) >= n + 4 and _same_step(a, b))
-        end = duo.ms + 300
+        end = duo.ms + 200
         duo.hang("arbiter-a")
         duo.until(lambda: duo.ms >= end)
         duo.wake("arbiter-a", samples_first=True)
