@@ -74,7 +74,7 @@ def build_parser() -> OneLineParser:
            "lease goes; solo: no lease (default primary; solo with --fleet)")
     a("--silence", type=positive, default=0.5, metavar="S",
       help="with a lease: a standby takes over when S s of the vehicle's time (its telemetry) pass with no "
-           "decision of the active arbiter, whose lease a hung process keeps; at least two control steps, "
+           "decision of the active arbiter, whose lease a hung process keeps; at least three control steps, "
            "under the vehicle's setpoint timeout (PX4 COM_OF_LOSS_T 1 s; default 0.5)")
     a("--component-id", type=int, metavar="N",
       help="this arbiter's MAVLink component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER; 192 with --role "
