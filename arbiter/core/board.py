@@ -117,7 +117,6 @@ class Board(Attention):
             try:
                 self.state = advance(self.state, k - 1, before, [r.authority == "H" for r in board])
             except InvariantError as exc:
-                self.invariant += 1
                 note = f"board: {exc}"
                 self.state = PersonState(switch=self.switch)
         rule, state = self.rule, self.state
@@ -126,8 +125,8 @@ class Board(Attention):
             if self.me in resolve(k, state, board, choices, [False] * len(board)).unanswered:
                 self.contention += 1
         except InvariantError as exc:
-            self.invariant += 1
-            note = f"board: {exc}"
+            note = note or f"board: {exc}"
+        self.invariant += note is not None  # a step's violation counted once
         self.previous = (episode, k, board)
         self.decided = (episode, k)
         for stale in [key for key in self.entries if key <= self.decided]:

@@ -145,3 +145,56 @@ def test_an_opportunity_met_while_the_person_is_busy_elsewhere_is_not_evidence_o
         counts[busy] = (core.propensity.counts.N.sum(), core.cycle.attention.busy_calls)
     assert counts[False][0] >= 1 and counts[False][1] == 0, counts
     assert counts[True] == (0, counts[False][0]), counts
+
+
+# ------------------------------------------------------------------ the fleet's lockstep board (.board)
+
+def board_of(vehicle: str = "v1", fleet=("v1", "v2", "v3"), person: str = "aware", switch: float = 0.0):
+    from arbiter.core.board import Board
+
+    return Board(person, load("quadrotor-altitude").model, vehicle, 2.0, fleet, switch, 0.1)
+
+
+def entry(vehicle: str, k: int, now: float, episode: int = 1, authority: str = "A", regime: str = "override",
+          value: float = 1.0, seq: list = [0]) -> tuple[bytes, str]:
+    seq[0] += 1
+    msg = P.StepRequest(vehicle=vehicle, sender="arbiter-test", seq=seq[0], k=k, episode=episode, stamp=now,
+                        authority=authority, regime=regime, value=value, saving=value, arrival=None)
+    return P.encode(msg), P.key(vehicle, "request")
+
+
+def test_the_board_refuses_and_counts_what_is_not_an_entry_of_its_fleet():
+    b, now = board_of(), T0
+    raw, key = entry("v2", 1, now)
+    assert b.receive(raw, P.key("v9", "request"), now) == "board/foreign-vehicle"
+    assert b.receive(b"{", key, now) == "board/malformed"
+    assert b.receive(raw, P.key("v3", "request"), now) == "board/wrong-kind"  # v2's payload on v3's key
+    assert b.receive(raw, key, now + 10.0) == "board/stale"
+    assert b.receive(*entry("v1", 1, now), now) is None and not b.complete(1, 1)  # our own, come back: not filed
+    assert b.receive(raw, key, now) is None
+    assert b.receive(raw, key, now) == "board/duplicate"
+    assert not b.complete(1, 1)  # v1's own entry and v3's are missing
+
+
+def test_a_whole_board_is_decided_by_the_offline_rule_and_the_invariant_is_checked_on_the_next():
+    from arbiter.flipteam.person import decide
+    from arbiter.flipteam.strategies import make_policy
+
+    m = load("quadrotor-altitude").model
+    b, now = board_of("v2"), T0
+    x = np.array([2.0, 1.0])
+    mine = b.own(make_policy("state", m), 1, 1, x, "A")
+    assert not b.complete(1, 1)
+    for v, value in (("v1", 50.0), ("v3", 1.0)):
+        assert b.receive(*entry(v, 1, now, value=value), now) is None
+    assert b.complete(1, 1)
+    board = list(b.entries[(1, 1)])
+    choice, note = b.decide(1, 1)
+    assert note is None and choice == decide(1, board, PersonState(), 1, "aware")
+    assert b.receive(*entry("v1", 1, now), now) == "board/late"  # that step is decided
+    # step 2: v1 and v3 both under H, which no person's answer can make: counted and noted
+    b.own(make_policy("state", m), 1, 2, x, "A")
+    for v in ("v1", "v3"):
+        assert b.receive(*entry(v, 2, now, authority="H", regime="retain"), now) is None
+    _, note = b.decide(1, 2)
+    assert b.invariant == 1 and "authority H on vehicles [0, 2]" in note
