@@ -183,6 +183,35 @@ def test_one_console_discovers_every_vehicle_of_every_arbiter_through_the_router
         stop_checked(router)
 
 
+def test_a_page_opened_on_vehicles_that_publish_nothing_yet_lists_them():
+    """Tokens and nothing else (arbiters that have not stepped yet): a page that joins gets the fleet
+    view's rows with its hello, each vehicle without a decision, not only at the fleet's next
+    decision (none comes). A real console through a real router, a real WebSocket."""
+    import json
+
+    ep = free_endpoint()
+    router = start_router(["--listen", ep, "--quiet"], ep)
+    con = None
+    try:
+        with session(ZenohOptions(mode="client", connect=(ep,))) as s:
+            tokens = [s.liveliness().declare_token(f"flipteam/{v}/arbiter/alive") for v in ("v7", "v8")]
+            con = ConsoleProcess(ep, "--mode", "client", "--discover")
+            wait_until(lambda: con.status()["discovery"]["vehicles"] == 2, DEADLINE, "v7, v8 discovered")
+            with con.ws() as w:
+                def rows():
+                    m = json.loads(w.recv(timeout=DEADLINE))
+                    return m["type"] == "fleet" and m["rows"]
+                got = wait_until(rows, DEADLINE, "the fleet view's rows on the page")
+            assert {r["vehicle"]: (r["k"], r["silent"], r["gone"]) for r in got} == {
+                "v7": (None, True, False), "v8": (None, True, False)}, got
+            for t in tokens:
+                t.undeclare()
+    finally:
+        if con is not None:
+            con.console.stop()
+        stop_checked(router)
+
+
 def test_discover_with_vehicle_or_fleet_is_one_line_and_exit_2(capsys):
     from arbiter.tools.console import main
 

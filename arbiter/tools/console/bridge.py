@@ -466,6 +466,8 @@ class Console:
             else:
                 lane.attach(page)
         self._to_page(page, self.hello(page, why))
+        if self.triage is not None:  # the fleet view's rows now, not at the next decision of the fleet
+            self._to_page(page, json.dumps(self.triage.snapshot(time.time()), separators=(",", ":")))
 
     def join(self, ws, vehicle: str, other_operator: bool) -> Page:
         self.counters["pages"] += 1

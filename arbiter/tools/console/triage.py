@@ -125,6 +125,13 @@ class Triage:
                 self._shape = shape
                 self._send(now)
 
+    def snapshot(self, now: float) -> dict[str, Any]:
+        """The rows as they are, for a page that joins (its seq is the last one sent: a page that
+        has it or a later one keeps its own). The pages get rows at every decision otherwise, and
+        a fleet whose vehicles publish none yet (discovered from their tokens) would show none."""
+        with self._lock:
+            return self.message(now)
+
     def _send(self, now: float) -> None:
         self.seq += 1
         self.push(self.message(now))
