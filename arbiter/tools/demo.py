@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..flipteam.names import LivePolicy
-from ..io.cli import ConfigError, OneLineParser, non_negative_int, run_command
+from ..io.cli import ConfigError, OneLineParser, non_negative, non_negative_int, positive_int, run_command
 from .processes import Child, free_endpoint, free_port
 
 PROG = "flipteam demo"
@@ -67,6 +67,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--autopilot", choices=("generic", "px4", "ardupilot"), default="generic",
                     help="generic: the paper's vehicle (default); px4/ardupilot: a whole realtime flight of the "
                          "emulated autopilot with a safety pilot's takeover (docs/autopilots.md)")
+    ap.add_argument("--vehicles", type=positive_int, metavar="N",
+                    help="a fleet of N vehicles and one person (issue 26): N lockstep plants, one arbiter --fleet N "
+                         "--board N, the lockstep person; per fleet-episode the live J beside the offline fleet's")
+    ap.add_argument("--people", type=positive_int, metavar="P", help="with --vehicles: 1 (one person; the default)")
+    ap.add_argument("--person", choices=("aware", "blind"),
+                    help="with --vehicles: the person-aware rule or today's blind policy (default aware)")
+    ap.add_argument("--switch-time", type=non_negative, metavar="S",
+                    help="with --vehicles: the person's attention switch, seconds (default 0)")
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
     return ap
 
@@ -308,6 +316,11 @@ def _main(argv: list[str], stop) -> int:
         root = Path(args.record)
         if root.exists() and any(root.iterdir()):
             raise ConfigError(f"--record: {root} exists and is not empty; choose a new directory")
+    if args.vehicles is not None:
+        return _fleet(args, argv, scenario, root)
+    for flag in ("--people", "--person", "--switch-time"):
+        if getattr(args, flag[2:].replace("-", "_")) is not None:
+            raise ConfigError(f"{flag} needs --vehicles N (a fleet of one person)")
     flight = args.autopilot != "generic"
     if flight and (args.learn or args.operator_p is not None or args.operator_drift is not None):
         raise ConfigError(f"--autopilot {args.autopilot}: not with --learn, --operator-p or --operator-drift "
@@ -411,3 +424,44 @@ def _each_policy(policies, root: Path | None, prefix: str, one, previous) -> int
     finally:
         signal.signal(signal.SIGTERM, previous)
     return None
+
+
+def _fleet(args, argv, scenario, root: Path | None) -> int:
+    """``--vehicles N --people 1 --person aware|blind``: one live fleet, its table beside the offline one
+    (arbiter/tools/fleet_demo.py)."""
+    from .fleet_demo import compare_fleet, fleet_table, run_fleet
+
+    if args.people not in (None, 1):
+        raise ConfigError(f"--people {args.people}: the fleet demo has one person (--people 1)")
+    if args.learn or args.operator_p is not None or args.operator_drift is not None or args.realtime \
+            or args.autopilot != "generic":
+        raise ConfigError("--vehicles: not with --learn, --operator-p, --operator-drift, --realtime or --autopilot "
+                          "(the fleet's board is lockstep, on the scenario's p)")
+    given = any(a == "--policy" or a.startswith("--policy=") for a in argv or ())
+    policies = args.policy if given else ("state",)
+    if len(policies) != 1 or policies[0] not in ("state", "optimal"):
+        raise ConfigError("--vehicles: one table policy, --policy state or --policy optimal (default state)")
+    if scenario.operator is not None:
+        raise ConfigError(f"--vehicles: {scenario.name} has an [operator] section apart from its p; the offline "
+                          f"fleet decides and draws on p")
+    rule, switch, episodes = args.person or "aware", args.switch_time or 0.0, args.episodes or 5
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    result: dict = {}
+
+    def progress(_rule, n, total):
+        print(f"  {_rule}: {n}/{total} fleet-episodes", file=sys.stderr, flush=True)
+
+    def one(_policy: str, base: Path) -> None:
+        print(f"{PROG}: one person, {args.vehicles} vehicles, {rule}: {episodes} fleet-episodes of {scenario.name}, "
+              f"lockstep, seed {args.seed}", file=sys.stderr, flush=True)
+        live = run_fleet(args.vehicles, episodes, args.scenario, args.seed, rule, switch, policies[0], base / rule,
+                         progress)
+        result.update(compare_fleet(live, scenario, args.seed, rule, switch, policies[0]))
+
+    rc = _each_policy(policies, root, "flipteam-fleet-", one, previous)
+    if rc is not None:
+        return rc
+    print(json.dumps(result, indent=1) if args.json else fleet_table(result))
+    if root is not None and not args.json:
+        print(f"recordings: {root}/{rule}/v<i>/ (flipteam replay {root}/{rule}/v1)")
+    return 0

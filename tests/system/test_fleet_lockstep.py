@@ -136,3 +136,19 @@ def test_the_board_across_two_arbiter_processes_through_a_router(tmp_path):
         assert assert_decided_on_whole_boards(d, fleet) == episodes * 30
         replay_identical(d)
     print(f"\ntwo processes: {n} vehicles x {episodes} fleet-episodes, max |dJ| {result['max_abs_dJ']:.1e}")
+
+
+def test_flipteam_demo_prints_the_live_fleet_beside_the_offline_one_and_refuses_bad_flags():
+    import json
+
+    r = subprocess.run([*flipteam_command(), "demo", "--vehicles", "2", "--people", "1", "--person", "blind",
+                        "--episodes", "2", "--json"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["vehicles"] == 2 and doc["person"] == "blind" and len(doc["fleet_episodes"]) == 2
+    assert_live_equals_offline(doc)
+    for bad, says in ((["--vehicles", "2", "--people", "2"], "--people 2"), (["--person", "aware"], "--person needs"),
+                      (["--vehicles", "2", "--policy", "theorem"], "one table policy"),
+                      (["--vehicles", "2", "--realtime"], "not with")):
+        r = subprocess.run([*flipteam_command(), "demo", *bad], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and says in r.stderr and r.stderr.count("\n") == 1, (bad, r.stderr)
