@@ -127,7 +127,7 @@ class Follower:
         elif isinstance(ev, Liveliness) and ev.key == self.lease_key:
             return self._lease(a, ev)
         # an active core that was absent follows from this event on, whichever it is
-        stepped_back = self._step_back(a, ev.now) if self.active and quiet.absent(a, ev) else []
+        stepped_back = _step_back(self, a, ev.now) if self.active and quiet.absent(a, ev) else []
         if isinstance(ev, Liveliness) and ev.key == self.standby_key:
             quiet.standby(ev.alive, self.active)
             return stepped_back
@@ -212,18 +212,6 @@ class Follower:
         if a.phase == "idle" and ms is not None and c.due(ms) and a.estimator.initialised:
             a._step(now, ms, a.estimator.x_hat)  # step k is due on the last sample: decided now, not at the next
         return a.out
-
-    def _step_back(self, a, now: float) -> list:
-        """This active core was absent (stopped, or cut off from the vehicle) for S - 2 dt, with a
-        standby beside it: the standby takes over after S (or has), so this one follows; it flies
-        again by the same rule if no one else does (:class:`Silence`)."""
-        q = self.silence
-        gone = q.late if q.gap >= q.absence else now - (a.clock.t_heard or now)
-        out = self._yield(a, now, f"silent for {1000 * max(q.gap, gone):.0f} ms (this arbiter was stopped or cut "
-                                  f"off from the vehicle): its standby takes over")
-        q.stepped_back()
-        self.steps_back += 1
-        return out
 
     def _yield(self, a, now: float, why: str, alert: bool = True) -> list:
         """Follow from now on; ``alert``: a split brain resolved (a primary that starts beside an
@@ -332,6 +320,19 @@ class Follower:
             self.early.append(msg)  # the active's decision is on its way
             return
         a._file(msg, ev.now)
+
+
+def _step_back(f: Follower, a, now: float) -> list:
+    """This active core was absent (stopped, or cut off from the vehicle) for S - 2 dt, with a
+    standby beside it: the standby takes over after S (or has), so this one follows; it flies
+    again by the same rule if no one else does (:class:`Silence`)."""
+    q = f.silence
+    gone = q.late if q.gap >= q.absence else now - (a.clock.t_heard or now)
+    out = f._yield(a, now, f"silent for {1000 * max(q.gap, gone):.0f} ms (this arbiter was stopped or cut "
+                           f"off from the vehicle): its standby takes over")
+    q.stepped_back()
+    f.steps_back += 1
+    return out
 
 
 def _sample_at(samples, stamp: float) -> tuple[int, float]:

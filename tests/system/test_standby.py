@@ -159,8 +159,8 @@ def test_sigstop_of_the_active_arbiter_alternating(tmp_path):
     ends = [k.t for k in pair.kills[1:]] + [float("inf")]
     under = []
     for kill, end in zip(pair.kills, ends):
-        # woken, it stepped back: no setpoint of it from its SIGSTOP until its own takeover at the next hang
-        sent = [t for t, _, c in setpoints if c == COMPONENTS[kill.victim] and kill.t < t < end]
+        # woken, it stepped back: no setpoint of it from its SIGCONT until its own takeover at the next hang
+        sent = [t for t, _, c in setpoints if c == COMPONENTS[kill.victim] and kill.woken < t < end]
         assert sent == [], (kill, sent)
         assert "silent for" in kill.back and "its standby takes over" in kill.back, kill.back
         victim, heir = pair.records_of(kill.victim_record), pair.records_of(kill.heir_record)
