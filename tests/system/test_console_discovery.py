@@ -14,6 +14,8 @@ v4 back and adds v5.
 
 from __future__ import annotations
 
+import time
+
 from arbiter.tools.console.discovery import MAX_VEHICLES, Roster, fleet_key, vehicle_of
 from arbiter.tools.processes import Child, free_endpoint, free_ports
 from arbiter.io.zenoh_session import ZenohOptions, session
@@ -135,8 +137,11 @@ def test_one_console_discovers_every_vehicle_of_every_arbiter_through_the_router
             ctx = browser.new_context()
             pg = ctx.new_page()
             pg.goto(con.url)
+            t0 = time.monotonic()  # the waits' durations, printed (pytest shows them with a failure, or -rP)
             wait_until(lambda: _listed(pg, ["v1", "v2", "v3", "v4", "v9"]), DEADLINE, "v1..v4 and v9 listed on the page")
+            print(f"listed {time.monotonic() - t0:.1f} s after the page's load")
             wait_until(lambda: _decided(pg, ["v1", "v2", "v3", "v4"]), DEADLINE, "a decision of each of v1..v4 on the page")
+            print(f"decided {time.monotonic() - t0:.1f} s after the page's load")
             assert _rows(pg)["v9"]["k"] == "" and _rows(pg)["v9"]["cell"] == "silent", _rows(pg)["v9"]
             assert pg.is_visible("#fleet-view")
             st = con.status()["discovery"]
@@ -166,6 +171,7 @@ def test_one_console_discovers_every_vehicle_of_every_arbiter_through_the_router
             st = con.status()["discovery"]
             assert st == {"vehicles": 6, "gone": ["v3"], "refused": {"bad-key": len(BAD)}}, st
             assert con.lane("v3")["arbiter"] is not None  # the gone vehicle's lane is kept
+            print("console counters:", con.status()["counters"])
             con.stop()
             assert any(f"6 vehicles discovered (1 gone), discovery refused {{'bad-key': {len(BAD)}}}" in ln
                        for ln in con.console.lines), con.console.tail(3)
