@@ -94,6 +94,7 @@ class FrameReader:
         codecs = {} if signed else {i: (h.codec, h.fields) for i, h in self.table.items() if h.codec is not None}
         self._read = (codecs, self.table, default, system_id, component_id, self.authentic_adopts, tlog, stamp)
         self.previous = None  # after MOVED: the peer's address before (None for the first)
+        self._layout: tuple | None = None  # the last datagram's spans, and the header bytes they rest on
         self.frames = 0
         self.passed = 0
 
@@ -106,7 +107,7 @@ class FrameReader:
         known = addr == peer.address
         if not known and not peer.candidate(now):  # the peer talks, or spoke within its silence
             return FOREIGN
-        spans = frame_spans(data)
+        spans = self.spans(data)
         valid = False
         if spans is None:  # not whole frames: pymavlink sorts the bytes out
             valid = self._decode(data, now, out)
@@ -143,6 +144,25 @@ class FrameReader:
             return VALID
         self.previous = peer.heard_from(addr, now)
         return MOVED
+
+    def spans(self, data: bytes) -> list | None:
+        """:func:`~.mavlink.frame_spans` of ``data``. A vehicle sends the same messages in each
+        datagram: when this one is as long as the last and has, at each of the last's frame starts,
+        the same magic, length and incompat bytes and the same message id, the walk over its
+        headers would find the same frames, and the last's spans are given (a third of the walk's
+        bytecodes, issue 27). Those bytes are all the walk reads; a datagram with a MAVLink 1 frame
+        is walked each time."""
+        layout = self._layout
+        if layout is not None and layout[0] == len(data):
+            for start, head, at, msgid in layout[2]:
+                if data[start:at] != head or data[start + 7:start + 10] != msgid:
+                    break
+            else:
+                return layout[1]
+        spans = frame_spans(data)
+        self._layout = None if spans is None or any(data[s] != 0xFD for _, s, _ in spans) else (
+            len(data), spans, [(s, data[s:s + 3], s + 3, data[s + 7:s + 10]) for _, s, _ in spans])
+        return spans
 
     def verdict(self, m) -> str | None:
         """None if the decoded frame ``m`` is authentic (an unsigned link, or its signature
