@@ -448,3 +448,26 @@ def test_a_hung_active_without_a_standby_flies_on_when_it_wakes():
     duo.wake("arbiter-a", samples_first=True)
     duo.until(lambda: len(duo.forwards("arbiter-a")) >= n + 10)
     assert a.follow.active and a.follow.steps_back == 0
+
+
+
+def test_a_stopped_actives_messages_in_flight_do_not_make_the_new_active_yield():
+    """The active is stopped with its decision of step k on its way: the standby, which has not seen
+    it, takes over at step k on the silence; the decision reaches it only once it has flown three
+    steps (the woken process's queue going out). The one behind by more than a step yields: that
+    message's sender, not the new active, whatever the ids (the new active's the greater here)."""
+    duo = _realtime_pair()
+    a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
+    to_b = lambda n, ev: n == "arbiter-b" and isinstance(ev, Sample) and ev.key == duo.keys.decision
+    duo.until(lambda: a.episode >= 2 and 3 < a.k < 15 and any(to_b(n, ev) for n, ev in duo.queue))
+    inflight = [ev for n, ev in duo.queue if to_b(n, ev)]
+    duo.queue = deque((n, ev) for n, ev in duo.queue if not to_b(n, ev))
+    duo.hang("arbiter-a")
+    duo.until(lambda: b.follow.active)
+    n = len(duo.forwards("arbiter-b"))
+    duo.until(lambda: len(duo.forwards("arbiter-b")) >= n + 3)
+    for ev in inflight:
+        duo.push("arbiter-b", Sample, key=ev.key, payload=ev.payload)
+    n = len(duo.forwards("arbiter-b"))
+    duo.until(lambda: len(duo.forwards("arbiter-b")) >= n + 10)
+    assert b.follow.active and b.follow.yields == 0 and b.follow.foreign == len(inflight) == 1
