@@ -24,8 +24,10 @@ RETIRED_FIELDS = frozenset({"adapt_directions"})
 #: ``role`` (issue 27): before it every arbiter was alone with its vehicle (``solo``: no lease).
 #: ``person`` (issue 26): before it no arbiter knew of a person answering several vehicles.
 #: ``board``, ``switch_time`` (issue 26, the lockstep board): before them no arbiter decided on a board.
+#: ``silence`` (issue 27, a hung active): before it a standby took over on the lease's loss only;
+#: ``summary_counts`` (issue 27, a standby started late): before it no summary carried the counts.
 ADDED_FIELDS = {"episode_forgetting": 1.0, "autopilot": "generic", "engage": "auto", "role": "solo",
-                "person": "none", "board": (), "switch_time": 0.0}
+                "person": "none", "board": (), "switch_time": 0.0, "silence": None, "summary_counts": False}
 
 
 class ConfigurationError(ValueError):
@@ -87,6 +89,8 @@ class ArbiterConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # s of the vehicle's time with no decision of the active arbiter: a standby takes over (a hung
     # active keeps its lease); None: on the lease's loss only (:mod:`.standby`, ``Silence``)
     silence: float | None = 0.5
+    # with a lease, each episode's summary carries the counts of eq. 24 (a standby started late adopts them)
+    summary_counts: bool = True
     # One person, many vehicles (issue 26, :mod:`.attention`): ``none`` no person's state is read;
     # ``blind`` the value of attention published and the one-vehicle-at-a-time invariant kept;
     # ``aware`` the choice conditioned on the person's availability too.

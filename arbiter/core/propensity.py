@@ -7,6 +7,9 @@ policies solved before the first event, so that the event handler never solves."
 
 from __future__ import annotations
 
+import numpy as np
+
+from ..wire import protocol as P
 from ..flipteam.model import TeamModel
 from ..flipteam.policy import Policy
 from ..flipteam.estimators import EpisodeCounts, SmoothedPropensity, decision_rule, pooled
@@ -30,6 +33,7 @@ class OperatorPropensity:
                                              shared=True)
         self.alerting = False  # p_hat is below p_lower (alerted once when it fell)
         self.learning = config.learn
+        self.leased = config.role != "solo" and config.summary_counts  # the counts go with each summary
         name = config.policy
 
         def solve(believed: TeamModel) -> Policy:  # the adaptive policy's re-solve, at an episode's end
@@ -102,6 +106,17 @@ class OperatorPropensity:
         ad = self.adaptive
         return (f"learn: episode {episode}: p_hat {ad.p_hat:.6f}, acting on {ad.acted_on:.6f} "  # type: ignore[union-attr]
                 f"(theta {ad.grid.thetas[ad.index]:+.2f})")  # type: ignore[union-attr]
+
+    def counts_field(self) -> dict:
+        """The episode summary's ``counts`` (eq. 24) with a lease, for a standby started late; none solo."""
+        c = self.counts
+        return {"counts": P.Counts(N=c.N.tolist(), M=c.M.tolist(), W2=c.W2)} if self.leased else {}
+
+    def adopt(self, counts) -> None:
+        """The active arbiter's counts (eq. 24) from its episode summary: a standby started late has
+        only those of the opportunities it followed."""
+        c = self.counts
+        c.N, c.M, c.W2 = np.array(counts.N, dtype=float), np.array(counts.M, dtype=float), float(counts.W2)
 
     def episode_ended(self) -> bool:
         """One more episode for the adaptive policy; True if it was re-solved (never when learning:

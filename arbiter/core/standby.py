@@ -51,6 +51,7 @@ from __future__ import annotations
 
 from collections import deque
 
+import msgspec
 import numpy as np
 
 from ..wire import protocol as P
@@ -254,6 +255,10 @@ class Follower:
             led = a.cycle.ledger
             if not led.results or msg.episode > led.results[-1].episode:
                 led.record(msg)
+                if msg.counts is not msgspec.UNSET and len(msg.counts.N) == len(msg.counts.M) == a.L:
+                    a.propensity.adopt(msg.counts)  # the episodes before this core started too
+                elif msg.counts is not msgspec.UNSET:
+                    a._refuse("episode/counts-not-L")
                 a.propensity.episode_ended()  # the adaptive policy's re-solve, as there
         return self._silent(a, out)
 

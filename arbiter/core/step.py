@@ -123,7 +123,8 @@ class StepCycle:
         """The episode closed at x_{L+1} (the terminal cost) and recorded in the ledger: its summary
         to publish, its line for the log, and the adaptive policy's note if it was re-solved."""
         e = self.outbox.make(P.Episode, k=self.model.L + 1, episode=self.episode, stamp=now, policy=self.policy_name,
-                             p_hat=self.propensity.p_hat, **self.account.close(x, self.is_H), **episode_fields(self.board))
+                             p_hat=self.propensity.p_hat, **self.account.close(x, self.is_H), **episode_fields(self.board),
+                             **self.propensity.counts_field())
         self.ledger.record(e)
         actions: list[Action] = [Publish(key=self.outbox.keys.episode, payload=P.encode(e)),
                                  Note(text=episode_line(e, self.episodes))]

@@ -266,6 +266,18 @@ class Diagnostics(_Message, kw_only=True, frozen=True, tag="diagnostics"):
 Steps = Annotated[list[Annotated[int, msgspec.Meta(ge=1, le=2**31)]], msgspec.Meta(max_length=100000)]
 
 
+Weights = Annotated[list[Annotated[float, msgspec.Meta(ge=0.0, le=_FMAX)]], msgspec.Meta(max_length=100000)]
+
+
+class Counts(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The counts of eq. 24 per step k: N_k the opportunities, M_k those exercised (discounted
+    with ``--learn``), and W2 the sum of the squared weights of the pooled opportunities."""
+
+    N: Weights
+    M: Weights
+    W2: Annotated[float, msgspec.Meta(ge=0.0, le=_FMAX)] = 0.0
+
+
 class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
     """The summary of a finished episode: cost J (eq. 5, on the estimate), number of switches,
     share of steps under H; the steps k that were override opportunities and those where the
@@ -290,6 +302,10 @@ class Episode(_Message, kw_only=True, frozen=True, tag="episode"):
     # did not answer (busy, or answering another: :func:`arbiter.flipteam.person.resolve`'s
     # ``unanswered``). Absent otherwise: today's bytes.
     contention: Annotated[int, msgspec.Meta(ge=0)] | msgspec.UnsetType = msgspec.UNSET
+    # With a lease (issue 27, ``--role primary|standby``): the counts of eq. 24 after the episode,
+    # for a standby started late (the episodes before it are on no other message). Absent with
+    # ``--role solo``: its bytes as before.
+    counts: Counts | msgspec.UnsetType = msgspec.UNSET
 
 
 class StepRequest(_Message, kw_only=True, frozen=True, tag="request"):

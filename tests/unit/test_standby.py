@@ -471,3 +471,29 @@ def test_a_stopped_actives_messages_in_flight_do_not_make_the_new_active_yield()
     n = len(duo.forwards("arbiter-b"))
     duo.until(lambda: len(duo.forwards("arbiter-b")) >= n + 10)
     assert b.follow.active and b.follow.yields == 0 and b.follow.foreign == len(inflight) == 1
+
+
+# ---------------------------------------------------------------------- a standby started late
+
+
+def test_a_standby_started_late_takes_over_with_the_full_counts():
+    """The standby starts after three episodes of the primary: the counts of eq. 24 of those are on
+    its episode summaries (``counts``, with a lease). Once it has followed a summary, its counts are
+    the primary's at every step; killed mid-episode, the standby takes over with them and p_hat."""
+    duo = Duo({"arbiter-a": "primary"})
+    a = duo.cores["arbiter-a"]
+    duo.until(lambda: a.cycle.ledger.episodes_done >= 3 and a.k > 5)
+    assert sum(_counts(a)[0]) > 0  # opportunities before the standby
+    b = duo.start("arbiter-b", "standby", lease_held=True)
+    duo.until(lambda: b.results and a.k > 12 and _same_step(a, b))
+    counts, p_hat = _counts(a), a.propensity.p_hat
+    assert _counts(b) == counts and b.propensity.p_hat == p_hat
+    duo.kill("arbiter-a")
+    duo.until(lambda: b.follow.active)
+    assert _counts(b) == counts and b.propensity.p_hat == p_hat
+    episodes = [x.payload for x in duo.sent("arbiter-a") if isinstance(x, Publish) and x.key == duo.keys.episode]
+    assert all(b'"counts":{"N":[' in e for e in episodes)
+    solo = Duo({"arbiter-s": "solo"})  # without a lease: the summary's bytes as before
+    solo.until(lambda: solo.cores["arbiter-s"].cycle.ledger.episodes_done >= 1)
+    episodes = [x.payload for x in solo.sent("arbiter-s") if isinstance(x, Publish) and x.key == solo.keys.episode]
+    assert episodes and not any(b"counts" in e for e in episodes)
