@@ -62,8 +62,11 @@ def run(kills: int, router: bool, seed: int = 0, hang: bool = False) -> dict:
             t = next((r.event.now for r in records if r.event.now > kill.t and _detected(r, hang)), None)
             lost.append(None if t is None else t - kill.t)
         ends = [k.t for k in pair.kills[1:]] + [float("inf")]  # a woken one's setpoints before its own takeover
-        woken = sum(c == COMPONENTS[k.victim] and k.t < t < end for k, end in zip(pair.kills, ends)
-                    for t, _, c in setpoints) if hang else 0
+        woken = [0, 0]  # the stopped one's setpoints received before its SIGCONT (in flight), and after it
+        for k, end in zip(pair.kills, ends):
+            for t, _, c in setpoints if hang else ():
+                if c == COMPONENTS[k.victim] and k.t < t < end:
+                    woken[t > k.woken] += 1
         two = sum(len(c) > 1 for c in senders_per_step(setpoints).values())
         plant = stats_line(pair.plant, "plant")
         failsafe_heartbeats = tlog_failsafes(pair.tlog)
@@ -83,7 +86,8 @@ def report(name: str, r: dict) -> None:
     print(f"{name}: {r['kills']} {what} of the active arbiter ({r['under_H']} under H), alternating; {r['load']}")
     print(f"  vehicle failsafes: {r['failsafes']} (HEARTBEATs in failsafe in its tlog: {r['failsafe_heartbeats']}); "
           f"steps with two senders' setpoints: {r['two']}"
-          + (f"; setpoints of a woken arbiter before its own takeover: {r['woken']}" if r["hang"] else ""))
+          + (f"; setpoints of the stopped arbiter received between its SIGSTOP and SIGCONT: {r['woken'][0]}, "
+             f"after its SIGCONT before its own takeover: {r['woken'][1]}" if r["hang"] else ""))
     print(f"  steps held or resent per takeover: max {max(per, default=0)}, total held {sum(t.held for t in seen)}, "
           f"resent {sum(t.resent for t in seen)} ({len(seen)} takeovers seen by the vehicle)")
     loss = "silence judged (its FAILOVER)" if r["hang"] else "lease-loss event"
