@@ -88,6 +88,16 @@ class Phase(StrEnum):
 WAITING, RESETTING, STARTING, IDLE, AWAITING, LOST, DONE = Phase
 NEW, REPEAT, STALE, RESTARTED = Verdict
 
+#: Arbiter.handle's skip of :meth:`Arbiter._on_time` (issue 27: ~100 bytecodes at every event of a fleet).
+#: _on_time acts on time only where a deadline of :func:`next_deadline` has passed (the answers', the
+#: resend's, the telemetry's, the diagnostics'), and an event makes none at or before its own ``now``
+#: (each is ``now`` plus a positive duration): so while ``now`` is before the deadline known after the
+#: last event, it has nothing to do. Always run: in the phases whose step depends on more than time
+#: (WAITING: the operator; RESETTING), for a core with a standby's follower, and when the deadline is
+#: UNKNOWN (the first event, or the last one was the follower's).
+UNKNOWN = object()
+_ALWAYS = (WAITING, RESETTING)
+
 
 def reset_x1(compute: Computations, scenario: Scenario, seed: int, episode: int) -> list[float]:
     """x_1 of ``episode`` for the vehicle's reset (a normal draw: the C library's exp and log)."""
@@ -179,6 +189,7 @@ class Arbiter:
         self.t_first: float | None = None  # the first event (await_operator)
         self.t_reset: float | None = None  # the last reset command
         self.next_diagnostics: float | None = None
+        self._deadline: float | None | object = UNKNOWN  # next_deadline() after the last event handled in full
 
     # What the shells, the tools and the tests read (the rest: the parts, directly).
     episode = property(lambda self: self.cycle.episode)
@@ -192,7 +203,7 @@ class Arbiter:
 
     def handle(self, ev: Event) -> list[Action]:
         """Consume one event; return the actions it causes, in order."""
-        self.out, now = [], ev.now
+        self.out, now, known, self._deadline = [], ev.now, self._deadline, UNKNOWN  # known: see _on_time's skip
         if self.t_first is None:
             self.t_first, self.next_diagnostics = now, now + self.config.diagnostics_phase
         if self.follow is not None and (out := self.follow.handle(self, ev)) is not None:
@@ -212,14 +223,16 @@ class Arbiter:
         elif isinstance(ev, Tick):
             self.shell_stats = dict(ev.stats)
             self.out += self.offboard.on_timer(now)
-        self._on_time(now)
+        if known is UNKNOWN or known is not None and now >= known or self.phase in _ALWAYS or self.follow is not None:
+            self._on_time(now)
         if self.offboard.active:  # every setpoint sent is the stream the autopilot watches
             self.out += self.offboard.sent(now, self.out)
+        self._deadline = next_deadline(self)
         return self.out
 
     def next_deadline(self) -> float | None:
         """The earliest time at which the core wants a :class:`Tick` (each is checked in :meth:`_on_time`)."""
-        return next_deadline(self)
+        return next_deadline(self) if (d := self._deadline) is UNKNOWN else d
 
     def _on_time(self, now: float) -> None:
         """Whatever is due at ``now``, in this order (each sees what the previous did)."""
