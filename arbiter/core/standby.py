@@ -127,6 +127,9 @@ class Follower:
             quiet.sample(ev.now, ev.time_boot_ms)
         elif isinstance(ev, Liveliness) and ev.key == self.lease_key:
             return self._lease(a, ev)
+        elif isinstance(ev, Liveliness) and ev.key == a.keys.arbiter_alive:
+            quiet.cut_off = not ev.alive  # the shell: cut off from its router (and back, REJOIN_S after)
+            return []
         # an active core that was absent follows from this event on, whichever it is
         stepped_back = _step_back(self, a, ev.now) if self.active and quiet.absent(a, ev) else []
         if isinstance(ev, Liveliness) and ev.key == self.standby_key:
@@ -452,7 +455,10 @@ class Silence:
       flies. Without a standby seen it flies on, as before this rule.
 
     Not judged: before the first decision heard, while the vehicle is not engaged (PX4/ArduPilot),
-    after the last of ``--episodes``; ``S`` None (a recording made before the rule): never."""
+    after the last of ``--episodes``, while the shell says this core is cut off from its router
+    (a ``Liveliness`` of its own ``arbiter/alive`` gone; back once the router has been back
+    REJOIN_S: a router's loss is not the lease's, and the active flies on over MAVLink meanwhile);
+    ``S`` None (a recording made before the rule): never."""
 
     def __init__(self, seconds: float | None, dt_ms: int):
         self.s_ms = None if seconds is None else round(seconds * 1000)
@@ -467,6 +473,7 @@ class Silence:
         self.heard_ms: int | None = None  # None: counted from the next fresh sample
         self.armed = False  # judged: a decision was heard, or this core stepped back
         self.standby_seen = False
+        self.cut_off = False  # from the router, which went: the active's stream cannot reach this core
 
     def event(self, now: float) -> None:
         self.gap = 0.0 if self.last_now is None else now - self.last_now
@@ -506,7 +513,7 @@ class Silence:
         """A new sample of this link at ``ms`` while following: True, the active has been silent for S."""
         if not self.armed or self.s_ms is None:
             return False
-        if not flying or self.late >= self.absence:
+        if not flying or self.late >= self.absence or self.cut_off:
             self.heard_ms = None
             return False
         if self.late >= self.fresh:

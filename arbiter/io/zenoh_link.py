@@ -188,7 +188,8 @@ class ZenohLink:
             if self.session is None:
                 return
             if not list(self.session.info.routers_zid()):
-                self._cut_off.add(vehicle)
+                self._cut_off.add(vehicle)  # and the core judges no silence: the active's stream is cut off too
+                self._deliver(vehicle, Liveliness(now=self.clock(), key=self.keys[vehicle].arbiter_alive, alive=False))
             else:
                 self._deliver(vehicle, Liveliness(now=self.clock(), key=key, alive=False))
 
@@ -210,6 +211,7 @@ class ZenohLink:
             return  # the active arbiter's session reconnects too, at its own pace
         for vehicle in list(self._cut_off):
             self._cut_off.discard(vehicle)
+            self._deliver(vehicle, Liveliness(now=self.clock(), key=self.keys[vehicle].arbiter_alive, alive=True))
             key = self.keys[vehicle].arbiter_active
             held = any(r.ok is not None for r in self.session.liveliness().get(key, timeout=LEASE_PROBE_S))
             self._deliver(vehicle, Liveliness(now=self.clock(), key=key, alive=held))
