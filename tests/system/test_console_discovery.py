@@ -14,6 +14,7 @@ v4 back and adds v5.
 
 from __future__ import annotations
 
+import subprocess
 import time
 
 from arbiter.tools.console.discovery import MAX_VEHICLES, Roster, fleet_key, vehicle_of
@@ -107,11 +108,16 @@ def _tell(pg, con, arbiters) -> None:
     """On a failure: what the page showed, the console's /status, and what the console and the
     arbiters said (stdout, shown by pytest with the failure)."""
     if pg is not None:
-        print("page options:", _options(pg), "\npage rows:", _rows(pg))
+        print("page", pg.url, repr(pg.title()), "options:", _options(pg), "\npage rows:", _rows(pg))
     if con is not None and con.console.proc.poll() is None:
-        st = con.status()
-        print("console status:", {k: st.get(k) for k in ("discovery", "counters", "queued", "refused")},
-              {v: (lane["arbiter"], lane["zenoh_refused"]) for v, lane in st["vehicles"].items()})
+        try:
+            st = con.status()
+            print("console status:", {k: st.get(k) for k in ("discovery", "counters", "queued", "refused")},
+                  {v: (lane["arbiter"], lane["zenoh_refused"]) for v, lane in st["vehicles"].items()})
+        except OSError as exc:  # (an HTTPError too): said, the test's own failure not masked
+            # Seen once: 404 on /status, a server on the port that is not this console's.
+            listening = subprocess.run(["ss", "-ltnp", f"sport = :{con.port}"], capture_output=True, text=True)
+            print(f"console status on {con.url}: {exc}; listening on port {con.port}:\n{listening.stdout}")
     for child in ([] if con is None else [con.console]) + [a.arbiter for a in arbiters]:
         print(f"--- {child.name} stderr:\n" + "\n".join(child.lines[-60:]))
 
