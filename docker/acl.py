@@ -22,7 +22,9 @@ dictionary must hold, and one monitor identity for every vehicle:
   receives state and decision;
 - ``person-<id>`` (``--person ID``, issue 26: ``flipteam operator --fleet N --people 1``): for every
   vehicle v, what ``operator-<v>`` may, and publishes the person's state ``flipteam/<v>/person``,
-  which no one else may;
+  which no one else may; and the fleet's lockstep board (``flipteam arbiter --board N``):
+  ``arbiter-<v>`` publishes its request ``flipteam/<v>/request``, which no one else may, subscribes
+  to and receives every vehicle's of the fleet, and queries their arbiters' tokens (the start);
 - ``monitor`` (health checks, dashboards): subscribes to and queries the liveliness of
   ``flipteam/**``, publishes nothing.
 
@@ -116,6 +118,20 @@ def person_rules(person: str, vehicles: list[str]) -> tuple[list[dict], dict, di
     return rules, subject, policy
 
 
+def board_rules(vehicles: list[str]) -> tuple[list[dict], dict[str, list[str]]]:
+    """``(rules, by arbiter policy id: its rule ids)`` of the fleet's lockstep board: each arbiter
+    publishes its own vehicle's request and reads every vehicle's."""
+    keys, alive = [f"flipteam/{v}/request" for v in vehicles], [f"flipteam/{v}/arbiter/alive" for v in vehicles]
+    rules = [_rule("board-subscribe", "ingress", ["declare_subscriber"], keys),
+             _rule("board-receive", "egress", ["put", "declare_subscriber"], keys),
+             # at the start each arbiter waits for every other's token (after its subscriptions)
+             _rule("board-watch-arbiters", "ingress", ["liveliness_query"], alive),
+             _rule("board-arbiter-tokens", "egress", ["liveliness_token"], alive)]
+    rules += [_rule(f"{v}-arbiter-board-publish", "ingress", ["put"], [f"flipteam/{v}/request"]) for v in vehicles]
+    return rules, {f"arbiter-{v}": [f"{v}-arbiter-board-publish", "board-subscribe", "board-receive",
+                                    "board-watch-arbiters", "board-arbiter-tokens"] for v in vehicles}
+
+
 def access_control(vehicles: list[str], person: str | None = None) -> dict:
     """zenoh's ``access_control`` object for these vehicles (default deny), and ``person``'s if given."""
     rules = [
@@ -135,6 +151,10 @@ def access_control(vehicles: list[str], person: str | None = None) -> dict:
         rules += r
         subjects.append(s)
         policies.append(p)
+        r, extra = board_rules(vehicles)
+        rules += r
+        for p in policies:
+            p["rules"] += extra.get(p["id"], [])
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

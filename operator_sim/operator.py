@@ -320,7 +320,8 @@ class FleetOperator:
                 with self.desk.lock:
                     self.publish(self.desk.clock(), force=True)
             vehicles = [n.keys.vehicle for n in self.nodes]
-            who = ("one human per vehicle" if self.person is None else
+            who = (f"one person {self.lockstep.person_id} on the lockstep board, switch {self.lockstep.switch} steps"
+                   if self.lockstep is not None else "one human per vehicle" if self.person is None else
                    f"one person {self.person.person_id}, switch time {self.person.switch_time:g} s")
             if self.log is not None:
                 self.log(f"operator fleet {vehicles[0]}..{vehicles[-1]} ({len(vehicles)} vehicles, {who}): "

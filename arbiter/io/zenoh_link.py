@@ -29,6 +29,10 @@ CUT_OFF_S = 0.05
 #: how long a standby cut off from its router waits once it is back before it asks for the lease
 #: again: the active arbiter, cut off too, may still be reconnecting (zenoh's retry: about a second)
 REJOIN_S = 3.0
+#: how long the cores of a fleet's lockstep board wait at the start for every board vehicle's arbiter
+#: (its token, declared after its subscriptions): a request put before a subscription is known is lost
+#: for it, and its board would wait for that request for ever (seen through a router: 2 runs in 4)
+BOARD_S = 60.0
 #: how long a primary that connects to peers waits for one of them first (a loaded host took over
 #: a second): a lone primary whose peers are all down starts this much later
 PEERS_S = 5.0
@@ -115,6 +119,17 @@ class ZenohLink:
                 keys.arbiter_standby, on_zenoh_thread(functools.partial(self._on_alive, vehicle)), history=True))
             if role == "primary":
                 self.set_role(vehicle, True)  # the lease was free (held: the core's answer first)
+        if self.board:
+            self._await_board(s)
+
+    def _await_board(self, s) -> None:
+        """Until the arbiter of every vehicle of the board is alive, up to BOARD_S (then on: its
+        requests are waited for by the cores, as a late arbiter's would be)."""
+        want, end = [P.key(w, "arbiter/alive") for w in self.board], time.monotonic() + BOARD_S
+        while want and time.monotonic() < end:  # one key at a time: an ACL admits the fleet's keys, no wildcard
+            want = [k for k in want if not any(r.ok is not None for r in s.liveliness().get(k, timeout=1.0))]
+            if want:
+                time.sleep(0.05)
 
     def _connected(self, s) -> None:
         """A peer that connects to others: until one of them is connected (up to PEERS_S), or

@@ -201,11 +201,11 @@ def fly_fleet(arbiter_args: list[str], peers: list[tuple[str, list[str]]], n: in
 
 
 def fly_split_fleet(arbiters: list[list[str]], person: list[str], bases: list[int], per: int, router,
-                    timeout: float = 600) -> None:
+                    timeout: float = 600) -> tuple[int | None, str]:
     """A fleet served by several arbiter processes (``arbiters``: each one's flipteam arguments, its
     vehicles on the udpin ports from ``bases[j]``, ``per`` each), one person (``person``: its flipteam
     arguments) and a lockstep plant per vehicle: run until every arbiter exits 0, then stop
-    everything, the ``router`` process (its exit checked) last."""
+    everything, the ``router`` process last: its exit status and stderr (:func:`stop_checked`)."""
     from tests.support.processes import stop_checked
 
     procs = []
@@ -221,7 +221,8 @@ def fly_split_fleet(arbiters: list[list[str]], person: list[str], bases: list[in
     finally:
         for c in reversed(procs):
             c.stop()
-        stop_checked(router)
+        stopped = stop_checked(router)
+    return stopped
 
 
 @contextlib.contextmanager

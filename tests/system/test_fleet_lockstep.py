@@ -73,6 +73,13 @@ def assert_decided_on_whole_boards(d: Path, fleet: list[str]) -> int:
     return decisions
 
 
+def episodes_of(d: Path) -> list:
+    """The episodes' summaries in a vehicle's recording."""
+    _, records, _ = read(d)
+    return [P.decode(a.payload) for r in records for a in r.actions
+            if type(a).__name__ == "Publish" and a.key == f"flipteam/{d.name}/episode"]
+
+
 def replay_identical(d: Path) -> None:
     r = subprocess.run([*flipteam_command(), "replay", str(d)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "identical" in r.stdout, (r.stdout, r.stderr)
@@ -122,11 +129,7 @@ def test_the_board_across_two_arbiter_processes_through_a_router(tmp_path):
                     ["operator", "--fleet", str(n), "--people", "1", "--lockstep", "--switch-time", "0",
                      "--scenario", SCENARIO, *zenoh, "--seed", str(seed), "--quiet"], bases, 2, router)
     dirs = [rec / f"p{1 + (i - 1) // 2}" / f"v{i}" for i in range(1, n + 1)]
-    live = []
-    for d in dirs:
-        _, records, _ = read(d)
-        live.append([P.decode(a.payload) for r in records for a in r.actions
-                     if type(a).__name__ == "Publish" and a.key == f"flipteam/{d.name}/episode"])
+    live = [episodes_of(d) for d in dirs]
     result = compare_fleet(live, load(SCENARIO), seed, rule, 0.0, "state")
     assert result["episodes"] == episodes
     assert_live_equals_offline(result)
@@ -152,3 +155,45 @@ def test_flipteam_demo_prints_the_live_fleet_beside_the_offline_one_and_refuses_
                       (["--vehicles", "2", "--realtime"], "not with")):
         r = subprocess.run([*flipteam_command(), "demo", *bad], capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and says in r.stderr and r.stderr.count("\n") == 1, (bad, r.stderr)
+
+
+def test_the_acl_carries_the_board_between_the_arbiters_and_refuses_a_forged_request(tmp_path):
+    """Through a router with docker/acl.py --vehicles v1,v2 --person p1: arbiter-v1 and arbiter-v2
+    (one process each) exchange their requests, the person-p1 process answers, live equals offline;
+    operator-v1's put of a request on flipteam/v2/request is dropped at the router and counted."""
+    import secrets
+    import time
+
+    from arbiter.io.zenoh_session import ZenohOptions, close_session, open_session
+    from tests.support.stack import fly_split_fleet
+    from tests.system.test_security import _acl, _router, _router_stats
+
+    n, episodes, seed, rule = 2, 2, 0, "aware"
+    users = {u: f"{u}-" + secrets.token_hex(8) for u in ("arbiter-v1", "arbiter-v2", "person-p1", "operator-v1")}
+    router, ep, creds = _router(tmp_path, _acl("--vehicles", "v1,v2", "--person", "p1"), users)
+    forger = open_session(ZenohOptions(mode="client", connect=(ep,), auth_file=creds["operator-v1"]))
+    raw, key = None, "flipteam/v2/request"
+    try:
+        raw = P.encode(P.StepRequest(vehicle="v2", sender="forger-1", seq=1, k=1, episode=1, stamp=time.time(),
+                                     authority="A", regime="handoff", value=1e9, saving=1e9))
+        forger.put(key, raw)  # before any arbiter: would be stale anyway; the router must drop it
+        bases = [free_ports(1), free_ports(1)]
+        rec = tmp_path / "rec"
+        rc, err = fly_split_fleet([["arbiter", "--fleet", "1", "--fleet-start", str(1 + j), "--board", str(n), "--person", rule,
+                          "--mavlink", f"udpin:127.0.0.1:{base}", "--mode", "client", "--connect", ep,
+                          "--auth-file", creds[f"arbiter-v{j + 1}"], "--reset-vehicle", "--seed", str(seed + j),
+                          "--await-operator", "30", "--episodes", str(episodes), "--operator-timeout", "2",
+                          "--policy", "state", "--scenario", SCENARIO, "--record", str(rec / f"p{j + 1}")]
+                         for j, base in enumerate(bases)],
+                        ["operator", "--fleet", str(n), "--people", "1", "--lockstep", "--scenario", SCENARIO,
+                         "--mode", "client", "--connect", ep, "--auth-file", creds["person-p1"], "--seed", str(seed),
+                         "--quiet"], bases, 1, router)
+    finally:
+        close_session(forger)
+    assert rc == 0, err
+    dirs = [rec / f"p{i}" / f"v{i}" for i in range(1, n + 1)]
+    live = [episodes_of(d) for d in dirs]
+    assert_live_equals_offline(compare_fleet(live, load(SCENARIO), seed, rule, 0.0, "state"))
+    assert_one_vehicle_at_a_time(dirs)
+    assert all(assert_decided_on_whole_boards(d, ["v1", "v2"]) == episodes * 30 for d in dirs)
+    assert _router_stats(err)["acl_denied_by"] == {"operator-v1 put (ingress) flipteam/v2/request": 1}, err
