@@ -113,6 +113,9 @@ class FrameReader:
             valid = self._decode(data, now, out)
             spans = ()
         codecs, table, default, system_id, component_id, adopts, tlog, stamp = self._read
+        if tlog is None and (layout := self._layout) is not None and spans is layout[1]:
+            self.passed += layout[4]  # the frames this end does not use, counted at once (nothing to record)
+            spans = layout[3]
         for msgid, start, end in spans:
             if (read := codecs.get(msgid)) is not None and (got := read[0].read_span(data, start, end)) is not None:
                 self.frames += 1  # its CRC checked, and the link is unsigned: authentic
@@ -160,8 +163,13 @@ class FrameReader:
             else:
                 return layout[1]
         spans = frame_spans(data)
-        self._layout = None if spans is None or any(data[s] != 0xFD for _, s, _ in spans) else (
-            len(data), spans, [(s, data[s:s + 3], s + 3, data[s + 7:s + 10]) for _, s, _ in spans])
+        if spans is None or any(data[s] != 0xFD for _, s, _ in spans):
+            self._layout = None
+            return spans
+        table, default = self._read[1], self._read[2]
+        used = [span for span in spans if default is not None or span[0] in table]  # the rest: counted only
+        self._layout = (len(data), spans, [(s, data[s:s + 3], s + 3, data[s + 7:s + 10]) for _, s, _ in spans],
+                        used, len(spans) - len(used))
         return spans
 
     def verdict(self, m) -> str | None:

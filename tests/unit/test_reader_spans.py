@@ -31,7 +31,7 @@ def sequences(draw):
     for _ in range(draw(st.integers(1, 12))):
         last = bytearray(out[-1])
         how = draw(st.sampled_from(["new", "payload", "flip", "v1", "cut"]))
-        if how == "new":
+        if how == "new" or not last:
             out.append(draw(datagrams())[0])
             continue
         if how == "payload":
@@ -67,3 +67,24 @@ def test_the_same_layout_is_given_again_and_a_changed_header_is_walked():
     changed = bytearray(two + two)
     changed[1] -= 1
     assert reader.spans(bytes(changed)) == frame_spans(bytes(changed)) != first
+
+
+@given(seq=sequences())
+def test_the_unused_frames_counted_at_once_change_no_verdict_event_or_count(seq):
+    """With the layout kept and no tlog, the frames this end does not use are counted at once, not
+    visited: the arbiter's reader (its vehicle's table) gives the same verdicts, events and counts
+    as one that walks and visits every datagram (no layout kept)."""
+    from arbiter.io.mavlink import Peer
+    from arbiter.io.vehicle_events import VehicleEvents
+
+    def reader():
+        refuse = lambda reason, now, out: out.append(("refused", reason))  # noqa: E731
+        return FrameReader(mavlink.MAVLink(None), Peer(1.5, ("127.0.0.1", 9)), VehicleEvents().handlers(),
+                           signed=False, refuse=refuse)
+
+    kept, walked = reader(), reader()
+    walked.spans = frame_spans  # walks every datagram, keeps no layout: every frame visited
+    for n, data in enumerate(seq):
+        got = [(r.read(data, ("127.0.0.1", 9), float(n), out), out) for r, out in ((kept, []), (walked, []))]
+        assert got[0][0] == got[1][0] and repr(got[0][1]) == repr(got[1][1])
+        assert (kept.frames, kept.passed) == (walked.frames, walked.passed)
