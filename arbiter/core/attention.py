@@ -35,10 +35,13 @@ under H, the cost keeping the person saves against releasing to autonomy for goo
 policies (state, optimal) have the tables; under the theorem policy no value is published and the
 choice is not conditioned (the refusal still holds).
 
-Live, the vehicles do not step together and see each other only through the person's state, so
-the hand-back compares the published values, not the offline rule's savings at the person's arrival
-(:func:`arbiter.flipteam.person.decide`): the live aware rule is a heuristic of its own, and live does
-not equal the offline fleet evaluation episode by episode (docs/mathematics.md).
+Without a board the vehicles do not step together and see each other only through the person's
+state, so the hand-back compares the published values, not the offline rule's savings at the
+person's arrival (:func:`arbiter.flipteam.person.decide`): this live aware rule is a heuristic of its
+own, and does not equal the offline fleet evaluation episode by episode. With the fleet's lockstep
+board (``ArbiterConfig.board``, :class:`.board.Board`, a subclass of :class:`Attention`) each step is
+decided by the offline rule itself on every vehicle's request of the step, and live equals offline
+(docs/mathematics.md, tests/system/test_fleet_lockstep.py).
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ Key expressions (one subtree per vehicle, see :class:`VehicleKeys`)::
     flipteam/<vehicle>/arbiter/active      liveliness token of the active arbiter: the lease
     flipteam/<vehicle>/arbiter/standby     liveliness token of a warm standby arbiter
     flipteam/<vehicle>/person              Person       person   -> arbiters (one copy per vehicle)
-    flipteam/<vehicle>/request             StepRequest  arbiter  -> the fleet's arbiters, the person
+    flipteam/<vehicle>/request             StepRequest  arbiter  -> the fleet's arbiters (--board)
 
 Payloads are JSON objects. Every message carries the header ``kind`` (the message type, the tag),
 ``schema`` (= :data:`SCHEMA_VERSION`), ``vehicle``, ``sender``, ``seq``, ``k``, ``episode`` and
