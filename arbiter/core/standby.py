@@ -108,6 +108,7 @@ class Follower:
         self.shadowed = 0  # steps resolved while following: counted as forwarded by the cycle, never sent
         self.takeovers = self.yields = self.followed = self.foreign = 0
         self.silent_takeovers = self.steps_back = 0  # of the takeovers, on the active's silence; absent, stepped back
+        self.silenced: tuple | None = None  # (sender, episode, k) of a silent takeover: its messages up to k are old
         self.silence = Silence(c.silence, a.cycle.dt_ms)
         self.standby_key = a.keys.arbiter_standby
 
@@ -211,6 +212,7 @@ class Follower:
         text = f"failover: {cause}: {why}; continuing episode {c.episode} at step {c.k}, authority {'H' if c.is_H else 'A'}"
         self.silence.taken_over()
         self.silent_takeovers += cause == "silent"
+        self.silenced = (self.leader, c.episode, c.k) if cause == "silent" else None
         a.out = [Note(text=f"FAILOVER {text}"), c.alert(now, text[:256])]
         ms = a.clock.last_ms
         if a.phase == "idle" and ms is not None and c.due(ms) and a.estimator.initialised:
@@ -241,7 +243,8 @@ class Follower:
             return []
         out = []
         if self.active:
-            if _behind(a, msg):
+            q = self.silenced  # a message of the silent one sent before its stop, on its way since
+            if _behind(a, msg) or q is not None and msg.sender == q[0] and (msg.episode, msg.k) <= q[1:]:
                 self.foreign += 1  # two active arbiters: the other one yields
                 return []
             out = self._yield(a, ev.now, f"another active arbiter ({msg.sender})")

@@ -451,11 +451,13 @@ def test_a_hung_active_without_a_standby_flies_on_when_it_wakes():
 
 
 
-def test_a_stopped_actives_messages_in_flight_do_not_make_the_new_active_yield():
+@pytest.mark.parametrize("flown", [0, 3])
+def test_a_stopped_actives_messages_in_flight_do_not_make_the_new_active_yield(flown):
     """The active is stopped with its decision of step k on its way: the standby, which has not seen
-    it, takes over at step k on the silence; the decision reaches it only once it has flown three
-    steps (the woken process's queue going out). The one behind by more than a step yields: that
-    message's sender, not the new active, whatever the ids (the new active's the greater here)."""
+    it, takes over at step k on the silence; the decision reaches it as it takes over, or once it has
+    flown three steps (the woken process's queue going out). It is older than the takeover (of its
+    step k or before) and behind by more than a step: the new active does not yield to it, whatever
+    the ids (the new active's the greater here)."""
     duo = _realtime_pair()
     a, b = duo.cores["arbiter-a"], duo.cores["arbiter-b"]
     to_b = lambda n, ev: n == "arbiter-b" and isinstance(ev, Sample) and ev.key == duo.keys.decision
@@ -465,7 +467,7 @@ def test_a_stopped_actives_messages_in_flight_do_not_make_the_new_active_yield()
     duo.hang("arbiter-a")
     duo.until(lambda: b.follow.active)
     n = len(duo.forwards("arbiter-b"))
-    duo.until(lambda: len(duo.forwards("arbiter-b")) >= n + 3)
+    duo.until(lambda: len(duo.forwards("arbiter-b")) >= n + flown)
     for ev in inflight:
         duo.push("arbiter-b", Sample, key=ev.key, payload=ev.payload)
     n = len(duo.forwards("arbiter-b"))
