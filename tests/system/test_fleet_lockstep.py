@@ -150,10 +150,17 @@ def test_flipteam_demo_prints_the_live_fleet_beside_the_offline_one_and_refuses_
     doc = json.loads(r.stdout)
     assert doc["vehicles"] == 2 and doc["person"] == "blind" and len(doc["fleet_episodes"]) == 2
     assert_live_equals_offline(doc)
-    for bad, says in ((["--vehicles", "2", "--people", "2"], "--people 2"), (["--person", "aware"], "--person needs"),
-                      (["--vehicles", "2", "--policy", "theorem"], "one table policy"),
-                      (["--vehicles", "2", "--realtime"], "not with")):
-        r = subprocess.run([*flipteam_command(), "demo", *bad], capture_output=True, text=True, timeout=120)
+    for bad, says in ((["demo", "--vehicles", "2", "--people", "2"], "--people 2"),
+                      (["demo", "--person", "aware"], "--person needs"),
+                      (["demo", "--vehicles", "2", "--policy", "theorem"], "one table policy"),
+                      (["demo", "--vehicles", "2", "--realtime"], "not with"),
+                      (["arbiter", "--switch-time", "1"], "needs --board"),
+                      (["arbiter", "--board", "2", "--fleet", "3", "--person", "aware"], "not all in v1..v2"),
+                      (["arbiter", "--board", "2", "--person", "aware", "--policy", "theorem"], "table policy"),
+                      (["operator", "--lockstep"], "--lockstep needs --people 1"),
+                      (["operator", "--fleet", "2", "--people", "1", "--lockstep", "--response-delay", "1"],
+                       "not with --response-delay")):
+        r = subprocess.run([*flipteam_command(), *bad], capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and says in r.stderr and r.stderr.count("\n") == 1, (bad, r.stderr)
 
 
