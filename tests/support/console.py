@@ -39,12 +39,14 @@ class ConsoleProcess:
     prints its URL; its /status, and WebSockets to it as a page would open them."""
 
     def __init__(self, endpoint: str, *console_args):
-        self.port = free_port(socket.SOCK_STREAM)
-        self.console = Child("console", ["console", "--connect", endpoint, "--port", str(self.port),
-                                         *console_args])
+        # --port 0: the console binds a port the kernel picks and prints it. A port picked free here
+        # and bound later by the console can be taken in between by another process of a busy host
+        # (a page served by someone else: /status answering 404).
+        self.console = Child("console", ["console", "--connect", endpoint, "--port", "0", *console_args])
         line = wait_until(lambda: next((ln for ln in self.console.lines if "open http://" in ln), None)
                           if self.console.proc.poll() is None else self._died(), 60, "the console's URL")
         self.url = re.search(r"http://\S+", line).group(0)
+        self.port = int(re.search(r":(\d+)/", self.url).group(1))
         self.origin = self.url.rstrip("/")
 
     def _died(self):
