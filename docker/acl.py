@@ -14,7 +14,7 @@ dictionary must hold, and one monitor identity for every vehicle:
   token ``flipteam/<v>/arbiter/alive``, receives ``flipteam/<v>/operator/**``,
   ``flipteam/<v>/autonomy/**``, the person's state ``flipteam/<v>/person`` and the operator's
   liveliness token; and, for a standby arbiter (the same identity, issue 27), holds
-  ``.../arbiter/active`` (the lease) and ``.../arbiter/standby``, watches and queries the lease, and
+  ``.../arbiter/active`` (the lease) and ``.../arbiter/standby``, watches and queries both, and
   receives the active arbiter's ``state``, ``decision`` and ``episode``;
 - ``operator-<v>``: publishes ``flipteam/<v>/operator/**`` (intent, setpoint), holds the token
   ``flipteam/<v>/operator/alive``, receives what the arbiter publishes and its token;
@@ -69,10 +69,13 @@ def vehicle_rules(v: str) -> tuple[list[dict], list[dict], list[dict]]:
         # the standby arbiter (issue 27): the lease and its own token, the active arbiter's stream followed
         _rule(f"{v}-arbiter-lease", "ingress", ["liveliness_token"], [f"{root}/arbiter/active", f"{root}/arbiter/standby"]),
         _rule(f"{v}-arbiter-follow", "ingress", ["declare_subscriber"], [f"{root}/{c}" for c in FOLLOWED]),
+        # the active watches the standby's token too: it steps back after a silence only with a
+        # standby there to fly on (the hung active's rule, core/standby.py)
         _rule(f"{v}-arbiter-watch-lease", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
-              [f"{root}/arbiter/active"]),
+              [f"{root}/arbiter/active", f"{root}/arbiter/standby"]),
         _rule(f"{v}-arbiter-followed", "egress", ["put"], [f"{root}/{c}" for c in FOLLOWED]),
-        _rule(f"{v}-lease-to-arbiter", "egress", ["liveliness_token"], [f"{root}/arbiter/active"]),
+        _rule(f"{v}-lease-to-arbiter", "egress", ["liveliness_token"], [f"{root}/arbiter/active",
+                                                                          f"{root}/arbiter/standby"]),
         # operator
         _rule(f"{v}-operator-publish", "ingress", ["put"], [f"{root}/operator/**"]),
         _rule(f"{v}-operator-token", "ingress", ["liveliness_token"], [f"{root}/operator/alive"]),
