@@ -13,6 +13,7 @@ Each on two seeds (no figure is tuned to one), at the default switch time (0.5 s
 
     .venv/bin/python -m bench.people [--trajectories 1000] [--seeds 0,1] [--only gap,optimum,invariant]
     .venv/bin/python -m bench.people --only optimum --horizons 10 --optimum-trajectories 200
+    .venv/bin/python -m bench.people --only gap --bound    # with the Lagrangian lower bound (fleet_bound.py)
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from arbiter.evaluation import fleet
+from arbiter.evaluation import fleet, fleet_bound
 from arbiter.flipteam.person import AWARE, AWARE_KEEP, BLIND, DEFAULT_SWITCH_TIME, RULES, switch_steps
 from arbiter.flipteam.strategies import Solved, policy_for
 from arbiter.io.scenario_file import load
@@ -35,15 +36,23 @@ def _setup(name: str, L: int | None = None):
     return sc, model, policy_for("flipteam-optimal", Solved(model))
 
 
-def gap(trajectories: int, seeds: list[int], switches: list[int]) -> list[str]:
+def _bound(model, draws, N: int, target: float) -> float:
+    """The Lagrangian lower bound of the one-person fleet optimum on these episodes' x_1 (any S)."""
+    return fleet_bound.lagrangian_bound(model, draws.x1.reshape(-1, N, model.n), target).value
+
+
+def gap(trajectories: int, seeds: list[int], switches: list[int], with_bound: bool = False) -> list[str]:
     lines = [f"1. blind vs ideal, {trajectories} fleet episodes per cell, flipteam-optimal per vehicle; "
              f"J per vehicle-episode (ideal +- its 95 % half-width); recovered = (blind - rule) / (blind - ideal); "
-             f"goal: aware recovers >= 50 % where the gap >= 5 % of ideal",
+             f"goal: aware recovers >= 50 % where the gap >= 5 % of ideal; bound: the Lagrangian lower bound of "
+             f"the one-person optimum (fleet_bound.py, the same x_1, any S), max = (blind - bound) / (blind - ideal): "
+             f"no one-person policy recovers more in expectation",
              f"{'scenario':<15} {'N':>3} {'S':>2} {'seed':>4} {'ideal':>14} {'blind':>8} {'gap':>7} {'aware':>8} "
-             f"{'recov.':>7} {'keep':>8} {'recov.':>7} {'contention':>10} goal"]
+             f"{'recov.':>7} {'keep':>8} {'recov.':>7} {'contention':>10} {'bound':>8} {'max':>7} goal"]
     for name in SCENARIOS:
         sc, model, policy = _setup(name)
         for N in (2, 4, 10):
+            bounds: dict[int, float] = {}
             for S in switches:
                 for seed in seeds:
                     draws = fleet.fleet_draws(trajectories, N, model.L, sc.x1_mean, sc.x1_cov, seed)
@@ -53,10 +62,13 @@ def gap(trajectories: int, seeds: list[int], switches: list[int]) -> list[str]:
                     blind, g = J[BLIND]["J"], J[BLIND]["J"] - ideal["J"]
                     share = {rule: (blind - J[rule]["J"]) / g for rule in (AWARE, AWARE_KEEP)}
                     goal = "-" if g < 0.05 * ideal["J"] else ("met" if share[AWARE] >= 0.5 else "MISSED")
+                    if with_bound and seed not in bounds:
+                        bounds[seed] = _bound(model, draws, N, J[AWARE]["J"])
+                    b = bounds.get(seed, float("nan"))
                     lines.append(f"{name:<15} {N:>3} {S:>2} {seed:>4} {ideal['J']:8.2f} +-{ideal['ci']:4.2f} "
                                  f"{blind:8.2f} {100 * g / ideal['J']:6.1f}% {J[AWARE]['J']:8.2f} "
                                  f"{100 * share[AWARE]:6.1f}% {J[AWARE_KEEP]['J']:8.2f} {100 * share[AWARE_KEEP]:6.1f}% "
-                                 f"{J[BLIND]['contention']:10.2f} {goal}")
+                                 f"{J[BLIND]['contention']:10.2f} {b:8.2f} {100 * (blind - b) / g:6.1f}% {goal}")
     return lines
 
 
@@ -65,7 +77,7 @@ def optimum(trajectories: int, seeds: list[int], switches: list[int], horizons: 
              f"x_1 and override draws); the scenarios cut to L steps; opt E[J]: the optimum's exact expectation "
              f"over the override outcomes, averaged over the episodes' x_1; goal: aware within 2 % of the optimum",
              f"{'scenario':<15} {'L':>3} {'S':>2} {'seed':>4} {'ideal':>8} {'blind':>8} {'aware':>8} {'optimal':>8} "
-             f"{'opt E[J]':>8} {'aware/opt':>9} {'opt recov.':>10} {'aware recov.':>12} goal  time"]
+             f"{'opt E[J]':>8} {'bound':>8} {'aware/opt':>9} {'opt recov.':>10} {'aware recov.':>12} goal  time"]
     for name in SCENARIOS:
         for L in horizons:
             sc, model, policy = _setup(name, L)
@@ -79,8 +91,11 @@ def optimum(trajectories: int, seeds: list[int], switches: list[int], horizons: 
                     opt = opt_run.summary()["J"]
                     g = J["blind"] - J["ideal"]
                     ratio = J["aware"] / opt - 1
+                    bound = fleet_bound.lagrangian_bound(model, draws.x1.reshape(-1, 2, model.n), J["aware"])
+                    if (bound.per_episode > values + 1e-9 * values).any():
+                        raise AssertionError(f"{name} L = {L}: the Lagrangian bound above the exact optimum")
                     lines.append(f"{name:<15} {L:>3} {S:>2} {seed:>4} {J['ideal']:8.2f} {J['blind']:8.2f} "
-                                 f"{J['aware']:8.2f} {opt:8.2f} {values.mean():8.2f} {100 * ratio:+8.2f}% "
+                                 f"{J['aware']:8.2f} {opt:8.2f} {values.mean():8.2f} {bound.value:8.2f} {100 * ratio:+8.2f}% "
                                  f"{100 * (J['blind'] - opt) / g:9.1f}% {100 * (J['blind'] - J['aware']) / g:11.1f}% "
                                  f"{'met' if ratio <= 0.02 else 'MISSED':<5} {time.perf_counter() - t0:5.1f} s")
     return lines
@@ -110,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--episodes", type=int, default=10_000, help="fleet episodes of the invariant")
     ap.add_argument("--only", default="gap,optimum,invariant")
+    ap.add_argument("--bound", action="store_true", help="the Lagrangian bound column of 1 (~1 min a cell)")
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     switches = [switch_steps(DEFAULT_SWITCH_TIME, 0.1), 0]
@@ -117,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{switches[0]} steps, and 0)")
     parts = args.only.split(",")
     if "gap" in parts:
-        print("\n".join(gap(args.trajectories, seeds, switches)))
+        print("\n".join(gap(args.trajectories, seeds, switches, args.bound)))
     if "optimum" in parts:
         print("\n".join(optimum(args.optimum_trajectories, seeds, switches, [int(h) for h in args.horizons.split(",")])))
     if "invariant" in parts:
