@@ -97,8 +97,10 @@ def test_an_x_hat_of_the_wrong_length_is_refused_and_the_next_state_shown(sim, c
         wait_until(lambda: any(m["data"]["k"] == 3 and m["data"]["episode"] == e for m in page.of("state")),
                    DEADLINE, "the good state after the bad ones shown")
         assert not [m for m in page.of("state") + page.of("decision") if len(m["data"]["x_hat"]) != 2]
-        applied = [m for m in page.of("applied") if m["episode"] == e and m["k"] == 2]
-        assert applied and applied[0]["u"] is None  # the bad decision was never kept
+        # The state and its "applied" are two WebSocket messages: the page reads the second after the first.
+        applied = wait_until(lambda: [m for m in page.of("applied") if m["episode"] == e and m["k"] == 2],
+                             DEADLINE, "the applied setpoint of step 2 shown")
+        assert applied[0]["u"] is None  # the bad decision was never kept
 
 
 def test_another_operators_token_makes_the_page_read_only(sim, con):
