@@ -35,7 +35,7 @@ import numpy as np
 
 from ..flipteam.names import LivePolicy
 from ..io.cli import ConfigError, OneLineParser, non_negative, non_negative_int, positive_int, run_command
-from .processes import Child, free_endpoint, free_port
+from .processes import Child, free_endpoint, free_port, run_until_done
 
 PROG = "flipteam demo"
 POLICIES = tuple(p.value for p in LivePolicy)
@@ -129,20 +129,13 @@ def run_live(policy: str, episodes: int, scenario: str, seed: int, realtime: boo
                                         "--clock", "realtime" if realtime else "lockstep", "--quiet",
                                         *(() if realtime else ("--setpoint-timeout", "5"))]))
         limit = 120.0 + episodes * (10.0 if realtime else 0.5)
-        while arbiter.proc.poll() is None:
+        def sample_cpu():
             for c in children:
                 t = c.cpu_seconds()
                 if t is not None:
                     cpu_last[c.name] = t
-            for c in children[1:]:
-                if c.proc.poll() is not None:
-                    raise RuntimeError(f"the {c.name} exited early ({c.proc.returncode}): {c.tail()}")
-            if time.monotonic() - t0 > limit:
-                raise RuntimeError(f"the live run took over {limit:.0f} s: {arbiter.tail()}")
-            time.sleep(0.05)
-        if arbiter.proc.returncode != 0:
-            arbiter.stop()
-            raise RuntimeError(f"the arbiter exited with {arbiter.proc.returncode}: {arbiter.tail()}")
+
+        run_until_done(arbiter, children[1:], limit, "live run", t0, sample_cpu)
     finally:
         for c in reversed(children):
             c.stop()

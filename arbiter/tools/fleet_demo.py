@@ -12,12 +12,11 @@ is below p_k: the numbers the live processes draw, as the single-vehicle demo's 
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
 
-from .processes import Child, free_endpoint, free_ports
+from .processes import Child, free_endpoint, free_ports, run_until_done
 
 RULES = ("aware", "blind")
 
@@ -69,16 +68,7 @@ def run_fleet(N: int, episodes: int, scenario: str, seed: int, rule: str, switch
                                              "--clock", "lockstep", "--setpoint-timeout", "5", "--quiet"])
                      for i in range(N)]
         limit = timeout if timeout is not None else 120.0 + episodes * N * 1.0
-        t0 = time.monotonic()
-        while arbiter.proc.poll() is None:
-            for c in children[1:]:
-                if c.proc.poll() is not None:
-                    raise RuntimeError(f"the {c.name} exited early ({c.proc.returncode}): {c.tail()}")
-            if time.monotonic() - t0 > limit:
-                raise RuntimeError(f"the live fleet took over {limit:.0f} s: {arbiter.tail()}")
-            time.sleep(0.05)
-        if arbiter.proc.returncode != 0:
-            raise RuntimeError(f"the arbiter exited with {arbiter.proc.returncode}: {arbiter.tail()}")
+        run_until_done(arbiter, children[1:], limit, "live fleet")
     finally:
         for c in reversed(children):
             c.stop()

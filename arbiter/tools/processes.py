@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
@@ -147,3 +148,23 @@ class Child:
 
     def tail(self, n: int = 3) -> str:
         return " | ".join(self.lines[-n:])
+
+
+def run_until_done(arbiter: Child, others: list[Child], limit: float, what: str, t0: float | None = None,
+                   each=None) -> None:
+    """Wait for ``arbiter`` to exit 0 while ``others`` (vehicles, operators) keep running: a
+    RuntimeError, one line, if one of them exits first, if ``limit`` s pass since ``t0`` (default:
+    now), or if the arbiter exits non-zero. ``each()`` is called at every poll (e.g. to sample CPU)."""
+    t0 = time.monotonic() if t0 is None else t0
+    while arbiter.proc.poll() is None:
+        if each is not None:
+            each()
+        for c in others:
+            if c.proc.poll() is not None:
+                raise RuntimeError(f"the {c.name} exited early ({c.proc.returncode}): {c.tail()}")
+        if time.monotonic() - t0 > limit:
+            raise RuntimeError(f"the {what} took over {limit:.0f} s: {arbiter.tail()}")
+        time.sleep(0.05)
+    if arbiter.proc.returncode != 0:
+        arbiter.stop()
+        raise RuntimeError(f"the arbiter exited with {arbiter.proc.returncode}: {arbiter.tail()}")
