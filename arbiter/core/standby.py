@@ -396,10 +396,10 @@ def _tick(a, ev: Tick) -> None:
     now, c = ev.now, a.cycle
     if c.pending is not None and now >= c.pending.t_decided + a.sources.wait_limit():
         a._resolve(now)
-    if a.phase == "idle" and c.resend_due(a.clock.last_ms) is not None and now >= c.resend_due(a.clock.last_ms):
-        c.t_resent = now  # nothing to send again: the active sends
-    from .arbitration import telemetry_due_since
+    from .arbitration import resend_due, telemetry_due_since
 
+    if (resend := resend_due(a)) is not None and now >= resend:
+        c.t_resent = now  # nothing to send again: the active sends
     due = telemetry_due_since(a)
     if due is not None and now - due > a.config.telemetry_timeout:
         a.phase = "lost"
